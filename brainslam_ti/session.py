@@ -1,0 +1,390 @@
+"""One recording session in one HDF5 file: LFP, tracking, labels, optional ground truth.
+
+Layout (format version 1; the `Data/` group is the BrainSLAM authors' layout, so their files load too):
+
+    /                       attrs: format="brainslam-ti-session", format_version=1, fs (Hz),
+                            channel_names (JSON list), regions (JSON list), units (JSON object),
+                            maze (JSON: {"name", "nodes", "edges"}), json_attrs (JSON list of attr names
+                            stored as JSON), plus free metadata (generator version, seed, parameters, ...)
+    /Data/LFP               (N, C) float32, microvolts, at fs            required
+    /Data/Timestamps        (N,) float64, s                              optional (gives fs if the attr is absent)
+    /Data/Pos               (N, 2) m (or camera units, see metres_per_unit)  optional
+    /Data/Speed             (N,) m/s                                     optional
+    /Data/Direction         (N,) rad, travel direction                   optional
+    /Data/DirectionDelta    (N,) rad, change of travel direction         optional
+    /Data/Theta             (N,) rad, head direction                     optional
+    /Tracking/t             (M,) s, camera frame times                   optional (with xy)
+    /Tracking/xy            (M, 2) m, raw LED position, NaN on dropouts  optional (with t)
+    /Truth/<key>            synthetic sessions only (see TRUTH_PER_SAMPLE)
+
+Arrays at the LFP rate are returned as lazy h5py datasets while the file is open: slice them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from .maze import Maze, MazeError
+
+FORMAT_NAME = "brainslam-ti-session"
+FORMAT_VERSION = 1
+
+#: Session field -> key in the Data/ group (all at the LFP rate, first axis N).
+DATA_KEYS = {
+    "timestamps": "Timestamps",
+    "pos": "Pos",
+    "speed": "Speed",
+    "direction": "Direction",
+    "direction_delta": "DirectionDelta",
+    "head_direction": "Theta",
+}
+#: Truth keys that are per LFP sample (first axis N); other Truth keys (e.g. place-cell tables) are free.
+TRUTH_PER_SAMPLE = ("pos", "linear", "edge", "direction", "direction_class", "speed", "epoch", "trial")
+UNITS = {
+    "lfp": "uV",
+    "timestamps": "s",
+    "pos": "m",
+    "speed": "m/s",
+    "direction": "rad",
+    "direction_delta": "rad",
+    "head_direction": "rad",
+    "tracking.t": "s",
+    "tracking.xy": "m",
+}
+_COPY_ROWS = 1 << 16
+_RESERVED_ATTRS = {"format", "format_version", "fs", "channel_names", "regions", "units", "maze", "json_attrs"}
+
+
+class SessionError(ValueError):
+    """A session file or object that is malformed; the message names the key and what is wrong."""
+
+
+@dataclass
+class Tracking:
+    """Camera-rate head tracking: t (M,) s, xy (M, 2) m raw LED position (NaN rows are dropouts)."""
+
+    t: np.ndarray
+    xy: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.t = np.asarray(self.t, dtype=np.float64)
+        self.xy = np.asarray(self.xy, dtype=np.float64)
+        if self.t.ndim != 1 or self.xy.shape != (len(self.t), 2):
+            raise SessionError(f"Tracking/xy must have shape (M, 2) with M = len(Tracking/t) = {len(self.t)}, got {self.xy.shape}")
+        if len(self.t) > 1 and np.any(np.diff(self.t) <= 0):
+            raise SessionError("Tracking/t must be strictly increasing")
+
+    @property
+    def fs(self) -> float:
+        """Camera frame rate (Hz) from the median frame interval."""
+        return float(1.0 / np.median(np.diff(self.t))) if len(self.t) > 1 else float("nan")
+
+    @property
+    def dropout_fraction(self) -> float:
+        return float(np.mean(~np.all(np.isfinite(self.xy), axis=1))) if len(self.t) else 0.0
+
+
+@dataclass
+class Session:
+    """A recording session. `lfp` is (N, C) float32 microvolts (numpy array, memmap or lazy h5py dataset).
+
+    Per-sample arrays (`timestamps`, `pos`, `speed`, `direction`, `direction_delta`, `head_direction`) are at
+    the LFP rate or None. `truth` holds synthetic ground truth (TRUTH_PER_SAMPLE keys at the LFP rate, plus
+    free tables). `attrs` is free metadata (JSON-able values). `missing` lists the optional Data keys absent
+    from a loaded file.
+    """
+
+    lfp: Any
+    fs: float
+    channel_names: list[str] = field(default_factory=list)
+    regions: list[str] = field(default_factory=list)
+    timestamps: Any = None
+    pos: Any = None
+    speed: Any = None
+    direction: Any = None
+    direction_delta: Any = None
+    head_direction: Any = None
+    tracking: Tracking | None = None
+    maze: Maze | None = None
+    truth: dict[str, Any] | None = None
+    attrs: dict[str, Any] = field(default_factory=dict)
+    missing: list[str] = field(default_factory=list)
+    _file: h5py.File | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if not self.channel_names and getattr(self.lfp, "ndim", 0) == 2:
+            self.channel_names = [f"ch{i:02d}" for i in range(self.lfp.shape[1])]
+        if not self.regions and self.channel_names:
+            self.regions = ["unknown"] * len(self.channel_names)
+        self.validate(check_values=not isinstance(self.lfp, h5py.Dataset))
+
+    # ---- shape facts --------------------------------------------------------------------------------
+    @property
+    def n_samples(self) -> int:
+        return int(self.lfp.shape[0])
+
+    @property
+    def n_channels(self) -> int:
+        return int(self.lfp.shape[1])
+
+    @property
+    def duration_s(self) -> float:
+        return self.n_samples / self.fs
+
+    @property
+    def has_truth(self) -> bool:
+        return bool(self.truth)
+
+    def time(self) -> np.ndarray:
+        """(N,) sample times in s: Data/Timestamps when present, else n / fs."""
+        if self.timestamps is not None:
+            return np.asarray(self.timestamps, dtype=np.float64)
+        return np.arange(self.n_samples) / self.fs
+
+    # ---- validation ---------------------------------------------------------------------------------
+    def validate(self, check_values: bool = True) -> None:
+        """Raise SessionError naming the key if shapes, lengths or values are wrong."""
+        lfp = self.lfp
+        shape = getattr(lfp, "shape", None)
+        if shape is None or len(shape) != 2:
+            raise SessionError(f"Data/LFP must be a 2-D (samples, channels) array, got shape {shape}")
+        n, c = shape
+        if n < 1 or c < 1:
+            raise SessionError(f"Data/LFP is empty (shape {shape})")
+        if not np.issubdtype(lfp.dtype, np.floating):
+            raise SessionError(f"Data/LFP must hold floating-point microvolts, got dtype {lfp.dtype}")
+        if not (np.isfinite(self.fs) and self.fs > 0):
+            raise SessionError(f"sample rate fs must be a positive number of Hz, got {self.fs}")
+        if len(self.channel_names) != c:
+            raise SessionError(f"channel_names has {len(self.channel_names)} entries but Data/LFP has {c} channels")
+        if len(self.regions) != c:
+            raise SessionError(f"regions has {len(self.regions)} entries but Data/LFP has {c} channels")
+        for name, key in DATA_KEYS.items():
+            value = getattr(self, name)
+            if value is None:
+                continue
+            want = (n, 2) if name == "pos" else (n,)
+            if tuple(value.shape) != want:
+                raise SessionError(f"Data/{key} has shape {tuple(value.shape)}, expected {want} (one row per LFP sample)")
+        for key, value in (self.truth or {}).items():
+            if key in TRUTH_PER_SAMPLE and value.shape[0] != n:
+                raise SessionError(f"Truth/{key} has {value.shape[0]} rows, expected {n} (one per LFP sample)")
+        if "pos" in (self.truth or {}) and tuple(self.truth["pos"].shape) != (n, 2):
+            raise SessionError(f"Truth/pos has shape {tuple(self.truth['pos'].shape)}, expected ({n}, 2)")
+        if check_values:
+            self.check_lfp_finite()
+
+    def check_lfp_finite(self) -> None:
+        """Scan Data/LFP in chunks; raise SessionError at the first NaN/inf."""
+        for start in range(0, self.n_samples, _COPY_ROWS):
+            block = np.asarray(self.lfp[start : start + _COPY_ROWS])
+            bad = ~np.isfinite(block)
+            if bad.any():
+                row, col = np.argwhere(bad)[0]
+                raise SessionError(
+                    f"Data/LFP contains NaN or inf (first at sample {start + row}, channel {col} "
+                    f"'{self.channel_names[col]}')"
+                )
+
+    # ---- I/O ----------------------------------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | Path, fs: float | None = None, metres_per_unit: float = 1.0, validate_values: bool = True) -> "Session":
+        """Open a session file. Arrays at the LFP rate stay lazy (h5py datasets) until `close()`.
+
+        fs: sample rate (Hz) for files that carry neither an fs attribute nor Data/Timestamps.
+        metres_per_unit: scale for Data/Pos and Data/Speed of foreign files in camera units (e.g. 0.0029 m/px).
+        """
+        path = Path(path)
+        if not path.exists():
+            raise SessionError(f"session file {path} does not exist")
+        try:
+            f = h5py.File(path, "r")
+        except OSError as exc:
+            raise SessionError(f"{path} is not a readable HDF5 file ({exc})") from exc
+        try:
+            session = cls._from_file(f, path, fs, metres_per_unit)
+            if validate_values:
+                session.check_lfp_finite()
+        except Exception:
+            f.close()
+            raise
+        return session
+
+    @classmethod
+    def _from_file(cls, f: h5py.File, path: Path, fs_arg: float | None, metres_per_unit: float) -> "Session":
+        attrs = dict(f.attrs)
+        version = attrs.get("format_version")
+        if version is not None and int(version) != FORMAT_VERSION:
+            raise SessionError(f"{path}: unknown format_version {int(version)} (this version reads {FORMAT_VERSION})")
+        if "Data" not in f or "LFP" not in f["Data"]:
+            raise SessionError(f"{path}: missing required key Data/LFP")
+        data = f["Data"]
+        lfp = data["LFP"]
+        arrays = {name: data[key] if key in data else None for name, key in DATA_KEYS.items()}
+        missing = [f"Data/{key}" for name, key in DATA_KEYS.items() if arrays[name] is None]
+
+        if "fs" in attrs:
+            fs = float(attrs["fs"])
+        elif arrays["timestamps"] is not None and arrays["timestamps"].shape[0] > 1:
+            ts = np.asarray(arrays["timestamps"][: min(arrays["timestamps"].shape[0], 100_000)], dtype=np.float64)
+            step = np.median(np.diff(ts))
+            if not step > 0:
+                raise SessionError(f"{path}: Data/Timestamps is not increasing; cannot derive the sample rate")
+            fs = float(1.0 / step)
+        elif fs_arg is not None:
+            fs = float(fs_arg)
+        else:
+            raise SessionError(
+                f"{path}: no sample rate: the file has no 'fs' attribute and no Data/Timestamps; pass fs= (CLI: --fs HZ)"
+            )
+
+        if metres_per_unit != 1.0:
+            for name in ("pos", "speed"):
+                if arrays[name] is not None:
+                    arrays[name] = np.asarray(arrays[name], dtype=np.float64) * metres_per_unit
+
+        json_attrs = set(json.loads(attrs.get("json_attrs", "[]")))
+        channel_names = json.loads(attrs["channel_names"]) if "channel_names" in attrs else []
+        regions = json.loads(attrs["regions"]) if "regions" in attrs else []
+        maze = None
+        if "maze" in attrs:
+            try:
+                maze = Maze.from_dict(json.loads(attrs["maze"]))
+            except (MazeError, json.JSONDecodeError) as exc:
+                raise SessionError(f"{path}: root attribute 'maze' is not a valid maze: {exc}") from exc
+        tracking = None
+        if "Tracking" in f:
+            g = f["Tracking"]
+            for key in ("t", "xy"):
+                if key not in g:
+                    raise SessionError(f"{path}: Tracking group present but Tracking/{key} is missing")
+            tracking = Tracking(t=g["t"][()], xy=g["xy"][()])
+        truth = {key: ds for key, ds in f["Truth"].items()} if "Truth" in f else None
+        meta = {}
+        for key, value in attrs.items():
+            if key in _RESERVED_ATTRS:
+                continue
+            if isinstance(value, bytes):
+                value = value.decode()
+            if key in json_attrs:
+                value = json.loads(value)
+            elif isinstance(value, np.generic):
+                value = value.item()
+            meta[key] = value
+        return cls(
+            lfp=lfp,
+            fs=fs,
+            channel_names=channel_names,
+            regions=regions,
+            tracking=tracking,
+            maze=maze,
+            truth=truth,
+            attrs=meta,
+            missing=missing,
+            _file=f,
+            **arrays,
+        )
+
+    def save(self, path: str | Path) -> Path:
+        """Write atomically: a temporary file beside `path`, renamed over it only when complete."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        try:
+            with h5py.File(tmp, "w") as f:
+                self._write(f)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    def _write(self, f: h5py.File) -> None:
+        n, c = self.n_samples, self.n_channels
+        f.attrs["format"] = FORMAT_NAME
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["fs"] = float(self.fs)
+        f.attrs["channel_names"] = json.dumps(list(self.channel_names))
+        f.attrs["regions"] = json.dumps(list(self.regions))
+        f.attrs["units"] = json.dumps(UNITS)
+        if self.maze is not None:
+            f.attrs["maze"] = self.maze.to_json()
+        json_attrs = []
+        for key, value in self.attrs.items():
+            if key in _RESERVED_ATTRS:
+                raise SessionError(f"attrs key '{key}' is reserved by the file format")
+            if isinstance(value, (str, int, float, bool, np.generic)):
+                f.attrs[key] = value
+            else:
+                f.attrs[key] = json.dumps(value)
+                json_attrs.append(key)
+        f.attrs["json_attrs"] = json.dumps(json_attrs)
+        data = f.create_group("Data")
+        out = data.create_dataset("LFP", shape=(n, c), dtype=np.float32, chunks=(min(n, 8192), c))
+        for start in range(0, n, _COPY_ROWS):
+            block = np.asarray(self.lfp[start : start + _COPY_ROWS], dtype=np.float32)
+            if not np.all(np.isfinite(block)):
+                raise SessionError(f"Data/LFP contains NaN or inf in samples {start}..{start + len(block) - 1}")
+            out[start : start + len(block)] = block
+        for name, key in DATA_KEYS.items():
+            value = getattr(self, name)
+            if value is not None:
+                data.create_dataset(key, data=np.asarray(value))
+        if self.tracking is not None:
+            g = f.create_group("Tracking")
+            g.create_dataset("t", data=self.tracking.t)
+            g.create_dataset("xy", data=self.tracking.xy)
+        if self.truth:
+            g = f.create_group("Truth")
+            for key, value in self.truth.items():
+                g.create_dataset(key, data=np.asarray(value))
+
+    def close(self) -> None:
+        """Close the underlying file (lazy arrays become unusable)."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> "Session":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- summary ------------------------------------------------------------------------------------
+    def summary(self) -> dict[str, Any]:
+        """Facts for `brainslam-ti info` (JSON-able)."""
+        by_region: dict[str, int] = {}
+        for region in self.regions:
+            by_region[region] = by_region.get(region, 0) + 1
+        out: dict[str, Any] = {
+            "duration_s": self.duration_s,
+            "fs_hz": self.fs,
+            "n_samples": self.n_samples,
+            "n_channels": self.n_channels,
+            "channels_by_region": by_region,
+            "maze": None if self.maze is None else {"name": self.maze.name, "length_m": self.maze.length, "bbox_m": self.maze.bbox},
+            "has_truth": self.has_truth,
+            "missing_optional_keys": list(self.missing),
+        }
+        if self.tracking is not None:
+            out["tracking"] = {
+                "frames": len(self.tracking.t),
+                "fs_hz": self.tracking.fs,
+                "dropout_fraction": self.tracking.dropout_fraction,
+            }
+        else:
+            out["tracking"] = None
+        for key in ("generator_version", "seed", "difficulty"):
+            if key in self.attrs:
+                out[key] = self.attrs[key]
+        return out
