@@ -1,0 +1,89 @@
+"""`brainslam-ti` command line: argument parsing only; every subcommand calls one library function."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from . import __version__
+from .session import Session, SessionError
+
+
+def _add_session_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("session", type=Path, help="session file (HDF5, brainslam-ti or BrainSLAM 'Data/*' layout)")
+    p.add_argument("--fs", type=float, default=None, help="LFP sample rate in Hz, for files with no fs attribute and no Data/Timestamps")
+    p.add_argument(
+        "--metres-per-unit",
+        type=float,
+        default=1.0,
+        help="scale for Data/Pos and Data/Speed of files in camera units, e.g. 0.0029 for 20 px = 58 mm (default 1: metres)",
+    )
+
+
+def _open(args: argparse.Namespace) -> Session:
+    return Session.load(args.session, fs=args.fs, metres_per_unit=args.metres_per_unit)
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    with _open(args) as session:
+        info = session.summary()
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(f"session      {args.session}")
+    print(f"duration     {info['duration_s']:.1f} s ({info['duration_s'] / 60:.1f} min), {info['n_samples']} samples at {info['fs_hz']:g} Hz")
+    regions = ", ".join(f"{k} {v}" for k, v in info["channels_by_region"].items())
+    print(f"channels     {info['n_channels']} ({regions})")
+    tr = info["tracking"]
+    if tr is None:
+        print("tracking     none")
+    else:
+        print(f"tracking     {tr['frames']} frames at {tr['fs_hz']:.2f} Hz, {100 * tr['dropout_fraction']:.1f} % dropouts")
+    mz = info["maze"]
+    if mz is None:
+        print("maze         none")
+    else:
+        x0, y0, x1, y1 = mz["bbox_m"]
+        print(f"maze         {mz['name']}: {mz['length_m']:.2f} m of track, {x1 - x0:.2f} m x {y1 - y0:.2f} m")
+    print(f"ground truth {'yes' if info['has_truth'] else 'no'}")
+    if info["missing_optional_keys"]:
+        print(f"missing      {', '.join(info['missing_optional_keys'])}")
+    for key in ("generator_version", "seed", "difficulty"):
+        if key in info:
+            print(f"{key:<12} {info[key]}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="brainslam-ti",
+        description="SLAM on rat LFP: wavelet CNN decoding of position, speed and direction, and a RatSLAM back end.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    p = sub.add_parser("info", help="summarise a session file", description="Print duration, sample rate, channels by region, tracking, maze and ground truth of a session file.")
+    _add_session_args(p)
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=cmd_info)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (SessionError, ValueError, FileNotFoundError) as exc:
+        print(f"brainslam-ti {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"brainslam-ti {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

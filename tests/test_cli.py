@@ -1,0 +1,44 @@
+"""The command line as a user runs it."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from brainslam_ti.cli import main
+from brainslam_ti.maze import Maze
+from brainslam_ti.session import Session, Tracking
+
+
+def test_help_lists_subcommands():
+    out = subprocess.run([sys.executable, "-m", "brainslam_ti.cli", "--help"], capture_output=True, text=True, check=True).stdout
+    assert "info" in out
+
+
+def test_info_on_a_session(tmp_path, capsys):
+    n, fs = 6000, 2000.0
+    frames = np.arange(0, n / fs, 0.04)
+    xy = np.zeros((len(frames), 2))
+    xy[:15] = np.nan
+    s = Session(
+        lfp=np.zeros((n, 3), np.float32),
+        fs=fs,
+        regions=["hpc", "hpc", "pfc"],
+        tracking=Tracking(frames, xy),
+        maze=Maze.default(),
+        attrs={"seed": 7},
+    )
+    path = s.save(tmp_path / "s.h5")
+    assert main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "3.0 s" in out and "hpc 2, pfc 1" in out and "25.00 Hz" in out and "20.0 % dropouts" in out
+    assert "figure8" in out and "ground truth no" in out and "seed" in out
+    assert main(["info", str(path), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["channels_by_region"] == {"hpc": 2, "pfc": 1} and info["seed"] == 7
+
+
+def test_info_errors_are_readable(tmp_path, capsys):
+    assert main(["info", str(tmp_path / "nope.h5")]) == 2
+    assert "does not exist" in capsys.readouterr().err
