@@ -1,0 +1,113 @@
+"""Pictures of a SLAM run: the experience map rasterised with OpenCV, and a matplotlib report figure."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .maze import Maze
+
+# BGR colours
+_SKELETON = (200, 200, 200)
+_PATH = (230, 160, 60)
+_LINK = (40, 40, 40)
+_NODE = (30, 30, 200)
+_TEXT = (0, 0, 0)
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """px_per_m: raster resolution (pixels per metre); margin_m: blank border (m); node_radius_px, line widths."""
+
+    px_per_m: float = 400.0
+    margin_m: float = 0.15
+    node_radius_px: int = 3
+    link_px: int = 1
+    path_px: int = 1
+    skeleton_px: int = 14
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    """Encode first, then write to a temporary file beside `path` and rename (never a half PNG)."""
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise RuntimeError(f"OpenCV could not encode {path}")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(buf.tobytes())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def render_map(
+    path: str | Path,
+    node_xy: np.ndarray,
+    link_src: np.ndarray,
+    link_dst: np.ndarray,
+    path_xy: np.ndarray | None = None,
+    maze: Maze | None = None,
+    title: str = "",
+    cfg: RenderConfig = RenderConfig(),
+) -> np.ndarray:
+    """Rasterise an experience map (node_xy (K, 2) m, links as index arrays (L,)) to a PNG and return the image.
+
+    path_xy (N, 2) m: the estimated path drawn under the map; maze: the true skeleton drawn beneath (pass
+    coordinates already in the map's frame, i.e. after alignment). +y points up in the picture.
+    """
+    node_xy = np.asarray(node_xy, dtype=np.float64).reshape(-1, 2)
+    pts = [node_xy]
+    if path_xy is not None:
+        pts.append(np.asarray(path_xy, dtype=np.float64))
+    if maze is not None:
+        pts.append(maze.nodes)
+    allpts = np.concatenate(pts)
+    allpts = allpts[np.all(np.isfinite(allpts), axis=1)]
+    if len(allpts) == 0:
+        raise ValueError("nothing to draw: no finite node, path or skeleton coordinates")
+    lo = allpts.min(axis=0) - cfg.margin_m
+    hi = allpts.max(axis=0) + cfg.margin_m
+    scale = cfg.px_per_m
+    width = int(np.ceil((hi[0] - lo[0]) * scale)) + 1
+    height = int(np.ceil((hi[1] - lo[1]) * scale)) + 40  # room for the scale bar
+    if width * height > 40_000_000:
+        raise ValueError(f"map spans {hi - lo} m: too large to rasterise at {scale} px/m")
+    image = np.full((height, width, 3), 255, np.uint8)
+    shift = 4  # sub-pixel precision bits for OpenCV drawing
+
+    def to_px(xy: np.ndarray) -> np.ndarray:
+        px = np.empty((len(xy), 2))
+        px[:, 0] = (xy[:, 0] - lo[0]) * scale
+        px[:, 1] = (hi[1] - xy[:, 1]) * scale
+        return np.round(px * (1 << shift)).astype(np.int32)
+
+    if maze is not None:
+        a, b = to_px(maze.nodes[maze.edges[:, 0]]), to_px(maze.nodes[maze.edges[:, 1]])
+        for p, q in zip(a, b):
+            cv2.line(image, tuple(map(int, p)), tuple(map(int, q)), _SKELETON, cfg.skeleton_px, cv2.LINE_AA, shift)
+    if path_xy is not None and len(path_xy) > 1:
+        cv2.polylines(image, [to_px(np.asarray(path_xy))], False, _PATH, cfg.path_px, cv2.LINE_AA, shift)
+    if len(link_src):
+        a, b = to_px(node_xy[np.asarray(link_src)]), to_px(node_xy[np.asarray(link_dst)])
+        for p, q in zip(a, b):
+            cv2.line(image, tuple(map(int, p)), tuple(map(int, q)), _LINK, cfg.link_px, cv2.LINE_AA, shift)
+    for p in to_px(node_xy):
+        cv2.circle(image, tuple(map(int, p)), cfg.node_radius_px << shift, _NODE, -1, cv2.LINE_AA, shift)
+
+    bar_m = 0.5 if (hi[0] - lo[0]) > 0.8 else 0.1
+    x0, y0 = 10, height - 15
+    cv2.line(image, (x0, y0), (x0 + int(bar_m * scale), y0), _TEXT, 3, cv2.LINE_AA)
+    cv2.putText(image, f"{bar_m * 100:.0f} cm", (x0 + int(bar_m * scale) + 8, y0 + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.5, _TEXT, 1, cv2.LINE_AA)
+    if title:
+        cv2.putText(image, title, (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, _TEXT, 1, cv2.LINE_AA)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _write_png(path, image)
+    return image

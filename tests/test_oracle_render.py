@@ -1,0 +1,70 @@
+"""Oracle decode stream and the OpenCV map raster."""
+
+import cv2
+import numpy as np
+import pytest
+
+from brainslam_ti.maze import Maze
+from brainslam_ti.oracle import OracleConfig, oracle_decodes
+from brainslam_ti.render import RenderConfig, render_map
+from brainslam_ti.session import Session
+
+
+def truth_session(seconds=60.0, fs=1000.0):
+    n = int(seconds * fs)
+    t = np.arange(n) / fs
+    y = 0.85 + 0.8 * np.sin(2 * np.pi * t / 20)  # up and down the stem
+    vy = 0.8 * 2 * np.pi / 20 * np.cos(2 * np.pi * t / 20)
+    truth = {"pos": np.c_[np.full(n, 0.65), y], "speed": np.abs(vy), "direction": np.where(vy >= 0, np.pi / 2, 3 * np.pi / 2)}
+    return Session(lfp=np.zeros((n, 1), np.float32), fs=fs, maze=Maze.default(), truth=truth)
+
+
+def test_oracle_noise_has_the_requested_size():
+    s = truth_session()
+    cfg = OracleConfig.parse("pos=0.05,speed=0.01,dir=20", seed=3)
+    d = oracle_decodes(s, cfg)
+    assert len(d) == int(60 / 0.032)
+    err = np.r_[d.x - d.ref_x, d.y - d.ref_y]
+    assert err.std() == pytest.approx(0.05, rel=0.05) and abs(err.mean()) < 0.005
+    dir_err = np.angle(np.exp(1j * (d.direction - d.ref_direction)))
+    assert np.degrees(dir_err.std()) == pytest.approx(20, rel=0.05)
+    assert (d.speed >= 0).all()
+    # the reference is the truth at the window end
+    np.testing.assert_allclose(d.ref_y, 0.85 + 0.8 * np.sin(2 * np.pi * d.t / 20), atol=1e-3)
+    assert np.array_equal(oracle_decodes(s, cfg).x, d.x)  # deterministic for a seed
+
+
+@pytest.mark.parametrize("text", ["pos=-1", "colour=3", "pos", "dir=abc"])
+def test_oracle_parse_errors(text):
+    with pytest.raises(ValueError):
+        OracleConfig.parse(text)
+
+
+def test_oracle_needs_truth():
+    s = Session(lfp=np.zeros((100, 1), np.float32), fs=100.0)
+    with pytest.raises(ValueError, match="Truth/pos"):
+        oracle_decodes(s)
+
+
+def test_render_map_draws_skeleton_links_and_nodes(tmp_path):
+    maze = Maze.default()
+    cfg = RenderConfig(px_per_m=200)
+    nodes = np.array([[0.65, 0.2], [0.65, 1.0], [0.65, 1.6]])
+    img = render_map(tmp_path / "map.png", nodes, [0, 1], [1, 2], path_xy=nodes, maze=maze, cfg=cfg)
+    back = cv2.imread(str(tmp_path / "map.png"))
+    assert np.array_equal(back, img)
+    h, w, _ = img.shape
+    assert w == int(np.ceil((1.3 + 0.3) * 200)) + 1 and h == int(np.ceil((1.7 + 0.3) * 200)) + 40
+    def px(x, y):
+        return img[int(round((1.7 + 0.15 - y) * 200)), int(round((x + 0.15) * 200))]
+    assert (px(0.0, 0.8) == (200, 200, 200)).all()  # side arm: skeleton only
+    assert (px(0.65, 0.6) < 100).all()  # on a link (anti-aliased dark grey)
+    node = px(0.65, 1.0)
+    assert node[2] > 150 and node[0] < 80  # red node
+    assert (px(1.0, 1.0) == 255).all()  # empty floor
+    assert (img[h - 15, 12] == 0).all()  # scale bar
+
+
+def test_render_refuses_empty_input(tmp_path):
+    with pytest.raises(ValueError, match="nothing to draw"):
+        render_map(tmp_path / "m.png", np.zeros((0, 2)), [], [])
