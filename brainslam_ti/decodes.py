@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+#: CSV columns (units: s, m, m, m/s, rad; ref_* empty when absent).
+CSV_COLUMNS = ("t", "x", "y", "speed", "direction", "ref_x", "ref_y", "ref_speed", "ref_direction")
 
 
 @dataclass
@@ -54,3 +60,40 @@ class Decodes:
         """The steps [start, stop) as a new Decodes."""
         sl = slice(start, stop)
         return Decodes(**{k: (None if v is None else v[sl]) for k, v in self.__dict__.items()})
+
+    def to_csv(self, path: str | Path) -> Path:
+        """Write one row per step (columns CSV_COLUMNS; SI units) atomically."""
+        path = Path(path)
+        cols = [getattr(self, c) for c in CSV_COLUMNS]
+        present = [c is not None for c in cols]
+        table = np.column_stack([c if c is not None else np.full(len(self), np.nan) for c in cols])
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(",".join(CSV_COLUMNS) + "\n")
+                for row in table:
+                    f.write(",".join(f"{v:.6f}" if p else "" for v, p in zip(row, present)) + "\n")
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @classmethod
+    def from_csv(cls, path: str | Path) -> "Decodes":
+        """Read a file written by `to_csv` (or any CSV with at least t, x, y, speed, direction columns)."""
+        path = Path(path)
+        with open(path) as f:
+            header = f.readline().strip().split(",")
+        missing = [c for c in CSV_COLUMNS[:5] if c not in header]
+        if missing:
+            raise ValueError(f"{path}: decodes CSV lacks column(s) {missing}")
+        table = np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2)
+        if table.shape[1] != len(header):
+            raise ValueError(f"{path}: rows have {table.shape[1]} fields, header has {len(header)}")
+        cols = {}
+        for name in CSV_COLUMNS:
+            if name in header:
+                col = table[:, header.index(name)]
+                cols[name] = None if name.startswith("ref_") and np.isnan(col).all() else col
+        return cls(**cols)

@@ -111,3 +111,81 @@ def render_map(
     path.parent.mkdir(parents=True, exist_ok=True)
     _write_png(path, image)
     return image
+
+
+def render_report(
+    path: str | Path,
+    t: np.ndarray,
+    aligned_xy: np.ndarray,
+    ref_xy: np.ndarray,
+    decoded_xy: np.ndarray,
+    speed: tuple[np.ndarray, np.ndarray],
+    direction: tuple[np.ndarray, np.ndarray],
+    closure_steps: np.ndarray,
+    maze: Maze | None = None,
+    title: str = "",
+) -> None:
+    """A 2 x 2 matplotlib summary of one run, written atomically as PNG.
+
+    t (N,) s; aligned_xy, ref_xy, decoded_xy (N, 2) m; speed and direction: (decoded, true) pairs of (N,)
+    arrays in m/s and rad; closure_steps: indices of loop-closure steps, marked on the path.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(2, 2, figsize=(12, 9))
+    a = ax[0, 0]
+    if maze is not None:
+        for i, j in maze.edges:
+            a.plot(*maze.nodes[[i, j]].T, color="0.85", lw=8, solid_capstyle="round", zorder=0)
+    a.plot(*ref_xy.T, color="0.4", lw=0.8, label="truth")
+    a.plot(*aligned_xy.T, color="tab:blue", lw=0.8, label="SLAM (aligned)")
+    steps = np.asarray(closure_steps, dtype=np.int64)
+    if len(steps):
+        a.scatter(*aligned_xy[steps].T, s=6, color="tab:red", zorder=3, label="loop closures")
+    a.set_aspect("equal")
+    a.set_xlabel("x (m)")
+    a.set_ylabel("y (m)")
+    a.legend(loc="upper right", fontsize=8)
+    a.set_title("map vs truth")
+
+    a = ax[0, 1]
+    a.plot(t, 100 * np.linalg.norm(aligned_xy - ref_xy, axis=1), lw=0.7, label="SLAM")
+    a.plot(t, 100 * np.linalg.norm(decoded_xy - ref_xy, axis=1), lw=0.5, alpha=0.6, label="decoded position")
+    a.set_xlabel("time (s)")
+    a.set_ylabel("position error (cm)")
+    a.legend(fontsize=8)
+    a.set_title("position error over time")
+
+    a = ax[1, 0]
+    a.plot(t, 100 * speed[1], color="0.3", lw=0.8, label="true")
+    a.plot(t, 100 * speed[0], color="tab:green", lw=0.6, alpha=0.8, label="decoded")
+    a.set_xlabel("time (s)")
+    a.set_ylabel("speed (cm/s)")
+    a.legend(fontsize=8)
+    a.set_title("speed")
+
+    a = ax[1, 1]
+    a.plot(t, np.degrees(direction[1]), ".", color="0.3", ms=1.5, label="true")
+    a.plot(t, np.degrees(direction[0]), ".", color="tab:purple", ms=1, alpha=0.6, label="decoded")
+    a.set_yticks([0, 90, 180, 270, 360])
+    a.set_xlabel("time (s)")
+    a.set_ylabel("travel direction (deg)")
+    a.legend(fontsize=8, markerscale=6)
+    a.set_title("direction")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=90, format="png")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    finally:
+        plt.close(fig)

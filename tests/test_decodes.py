@@ -1,0 +1,26 @@
+import numpy as np
+import pytest
+
+from brainslam_ti.decodes import Decodes
+
+
+def test_csv_round_trip(tmp_path):
+    t = np.arange(1, 101) * 0.032
+    d = Decodes(t, np.sin(t), np.cos(t), np.abs(np.sin(t)), np.mod(t, 2 * np.pi), ref_x=np.sin(t), ref_y=np.cos(t))
+    back = Decodes.from_csv(d.to_csv(tmp_path / "d.csv"))
+    for k in ("t", "x", "y", "speed", "direction", "ref_x", "ref_y"):
+        np.testing.assert_allclose(getattr(back, k), getattr(d, k), atol=1e-6)
+    assert back.ref_speed is None and back.has_reference
+
+
+def test_bad_streams_rejected(tmp_path):
+    t = np.arange(5.0)
+    with pytest.raises(ValueError, match="Decodes.x has shape"):
+        Decodes(t, np.zeros(4), np.zeros(5), np.zeros(5), np.zeros(5))
+    with pytest.raises(ValueError, match="NaN"):
+        Decodes(t, np.full(5, np.nan), np.zeros(5), np.zeros(5), np.zeros(5))
+    with pytest.raises(ValueError, match="increasing"):
+        Decodes(t[::-1], np.zeros(5), np.zeros(5), np.zeros(5), np.zeros(5))
+    (tmp_path / "bad.csv").write_text("t,x,y\n1,2,3\n")
+    with pytest.raises(ValueError, match="lacks column"):
+        Decodes.from_csv(tmp_path / "bad.csv")
