@@ -1,0 +1,151 @@
+"""Features: labels from a hand-made track, windows, train/test split, training-only statistics, cache."""
+
+import numpy as np
+import pytest
+
+from brainslam_ti.features import (
+    FeatureConfig,
+    FeatureError,
+    build_features,
+    cache_path,
+    compute_features,
+    file_hash,
+    tracking_labels,
+    window_ends,
+)
+from brainslam_ti.maze import Maze
+from brainslam_ti.session import Session, Tracking
+from brainslam_ti.wavelets import band_frequencies, morlet_power, wavelet_pad_samples
+
+FS = 500.0
+SMALL_MINDMAP = FeatureConfig.mindmap(average_samples=25, hop_samples=25, window_frames=8)
+
+
+def _stem_track(rng, duration=20.0, fps=25.0, speed=0.08):
+    """LED track up the figure-8's central stem (x = 0.65 m) at constant speed, with sideways head sway."""
+    t = np.arange(0.0, duration, 1.0 / fps)
+    y = 0.1 + speed * t
+    xy = np.column_stack([0.65 + 0.03 * np.sin(2 * np.pi * 1.3 * t) + 0.005 * rng.standard_normal(len(t)), y])
+    return t, xy
+
+
+def test_labels_from_a_hand_made_track_with_dropouts():
+    rng = np.random.default_rng(0)
+    t, xy = _stem_track(rng)
+    short = (t >= 5.0) & (t < 5.3)  # 0.3 s dropout: interpolated
+    long = (t >= 10.0) & (t < 12.0)  # 2 s dropout: invalid
+    xy[short | long] = np.nan
+    cfg = FeatureConfig(max_gap_s=0.5, label_smoothing_s=0.1)
+    times = np.arange(1.0, 19.0, 0.125)
+    lab = tracking_labels(Tracking(t, xy), Maze.default(), times, cfg)
+    in_long = (times > 9.95) & (times < 12.05)
+    assert not lab.valid[in_long].any()
+    assert np.isnan(lab.x[in_long]).all()
+    ok = lab.valid
+    assert ok[(times > 5.0) & (times < 5.3)].all()
+    assert ok[(times > 9.7 - 4.0) & (times < 9.7) | (times > 12.3)].all()  # only the gap's edges are trimmed
+    # projection removes the sideways sway: x sits on the stem; y follows the straight run
+    np.testing.assert_allclose(lab.x[ok], 0.65, atol=1e-9)
+    np.testing.assert_allclose(lab.y[ok], 0.1 + 0.08 * times[ok], atol=0.01)
+    np.testing.assert_allclose(lab.speed[ok], 0.08, atol=0.01)
+    np.testing.assert_allclose(lab.direction[ok], np.pi / 2, atol=np.radians(3))
+
+
+def test_labels_follow_a_turn_and_a_pause():
+    """Stem base -> choice point (north), then west along the top arm, then a pause at the corner."""
+    fps = 25.0
+    t = np.arange(0.0, 30.0, 1.0 / fps)
+    s = np.clip(0.2 * t, 0.0, 1.7 + 0.65)  # distance travelled, m; stops after 11.75 s
+    xy = np.where((s <= 1.7)[:, None], np.column_stack([np.full_like(s, 0.65), s]), np.column_stack([0.65 - (s - 1.7), np.full_like(s, 1.7)]))
+    lab = tracking_labels(Tracking(t, xy), Maze.default(), np.array([4.0, 10.0, 20.0]), FeatureConfig())
+    np.testing.assert_allclose(lab.direction[:2], [np.pi / 2, np.pi], atol=1e-6)
+    np.testing.assert_allclose(lab.speed, [0.2, 0.2, 0.0], atol=1e-6)
+    np.testing.assert_allclose(np.column_stack([lab.x, lab.y]), [[0.65, 0.8], [0.35, 1.7], [0.0, 1.7]], atol=1e-6)
+
+
+def _session(rng, seconds=60.0, channels=3, test_gain=1.0):
+    n = int(seconds * FS)
+    lfp = rng.standard_normal((n, channels)) * np.array([1.0, 2.0, 5.0])[:channels]
+    lfp[int(0.8 * n) :] *= test_gain
+    t, xy = _stem_track(np.random.default_rng(7), duration=seconds, speed=1.5 / seconds)
+    return Session(lfp=lfp.astype(np.float32), fs=FS, tracking=Tracking(t, xy), maze=Maze.default())
+
+
+@pytest.mark.parametrize("cfg", [FeatureConfig.paper(), SMALL_MINDMAP], ids=["paper", "mindmap"])
+def test_windows_hold_the_power_of_the_samples_before_their_end(cfg):
+    session = _session(np.random.default_rng(1))
+    feats = build_features(session, cfg, progress=False)
+    freqs = band_frequencies(FS, cfg.f_min_hz)
+    power = morlet_power(session.lfp, FS, freqs)
+    frames = np.log(power[: len(power) // cfg.average_samples * cfg.average_samples].reshape(-1, cfg.average_samples, *power.shape[1:]).mean(axis=1))
+    np.testing.assert_array_equal(np.diff(feats.end_sample), cfg.hop_samples)
+    for i in (0, len(feats) // 2, len(feats) - 1):
+        end_frame = feats.end_sample[i] // cfg.average_samples
+        want = frames[end_frame - cfg.window_frames : end_frame]
+        got = feats.windows(np.array([i]), normalise=False)[0]
+        np.testing.assert_allclose(got, want, atol=0.02)
+        assert feats.t[i] == pytest.approx((feats.end_sample[i] - 1) / FS)
+    norm = feats.windows(np.array([3]))
+    np.testing.assert_allclose(norm, (feats.windows(np.array([3]), normalise=False) - feats.median) / feats.mad, rtol=1e-6)
+
+
+def test_split_keeps_every_training_feature_before_the_test_part():
+    cfg = SMALL_MINDMAP
+    feats = build_features(_session(np.random.default_rng(2)), cfg, progress=False)
+    n = int(60 * FS)
+    split = int(round(0.8 * n))
+    guard = wavelet_pad_samples(feats.freqs, FS)
+    assert np.all(feats.end_sample[feats.train_idx] + guard <= split)
+    assert np.all(feats.end_sample[feats.test_idx] - 1 >= split)
+    assert feats.split_time == pytest.approx(split / FS)
+    assert len(feats.train_idx) > 0.7 * len(feats) and len(feats.test_idx) > 0.15 * len(feats)
+
+
+def test_statistics_come_from_training_windows_only():
+    """Sessions identical before the split but wildly different after it give the same statistics and training
+    windows (up to float32 FFT rounding); the statistics equal NumPy's median / MAD of the training frames."""
+    a = build_features(_session(np.random.default_rng(3)), SMALL_MINDMAP, progress=False)
+    b = build_features(_session(np.random.default_rng(3), test_gain=50.0), SMALL_MINDMAP, progress=False)
+    np.testing.assert_allclose(a.median, b.median, atol=1e-3)
+    np.testing.assert_allclose(a.mad, b.mad, atol=1e-3)
+    np.testing.assert_allclose(a.windows(a.train_idx), b.windows(b.train_idx), atol=1e-2)
+    assert np.mean(b.windows(b.test_idx[-5:])) > np.mean(a.windows(a.test_idx[-5:])) + 2.0
+    rows = np.unique(a.window_start[a.train_idx][:, None] + np.arange(SMALL_MINDMAP.window_frames))
+    x = a.frames[rows].astype(np.float32)
+    med = np.median(x, axis=0)
+    np.testing.assert_allclose(a.median, med, rtol=1e-6)
+    np.testing.assert_allclose(a.mad, np.median(np.abs(x - med), axis=0), rtol=1e-6)
+
+
+def test_window_ends_and_bad_configs():
+    cfg = FeatureConfig.mindmap()
+    ends = window_ends(20_000 + 10, cfg)
+    np.testing.assert_array_equal(ends, [16_000 + 250 * k for k in range(17)])
+    assert window_ends(1000, FeatureConfig.paper())[0] == 64
+    with pytest.raises(FeatureError, match="multiple"):
+        FeatureConfig(average_samples=250, hop_samples=300)
+    with pytest.raises(FeatureError, match="unknown feature preset"):
+        FeatureConfig.preset("nope")
+    with pytest.raises(FeatureError, match="too short"):
+        build_features(_session(np.random.default_rng(0), seconds=0.5), FeatureConfig.mindmap(), progress=False)
+
+
+def test_cache_is_reused_and_keyed_by_file_and_config(tmp_path):
+    path = tmp_path / "s.h5"
+    _session(np.random.default_rng(4), seconds=30.0).save(path)
+    first = compute_features(path, SMALL_MINDMAP, progress=False)
+    cached = cache_path(path, file_hash(path), SMALL_MINDMAP)
+    assert cached.exists() and first.session_hash == file_hash(path)
+    stamp = cached.stat().st_mtime_ns
+    again = compute_features(path, SMALL_MINDMAP, progress=False)
+    assert cached.stat().st_mtime_ns == stamp
+    np.testing.assert_array_equal(again.frames, first.frames)
+    np.testing.assert_array_equal(again.labels.y, first.labels.y)
+    np.testing.assert_array_equal(again.median, first.median)
+    assert again.config == first.config
+    other = FeatureConfig.mindmap(average_samples=25, hop_samples=50, window_frames=8)
+    assert cache_path(path, file_hash(path), other) != cached
+    _session(np.random.default_rng(5), seconds=30.0).save(path)
+    assert cache_path(path, file_hash(path), SMALL_MINDMAP) != cached
+    fresh = compute_features(path, SMALL_MINDMAP, progress=False)
+    assert not np.array_equal(fresh.frames, first.frames)
