@@ -68,8 +68,8 @@ class FeatureConfig:
     common_average_reference: bool = False
     train_fraction: float = 0.8
     max_gap_s: float = 0.5
-    label_smoothing_s: float = 0.1
-    min_speed_mps: float = 0.02
+    label_smoothing_s: float = 0.25
+    min_speed_mps: float = 0.05
     stats_max_frames: int = 100_000
     chunk_samples: int | None = None
 

@@ -1,0 +1,24 @@
+"""CNN decoder of position, speed and travel direction from wavelet features (DeepInsight / BrainSLAM).
+
+Library entry points (the CLI calls these): `train_decoder` (`brainslam-ti train`), `run_decode`
+(`brainslam-ti decode`), `decode` (a Decodes stream for the SLAM back end), `decoder_table`.
+"""
+
+from .infer import decode, run_decode, write_decodes_csv
+from .metrics import decoder_table, format_table
+from .model import Decoder, ModelConfig
+from .train import DEFAULT_FEATURES, DecoderError, TrainConfig, train_decoder
+
+__all__ = [
+    "DEFAULT_FEATURES",
+    "Decoder",
+    "DecoderError",
+    "ModelConfig",
+    "TrainConfig",
+    "decode",
+    "decoder_table",
+    "format_table",
+    "run_decode",
+    "train_decoder",
+    "write_decodes_csv",
+]

@@ -1,0 +1,164 @@
+"""Decoding a session with a trained checkpoint: one decode per window of the test part (or of all of it)."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..decodes import Decodes
+from ..features import FeatureConfig, Features, compute_features
+from ..session import Session
+from .model import Decoder
+from .train import DecoderError, build_model, load_checkpoint, set_threads
+
+SEGMENTS = ("test", "all")
+
+
+def check_compatible(ckpt: dict, features: Features) -> None:
+    """DecoderError naming the first difference between a model's training features and a session's."""
+    want, have = ckpt["fingerprint"], features.fingerprint()
+    if len(want["channel_names"]) != len(have["channel_names"]):
+        raise DecoderError(f"the model was trained on {len(want['channel_names'])} channels; this session has {len(have['channel_names'])}")
+    if want["channel_names"] != have["channel_names"]:
+        diff = [f"{a}->{b}" for a, b in zip(want["channel_names"], have["channel_names"]) if a != b]
+        raise DecoderError(f"channel names differ from the model's ({', '.join(diff[:4])}{' ...' if len(diff) > 4 else ''})")
+    if not np.isclose(want["fs"], have["fs"], rtol=1e-6):
+        raise DecoderError(f"the model was trained at {want['fs']:g} Hz; this session is sampled at {have['fs']:g} Hz")
+    if not np.allclose(want["freqs"], have["freqs"], rtol=1e-9) or len(want["freqs"]) != len(have["freqs"]):
+        raise DecoderError(f"wavelet bands differ: model {len(want['freqs'])} bands, session {len(have['freqs'])} bands")
+    if want["config"] != have["config"]:
+        raise DecoderError("feature parameters differ from the model's")
+
+
+def window_indices(features: Features, segment: str) -> np.ndarray:
+    """Window indices of a segment: 'test' (the last 20 %) or 'all'."""
+    if segment not in SEGMENTS:
+        raise ValueError(f"segment must be one of {SEGMENTS}, got '{segment}'")
+    return features.test_idx if segment == "test" else np.arange(len(features))
+
+
+@torch.no_grad()
+def predict(model: Decoder, features: Features, idx: np.ndarray, batch: int = 256, progress: bool = False) -> dict[str, np.ndarray]:
+    """Physical decodes (x, y, speed, direction; (len(idx),) float64 each) of windows idx."""
+    model.eval()
+    parts: dict[str, list[np.ndarray]] = {"x": [], "y": [], "speed": [], "direction": []}
+    for start in tqdm(range(0, len(idx), batch), desc="decode", unit="batch", disable=not progress, leave=False):
+        out = model.predict(torch.from_numpy(features.windows(idx[start : start + batch])))
+        for k in parts:
+            parts[k].append(out[k].numpy().astype(np.float64))
+    return {k: np.concatenate(v) if v else np.zeros(0) for k, v in parts.items()}
+
+
+def as_decodes(features: Features, idx: np.ndarray, pred: dict[str, np.ndarray]) -> Decodes:
+    """A Decodes stream of predictions at windows idx, with the session's labels (NaN if invalid) as reference."""
+    lab = features.labels
+    has_ref = bool(lab.valid.any())
+    ref = {f"ref_{k}": (getattr(lab, k)[idx] if has_ref else None) for k in ("x", "y", "speed", "direction")}
+    return Decodes(t=features.t[idx], x=pred["x"], y=pred["y"], speed=pred["speed"], direction=pred["direction"], **ref)
+
+
+def load_for_decoding(session: Session | str | Path, model_path: str | Path, progress: bool = True) -> tuple[Decoder, dict, Features]:
+    """The best model of a checkpoint and the session's features, normalised with the model's statistics."""
+    ckpt = load_checkpoint(model_path)
+    features = compute_features(session, FeatureConfig.from_dict(ckpt["fingerprint"]["config"]), cache=True, progress=progress)
+    check_compatible(ckpt, features)
+    set_threads()
+    return build_model(ckpt), ckpt, features.with_stats(ckpt["median"], ckpt["mad"])
+
+
+def decode(session: Session | str | Path, model_path: str | Path, segment: str = "test", progress: bool = True) -> Decodes:
+    """Decode every window of `segment` ('test' or 'all') of a session with a trained checkpoint.
+
+    The result carries the session's labels (projected tracking) as ref_* where the session has them.
+    """
+    model, _, features = load_for_decoding(session, model_path, progress)
+    idx = window_indices(features, segment)
+    return as_decodes(features, idx, predict(model, features, idx, progress=progress))
+
+
+def write_decodes_csv(decodes: Decodes, path: str | Path) -> Path:
+    """Write one row per decode (t, x, y, speed, direction, ref_*; s, m, m/s, rad) atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return decodes.to_csv(path)
+
+
+def write_json(obj: dict, path: str | Path) -> Path:
+    """Write a JSON-able dict atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=2)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _session_maze(session: Session | str | Path):
+    if isinstance(session, Session):
+        return session.maze
+    with Session.load(session, validate_values=False) as opened:
+        return opened.maze
+
+
+def run_decode(
+    session: Session | str | Path,
+    model_path: str | Path,
+    out_csv: str | Path,
+    segment: str = "test",
+    table_path: str | Path | None = None,
+    plots: bool = True,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
+    """`brainslam-ti decode`: write the decodes CSV of `segment`, then score the test windows.
+
+    Prints the decoder table and saves it as JSON (default: <out_csv stem>.table.json), with the direction
+    histograms (<stem>.directions.png) and the position plot (<stem>.positions.png). Returns the table
+    (empty of scores when the session has no labels).
+    """
+    from .metrics import decoder_table, format_table
+    from .plots import direction_histograms, position_plot
+
+    out_csv = Path(out_csv)
+    model, ckpt, features = load_for_decoding(session, model_path, progress)
+    idx = window_indices(features, segment)
+    decodes = as_decodes(features, idx, predict(model, features, idx, progress=progress))
+    write_decodes_csv(decodes, out_csv)
+    first_test = int(np.searchsorted(idx, features.test_idx[0]))
+    test = decodes.slice(first_test, len(decodes))
+    info = {
+        "session": str(session) if not isinstance(session, Session) else "<in memory>",
+        "model": str(model_path),
+        "model_preset": ckpt["model_config"]["name"],
+        "features": features.config.name,
+        "trained_steps": ckpt["step"],
+        "training_minutes": ckpt["elapsed_s"] / 60.0,
+        "best_epoch": ckpt["best_epoch"],
+        "segment_scored": "test",
+        "step_s": features.config.hop_samples / features.fs,
+    }
+    if not features.labels.valid[features.test_idx].any():
+        print(f"wrote {len(decodes)} decodes to {out_csv}; the session has no labels to score against")
+        return info
+    table = {**info, **decoder_table(test, features, features.test_idx, seed)}
+    stem = out_csv.with_suffix("")
+    write_json(table, table_path or f"{stem}.table.json")
+    if plots:
+        classes = features.truth["direction_class"][features.test_idx] if features.truth else None
+        if classes is not None:
+            classes = np.where(features.moving[features.test_idx], classes, -1)
+        direction_histograms(test, f"{stem}.directions.png", true_class=classes, min_speed=features.config.min_speed_mps)
+        position_plot(test, f"{stem}.positions.png", maze=_session_maze(session))
+    print(format_table(table))
+    return table

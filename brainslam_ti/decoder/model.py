@@ -1,0 +1,138 @@
+"""The CNN decoder: wavelet windows (T, F, C) -> position (m), speed (m/s) and travel direction (rad).
+
+Shape (paper + DeepInsight): `conv_layers` 2-D convolutions (kernel 3, ELU, strides alternating (2, 1) over
+time and (1, 2) over frequency) with weights shared across electrodes; then `mix_layers` convolutions over
+(frequency, electrode) with weights shared across time (kernel (1, 3), stride (1, 2)) that merge electrodes
+until at most two electrode columns remain, each of which has seen half or more of the electrodes, so every
+electrode reaches the output; then two fully connected layers per head. Targets are standardised inside the
+model (the statistics are buffers, saved with the weights).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """conv_filters: filters of the electrode-shared layers; conv_layers: their number; mix_filters and
+    mix_layers: the time-shared layers that merge electrodes; head_units: hidden units of each head."""
+
+    name: str = "cpu"
+    conv_filters: int = 16
+    conv_layers: int = 10
+    mix_filters: int = 32
+    mix_layers: int = 3
+    head_units: int = 256
+
+    @classmethod
+    def paper(cls) -> "ModelConfig":
+        """The paper's sizes: 10 x 64 filters, 3 x 128 filters, 1024-unit heads (DeepInsight's widths)."""
+        return cls(name="paper", conv_filters=64, conv_layers=10, mix_filters=128, mix_layers=3, head_units=1024)
+
+    @classmethod
+    def cpu(cls) -> "ModelConfig":
+        """Same depth, narrower (16 / 32 filters, 256-unit heads): trains in minutes on 2 CPU cores."""
+        return cls(name="cpu")
+
+    @classmethod
+    def preset(cls, name: str) -> "ModelConfig":
+        presets = {"paper": cls.paper, "cpu": cls.cpu}
+        if name not in presets:
+            raise ValueError(f"unknown model preset '{name}' (choose from {sorted(presets)})")
+        return presets[name]()
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class TargetScale:
+    """Standardisation of the targets: position (x, y) mean (m) and one scale (m); speed mean and scale (m/s)."""
+
+    pos_mean: tuple[float, float]
+    pos_scale: float
+    speed_mean: float
+    speed_scale: float
+
+    @classmethod
+    def fit(cls, x: np.ndarray, y: np.ndarray, speed: np.ndarray) -> "TargetScale":
+        pos = np.column_stack([x, y])
+        return cls(
+            pos_mean=(float(pos[:, 0].mean()), float(pos[:, 1].mean())),
+            pos_scale=float(max(pos.std(axis=0).mean(), 1e-3)),
+            speed_mean=float(speed.mean()),
+            speed_scale=float(max(speed.std(), 1e-3)),
+        )
+
+
+class Decoder(nn.Module):
+    """Input (B, T, F, C) normalised log power; `forward` gives standardised (position (B, 2), speed (B,),
+    direction vector (B, 2)); `predict` gives physical x, y (m), speed (m/s, >= 0), direction (rad)."""
+
+    def __init__(self, cfg: ModelConfig, window_shape: tuple[int, int, int], scale: TargetScale) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.window_shape = tuple(int(v) for v in window_shape)
+        layers: list[nn.Module] = []
+        channels = 1
+        for i in range(cfg.conv_layers):
+            stride = (2, 1) if i % 2 == 0 else (1, 2)
+            layers += [nn.Conv2d(channels, cfg.conv_filters, 3, stride=stride, padding=1), nn.ELU()]
+            channels = cfg.conv_filters
+        self.shared = nn.Sequential(*layers)
+        mix: list[nn.Module] = []
+        for _ in range(cfg.mix_layers):
+            mix += [nn.Conv2d(channels, cfg.mix_filters, (1, 3), stride=(1, 2), padding=(0, 1)), nn.ELU()]
+            channels = cfg.mix_filters
+        self.mix = nn.Sequential(*mix)
+        with torch.no_grad():
+            flat = self._trunk(torch.zeros(1, *self.window_shape)).shape[1]
+        self.flat_features = int(flat)
+
+        def head(out: int) -> nn.Sequential:
+            return nn.Sequential(nn.Linear(flat, cfg.head_units), nn.ELU(), nn.Linear(cfg.head_units, out))
+
+        self.position = head(2)
+        self.speed = head(1)
+        self.direction = head(2)
+        self.register_buffer("pos_mean", torch.tensor(scale.pos_mean, dtype=torch.float32))
+        self.register_buffer("pos_scale", torch.tensor(scale.pos_scale, dtype=torch.float32))
+        self.register_buffer("speed_mean", torch.tensor(scale.speed_mean, dtype=torch.float32))
+        self.register_buffer("speed_scale", torch.tensor(scale.speed_scale, dtype=torch.float32))
+
+    def _trunk(self, x: torch.Tensor) -> torch.Tensor:
+        b, t, f, c = x.shape
+        z = x.permute(0, 3, 1, 2).reshape(b * c, 1, t, f)  # electrodes share the weights
+        z = self.shared(z)
+        k, t2, f2 = z.shape[1:]
+        z = z.reshape(b, c, k, t2, f2).permute(0, 3, 2, 4, 1).reshape(b * t2, k, f2, c)  # time shares the weights
+        z = self.mix(z)
+        return z.reshape(b, -1)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        z = self._trunk(x)
+        return self.position(z), self.speed(z).squeeze(1), self.direction(z)
+
+    def standardise(self, x: torch.Tensor, y: torch.Tensor, speed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Physical targets -> the units the heads predict: (B, 2) position and (B,) speed."""
+        pos = (torch.stack([x, y], dim=1) - self.pos_mean) / self.pos_scale
+        return pos, (speed - self.speed_mean) / self.speed_scale
+
+    @torch.no_grad()
+    def predict(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Physical decodes of a (B, T, F, C) batch: x, y (m), speed (m/s, >= 0), direction (rad in [0, 2 pi))."""
+        pos, speed, vec = self(x)
+        pos = pos * self.pos_scale + self.pos_mean
+        return {
+            "x": pos[:, 0],
+            "y": pos[:, 1],
+            "speed": torch.clamp(speed * self.speed_scale + self.speed_mean, min=0.0),
+            "direction": torch.remainder(torch.atan2(vec[:, 1], vec[:, 0]), 2 * math.pi),
+        }

@@ -1,0 +1,322 @@
+"""Training the CNN decoder: random windows, input noise, weighted losses, AMSGrad, plateau LR, checkpoints.
+
+The checkpoint (one file, rewritten atomically after every epoch) holds the best weights (lowest validation
+loss), the last training state (weights, optimiser, scheduler, random generators, elapsed time) so that an
+interrupted run resumes where its last epoch ended, and everything a later decode must check: feature
+parameters, normalisation statistics, sample rate, channel names and bands.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..features import FeatureConfig, Features, compute_features
+from ..session import Session
+from .model import Decoder, ModelConfig, TargetScale
+
+CHECKPOINT_FORMAT = "brainslam-ti-decoder"
+CHECKPOINT_VERSION = 1
+#: The feature preset used when none is named (the one that decoded better on `realistic` sessions).
+DEFAULT_FEATURES = "mindmap"
+
+
+class DecoderError(ValueError):
+    """A checkpoint that cannot be used with a session or a training request (with the reason)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """lr: AMSGrad learning rate; batch_size: windows per step; steps_per_epoch; epochs: default run length;
+    input_noise_sd: s.d. of Gaussian noise added to the normalised input while training; val_fraction:
+    trailing fraction of the training windows used for validation; val_max_windows: validation windows
+    scored per epoch (evenly spaced); w_position, w_direction, w_speed: loss weights (Euclidean distance
+    in position-scale units, cyclic MAE in rad, MAE in speed-scale units); plateau_factor / plateau_patience:
+    learning-rate reduction after that many epochs without a better validation loss; min_lr: floor."""
+
+    lr: float = 7e-4
+    batch_size: int = 8
+    steps_per_epoch: int = 250
+    epochs: int = 60
+    input_noise_sd: float = 1.0
+    val_fraction: float = 0.1
+    val_max_windows: int = 1024
+    w_position: float = 1.0
+    w_direction: float = 1.0
+    w_speed: float = 1.0
+    plateau_factor: float = 0.2
+    plateau_patience: int = 3
+    min_lr: float = 1e-6
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def set_threads() -> int:
+    """Use every CPU this process may run on; returns the count."""
+    n = len(os.sched_getaffinity(0))
+    torch.set_num_threads(n)
+    return n
+
+
+def split_validation(features: Features, fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """Training windows split into (fit, validation) by time, validation from the end of the training part.
+
+    Fit windows end before the first validation window starts, so their inputs never overlap. Only windows
+    with valid labels are returned.
+    """
+    train = features.train_idx[features.labels.valid[features.train_idx]]
+    if len(train) < 10:
+        raise DecoderError(f"only {len(train)} training windows have valid labels; need at least 10")
+    cut = train[int(len(train) * (1.0 - fraction))]
+    val_start = features.end_sample[cut] - features.config.window_samples
+    fit = train[features.end_sample[train] <= val_start]
+    val = train[train >= cut]
+    if len(fit) == 0 or len(val) == 0:
+        raise DecoderError("the training part is too short to hold out a validation split")
+    return fit, val
+
+
+def _batch_targets(model: Decoder, features: Features, idx: np.ndarray) -> dict[str, torch.Tensor]:
+    lab = features.labels
+    pos, speed = model.standardise(*(torch.as_tensor(v[idx], dtype=torch.float32) for v in (lab.x, lab.y, lab.speed)))
+    return {
+        "pos": pos,
+        "speed": speed,
+        "direction": torch.as_tensor(lab.direction[idx], dtype=torch.float32),
+        "moving": torch.as_tensor(features.moving[idx]),
+    }
+
+
+def losses(model: Decoder, x: torch.Tensor, target: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Per-head mean losses: Euclidean position, cyclic MAE of direction (moving windows only), speed MAE."""
+    pos, speed, vec = model(x)
+    angle = torch.atan2(vec[:, 1], vec[:, 0])
+    err = torch.remainder(angle - target["direction"] + math.pi, 2 * math.pi) - math.pi
+    moving = target["moving"].float()
+    return {
+        "position": torch.linalg.vector_norm(pos - target["pos"], dim=1).mean(),
+        "direction": (err.abs() * moving).sum() / moving.sum().clamp(min=1.0),
+        "speed": (speed - target["speed"]).abs().mean(),
+    }
+
+
+def _total(cfg: TrainConfig, parts: dict[str, torch.Tensor]) -> torch.Tensor:
+    return cfg.w_position * parts["position"] + cfg.w_direction * parts["direction"] + cfg.w_speed * parts["speed"]
+
+
+@torch.no_grad()
+def evaluate_loss(model: Decoder, features: Features, idx: np.ndarray, cfg: TrainConfig, batch: int = 256) -> dict[str, float]:
+    """Mean losses over windows idx (no input noise), weighted by batch size."""
+    model.eval()
+    sums = {"position": 0.0, "direction": 0.0, "speed": 0.0}
+    for start in range(0, len(idx), batch):
+        part = idx[start : start + batch]
+        parts = losses(model, torch.from_numpy(features.windows(part)), _batch_targets(model, features, part))
+        for k in sums:
+            sums[k] += parts[k].item() * len(part)
+    out = {k: v / len(idx) for k, v in sums.items()}
+    out["total"] = cfg.w_position * out["position"] + cfg.w_direction * out["direction"] + cfg.w_speed * out["speed"]
+    return out
+
+
+def _save(path: Path, ckpt: dict) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(ckpt, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Read a decoder checkpoint; DecoderError if it is not one."""
+    path = Path(path)
+    if not path.exists():
+        raise DecoderError(f"model file {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types for a corrupt or foreign file
+        raise DecoderError(f"{path} is not a readable decoder checkpoint ({exc})") from exc
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise DecoderError(f"{path} is not a brainslam-ti decoder checkpoint")
+    if ckpt.get("version") != CHECKPOINT_VERSION:
+        raise DecoderError(f"{path}: checkpoint version {ckpt.get('version')} != {CHECKPOINT_VERSION}")
+    return ckpt
+
+
+def build_model(ckpt: dict, weights: str = "best_state") -> Decoder:
+    """The decoder stored in a checkpoint, with its best (default) or last weights, in eval mode."""
+    scale = TargetScale(**ckpt["target_scale"])
+    model = Decoder(ModelConfig(**ckpt["model_config"]), tuple(ckpt["window_shape"]), scale)
+    model.load_state_dict(ckpt[weights])
+    return model.eval()
+
+
+def _new_checkpoint(features: Features, model_cfg: ModelConfig, train_cfg: TrainConfig, scale: TargetScale, seed: int) -> dict:
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "model_config": model_cfg.to_dict(),
+        "train_config": train_cfg.to_dict(),
+        "fingerprint": features.fingerprint(),
+        "median": features.median,
+        "mad": features.mad,
+        "window_shape": list(features.window_shape),
+        "target_scale": dataclasses.asdict(scale),
+        "session_hash": features.session_hash,
+        "seed": seed,
+        "step": 0,
+        "elapsed_s": 0.0,
+        "best_val": math.inf,
+        "best_epoch": -1,
+        "history": [],
+    }
+
+
+def _check_resumable(ckpt: dict, features: Features, model_cfg: ModelConfig, path: Path) -> None:
+    why = None
+    if ckpt["model_config"] != model_cfg.to_dict():
+        why = f"it is a '{ckpt['model_config']['name']}' model, not '{model_cfg.name}'"
+    elif ckpt["fingerprint"] != features.fingerprint():
+        why = "its feature parameters, channels or sample rate differ"
+    elif features.session_hash and ckpt["session_hash"] and ckpt["session_hash"] != features.session_hash:
+        why = "it was trained on a different session file"
+    if why:
+        raise DecoderError(f"cannot resume {path}: {why}; choose another --out or delete it")
+
+
+def fit(
+    features: Features,
+    out_path: str | Path,
+    model_cfg: ModelConfig,
+    train_cfg: TrainConfig = TrainConfig(),
+    epochs: int | None = None,
+    minutes: float | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
+    """Train (or resume) a decoder on `features`, writing the checkpoint to out_path after every epoch.
+
+    Stops after `epochs` epochs in all (default train_cfg.epochs) or once `minutes` of training time in all
+    have passed, whichever comes first. Returns the final checkpoint dict.
+    """
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    set_threads()
+    epochs = train_cfg.epochs if epochs is None else int(epochs)
+    budget_s = math.inf if minutes is None else 60.0 * float(minutes)
+    resume = out_path.exists()
+    if resume:
+        ckpt = load_checkpoint(out_path)
+        _check_resumable(ckpt, features, model_cfg, out_path)
+        train_cfg = TrainConfig(**ckpt["train_config"])
+    fit_idx, val_idx = split_validation(features, train_cfg.val_fraction)
+    if len(val_idx) > train_cfg.val_max_windows:
+        val_idx = val_idx[np.linspace(0, len(val_idx) - 1, train_cfg.val_max_windows).round().astype(np.int64)]
+    if resume:
+        model = build_model(ckpt, "state")
+        rng = np.random.default_rng()
+        rng.bit_generator.state = ckpt["numpy_rng"]
+        noise_gen = torch.Generator().set_state(ckpt["torch_rng"])
+    else:
+        lab = features.labels
+        scale = TargetScale.fit(lab.x[fit_idx], lab.y[fit_idx], lab.speed[fit_idx])
+        torch.manual_seed(seed)
+        model = Decoder(model_cfg, features.window_shape, scale)
+        ckpt = _new_checkpoint(features, model_cfg, train_cfg, scale, seed)
+        rng = np.random.default_rng(seed)
+        noise_gen = torch.Generator().manual_seed(seed)
+    optimiser = torch.optim.Adam(model.parameters(), lr=train_cfg.lr, amsgrad=True)
+    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        optimiser, factor=train_cfg.plateau_factor, patience=train_cfg.plateau_patience, min_lr=train_cfg.min_lr
+    )
+    if "optimiser" in ckpt:
+        optimiser.load_state_dict(ckpt["optimiser"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+
+    total_steps = epochs * train_cfg.steps_per_epoch
+    step, elapsed = int(ckpt["step"]), float(ckpt["elapsed_s"])
+    bar = tqdm(total=total_steps, initial=min(step, total_steps), desc=f"train {model_cfg.name}", unit="step", disable=not progress)
+    try:
+        while step < total_steps and elapsed < budget_s:
+            model.train()
+            started = time.perf_counter()
+            sums = {"position": 0.0, "direction": 0.0, "speed": 0.0}
+            n_steps = 0
+            while n_steps < train_cfg.steps_per_epoch and step < total_steps:
+                idx = np.sort(rng.choice(fit_idx, size=train_cfg.batch_size))
+                x = torch.from_numpy(features.windows(idx))
+                if train_cfg.input_noise_sd > 0:
+                    x = x + train_cfg.input_noise_sd * torch.randn(x.shape, generator=noise_gen)
+                parts = losses(model, x, _batch_targets(model, features, idx))
+                optimiser.zero_grad()
+                _total(train_cfg, parts).backward()
+                optimiser.step()
+                for k in sums:
+                    sums[k] += parts[k].item()
+                step += 1
+                n_steps += 1
+                bar.update(1)
+                if n_steps % 25 == 0:
+                    bar.set_postfix({k: f"{v / n_steps:.3f}" for k, v in sums.items()})
+                if elapsed + time.perf_counter() - started >= budget_s:
+                    break
+            val = evaluate_loss(model, features, val_idx, train_cfg)
+            scheduler.step(val["total"])
+            elapsed += time.perf_counter() - started
+            epoch = math.ceil(step / train_cfg.steps_per_epoch)
+            record = {"epoch": epoch, "step": step, "elapsed_s": elapsed, "lr": optimiser.param_groups[0]["lr"]}
+            record.update({f"train_{k}": v / max(n_steps, 1) for k, v in sums.items()})
+            record.update({f"val_{k}": v for k, v in val.items()})
+            ckpt["history"].append(record)
+            if val["total"] < ckpt["best_val"]:
+                ckpt.update(best_val=val["total"], best_epoch=epoch, best_state={k: v.clone() for k, v in model.state_dict().items()})
+            ckpt.update(
+                step=step,
+                elapsed_s=elapsed,
+                state=model.state_dict(),
+                optimiser=optimiser.state_dict(),
+                scheduler=scheduler.state_dict(),
+                numpy_rng=rng.bit_generator.state,
+                torch_rng=noise_gen.get_state(),
+            )
+            _save(out_path, ckpt)
+            bar.set_postfix({"val": f"{val['total']:.3f}", "best": f"{ckpt['best_val']:.3f}", "lr": f"{record['lr']:.1e}"})
+    finally:
+        bar.close()
+    return ckpt
+
+
+def train_decoder(
+    session_path: str | Path | Session,
+    out_path: str | Path,
+    preset: str = "cpu",
+    epochs: int | None = None,
+    minutes: float | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    features: str | FeatureConfig = DEFAULT_FEATURES,
+    train_config: TrainConfig = TrainConfig(),
+) -> dict:
+    """Compute (or reuse cached) features of a session and train a `preset` decoder into out_path.
+
+    Rerunning with the same out_path resumes from its last completed epoch. `features` is a feature preset
+    name ('mindmap' or 'paper') or a FeatureConfig. Returns the checkpoint dict (see `fit`).
+    """
+    feature_cfg = features if isinstance(features, FeatureConfig) else FeatureConfig.preset(features)
+    feats = compute_features(session_path, feature_cfg, cache=True, progress=progress)
+    if not feats.labels.valid[feats.train_idx].any():
+        raise DecoderError("the session has no labels (no Tracking/ and no Data/Pos): nothing to train on")
+    return fit(feats, out_path, ModelConfig.preset(preset), train_config, epochs, minutes, seed, progress)
