@@ -1,0 +1,395 @@
+"""The only module that imports Taichi: initialisation and the pose-cell step kernel.
+
+`ti.init(arch=ti.cpu, offline_cache=True)` runs once, when this module is first imported (set
+TI_CPU_MAX_NUM_THREADS or TI_DEBUG=1 in the environment beforehand to change the runtime).
+
+The kernel works on two flat NumPy arrays, used in place (`allocate` lays them out):
+  F (float64): the dense activity P (nx*ny*ntheta, C order) and three scratch buffers of the same size,
+    the 1D kernels, per-layer heading cos/sin, per-axis cos/sin, and the parameter / output slots;
+  I (int32): a header of sizes and offsets, the active box, per-axis occupancy, per-axis tap tables and
+    the state (injection, re-seed cell, counters).
+A step never touches the whole grid. The active box B is the smallest wrapped (x, y, theta) box holding
+every non-zero cell (from per-axis occupancy); the excited support R is B grown by the excitation radius.
+Every phase works in box-local frames: load B, three separable excitation passes B -> R, three separable
+inhibition passes on R (the last fused with global inhibition and the sum), then one fused
+normalise + rotate + translate scatter back into P that also records the new occupancy, the new box, and
+the centre search over it. The whole step is one serial task: no float atomics, no reduction whose order
+depends on the thread count, and a single kernel launch per step.
+"""
+
+import os
+
+import numpy as np
+
+os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+import taichi as ti  # noqa: E402
+
+ti.init(arch=ti.cpu, default_fp=ti.f64, offline_cache=True, log_level=ti.WARN)
+
+F64 = ti.types.ndarray(dtype=ti.f64, ndim=1)
+I32 = ti.types.ndarray(dtype=ti.i32, ndim=1)
+
+# I header slots: sizes, then offsets into F and I
+(H_NX, H_NY, H_NT, H_NMAX, H_KE, H_KI, H_WIN,
+ H_FA, H_FB, H_FC, H_FWE, H_FWI, H_FLCOS, H_FLSIN, H_FAXIS, H_FLAYER, H_FPAR,
+ H_IBOX, H_IOCC, H_IEXC, H_IINH, H_ILAYER, H_ISTATE, HEADER) = range(24)
+# F parameter / output slots (offsets from H_FPAR)
+P_VTRANS, P_VROT, P_ENERGY, P_PSI, P_CX, P_CY, P_CT, P_TOTAL, N_PAR = range(9)
+# I state slots (offsets from H_ISTATE)
+S_INJECT, S_IX, S_IY, S_IT, S_SEEDX, S_SEEDY, S_SEEDT, S_RESEEDS, S_RESEEDED, S_ACTIVE, N_STATE = range(11)
+# I box slots (offsets from H_IBOX): start and width of B per axis, then of R per axis
+N_BOX = 12
+
+
+def allocate(shape, w_exc, w_inh, window, layer_cos, layer_sin, axis_cos, axis_sin, psi, start_cell):
+    """Flat (F, I) arrays for one pose-cell network with one unit of activity at `start_cell`."""
+    nx, ny, nt = shape
+    n = nx * ny * nt
+    nmax = max(shape)
+    ke, ki = len(w_exc), len(w_inh)
+    f_sizes = [("P", n), ("A", n), ("B", n), ("C", n), ("WE", ke), ("WI", ki), ("LCOS", nt), ("LSIN", nt),
+               ("AXIS", 6 * nmax), ("LAYER", 2 * nt), ("PAR", N_PAR)]
+    i_sizes = [("HEAD", HEADER), ("BOX", N_BOX), ("OCC", 3 * nmax), ("EXC", 3 * nmax * ke),
+               ("INH", 3 * nmax * ki), ("LAYER", 2 * nt), ("STATE", N_STATE)]
+    f_off = dict(zip([k for k, _ in f_sizes], np.cumsum([0] + [s for _, s in f_sizes])[:-1].tolist()))
+    i_off = dict(zip([k for k, _ in i_sizes], np.cumsum([0] + [s for _, s in i_sizes])[:-1].tolist()))
+    F = np.zeros(sum(s for _, s in f_sizes), dtype=np.float64)
+    I = np.zeros(sum(s for _, s in i_sizes), dtype=np.int32)
+    I[[H_NX, H_NY, H_NT, H_NMAX, H_KE, H_KI, H_WIN]] = [nx, ny, nt, nmax, ke, ki, window]
+    I[[H_FA, H_FB, H_FC, H_FWE, H_FWI, H_FLCOS, H_FLSIN, H_FAXIS, H_FLAYER, H_FPAR]] = [
+        f_off[k] for k in ("A", "B", "C", "WE", "WI", "LCOS", "LSIN", "AXIS", "LAYER", "PAR")]
+    I[[H_IBOX, H_IOCC, H_IEXC, H_IINH, H_ILAYER, H_ISTATE]] = [
+        i_off[k] for k in ("BOX", "OCC", "EXC", "INH", "LAYER", "STATE")]
+    F[f_off["WE"]:f_off["WE"] + ke] = w_exc
+    F[f_off["WI"]:f_off["WI"] + ki] = w_inh
+    F[f_off["LCOS"]:f_off["LCOS"] + nt] = layer_cos
+    F[f_off["LSIN"]:f_off["LSIN"] + nt] = layer_sin
+    for a in range(3):
+        base = f_off["AXIS"] + 2 * a * nmax
+        F[base:base + shape[a]] = axis_cos[a]
+        F[base + nmax:base + nmax + shape[a]] = axis_sin[a]
+    F[f_off["PAR"] + P_PSI] = psi
+    sx, sy, st = start_cell
+    F[(sx * ny + sy) * nt + st] = 1.0
+    for a, c in enumerate(start_cell):
+        I[i_off["OCC"] + a * nmax + c] = 1
+    state = i_off["STATE"]
+    I[state + S_SEEDX:state + S_SEEDT + 1] = start_cell
+    return F, I
+
+
+@ti.func
+def _wrap(v, n):
+    """v mod n for v in [-n, 2n), without a division."""
+    r = v
+    if r < 0:
+        r += n
+    elif r >= n:
+        r -= n
+    return r
+
+
+@ti.func
+def _box_from_occupancy(I: ti.template()):
+    """B per axis = the shortest wrapped arc holding every occupied coordinate (the largest gap left out)."""
+    nmax = I[H_NMAX]
+    for a in range(3):
+        n = I[H_NX + a]
+        occ = I[H_IOCC] + a * nmax
+        first = -1
+        for c in range(n):
+            if first < 0 and I[occ + c] != 0:
+                first = c
+        if first < 0:
+            first = 0
+        best_gap = 0
+        best_start = first
+        run = 0
+        for m in range(1, n + 1):
+            c = _wrap(first + m, n)
+            if I[occ + c] == 0:
+                run += 1
+            else:
+                if run > best_gap:
+                    best_gap = run
+                    best_start = c
+                run = 0
+        I[I[H_IBOX] + 2 * a] = best_start
+        I[I[H_IBOX] + 2 * a + 1] = n - best_gap
+
+
+@ti.func
+def _frames_and_tables(I: ti.template()):
+    """R (B grown by the excitation radius, capped at the axis) and the per-axis tap tables.
+
+    exc[a][i][q]: B-local source of R-local output i for excitation tap q (-1: outside B, i.e. zero);
+    inh[a][i][q]: R-local source of R-local output i for inhibition tap q (-1: outside R).
+    """
+    nmax = I[H_NMAX]
+    ke = I[H_KE]
+    ki = I[H_KI]
+    he = ke // 2
+    hi = ki // 2
+    box = I[H_IBOX]
+    for a in range(3):
+        n = I[H_NX + a]
+        sb = I[box + 2 * a]
+        wb = I[box + 2 * a + 1]
+        sr = 0
+        wr = n
+        if wb + 2 * he < n:
+            sr = (sb - he) % n
+            wr = wb + 2 * he
+        I[box + 6 + 2 * a] = sr
+        I[box + 6 + 2 * a + 1] = wr
+        exc = I[H_IEXC] + a * nmax * ke
+        inh = I[H_IINH] + a * nmax * ki
+        for i in range(wr):
+            for q in range(ke):
+                local = (sr + i + q - he - sb) % n
+                I[exc + i * ke + q] = local if local < wb else -1
+            for q in range(ki):
+                local = (i + q - hi) % n
+                I[inh + i * ki + q] = local if local < wr else -1
+
+
+@ti.func
+def _separable_pass(F: ti.template(), I: ti.template(), src, dst, d0, d1, d2, wout, table, k, w,
+                    axis: ti.template()):
+    """dst = 1D correlation of src (dims d0, d1, d2) along `axis`, whose output width is `wout`.
+
+    Loops over the valid (output, tap) pairs of the table and streams the other two axes, so the inner
+    loops carry no branch; each output still sums its taps in tap order. (Global `x += y` would compile
+    to an atomic add in Taichi, hence the explicit read-add-write everywhere in this module.)
+    """
+    o0 = wout if ti.static(axis == 0) else d0
+    o1 = wout if ti.static(axis == 1) else d1
+    o2 = wout if ti.static(axis == 2) else d2
+    for i in range(o0 * o1 * o2):
+        F[dst + i] = 0.0
+    for i in range(wout):
+        for q in range(k):
+            s = I[table + i * k + q]
+            if s >= 0:
+                wq = F[w + q]
+                if ti.static(axis == 0):
+                    plane = d1 * d2
+                    for j in range(plane):
+                        F[dst + i * plane + j] = F[dst + i * plane + j] + wq * F[src + s * plane + j]
+                if ti.static(axis == 1):
+                    for j0 in range(d0):
+                        for j2 in range(d2):
+                            F[dst + (j0 * wout + i) * d2 + j2] = F[dst + (j0 * wout + i) * d2 + j2] + wq * F[src + (j0 * d1 + s) * d2 + j2]
+                if ti.static(axis == 2):
+                    for line in range(d0 * d1):
+                        F[dst + line * wout + i] = F[dst + line * wout + i] + wq * F[src + line * d2 + s]
+
+
+@ti.func
+def _deposit(F: ti.template(), I: ti.template(), gx, gy, gt, value):
+    """Rotate then translate `value` from global cell (gx, gy, gt) into P, recording the occupancy."""
+    nx, ny, nt, nmax = I[H_NX], I[H_NY], I[H_NT], I[H_NMAX]
+    par = I[H_FPAR]
+    occ = I[H_IOCC]
+    shift = F[par + P_VROT]
+    whole = ti.floor(shift)
+    frac = shift - whole
+    t1 = (gt + ti.cast(whole, ti.i32)) % nt
+    for r in range(2):
+        tt = t1 if r == 0 else _wrap(t1 + 1, nt)
+        wt = (1.0 - frac) if r == 0 else frac
+        if wt > 0:
+            ix = I[I[H_ILAYER] + tt]
+            iy = I[I[H_ILAYER] + nt + tt]
+            fx = F[I[H_FLAYER] + tt]
+            fy = F[I[H_FLAYER] + nt + tt]
+            for a in range(2):
+                x = _wrap(gx + ix + a, nx)
+                wx = (1.0 - fx) if a == 0 else fx
+                for b in range(2):
+                    y = _wrap(gy + iy + b, ny)
+                    wy = (1.0 - fy) if b == 0 else fy
+                    add = value * wt * wx * wy
+                    if add > 0:
+                        F[(x * ny + y) * nt + tt] = F[(x * ny + y) * nt + tt] + add
+                        I[occ + x] = 1
+                        I[occ + nmax + y] = 1
+                        I[occ + 2 * nmax + tt] = 1
+
+
+@ti.func
+def _inject(F: ti.template(), I: ti.template()):
+    """Add the view-cell energy to its cell and mark that cell occupied."""
+    ny, nt, nmax = I[H_NY], I[H_NT], I[H_NMAX]
+    st = I[H_ISTATE]
+    occ = I[H_IOCC]
+    if I[st + S_INJECT] != 0:
+        jx, jy, jt = I[st + S_IX], I[st + S_IY], I[st + S_IT]
+        g = (jx * ny + jy) * nt + jt
+        F[g] = F[g] + F[I[H_FPAR] + P_ENERGY]
+        I[occ + jx] = 1
+        I[occ + nmax + jy] = 1
+        I[occ + 2 * nmax + jt] = 1
+
+
+@ti.func
+def _load_box(F: ti.template(), I: ti.template()):
+    """Copy P over B into buffer A (B frame) and clear it there: P is then zero everywhere."""
+    nx, ny, nt = I[H_NX], I[H_NY], I[H_NT]
+    box = I[H_IBOX]
+    fa = I[H_FA]
+    sb0, wb0, sb1, wb1, sb2, wb2 = I[box], I[box + 1], I[box + 2], I[box + 3], I[box + 4], I[box + 5]
+    for i0 in range(wb0):
+        g0 = _wrap(sb0 + i0, nx)
+        for i1 in range(wb1):
+            g1 = _wrap(sb1 + i1, ny)
+            for i2 in range(wb2):
+                g = (g0 * ny + g1) * nt + _wrap(sb2 + i2, nt)
+                F[fa + (i0 * wb1 + i1) * wb2 + i2] = F[g]
+                F[g] = 0.0
+
+
+@ti.func
+def _excite_inhibit(F: ti.template(), I: ti.template()):
+    """E = W_E * P (B -> R, into C), then A = max(E - W_I * E - psi, 0) on R; the total goes to P_TOTAL."""
+    nmax, ke, ki = I[H_NMAX], I[H_KE], I[H_KI]
+    fa, fb, fc = I[H_FA], I[H_FB], I[H_FC]
+    box = I[H_IBOX]
+    wb0, wb1, wb2 = I[box + 1], I[box + 3], I[box + 5]
+    wr0, wr1, wr2 = I[box + 7], I[box + 9], I[box + 11]
+    exc, inh = I[H_IEXC], I[H_IINH]
+    _separable_pass(F, I, fa, fb, wb0, wb1, wb2, wr0, exc, ke, I[H_FWE], 0)
+    _separable_pass(F, I, fb, fa, wr0, wb1, wb2, wr1, exc + nmax * ke, ke, I[H_FWE], 1)
+    _separable_pass(F, I, fa, fc, wr0, wr1, wb2, wr2, exc + 2 * nmax * ke, ke, I[H_FWE], 2)
+    _separable_pass(F, I, fc, fa, wr0, wr1, wr2, wr0, inh, ki, I[H_FWI], 0)
+    _separable_pass(F, I, fa, fb, wr0, wr1, wr2, wr1, inh + nmax * ki, ki, I[H_FWI], 1)
+    _separable_pass(F, I, fb, fa, wr0, wr1, wr2, wr2, inh + 2 * nmax * ki, ki, I[H_FWI], 2)
+    psi = F[I[H_FPAR] + P_PSI]
+    total = 0.0
+    for i in range(wr0 * wr1 * wr2):
+        p = F[fc + i] - F[fa + i] - psi
+        if p > 0:
+            total += p
+        else:
+            p = 0.0
+        F[fa + i] = p
+    F[I[H_FPAR] + P_TOTAL] = total
+
+
+@ti.func
+def _layer_shifts(F: ti.template(), I: ti.template()):
+    """Per layer: whole-cell translation (reduced to [0, n)) and sub-cell fraction along x and y."""
+    nx, ny, nt = I[H_NX], I[H_NY], I[H_NT]
+    vtrans = F[I[H_FPAR] + P_VTRANS]
+    for k in range(nt):
+        dx = vtrans * F[I[H_FLCOS] + k]
+        dy = vtrans * F[I[H_FLSIN] + k]
+        fx0 = ti.floor(dx)
+        fy0 = ti.floor(dy)
+        I[I[H_ILAYER] + k] = ti.cast(fx0, ti.i32) % nx
+        I[I[H_ILAYER] + nt + k] = ti.cast(fy0, ti.i32) % ny
+        F[I[H_FLAYER] + k] = dx - fx0
+        F[I[H_FLAYER] + nt + k] = dy - fy0
+
+
+@ti.func
+def _path_integrate(F: ti.template(), I: ti.template()):
+    """Normalise + rotate + translate A (R frame) into P, or re-seed if nothing survived."""
+    nx, ny, nt, nmax = I[H_NX], I[H_NY], I[H_NT], I[H_NMAX]
+    box = I[H_IBOX]
+    fa = I[H_FA]
+    st = I[H_ISTATE]
+    occ = I[H_IOCC]
+    sr0, wr0, sr1, wr1, sr2, wr2 = I[box + 6], I[box + 7], I[box + 8], I[box + 9], I[box + 10], I[box + 11]
+    total = F[I[H_FPAR] + P_TOTAL]
+    for i in range(3 * nmax):
+        I[occ + i] = 0
+    I[st + S_RESEEDED] = 0
+    if total > 0:
+        for i0 in range(wr0):
+            g0 = _wrap(sr0 + i0, nx)
+            for i1 in range(wr1):
+                g1 = _wrap(sr1 + i1, ny)
+                for i2 in range(wr2):
+                    p = F[fa + (i0 * wr1 + i1) * wr2 + i2]
+                    if p > 0:
+                        _deposit(F, I, g0, g1, _wrap(sr2 + i2, nt), p / total)
+    else:
+        I[st + S_RESEEDS] = I[st + S_RESEEDS] + 1
+        I[st + S_RESEEDED] = 1
+        _deposit(F, I, I[st + S_SEEDX], I[st + S_SEEDY], I[st + S_SEEDT], 1.0)
+
+
+@ti.func
+def _centre(F: ti.template(), I: ti.template()):
+    """Arg-max over B (ties: lowest flat index), circular mean per axis over the window around it, and
+    the re-seed cell (the centre rounded) for a later all-dead step."""
+    nx, ny, nt, nmax = I[H_NX], I[H_NY], I[H_NT], I[H_NMAX]
+    box = I[H_IBOX]
+    st = I[H_ISTATE]
+    par = I[H_FPAR]
+    sb0, wb0, sb1, wb1, sb2, wb2 = I[box], I[box + 1], I[box + 2], I[box + 3], I[box + 4], I[box + 5]
+    best = -1.0
+    best_flat = 0
+    active = 0
+    for i0 in range(wb0):
+        g0 = _wrap(sb0 + i0, nx)
+        for i1 in range(wb1):
+            g1 = _wrap(sb1 + i1, ny)
+            for i2 in range(wb2):
+                g = (g0 * ny + g1) * nt + _wrap(sb2 + i2, nt)
+                v = F[g]
+                if v > 0:
+                    active += 1
+                if v > best or (v == best and g < best_flat):
+                    best = v
+                    best_flat = g
+    I[st + S_ACTIVE] = active
+    px = best_flat // (ny * nt)
+    py = (best_flat // nt) % ny
+    pt = best_flat % nt
+    win = I[H_WIN]
+    axis = I[H_FAXIS]
+    sx, cx, sy, cy, s_t, c_t = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    for dx in range(-win, win + 1):
+        x = _wrap(px + dx, nx)
+        for dy in range(-win, win + 1):
+            y = _wrap(py + dy, ny)
+            for dt in range(-win, win + 1):
+                t = _wrap(pt + dt, nt)
+                v = F[(x * ny + y) * nt + t]
+                sx += v * F[axis + nmax + x]
+                cx += v * F[axis + x]
+                sy += v * F[axis + 3 * nmax + y]
+                cy += v * F[axis + 2 * nmax + y]
+                s_t += v * F[axis + 5 * nmax + t]
+                c_t += v * F[axis + 4 * nmax + t]
+    two_pi = 2.0 * np.pi
+    centre = ti.Vector([(ti.atan2(sx, cx) * nx / two_pi) % nx, (ti.atan2(sy, cy) * ny / two_pi) % ny,
+                        (ti.atan2(s_t, c_t) * nt / two_pi) % nt])
+    for a in ti.static(range(3)):
+        if centre[a] >= I[H_NX + a]:  # a tiny negative angle rounds to n
+            centre[a] = 0.0
+        F[par + P_CX + a] = centre[a]
+        I[st + S_SEEDX + a] = ti.cast(ti.floor(centre[a] + 0.5), ti.i32) % I[H_NX + a]
+
+
+@ti.kernel
+def posecell_step(F: F64, I: I32):
+    """One pose-cell step in place (parameters and outputs in the F / I slots; see the module doc).
+
+    Each phase is one serial task (a `for _ in range(1)` block): LLVM optimises these small tasks far
+    better than one large one, and serial tasks make the result independent of the thread count.
+    """
+    for _ in range(1):
+        _inject(F, I)
+        _box_from_occupancy(I)
+        _frames_and_tables(I)
+        _load_box(F, I)
+    for _ in range(1):
+        _excite_inhibit(F, I)
+        _layer_shifts(F, I)
+    for _ in range(1):
+        _path_integrate(F, I)
+        _box_from_occupancy(I)
+        _centre(F, I)

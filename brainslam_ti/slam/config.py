@@ -1,0 +1,112 @@
+"""Configuration of the RatSLAM back end (one frozen dataclass for the whole SLAM stage)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+BACKENDS = ("taichi", "numpy")
+
+
+@dataclass(frozen=True)
+class RatSLAMConfig:
+    """Every RatSLAM parameter, with OpenRatSLAM's defaults unless stated.
+
+    Pose cells (units: cells unless a name says otherwise)
+      nx, ny, ntheta: pose grid size; every axis wraps. Layer k codes heading k * 2 pi / ntheta rad.
+      cell_size_m: metres per x/y cell. 0.1 m makes the 21-cell period 2.1 m, longer than the 1.7 m side
+        of the 1.3 x 1.7 m maze, so no two maze places share a pose cell through the wrap, and a rat at
+        0.2-0.4 m/s moves only 0.06-0.13 cell per 32 ms step.
+      exc_size, exc_sigma: excitatory Gaussian kernel, exc_size^3 cells, sigma in cells (normalised to sum 1).
+      inh_size, inh_sigma: inhibitory Gaussian kernel applied to the excited state.
+      global_inhibition: psi, subtracted from every cell after local inhibition, then clamped at 0.
+      centre_window: half-width of the window around the arg-max used for the circular-mean centre.
+    View cells
+      match_distance_m: a decode within this distance (m) of a view cell's decoded position re-activates it
+        (the paper's 20 px, about 58 mm).
+      inject_energy: E0 in OpenRatSLAM's injection E0 * (30 - exp(1.2 * decay)) / 30.
+      active_decay: added to a view cell's decay each step it stays the active cell.
+      restore: subtracted from every view cell's decay each step (floor: active_decay).
+      exclude_recent: the this-many most recently created view cells still match but inject no energy and
+        do not count as loop closures (OpenRatSLAM uses 10), so re-seeing the place just left is not a
+        loop closure.
+      loop_closure: False is the paper's ablation: a decode never matches an existing view cell.
+    Experience map
+      exp_delta_pc: pose-cell distance (cells, x/y/theta together) beyond which the current view cell's
+        experiences no longer match and a new experience is made.
+      relax_loops: graph-relaxation iterations after every step; 0 is the paper's (uncorrected) map.
+      correction: fraction of each link's error removed per iteration (OpenRatSLAM's 0.5).
+      final_relax_loops: extra iterations once the stream ends (only when relax_loops > 0), so the
+        returned map is the settled one.
+    backend: 'taichi' (active-region kernels) or 'numpy' (dense reference).
+    """
+
+    nx: int = 21
+    ny: int = 21
+    ntheta: int = 36
+    cell_size_m: float = 0.1
+    exc_size: int = 7
+    exc_sigma: float = 1.0
+    inh_size: int = 5
+    inh_sigma: float = 2.0
+    global_inhibition: float = 2e-5
+    centre_window: int = 3
+    match_distance_m: float = 0.058
+    inject_energy: float = 0.15
+    active_decay: float = 1.0
+    restore: float = 0.05
+    exclude_recent: int = 10
+    loop_closure: bool = True
+    exp_delta_pc: float = 2.0
+    relax_loops: int = 10
+    correction: float = 0.5
+    final_relax_loops: int = 200
+    backend: str = "taichi"
+
+    def __post_init__(self) -> None:
+        for name in ("nx", "ny", "ntheta", "exc_size", "inh_size"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"RatSLAMConfig.{name} must be a positive int, got {value!r}")
+        for name in ("exc_size", "inh_size"):
+            if getattr(self, name) % 2 == 0:
+                raise ValueError(f"RatSLAMConfig.{name} must be odd (a centred kernel), got {getattr(self, name)}")
+        smallest = min(self.nx, self.ny, self.ntheta)
+        largest_kernel = max(self.exc_size, self.inh_size, 2 * self.centre_window + 1)
+        if smallest < largest_kernel:
+            raise ValueError(
+                f"pose grid ({self.nx}, {self.ny}, {self.ntheta}) is smaller than a kernel or the centre window "
+                f"({largest_kernel} cells); every axis needs at least that many cells"
+            )
+        positive = ("cell_size_m", "exc_sigma", "inh_sigma", "match_distance_m", "exp_delta_pc")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"RatSLAMConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        non_negative = ("global_inhibition", "inject_energy", "active_decay", "restore", "centre_window",
+                        "exclude_recent", "relax_loops", "final_relax_loops")
+        for name in non_negative:
+            if getattr(self, name) < 0:
+                raise ValueError(f"RatSLAMConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0 < self.correction <= 1:
+            raise ValueError(f"RatSLAMConfig.correction must be in (0, 1], got {self.correction!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"RatSLAMConfig.backend must be one of {BACKENDS}, got {self.backend!r}")
+
+    @classmethod
+    def paper(cls, **overrides) -> "RatSLAMConfig":
+        """The BrainSLAM paper's system: no experience-map relaxation."""
+        return replace(cls(relax_loops=0, final_relax_loops=0), **overrides)
+
+    @classmethod
+    def no_loop_closure(cls, **overrides) -> "RatSLAMConfig":
+        """The paper's ablation: odometry only, decodes never re-activate a view cell."""
+        return replace(cls(loop_closure=False), **overrides)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS = {
+    "default": RatSLAMConfig(),
+    "paper": RatSLAMConfig.paper(),
+    "no_loop_closure": RatSLAMConfig.no_loop_closure(),
+}
