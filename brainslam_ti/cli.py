@@ -56,6 +56,26 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_map(args: argparse.Namespace) -> int:
+    from .mapping import MapConfig, format_metrics, run_map
+    from .oracle import OracleConfig
+
+    cfg = MapConfig(
+        decoder=args.decoder,
+        oracle=OracleConfig.parse(args.oracle_noise, seed=args.seed),
+        segment=args.segment,
+        mode=args.mode,
+        preset=args.preset,
+        model=args.model,
+    )
+    if args.model is not None and not args.model.exists():
+        raise FileNotFoundError(f"model {args.model} does not exist")
+    metrics = run_map(args.session, args.out, cfg, fs=args.fs, metres_per_unit=args.metres_per_unit, progress=not args.quiet)
+    print(format_metrics(metrics))
+    print(f"map written to {args.out / 'map.png'} (metrics: {args.out / 'metrics.json'})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="brainslam-ti",
@@ -69,6 +89,29 @@ def build_parser() -> argparse.ArgumentParser:
     _add_session_args(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser(
+        "map",
+        help="decode a session and run RatSLAM: map, trajectory, metrics",
+        description="Preprocess a session, train the CNN decoder on the first 80 %% (cached in OUT) or use --model, "
+        "decode, run RatSLAM in every mode (improved, paper, no loop closure) and write map.png, map_raw.png, "
+        "experience_map.json, trajectory.csv, decodes.csv, metrics.json and report.png into OUT.",
+    )
+    _add_session_args(p)
+    p.add_argument("--out", type=Path, required=True, help="output folder (created; files appear only when the run succeeds)")
+    p.add_argument("--model", type=Path, default=None, help="trained decoder checkpoint (skips training)")
+    p.add_argument("--decoder", choices=("cnn", "oracle"), default="cnn",
+                   help="cnn: the trained decoder; oracle: the session's ground truth plus --oracle-noise (default cnn)")
+    p.add_argument("--oracle-noise", default="pos=0.03,speed=0.02,dir=10",
+                   help="oracle noise s.d.: pos in m, speed in m/s, dir in degrees (default pos=0.03,speed=0.02,dir=10)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the oracle noise (default 0)")
+    p.add_argument("--segment", choices=("test", "all"), default=None,
+                   help="decode the test 20 %% or the whole session (default: test for cnn, all for oracle)")
+    p.add_argument("--mode", choices=("improved", "paper"), default="improved",
+                   help="SLAM drawn in map.png: improved (map relaxation) or paper (none); both are in metrics.json")
+    p.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="CNN size when training (default cpu)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_map)
     return parser
 
 
