@@ -76,6 +76,26 @@ def cmd_map(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_stress(args: argparse.Namespace) -> int:
+    from .decodes import Decodes
+    from .oracle import OracleConfig, oracle_decodes
+    from .stress import DEFAULT_GRID, run_stress
+
+    grid = args.grid.read_text() if args.grid is not None else DEFAULT_GRID
+    with _open(args) as session:
+        maze = session.maze
+        if maze is None:
+            raise ValueError(f"{args.session} has no maze skeleton; the stress bench needs one")
+        if args.decodes is not None:
+            decodes = Decodes.from_csv(args.decodes)
+        else:
+            decodes = oracle_decodes(session, OracleConfig(pos_noise_m=0.0, speed_noise_mps=0.0, direction_noise_rad=0.0, step_s=args.step))
+    run_stress(decodes, maze, args.out, grid, jobs=args.jobs, repeats=args.repeats, oracle_stream=args.decodes is None,
+               progress=not args.quiet)
+    print(f"results in {args.out / 'results.csv'}, break points in {args.out / 'summary.md'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="brainslam-ti",
@@ -112,6 +132,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="CNN size when training (default cpu)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_map)
+
+    p = sub.add_parser(
+        "stress",
+        help="run SLAM over a grid of perturbed decode streams and find where the map breaks",
+        description="Perturb a decode stream (the session's ground truth, or --decodes from a map run) along each "
+        "grid axis, run RatSLAM for every cell and repeat, and write results.csv, curve and heat-map PNGs and "
+        "summary.md into OUT. Finished runs are kept: rerun the same command to resume.",
+    )
+    _add_session_args(p)
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--grid", type=Path, default=None, help="grid TOML (default: brainslam_ti.stress.DEFAULT_GRID)")
+    p.add_argument("--decodes", type=Path, default=None, help="decodes.csv from a map run instead of the ground truth")
+    p.add_argument("--jobs", type=int, default=None, help="worker processes (default: one per core)")
+    p.add_argument("--repeats", type=int, default=None, help="seeds per configuration (default: the grid's, 3)")
+    p.add_argument("--step", type=float, default=0.032, help="SLAM step of the ground-truth stream, s (default 0.032)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_stress)
     return parser
 
 

@@ -1,0 +1,159 @@
+"""Tables, plots and break points of a stress-bench run (reads results.csv rows)."""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+#: A cell "breaks" when its mean SLAM MAE exceeds max(BREAK_MAE_FACTOR x baseline, baseline + BREAK_MAE_CM),
+#: or it makes erroneous links, or loop-closure precision drops below BREAK_PRECISION.
+BREAK_MAE_FACTOR = 2.0
+BREAK_MAE_CM = 10.0
+BREAK_PRECISION = 0.9
+
+_METRICS = ("mae_cm", "scale_factor", "precision", "recall", "erroneous_links", "runtime_s", "decoded_mae_cm")
+
+
+def _num(v) -> float:
+    if isinstance(v, str):
+        if v in ("True", "False"):
+            return float(v == "True")
+        try:
+            return float(v)
+        except ValueError:
+            return math.nan
+    return float(v)
+
+
+def aggregate(rows: list[dict], cells: list) -> list[dict]:
+    """One entry per cell present in rows: params, n repeats, mean and s.d. of each metric."""
+    by_key = defaultdict(list)
+    for r in rows:
+        by_key[r["key"]].append(r)
+    out = []
+    for cell in cells:
+        runs = by_key.get(cell.key)
+        if not runs:
+            continue
+        entry = {"sweep": cell.sweep, "params": cell.params, "n": len(runs)}
+        for m in _METRICS:
+            vals = np.array([_num(r[m]) for r in runs])
+            entry[m] = float(np.nanmean(vals)) if np.isfinite(vals).any() else math.nan
+            entry[m + "_sd"] = float(np.nanstd(vals)) if np.isfinite(vals).sum() > 1 else 0.0
+        out.append(entry)
+    return out
+
+
+def _varying(entries: list[dict]) -> list[str]:
+    keys = entries[0]["params"].keys()
+    return [k for k in keys if len({repr(e["params"][k]) for e in entries}) > 1]
+
+
+def breaks(entry: dict, baseline_mae: float) -> list[str]:
+    """Reasons a cell counts as broken (empty list: it holds)."""
+    why = []
+    if entry["mae_cm"] > max(BREAK_MAE_FACTOR * baseline_mae, baseline_mae + BREAK_MAE_CM):
+        why.append(f"MAE {entry['mae_cm']:.0f} cm")
+    if entry["erroneous_links"] > 0:
+        why.append(f"{entry['erroneous_links']:.1f} erroneous links")
+    if entry["precision"] < BREAK_PRECISION:
+        why.append(f"closure precision {entry['precision']:.2f}")
+    return why
+
+
+def write_report(rows: list[dict], cells: list, out_dir: Path) -> None:
+    """Curves per 1-D sweep, heat maps per 2-D sweep, and summary.md with the break points."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    entries = aggregate(rows, cells)
+    if not entries:
+        return
+    base = [e for e in entries if e["sweep"] == "baseline"]
+    baseline_mae = base[0]["mae_cm"] if base else min(e["mae_cm"] for e in entries)
+    lines = ["# Stress bench summary", "",
+             f"Baseline SLAM MAE {baseline_mae:.1f} cm (decoded positions alone: "
+             f"{base[0]['decoded_mae_cm']:.1f} cm)." if base else "", "",
+             f"A configuration breaks when its mean MAE exceeds max({BREAK_MAE_FACTOR:g} x baseline, baseline + "
+             f"{BREAK_MAE_CM:g} cm), it makes erroneous links (> 20 cm apart in truth), or loop-closure precision "
+             f"falls below {BREAK_PRECISION:g}. Means over repeats.", ""]
+    sweeps = defaultdict(list)
+    for e in entries:
+        sweeps[e["sweep"]].append(e)
+    for name, group in sweeps.items():
+        if name == "baseline":
+            continue
+        axes = _varying(group)
+        series_axis = "relax" if "relax" in axes and len(axes) > 1 else None
+        main = [a for a in axes if a != series_axis]
+        if len(main) == 1:
+            axis = main[0]
+            fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+            for relax in sorted({e["params"].get("relax") for e in group}, reverse=True):
+                sub = sorted((e for e in group if e["params"].get("relax") == relax), key=lambda e: _num(e["params"][axis]))
+                x = [_num(e["params"][axis]) for e in sub]
+                label = "relaxation" if relax else "no relaxation"
+                ax[0].errorbar(x, [e["mae_cm"] for e in sub], yerr=[e["mae_cm_sd"] for e in sub], marker="o", capsize=3, label=label)
+                ax[1].plot(x, [e["precision"] for e in sub], marker="o", label=f"precision ({label})")
+                ax[1].plot(x, [e["recall"] for e in sub], marker="s", ls="--", label=f"recall ({label})")
+                broken = [(e["params"][axis], breaks(e, baseline_mae)) for e in sub]
+                first = next(((v, why) for v, why in broken if why), None)
+                values = ", ".join(f"{e['mae_cm']:.1f}" for e in sub)
+                if first:
+                    lines.append(f"- **{axis}** ({label}): MAE {values} cm at {x}; breaks at {first[0]} ({'; '.join(first[1])}).")
+                else:
+                    lines.append(f"- **{axis}** ({label}): MAE {values} cm at {x}; holds over the whole range.")
+            ax[0].axhline(baseline_mae, color="0.5", ls=":", label="baseline")
+            ax[0].set_xlabel(axis)
+            ax[0].set_ylabel("SLAM MAE (cm)")
+            ax[0].legend(fontsize=8)
+            ax[1].set_xlabel(axis)
+            ax[1].set_ylim(-0.05, 1.05)
+            ax[1].set_ylabel("loop closure")
+            ax[1].legend(fontsize=7)
+            fig.suptitle(name)
+            fig.tight_layout()
+            fig.savefig(out_dir / f"curve_{name}.png", dpi=80)
+            plt.close(fig)
+        elif len(main) == 2:
+            a, b = main
+            va = sorted({_num(e["params"][a]) for e in group})
+            vb = sorted({_num(e["params"][b]) for e in group})
+            grid = np.full((len(va), len(vb)), np.nan)
+            prec = np.full_like(grid, np.nan)
+            for e in group:
+                i, j = va.index(_num(e["params"][a])), vb.index(_num(e["params"][b]))
+                grid[i, j], prec[i, j] = e["mae_cm"], e["precision"]
+            fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+            for k, (data, title) in enumerate(((grid, "SLAM MAE (cm)"), (prec, "closure precision"))):
+                im = ax[k].imshow(data, origin="lower", cmap="viridis" if k else "magma_r", aspect="auto")
+                ax[k].set_xticks(range(len(vb)), [f"{v:g}" for v in vb])
+                ax[k].set_yticks(range(len(va)), [f"{v:g}" for v in va])
+                ax[k].set_xlabel(b)
+                ax[k].set_ylabel(a)
+                ax[k].set_title(title)
+                for i in range(len(va)):
+                    for j in range(len(vb)):
+                        ax[k].text(j, i, f"{data[i, j]:.1f}" if k == 0 else f"{data[i, j]:.2f}", ha="center", va="center", color="w", fontsize=8)
+                fig.colorbar(im, ax=ax[k])
+            fig.tight_layout()
+            fig.savefig(out_dir / f"heatmap_{name}.png", dpi=80)
+            plt.close(fig)
+            bad = [e for e in group if breaks(e, baseline_mae)]
+            if bad:
+                edge = min(bad, key=lambda e: (_num(e["params"][a]) + _num(e["params"][b])))
+                lines.append(f"- **{a} x {b}**: {len(bad)} of {len(group)} cells break; the mildest broken cell is "
+                             f"{a}={edge['params'][a]}, {b}={edge['params'][b]} ({'; '.join(breaks(edge, baseline_mae))}).")
+            else:
+                lines.append(f"- **{a} x {b}**: every cell holds (max MAE {np.nanmax(grid):.1f} cm).")
+        else:
+            for e in group:
+                lines.append(f"- {name} {e['params']}: MAE {e['mae_cm']:.1f} cm, precision {e['precision']:.2f}")
+    runtime = np.mean([e["runtime_s"] for e in entries])
+    lines += ["", f"{len(entries)} configurations, mean SLAM runtime {runtime:.1f} s per run."]
+    (out_dir / "summary.md").write_text("\n".join(lines) + "\n")

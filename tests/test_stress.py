@@ -1,0 +1,63 @@
+"""Stress bench: grid parsing, a 2 x 2 grid end to end, resume after an interruption."""
+
+import csv
+
+import numpy as np
+import pytest
+
+from brainslam_ti.oracle import OracleConfig, oracle_decodes
+from brainslam_ti.stress import parse_grid, run_stress
+from lap_session import lap_session
+
+GRID = """
+repeats = 1
+[baseline]
+pos_noise_m = 0.03
+relax = true
+[[sweep]]
+name = "two_by_two"
+outlier_frac = [0.0, 0.2]
+relax = [true, false]
+"""
+
+
+def test_parse_grid_products_and_units():
+    cells, repeats = parse_grid(GRID)
+    assert repeats == 1
+    assert [c.sweep for c in cells] == ["baseline"] + ["two_by_two"] * 4
+    assert {(c.params["outlier_frac"], c.params["relax"]) for c in cells[1:]} == {(0.0, True), (0.0, False), (0.2, True), (0.2, False)}
+    cells, _ = parse_grid('[[sweep]]\ndirection_noise_deg = [90.0]\n')
+    assert cells[1].params["direction_noise_rad"] == pytest.approx(np.pi / 2)
+    with pytest.raises(ValueError, match="unknown grid axis 'colour'"):
+        parse_grid("[[sweep]]\ncolour = [1]\n")
+    # a stream with decoder noise keeps no baseline noise
+    cells, _ = parse_grid(GRID, oracle_stream=False)
+    assert "pos_noise_m" not in cells[0].params
+
+
+def read(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_two_by_two_grid_runs_and_resumes(tmp_path):
+    session = lap_session(minutes=1.0)
+    clean = OracleConfig(pos_noise_m=0.0, speed_noise_mps=0.0, direction_noise_rad=0.0, step_s=0.064)
+    decodes = oracle_decodes(session, clean)
+    out = tmp_path / "stress"
+    rows = run_stress(decodes, session.maze, out, GRID, jobs=2, progress=False)
+    assert len(rows) == 5
+    first = read(out / "results.csv")
+    assert len(first) == 5
+    by = {(r["outlier_frac"], r["relax"]): r for r in first if r["sweep"] == "two_by_two"}
+    # outliers must not help: the decoded-position baseline gets much worse with 20 % outliers
+    assert float(by[("0.2", "True")]["decoded_mae_cm"]) > 2 * float(by[("0.0", "True")]["decoded_mae_cm"])
+    assert (out / "summary.md").exists() and any(p.name.startswith("curve_") for p in out.iterdir())
+
+    # interrupt: keep the header and two rows, plus a torn half line
+    lines = (out / "results.csv").read_text().splitlines(keepends=True)
+    (out / "results.csv").write_text("".join(lines[:3]) + lines[3][:20])
+    rows = run_stress(decodes, session.maze, out, GRID, jobs=2, progress=False)
+    second = read(out / "results.csv")
+    assert len(second) == 5 and len({(r["key"], r["repeat"]) for r in second}) == 5
+    assert second[:2] == first[:2]  # finished cells were kept, not redone (runtimes identical)
