@@ -56,6 +56,27 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from .decoder.train import train_decoder
+
+    with _open(args) as session:
+        ckpt = train_decoder(session, args.out, preset=args.preset, epochs=args.epochs, minutes=args.minutes,
+                             seed=args.seed, progress=not args.quiet, features=args.features)
+    print(f"model written to {args.out} (best epoch {ckpt['best_epoch']}, {ckpt['elapsed_s'] / 60:.1f} min of training)")
+    return 0
+
+
+def cmd_decode(args: argparse.Namespace) -> int:
+    from .decoder.infer import run_decode
+
+    if not args.model.exists():
+        raise FileNotFoundError(f"model {args.model} does not exist")
+    with _open(args) as session:
+        run_decode(session, args.model, args.out, segment=args.segment, seed=args.seed, progress=not args.quiet)
+    print(f"decodes written to {args.out}")
+    return 0
+
+
 def cmd_map(args: argparse.Namespace) -> int:
     from .mapping import MapConfig, format_metrics, run_map
     from .oracle import OracleConfig
@@ -109,6 +130,38 @@ def build_parser() -> argparse.ArgumentParser:
     _add_session_args(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser(
+        "train",
+        help="train the CNN decoder on the first 80 %% of a session",
+        description="Compute (or reuse cached) wavelet features and train the CNN decoder on the training part of "
+        "a session (first 80 %%). Rerunning with the same --out resumes from the last finished epoch.",
+    )
+    _add_session_args(p)
+    p.add_argument("--out", type=Path, required=True, help="checkpoint file to write, e.g. model.pt")
+    p.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="model size (default cpu: trains in minutes on 2 cores)")
+    p.add_argument("--features", choices=("mindmap", "paper"), default="mindmap",
+                   help="window preset: mindmap (64 frames of 250-sample power) or paper (64 raw samples); default mindmap")
+    p.add_argument("--epochs", type=int, default=None, help="epochs to train (default: the preset's)")
+    p.add_argument("--minutes", type=float, default=None, help="stop after this much training time, minutes")
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser(
+        "decode",
+        help="decode a session with a trained model and score it",
+        description="Decode every window of the test 20 %% (or all) of a session, write t, x, y, speed, direction "
+        "and the reference values to a CSV, and print and save the decoder table (location / direction / speed MAE "
+        "beside a ridge baseline and a shuffled control) with direction histograms and a position plot.",
+    )
+    _add_session_args(p)
+    p.add_argument("--model", type=Path, required=True, help="checkpoint from brainslam-ti train")
+    p.add_argument("--out", type=Path, required=True, help="decodes CSV to write")
+    p.add_argument("--segment", choices=("test", "all"), default="test", help="windows to decode (default test)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the shuffled control (default 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_decode)
 
     p = sub.add_parser(
         "map",

@@ -79,8 +79,8 @@ def get_decodes(session_path: Path, session: Session, cfg: MapConfig, out_dir: P
     model = cfg.model
     if model is None:
         model = out_dir / "model.pt"
-        train_decoder(session_path, model, preset=cfg.preset, progress=progress)
-    table = run_decode(session_path, model, stage / "decodes.csv", segment=cfg.resolved_segment,
+        train_decoder(session, model, preset=cfg.preset, progress=progress)
+    table = run_decode(session, model, stage / "decodes.csv", segment=cfg.resolved_segment,
                        table_path=stage / "decoder_table.json", progress=progress)
     return Decodes.from_csv(stage / "decodes.csv"), {"decoder": "cnn", "model": str(model), "preset": cfg.preset, "table": table}
 

@@ -13,7 +13,10 @@ from brainslam_ti.session import Session, Tracking
 
 def test_help_lists_subcommands():
     out = subprocess.run([sys.executable, "-m", "brainslam_ti.cli", "--help"], capture_output=True, text=True, check=True).stdout
-    assert "info" in out
+    for command in ("info", "train", "decode", "map", "stress"):
+        assert command in out
+        sub = subprocess.run([sys.executable, "-m", "brainslam_ti.cli", command, "--help"], capture_output=True, text=True)
+        assert sub.returncode == 0 and "--help" in sub.stdout, sub.stderr
 
 
 def test_info_on_a_session(tmp_path, capsys):
