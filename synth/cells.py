@@ -1,0 +1,389 @@
+"""Neurons near each tetrode: place cells (HPC), speed / direction / trajectory cells (PFC, PC), their spikes.
+
+Rates are evaluated only where they are needed: spikes are drawn by thinning (candidate events of a homogeneous
+Poisson process at each cell's maximum rate, each kept with probability rate / max rate), so the cost scales
+with the number of spikes, not with samples x cells. Spike times are quantised to LFP samples.
+
+Place cells (HPC): one field, or two with probability `place_second_field_prob`; Gaussian in distance from the
+field centre, sigma 6-15 cm, peak 5-20 Hz, centres uniform along the route the rat runs, preferred direction
+along that route; firing against the preferred direction keeps a fraction 0-25 % of the rate; while paused
+(outside ripples) the field rate drops to `place_rest_gain`. Theta phase precession: the preferred theta phase
+moves from late to early by 180-360 degrees as the rat crosses the field (+-2 sigma). Baseline 0.1-0.8 Hz.
+The multi-unit hum of each HPC tetrode stands for the many distant cells (too small to resolve); a share
+`mua_place_fraction` of its power follows the summed rate of `mua_fields_per_tetrode` distant place fields
+drawn like the resolved ones, so the hum is position-tuned as real CA1 multi-unit activity is.
+During sharp-wave ripples each HPC cell joins with probability `ripple_participation` and fires a Poisson
+number (mean `ripple_spikes_mean`) of spikes around the ripple peak.
+
+Cortical cells (PFC, PC), kinds in turn on each tetrode: speed cells (rate rises linearly with running speed),
+travel-direction cells (von Mises tuning around one of the cardinal directions while running), trajectory cells
+(higher rate on runs to their preferred goal, e.g. left vs right), all weakly locked to their region's theta.
+
+Waveforms: a biphasic extracellular spike (negative trough of width ~0.3-0.5 ms FWHM, slower positive
+after-hyperpolarisation, zero net area) whose trough amplitude is the cell's wide-band amplitude (40-500 uV
+on HPC, 40-200 uV on cortex at the realistic level), band-limited by the acquisition anti-alias filter and
+sampled at fs. Only the part below fs / 2 reaches the LFP; the final 0.5-475 Hz filter keeps less still.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from brainslam_ti.maze import Maze
+
+from .behaviour import Behaviour
+
+PLACE, SPEED, DIRECTION, TRAJECTORY = 0, 1, 2, 3
+KIND_NAMES = ("place", "speed", "direction", "trajectory")
+#: Template window around the trough (s): the trough sits `TEMPLATE_PRE_S` after the first tap.
+TEMPLATE_PRE_S = 0.003
+TEMPLATE_POST_S = 0.004
+_RUN_SPEED = 0.05  # m/s at which "running" gains saturate
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """Cell populations and tuning. Units: Hz, m, m/s, rad, uV; pairs are (low, high) uniform ranges."""
+
+    place_cells_per_tetrode: int = 10
+    place_sigma_m: tuple[float, float] = (0.06, 0.15)
+    place_peak_hz: tuple[float, float] = (5.0, 20.0)
+    place_baseline_hz: tuple[float, float] = (0.1, 0.8)
+    place_second_field_prob: float = 0.2
+    place_off_direction_gain: tuple[float, float] = (0.0, 0.25)
+    place_rest_gain: float = 0.3
+    place_precession_rad: tuple[float, float] = (np.pi, 2 * np.pi)
+    place_theta_depth: float = 0.7
+    mua_fields_per_tetrode: int = 40  #: distant place cells per HPC tetrode, summarised in its multi-unit hum
+    mua_place_fraction: float = 0.8  #: share of HPC hum power from those place cells at their mean rate
+    ripple_participation: float = 0.3
+    ripple_spikes_mean: float = 1.5
+    cortex_cells_per_tetrode: int = 6
+    cortex_base_hz: tuple[float, float] = (0.5, 3.0)
+    speed_slope_hz_per_m_s: tuple[float, float] = (10.0, 40.0)
+    direction_peak_hz: tuple[float, float] = (4.0, 12.0)
+    direction_kappa: tuple[float, float] = (1.5, 4.0)
+    trajectory_peak_hz: tuple[float, float] = (4.0, 12.0)
+    trajectory_other_gain: tuple[float, float] = (0.1, 0.4)
+    cortex_theta_depth: float = 0.3
+    hpc_amplitude_uv: tuple[float, float] = (40.0, 500.0)  #: log-uniform wide-band trough amplitude
+    cortex_amplitude_uv: tuple[float, float] = (40.0, 200.0)
+    trough_sd_ms: tuple[float, float] = (0.12, 0.2)  #: Gaussian s.d. of the trough (FWHM = 2.35 x)
+    ahp_delay_ms: tuple[float, float] = (0.35, 0.55)  #: trough-to-after-hyperpolarisation delay
+
+    def __post_init__(self) -> None:
+        if min(self.place_cells_per_tetrode, self.cortex_cells_per_tetrode, self.mua_fields_per_tetrode) < 0:
+            raise ValueError("cells and fields per tetrode must be >= 0")
+        if not 0 <= self.mua_place_fraction <= 1:
+            raise ValueError(f"mua_place_fraction must lie in [0, 1], got {self.mua_place_fraction}")
+        for name, value in self.__dict__.items():
+            if isinstance(value, tuple) and not (len(value) == 2 and 0 <= value[0] <= value[1]):
+                raise ValueError(f"CellConfig.{name} must be a (low, high) pair with 0 <= low <= high, got {value}")
+
+
+def spike_template(fs: float, trough_sd_s: float, ahp_delay_s: float) -> np.ndarray:
+    """Unit-trough biphasic spike sampled at fs after an anti-alias low-pass (smooth roll-off at 0.45 fs).
+
+    Returns (L,) with L = round((TEMPLATE_PRE_S + TEMPLATE_POST_S) * fs) + 1; the trough is at tap
+    round(TEMPLATE_PRE_S * fs). Before band-limiting, the trough is -1 and the net area is zero.
+    """
+    over = 32
+    pre = int(round(TEMPLATE_PRE_S * fs))
+    length = pre + int(round(TEMPLATE_POST_S * fs)) + 1
+    pad = 4 * length * over
+    t = (np.arange(pad) - pad // 2) / (fs * over)
+    ahp_sd = 2.5 * trough_sd_s
+    w = -np.exp(-0.5 * (t / trough_sd_s) ** 2) + (trough_sd_s / ahp_sd) * np.exp(-0.5 * ((t - ahp_delay_s) / ahp_sd) ** 2)
+    f = np.fft.rfftfreq(pad, 1.0 / (fs * over))
+    spec = np.fft.rfft(np.fft.ifftshift(w)) / np.sqrt(1.0 + (f / (0.45 * fs)) ** 16)
+    band = np.fft.fftshift(np.fft.irfft(spec, pad))
+    centre = pad // 2
+    taps = centre + (np.arange(length) - pre) * over
+    return band[taps]
+
+
+@dataclass
+class Fields:
+    """Place fields (F,): owner (a cell index, or a channel index for multi-unit fields), centre (F, 2) m,
+    sigma m, peak_hz, direction (preferred travel direction, rad), off_gain (rate factor against it),
+    precession (phase-precession range, rad)."""
+
+    owner: np.ndarray
+    centre: np.ndarray
+    sigma: np.ndarray
+    peak_hz: np.ndarray
+    direction: np.ndarray
+    off_gain: np.ndarray
+    precession: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.owner)
+
+    def tuning(self, f: np.ndarray, pos: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rate factor in [0, 1] (Gaussian in distance x direction gain) and signed progress through the field
+        (in sigmas along the preferred direction) for fields f at positions pos (..., 2) and directions."""
+        d = pos - self.centre[f]
+        sigma = self.sigma[f]
+        g = np.exp(-0.5 * (d[..., 0] ** 2 + d[..., 1] ** 2) / sigma**2)
+        pref = self.direction[f]
+        off = self.off_gain[f]
+        gain = off + (1 - off) * 0.5 * (1 + np.cos(direction - pref))
+        progress = (d[..., 0] * np.cos(pref) + d[..., 1] * np.sin(pref)) / sigma
+        return g * gain, progress
+
+    def table(self, prefix: str) -> dict[str, np.ndarray]:
+        return {
+            f"{prefix}_owner": self.owner.astype(np.int32),
+            f"{prefix}_centres": self.centre,
+            f"{prefix}_sigma_m": self.sigma,
+            f"{prefix}_peak_hz": self.peak_hz,
+            f"{prefix}_direction": self.direction,
+            f"{prefix}_off_gain": self.off_gain,
+            f"{prefix}_precession_rad": self.precession,
+        }
+
+
+@dataclass
+class Population:
+    """All simulated cells. Per cell (P,): region index, channel (tetrode) index, kind, amplitude_uv, template
+    (P, L) uV at fs, baseline_hz, and cortical tuning (r0_hz, gain, pref, kappa, other_gain; NaN where unused).
+    `fields`: the place fields of the place cells (owner = cell). `mua_fields`: fields of the distant HPC cells
+    summarised in each tetrode's multi-unit hum (owner = channel), `mua_norm` (C,) their mean summed rate while
+    running, `mua_place_fraction` the share of hum power they carry at that mean."""
+
+    region: np.ndarray
+    channel: np.ndarray
+    kind: np.ndarray
+    amplitude_uv: np.ndarray
+    template: np.ndarray
+    template_pre: int
+    baseline_hz: np.ndarray
+    r0_hz: np.ndarray
+    gain: np.ndarray
+    pref: np.ndarray
+    kappa: np.ndarray
+    other_gain: np.ndarray
+    fields: Fields
+    mua_fields: Fields
+    mua_norm: np.ndarray
+    mua_place_fraction: float
+    place_theta_depth: float
+    place_rest_gain: float
+    cortex_theta_depth: float
+
+    @property
+    def n_cells(self) -> int:
+        return len(self.kind)
+
+    def truth_tables(self) -> dict[str, np.ndarray]:
+        """Cell and field tables for Session.truth (free-length keys)."""
+        out = {
+            "cell_region": self.region.astype(np.int8),
+            "cell_channel": self.channel.astype(np.int16),
+            "cell_kind": self.kind.astype(np.int8),
+            "cell_amplitude_uv": self.amplitude_uv,
+            "cell_baseline_hz": self.baseline_hz,
+            "cell_tuning_r0_hz": self.r0_hz,
+            "cell_tuning_gain": self.gain,
+            "cell_tuning_pref": self.pref,
+            "cell_tuning_kappa": self.kappa,
+            "cell_tuning_other_gain": self.other_gain,
+        }
+        out.update(self.fields.table("place"))
+        out.update(self.mua_fields.table("mua_field"))
+        return out
+
+    def _field_rate_scale(self, run: np.ndarray) -> np.ndarray:
+        return self.place_rest_gain + (1 - self.place_rest_gain) * run
+
+    def mua_gain(self, state: dict[str, np.ndarray], n_channels: int, step: int) -> np.ndarray:
+        """(n, C) relative rate of each channel's multi-unit hum (1 on channels without distant place fields),
+        evaluated every `step` samples and held in between."""
+        n = len(state["speed"])
+        out = np.ones((n, n_channels))
+        if len(self.mua_fields) == 0:
+            return out
+        idx = np.arange(0, n, step)
+        summed = self._mua_summed(state["pos"][idx], state["direction"][idx], state["speed"][idx], n_channels)
+        has = self.mua_norm > 0
+        rel = np.ones_like(summed)
+        rel[:, has] = (1 - self.mua_place_fraction) + self.mua_place_fraction * summed[:, has] / self.mua_norm[has]
+        return rel[np.arange(n) // step]
+
+    def _mua_summed(self, pos: np.ndarray, direction: np.ndarray, speed: np.ndarray, n_channels: int) -> np.ndarray:
+        f = np.arange(len(self.mua_fields))
+        tuning, _ = self.mua_fields.tuning(f[None, :], pos[:, None, :], direction[:, None])
+        rate = tuning * self.mua_fields.peak_hz[None, :] * self._field_rate_scale(np.minimum(speed / _RUN_SPEED, 1.0))[:, None]
+        owner = np.zeros((len(f), n_channels))
+        owner[f, self.mua_fields.owner] = 1.0
+        return rate @ owner
+
+    def spikes(self, state: dict[str, np.ndarray], phase: np.ndarray, fs: float, rng: np.random.Generator):
+        """Spikes in one chunk of n samples. state: truth arrays of the chunk (pos, direction, speed, route);
+        phase: (n, R) theta phase per region (rad). Returns (onset (S,) local sample of the template's first
+        tap, cell (S,)); the trough is at onset + template_pre."""
+        n = len(state["speed"])
+        run = np.minimum(state["speed"] / _RUN_SPEED, 1.0)
+        onsets, cells = [], []
+
+        def thin(lam_max: np.ndarray, rate, owner: np.ndarray) -> None:
+            counts = rng.poisson(lam_max * n / fs)
+            comp = np.repeat(np.arange(len(lam_max)), counts)
+            onset = rng.integers(0, n, size=len(comp))
+            at = np.minimum(onset + self.template_pre, n - 1)
+            keep = rng.random(len(comp)) * lam_max[comp] < rate(comp, at)
+            onsets.append(onset[keep])
+            cells.append(owner[comp[keep]])
+
+        if len(self.fields):
+            thin(self.fields.peak_hz * (1 + self.place_theta_depth), lambda f, i: self._place_rate(f, i, state, phase, run),
+                 self.fields.owner)
+        thin(self.baseline_hz * 1.5, lambda c, i: self.baseline_hz[c] * (1 + 0.5 * np.cos(phase[i, self.region[c]] - np.pi)),
+             np.arange(self.n_cells))
+        cortex = np.flatnonzero(self.kind != PLACE)
+        if len(cortex):
+            peak = self.r0_hz[cortex] + self.gain[cortex]  # speed is capped at 1 m/s, tuning curves at 1
+            thin(peak * (1 + self.cortex_theta_depth), lambda c, i: self._cortex_rate(cortex[c], i, state, phase, run),
+                 cortex)
+        onset = np.concatenate(onsets)
+        cell = np.concatenate(cells)
+        order = np.lexsort((cell, onset))
+        return onset[order], cell[order]
+
+    def _place_rate(self, f, i, state, phase, run):
+        fields = self.fields
+        tuning, progress = fields.tuning(f, state["pos"][i], state["direction"][i])
+        u = np.clip(progress, -2.0, 2.0)
+        prec = fields.precession[f]
+        preferred_phase = np.pi + 0.5 * prec - prec * (u + 2.0) / 4.0
+        r = run[i]
+        mod = 1 + self.place_theta_depth * r * np.cos(phase[i, self.region[fields.owner[f]]] - preferred_phase)
+        return fields.peak_hz[f] * tuning * self._field_rate_scale(r) * mod
+
+    def _cortex_rate(self, c, i, state, phase, run):
+        kind = self.kind[c]
+        speed_term = self.gain[c] * np.minimum(state["speed"][i], 1.0)
+        dir_term = self.gain[c] * np.exp(self.kappa[c] * (np.cos(state["direction"][i] - self.pref[c]) - 1)) * run[i]
+        route = state["route"][i]
+        traj = np.where(route < 0, 0.0, np.where(route == self.pref[c], 1.0, self.other_gain[c]))
+        traj_term = self.gain[c] * traj * run[i]
+        tuned = np.select([kind == SPEED, kind == DIRECTION], [speed_term, dir_term], traj_term)
+        mod = 1 + self.cortex_theta_depth * np.cos(phase[i, self.region[c]] - np.pi)
+        return (self.r0_hz[c] + tuned) * mod
+
+    def ripple_spikes(self, ripple_t: np.ndarray, ripple_dur: np.ndarray, ripple_participation: float,
+                      spikes_mean: float, fs: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """HPC spikes locked to ripples (times s, durations s). Returns (trough sample (S,), cell (S,))."""
+        hpc = np.flatnonzero(self.kind == PLACE)
+        if len(hpc) == 0 or len(ripple_t) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        joins = rng.random((len(ripple_t), len(hpc))) < ripple_participation
+        counts = rng.poisson(spikes_mean, size=joins.shape) * joins
+        ev, cell = np.nonzero(counts)
+        reps = counts[ev, cell]
+        ev, cell = np.repeat(ev, reps), np.repeat(hpc[cell], reps)
+        t = ripple_t[ev] + rng.standard_normal(len(ev)) * ripple_dur[ev] / 4
+        sample = np.rint(t * fs).astype(np.int64)
+        order = np.lexsort((cell, sample))
+        return sample[order], cell[order]
+
+
+def build_population(channel_regions: list[int], region_names: list[str], behaviour: Behaviour, config: CellConfig,
+                     fs: float, rng: np.random.Generator, amplitude_scale: float = 1.0) -> Population:
+    """Cells for every channel: place cells on 'hpc' channels, cortical cells on the others."""
+    maze = behaviour.maze
+    cells = {k: [] for k in ("region", "channel", "kind", "amp", "base", "r0", "gain", "pref", "kappa", "other")}
+    for ch, reg in enumerate(channel_regions):
+        hpc = region_names[reg] == "hpc"
+        n = config.place_cells_per_tetrode if hpc else config.cortex_cells_per_tetrode
+        if n == 0:
+            continue
+        cells["region"].append(np.full(n, reg))
+        cells["channel"].append(np.full(n, ch))
+        lo, hi = config.hpc_amplitude_uv if hpc else config.cortex_amplitude_uv
+        cells["amp"].append(amplitude_scale * np.exp(rng.uniform(np.log(max(lo, 1e-3)), np.log(max(hi, 1e-3)), n)))
+        if hpc:
+            cells["kind"].append(np.full(n, PLACE))
+            cells["base"].append(rng.uniform(*config.place_baseline_hz, n))
+            for key in ("r0", "gain", "pref", "kappa", "other"):
+                cells[key].append(np.full(n, np.nan))
+            continue
+        kind = np.array([SPEED, DIRECTION, TRAJECTORY])[np.arange(n) % 3]
+        cells["kind"].append(kind)
+        cells["base"].append(np.zeros(n))
+        cells["r0"].append(rng.uniform(*config.cortex_base_hz, n))
+        slope = rng.uniform(*config.speed_slope_hz_per_m_s, n)
+        dpeak = rng.uniform(*config.direction_peak_hz, n)
+        tpeak = rng.uniform(*config.trajectory_peak_hz, n)
+        cells["gain"].append(np.select([kind == SPEED, kind == DIRECTION], [slope, dpeak], tpeak))
+        cardinal = rng.integers(0, 4, n) * (np.pi / 2)
+        goal = rng.integers(0, max(len(behaviour.layout.goals), 1), n).astype(float)
+        cells["pref"].append(np.select([kind == DIRECTION, kind == TRAJECTORY], [cardinal, goal], np.nan))
+        cells["kappa"].append(np.where(kind == DIRECTION, rng.uniform(*config.direction_kappa, n), np.nan))
+        cells["other"].append(np.where(kind == TRAJECTORY, rng.uniform(*config.trajectory_other_gain, n), np.nan))
+    cat = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in cells.items()}
+    n_cells = len(cat["kind"])
+    trough = rng.uniform(*config.trough_sd_ms, n_cells) * 1e-3
+    delay = rng.uniform(*config.ahp_delay_ms, n_cells) * 1e-3
+    pre = int(round(TEMPLATE_PRE_S * fs))
+    templates = np.array([spike_template(fs, a, b) for a, b in zip(trough, delay)]).reshape(n_cells, -1)
+    place = np.flatnonzero(cat["kind"] == PLACE)
+    fields = _place_fields(maze, behaviour, place, config, config.place_second_field_prob, rng)
+    hpc_channels = np.array([ch for ch, reg in enumerate(channel_regions) if region_names[reg] == "hpc"], dtype=np.int64)
+    mua_fields = _place_fields(maze, behaviour, np.repeat(hpc_channels, config.mua_fields_per_tetrode), config, 0.0, rng)
+    population = Population(
+        region=cat["region"].astype(np.int64),
+        channel=cat["channel"].astype(np.int64),
+        kind=cat["kind"].astype(np.int64),
+        amplitude_uv=cat["amp"],
+        template=templates * cat["amp"][:, None],
+        template_pre=pre,
+        baseline_hz=cat["base"],
+        r0_hz=cat["r0"],
+        gain=cat["gain"],
+        pref=cat["pref"],
+        kappa=cat["kappa"],
+        other_gain=cat["other"],
+        fields=fields,
+        mua_fields=mua_fields,
+        mua_norm=np.zeros(len(channel_regions)),
+        mua_place_fraction=config.mua_place_fraction,
+        place_theta_depth=config.place_theta_depth,
+        place_rest_gain=config.place_rest_gain,
+        cortex_theta_depth=config.cortex_theta_depth,
+    )
+    # normalise each tetrode's summed distant-field rate by its mean over the session's running samples
+    t = np.arange(0.0, behaviour.duration_s, 0.1)
+    state = behaviour.state_at(t)
+    running = state["speed"] > _RUN_SPEED
+    if running.any() and len(mua_fields):
+        summed = population._mua_summed(state["pos"][running], state["direction"][running], state["speed"][running],
+                                        len(channel_regions))
+        population.mua_norm = summed.mean(axis=0)
+    return population
+
+
+def _place_fields(maze: Maze, behaviour: Behaviour, owner: np.ndarray, config: CellConfig, second_field_prob: float,
+                 rng: np.random.Generator) -> Fields:
+    """One field per owner (a second with probability `second_field_prob`), centres uniform by length over the
+    directed edges the rat runs, preferred direction along the run."""
+    owner = np.repeat(owner, 1 + (rng.random(len(owner)) < second_field_prob))
+    pairs = np.unique(np.stack([behaviour.seg_edge, behaviour.seg_forward.astype(np.int64)], axis=1), axis=0)
+    lengths = maze.edge_lengths[pairs[:, 0]]
+    pick = rng.choice(len(pairs), size=len(owner), p=lengths / lengths.sum())
+    edge, forward = pairs[pick, 0], pairs[pick, 1].astype(bool)
+    offset = rng.random(len(owner)) * maze.edge_lengths[edge]
+    centre = maze.point_at(edge, offset).reshape(-1, 2)
+    vec = maze.nodes[maze.edges[edge, 1]] - maze.nodes[maze.edges[edge, 0]]
+    heading = np.arctan2(vec[:, 1], vec[:, 0]) + np.where(forward, 0.0, np.pi)
+    return Fields(
+        owner=owner,
+        centre=centre,
+        sigma=rng.uniform(*config.place_sigma_m, len(owner)),
+        peak_hz=rng.uniform(*config.place_peak_hz, len(owner)),
+        direction=np.mod(heading, 2 * np.pi),
+        off_gain=rng.uniform(*config.place_off_direction_gain, len(owner)),
+        precession=rng.uniform(*config.place_precession_rad, len(owner)),
+    )

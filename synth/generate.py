@@ -1,0 +1,497 @@
+"""Compose behaviour, tracking, cells and LFP into a `Session`: `python -m synth.generate --out session.h5`.
+
+`generate_session(GeneratorConfig(...))` builds the session in memory. Generation runs in chunks of
+`chunk_s` seconds (`SessionPlan.blocks`), each carrying its filter and process states into the next, so a
+writer that accepts row ranges can stream a session of any length at constant memory.
+
+Random streams: every component draws from its own generator seeded by (seed, stream id[, chunk index]), so
+the same seed, version and config give the same session bit for bit.
+
+Truth keys (all from the true path unless stated): per LFP sample `pos`, `linear`, `edge`, `direction`,
+`direction_class`, `speed`, `epoch`, `trial`, `route` (goal index of the current epoch, -1 outside),
+`theta_phase` (HPC theta phase, rad, 0 = peak, float32); tables `trial_*` and `goal_nodes`, `home_node`
+(behaviour.Behaviour.trial_table), `cell_*` and `place_*` (cells.Population.truth_tables), `spike_sample`
+(trough sample) and `spike_cell` of every simulated spike, `ripple_*` (lfp.Ripples.truth_tables).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+from tqdm import tqdm
+
+from brainslam_ti.maze import Maze, MazeError
+from brainslam_ti.session import Session, SessionError
+
+from . import __version__
+from .behaviour import BehaviourConfig, simulate_behaviour
+from .cells import KIND_NAMES, CellConfig, build_population
+from .lfp import LfpConfig, LfpSynth, ZeroPhaseStream, bandpass_sos, draw_ripples
+from .tracking import LabLabels, TrackingConfig, track
+
+REGIONS = ("hpc", "pfc", "pc")
+_STREAM_BEHAVIOUR, _STREAM_TRACKING, _STREAM_CELLS, _STREAM_RIPPLES, _STREAM_LFP, _STREAM_CHUNK = range(1, 7)
+
+
+@dataclass(frozen=True)
+class Difficulty:
+    """What a difficulty level changes, as multipliers of the stage configs' values.
+
+    cells_scale: resolved place cells per HPC tetrode and cortical cells per PFC/PC tetrode (rounded, at least
+    1); spike_amplitude_scale: every resolved cell's spike amplitude and the multi-unit hum amplitude (the hum
+    is the distant cells' spikes); background_scale: amplitude of the 1/f background and of the amplifier
+    noise; tracking_noise_scale: head sway, LED measurement noise and dropout rate.
+    """
+
+    name: str
+    cells_scale: float
+    spike_amplitude_scale: float
+    background_scale: float
+    tracking_noise_scale: float
+
+
+#: easy: 15 place cells per HPC tetrode, 9 cortical cells per PFC/PC tetrode, spikes and hum x1.5, background
+#: x0.5, tracking noise x0.5. realistic (default, physiological ranges of anchors.md sec. 5): all x1 (10 place
+#: cells and 40 distant fields in the hum per HPC tetrode, 6 cortical cells per PFC/PC tetrode, spikes 40-500 uV
+#: HPC / 40-200 uV cortex, hum 10 uV RMS HPC, 1/f PSD 100 uV^2/Hz at 10 Hz at rest, sway 1.5 cm, LED noise
+#: 4 mm, 0.1 dropout bursts/s). hard: 5 place / 3 cortical cells per tetrode, spikes and hum x0.5, background
+#: x2, tracking noise x2.
+DIFFICULTIES = {
+    "easy": Difficulty("easy", 1.5, 1.5, 0.5, 0.5),
+    "realistic": Difficulty("realistic", 1.0, 1.0, 1.0, 1.0),
+    "hard": Difficulty("hard", 0.5, 0.5, 2.0, 2.0),
+}
+
+
+@dataclass(frozen=True)
+class GeneratorConfig:
+    """One synthetic session. Defaults reproduce the paper's setting (25 min, 2 kHz, 8 HPC + 4 PFC + 4 PC
+    tetrodes, the 1.3 x 1.7 m figure-8 maze).
+
+    minutes: session length (min); seed: random seed; fs: LFP sample rate (Hz, >= 1000 so that 475 Hz is
+    below Nyquist); tetrodes: region -> tetrode count (regions 'hpc', 'pfc', 'pc'; one LFP channel each);
+    difficulty: a key of DIFFICULTIES; maze: skeleton (None = Maze.default()); mains_hz: mains frequency
+    (0 = none); chunk_s: generation chunk length (s); behaviour / tracking / cells / lfp: stage configs.
+    """
+
+    minutes: float = 25.0
+    seed: int = 0
+    fs: float = 2000.0
+    tetrodes: dict = field(default_factory=lambda: {"hpc": 8, "pfc": 4, "pc": 4})
+    difficulty: str = "realistic"
+    maze: Maze | None = None
+    mains_hz: float = 0.0
+    chunk_s: float = 60.0
+    behaviour: BehaviourConfig = field(default_factory=BehaviourConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    cells: CellConfig = field(default_factory=CellConfig)
+    lfp: LfpConfig = field(default_factory=LfpConfig)
+
+    def __post_init__(self) -> None:
+        if not self.minutes > 0:
+            raise ValueError(f"minutes must be positive, got {self.minutes}")
+        if not self.fs >= 1000:
+            raise ValueError(f"fs must be at least 1000 Hz (the LFP band reaches 475 Hz), got {self.fs}")
+        if self.difficulty not in DIFFICULTIES:
+            raise ValueError(f"difficulty must be one of {sorted(DIFFICULTIES)}, got '{self.difficulty}'")
+        unknown = [r for r in self.tetrodes if r not in REGIONS]
+        if unknown:
+            raise ValueError(f"unknown region(s) {unknown} in tetrodes; use {list(REGIONS)}")
+        counts = list(self.tetrodes.values())
+        if any(not isinstance(c, (int, np.integer)) or c < 0 for c in counts) or sum(counts) < 1:
+            raise ValueError(f"tetrode counts must be integers >= 0 with at least one tetrode, got {self.tetrodes}")
+        if self.mains_hz < 0:
+            raise ValueError(f"mains_hz must be >= 0 (0 = off), got {self.mains_hz}")
+        if not self.chunk_s >= self.lfp.filter_pad_s:
+            raise ValueError(f"chunk_s ({self.chunk_s}) must be at least lfp.filter_pad_s ({self.lfp.filter_pad_s})")
+
+    @property
+    def preset(self) -> Difficulty:
+        return DIFFICULTIES[self.difficulty]
+
+    def resolved_cells(self) -> CellConfig:
+        """The cell config with the difficulty's cell-count scale applied."""
+        s = self.preset.cells_scale
+        return replace(
+            self.cells,
+            place_cells_per_tetrode=max(1, int(round(self.cells.place_cells_per_tetrode * s))),
+            cortex_cells_per_tetrode=max(1, int(round(self.cells.cortex_cells_per_tetrode * s))),
+        )
+
+    def to_dict(self) -> dict:
+        """JSON-able description of the full config (the maze as {"name", "nodes", "edges"})."""
+        out = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "maze":
+                value = (value or Maze.default()).to_dict()
+            elif hasattr(value, "__dataclass_fields__"):
+                value = asdict(value)
+            out[f.name] = value
+        return json.loads(json.dumps(out, default=float))
+
+
+@dataclass
+class Block:
+    """One piece of output: `lfp` rows (n, C) float32 starting at `start`, or `rows` (per-sample arrays keyed
+    'data/<field>' or 'truth/<key>') starting at `start`."""
+
+    start: int
+    lfp: np.ndarray | None = None
+    rows: dict[str, np.ndarray] | None = None
+
+
+class SessionPlan:
+    """Everything decided before the samples are drawn: behaviour, tracking, cells, ripples, channel layout."""
+
+    def __init__(self, config: GeneratorConfig):
+        self.config = config
+        cfg = config
+        self.maze = cfg.maze or Maze.default()
+        self.fs = float(cfg.fs)
+        self.duration_s = cfg.minutes * 60.0
+        self.n_samples = int(round(self.duration_s * self.fs))
+        preset = cfg.preset
+        self.behaviour = simulate_behaviour(self.maze, self.duration_s, cfg.behaviour, self._rng(_STREAM_BEHAVIOUR))
+        self.led = track(self.behaviour, cfg.tracking.scaled(preset.tracking_noise_scale), self._rng(_STREAM_TRACKING))
+        self.labels = LabLabels(self.led, self.maze, cfg.tracking.label_smoothing_s)
+        self.region_names = [r for r in REGIONS if cfg.tetrodes.get(r, 0) > 0]
+        self.channel_regions = [i for i, r in enumerate(self.region_names) for _ in range(cfg.tetrodes[r])]
+        self.channel_names = [f"{r}{k + 1:02d}" for r in self.region_names for k in range(cfg.tetrodes[r])]
+        self.population = build_population(self.channel_regions, self.region_names, self.behaviour,
+                                           cfg.resolved_cells(), self.fs, self._rng(_STREAM_CELLS),
+                                           preset.spike_amplitude_scale)
+        rng = self._rng(_STREAM_RIPPLES)
+        self.ripples = draw_ripples(self.behaviour.pauses(), cfg.lfp, rng)
+        c = cfg.resolved_cells()
+        trough, cell = self.population.ripple_spikes(self.ripples.t_s, self.ripples.duration_s,
+                                                     c.ripple_participation, c.ripple_spikes_mean, self.fs, rng)
+        onset = trough - self.population.template_pre
+        ok = (onset >= 0) & (trough < self.n_samples)
+        self._ripple_onset, self._ripple_cell = onset[ok], cell[ok]
+        self.synth = LfpSynth(cfg.lfp, self.channel_regions, self.region_names, self.fs, self.population,
+                              self.ripples, cfg.mains_hz, preset.background_scale, preset.spike_amplitude_scale,
+                              self._rng(_STREAM_LFP))
+        self.sos = bandpass_sos(cfg.lfp, self.fs)
+        self.chunk = max(int(round(cfg.chunk_s * self.fs)), 1)
+        self.spike_sample: np.ndarray | None = None
+        self.spike_cell: np.ndarray | None = None
+
+    def _rng(self, *stream: int) -> np.random.Generator:
+        return np.random.default_rng([self.config.seed, *stream])
+
+    @property
+    def n_channels(self) -> int:
+        return len(self.channel_names)
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.n_samples // self.chunk)
+
+    def blocks(self, progress: bool = True) -> Iterator[Block]:
+        """Generate the session chunk by chunk (single use). LFP blocks lag one chunk behind their rows
+        because the zero-phase filter needs the next chunk as context. Sets spike_sample / spike_cell."""
+        fs, pop, synth = self.fs, self.population, self.synth
+        stream = ZeroPhaseStream(self.sos, int(round(self.config.lfp.filter_pad_s * fs)))
+        spikes_t, spikes_c = [], []
+        starts = range(0, self.n_samples, self.chunk)
+        lfp_start = 0
+        for k, start in enumerate(tqdm(starts, desc="synth", unit="chunk", disable=not progress)):
+            n = min(self.chunk, self.n_samples - start)
+            t = (start + np.arange(n)) / fs
+            truth = self.behaviour.state_at(t)
+            rng = self._rng(_STREAM_CHUNK, k)
+            phase, drive = synth.theta(truth["speed"], rng)
+            onset, cell = pop.spikes(truth, synth.region_phase(phase), fs, rng)
+            sel = (self._ripple_onset >= start) & (self._ripple_onset < start + n)
+            onset = np.concatenate([onset, self._ripple_onset[sel] - start])
+            cell = np.concatenate([cell, self._ripple_cell[sel]])
+            trough = start + onset + pop.template_pre
+            keep = trough < self.n_samples
+            spikes_t.append(trough[keep])
+            spikes_c.append(cell[keep])
+            mua = pop.mua_gain(truth, self.n_channels, max(int(round(fs / 200.0)), 1))
+            raw = synth.render(start, truth["speed"], phase, drive, onset, cell, mua, rng)
+            rows = {f"truth/{key}": value for key, value in truth.items()}
+            rows["truth/theta_phase"] = np.mod(phase, 2 * np.pi).astype(np.float32)
+            rows.update({f"data/{key}": value for key, value in self.labels.at(t, 1.0 / fs).items()})
+            rows["data/timestamps"] = t
+            yield Block(start, rows=rows)
+            filtered = stream.push(raw)
+            if filtered is not None:
+                yield Block(lfp_start, lfp=filtered.astype(np.float32))
+                lfp_start += len(filtered)
+        last = stream.flush()
+        if last is not None:
+            yield Block(lfp_start, lfp=last.astype(np.float32))
+        sample, cell = np.concatenate(spikes_t), np.concatenate(spikes_c)
+        order = np.lexsort((cell, sample))
+        self.spike_sample, self.spike_cell = sample[order].astype(np.int64), cell[order].astype(np.int32)
+
+    def tables(self) -> dict[str, np.ndarray]:
+        """Free-length truth tables (call after `blocks` has run)."""
+        if self.spike_sample is None:
+            raise RuntimeError("SessionPlan.tables() needs the spikes: iterate blocks() first")
+        out = dict(self.behaviour.trial_table())
+        out.update(self.population.truth_tables())
+        out.update(self.ripples.truth_tables())
+        out["spike_sample"] = self.spike_sample
+        out["spike_cell"] = self.spike_cell
+        return out
+
+    def attrs(self) -> dict:
+        return {
+            "generator": "synth.generate",
+            "generator_version": __version__,
+            "seed": int(self.config.seed),
+            "difficulty": self.config.difficulty,
+            "params": self.config.to_dict(),
+            "cell_kinds": list(KIND_NAMES),
+            "region_index": list(self.region_names),
+        }
+
+
+def generate_session(config: GeneratorConfig, progress: bool = True) -> Session:
+    """Generate a whole session in memory (LFP (N, C) float32 uV plus labels, tracking and truth)."""
+    plan = SessionPlan(config)
+    n, c = plan.n_samples, plan.n_channels
+    lfp = np.empty((n, c), dtype=np.float32)
+    arrays: dict[str, np.ndarray] = {}
+    for block in plan.blocks(progress):
+        if block.lfp is not None:
+            lfp[block.start : block.start + len(block.lfp)] = block.lfp
+            continue
+        for key, value in block.rows.items():
+            if key not in arrays:
+                arrays[key] = np.empty((n,) + value.shape[1:], dtype=value.dtype)
+            arrays[key][block.start : block.start + len(value)] = value
+    data = {key[5:]: v for key, v in arrays.items() if key.startswith("data/")}
+    truth = {key[6:]: v for key, v in arrays.items() if key.startswith("truth/")}
+    truth.update(plan.tables())
+    return Session(
+        lfp=lfp,
+        fs=plan.fs,
+        channel_names=plan.channel_names,
+        regions=[plan.region_names[r] for r in plan.channel_regions],
+        tracking=plan.led.tracking,
+        maze=plan.maze,
+        truth=truth,
+        attrs=plan.attrs(),
+        **data,
+    )
+
+
+def session_summary(session: Session, path: Path | None = None, wall_s: float | None = None) -> str:
+    """One screen of facts about a synthetic session."""
+    tr = session.truth
+    fs = session.fs
+    speed = np.asarray(tr["speed"])
+    running = speed > 0.05
+    regions: dict[str, int] = {}
+    for r in session.regions:
+        regions[r] = regions.get(r, 0) + 1
+    end = np.asarray(tr["trial_end_s"])
+    correct = np.asarray(tr["trial_correct"])
+    done = np.isfinite(end)
+    kinds = np.asarray(tr["cell_kind"])
+    spike_kind = kinds[np.asarray(tr["spike_cell"])]
+    track = session.tracking
+    lines = [
+        f"synthetic session: generator {session.attrs.get('generator_version')}, seed {session.attrs.get('seed')}, "
+        f"difficulty {session.attrs.get('difficulty')}",
+        f"  duration     {session.duration_s / 60:.1f} min at {fs:g} Hz, {session.n_channels} channels "
+        f"({', '.join(f'{k} {v}' for k, v in regions.items())})",
+        f"  maze         {session.maze.name} ({session.maze.length:.2f} m of track)",
+        f"  trials       {int(done.sum())} completed, {int(np.sum(correct[done] == 1))} correct "
+        f"({100 * np.mean(correct[done] == 1) if done.any() else 0:.0f} %)",
+        f"  distance     {speed.sum() / fs:.1f} m run, mean running speed {100 * speed[running].mean() if running.any() else 0:.1f} cm/s, "
+        f"running {100 * running.mean():.0f} % of the time",
+        f"  tracking     {len(track.t)} frames at {track.fs:.1f} Hz, {100 * track.dropout_fraction:.1f} % dropouts",
+        f"  spikes       {len(spike_kind)} generated: "
+        + ", ".join(f"{name} {int(np.sum(spike_kind == k))}" for k, name in enumerate(KIND_NAMES))
+        + f" (from {len(kinds)} cells); {len(tr['ripple_t_s'])} ripples",
+    ]
+    if path is not None:
+        lines.append(f"  file         {path} ({Path(path).stat().st_size / 2**20:.1f} MiB)")
+    if wall_s is not None:
+        lines.append(f"  wall time    {wall_s:.1f} s")
+    return "\n".join(lines)
+
+
+def plot_session(session: Session, out_dir: str | Path) -> list[Path]:
+    """Write PNG figures that show at a glance whether the session looks like a real one; returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy.signal import butter, sosfiltfilt, welch
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tr, fs, maze = session.truth, session.fs, session.maze
+    speed = np.asarray(tr["speed"])
+    epoch = np.asarray(tr["epoch"])
+    pos = np.asarray(tr["pos"])
+    lfp = np.asarray(session.lfp)
+    regions = list(dict.fromkeys(session.regions))
+    first = {r: session.regions.index(r) for r in regions}
+    paths = []
+
+    def save(fig, name):
+        path = out_dir / name
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 5.5))
+    step = max(int(fs / 25), 1)
+    xy = session.tracking.xy
+    panels = (("LED (raw, 25 Hz)", None, "0.4"), ("forced runs", 1, "tab:blue"), ("choice runs", 2, "tab:orange"))
+    for ax, (title, code, colour) in zip(axes, panels):
+        for a, b in maze.edges:
+            ax.plot(*maze.nodes[[a, b]].T, color="0.85", lw=6, zorder=0)
+        if code is None:
+            ax.plot(xy[:, 0], xy[:, 1], ".", color=colour, ms=1)
+        else:
+            sel = np.flatnonzero(epoch[::step] == code) * step
+            ax.plot(pos[sel, 0], pos[sel, 1], ".", ms=2, color=colour)
+            still = np.flatnonzero((epoch[::step] == 0) & (speed[::step] == 0)) * step
+            ax.plot(pos[still, 0], pos[still, 1], "o", ms=8, mfc="none", color="tab:gray", label="pause sites")
+            ax.legend(loc="upper right", fontsize=7)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_title(title)
+    axes[0].set_ylabel("y (m)")
+    save(fig, "trajectory.png")
+
+    span = int(3 * fs)
+    n_win = max(len(speed) // span, 1)
+    windows = speed[: n_win * span].reshape(n_win, -1)
+    picks = ((int(np.argmax(windows.min(axis=1))) * span, "running"), (int(np.argmin(windows.max(axis=1))) * span, "still"))
+    fig, axes = plt.subplots(len(regions), 2, figsize=(11, 2.2 * len(regions)), squeeze=False)
+    for row, r in enumerate(regions):
+        ch = first[r]
+        for col, (a, label) in enumerate(picks):
+            ax = axes[row, col]
+            t = np.arange(a, min(a + span, len(lfp))) / fs
+            ax.plot(t, lfp[a : a + len(t), ch], lw=0.5)
+            ax.set_title(f"{session.channel_names[ch]} ({r}), {label}", fontsize=9)
+            ax.set_ylabel("uV")
+    axes[-1, 0].set_xlabel("time (s)")
+    axes[-1, 1].set_xlabel("time (s)")
+    save(fig, "lfp_traces.png")
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for r in regions:
+        cols = [i for i, g in enumerate(session.regions) if g == r]
+        f, p = welch(lfp[:, cols], fs=fs, nperseg=int(2 * fs), axis=0)
+        ax.loglog(f[1:], p[1:].mean(axis=1), label=r)
+    ax.set_xlabel("frequency (Hz)")
+    ax.set_ylabel("PSD (uV^2/Hz)")
+    ax.set_title("power spectra by region")
+    ax.legend()
+    save(fig, "spectra.png")
+
+    linear = np.asarray(tr["linear"])
+    cell = np.asarray(tr["spike_cell"])
+    sample = np.asarray(tr["spike_sample"])
+    kinds = np.asarray(tr["cell_kind"])
+    place = np.flatnonzero(kinds == 0)
+    moving = speed > 0.05
+    bins = np.linspace(0, maze.length, 100)
+    occupancy = np.histogram(linear[moving], bins)[0] / fs
+    counts = np.bincount(cell[moving[sample]], minlength=len(kinds)) if len(cell) else np.zeros(len(kinds))
+    show = place[np.argsort(-counts[place])][:6]
+    fig, axes = plt.subplots(len(show) or 1, 1, figsize=(7, 1.2 * max(len(show), 1) + 0.6), squeeze=False)
+    centres = 0.5 * (bins[1:] + bins[:-1])
+    for ax, c in zip(axes[:, 0], show):
+        s = sample[(cell == c) & moving[sample]]
+        rate = np.histogram(linear[s], bins)[0] / np.maximum(occupancy, 1e-9)
+        ax.fill_between(centres, rate, step="mid", alpha=0.7)
+        ax.set_ylabel(f"cell {c}\nHz", fontsize=8)
+    axes[-1, 0].set_xlabel("linear position (m)")
+    axes[0, 0].set_title("place-cell rate maps while running")
+    save(fig, "rate_maps.png")
+
+    if "hpc" in first:
+        ch = first["hpc"]
+        win = int(fs)
+        n = len(lfp) // win
+        theta = sosfiltfilt(butter(3, [6, 10], "bandpass", fs=fs, output="sos"), lfp[: n * win, ch])
+        power = np.mean(theta.reshape(n, win) ** 2, axis=1)
+        v = speed[: n * win].reshape(n, win).mean(axis=1)
+        fig, ax = plt.subplots(figsize=(5, 4))
+        ax.semilogy(100 * v, power, ".", ms=3)
+        r = np.corrcoef(v, np.log(power))[0, 1]
+        ax.set_xlabel("speed (cm/s)")
+        ax.set_ylabel("6-10 Hz power (uV^2)")
+        ax.set_title(f"theta power vs speed ({session.channel_names[ch]}), r = {r:.2f}")
+        save(fig, "theta_vs_speed.png")
+    return paths
+
+
+def _parse_tetrodes(text: str) -> dict:
+    out = {}
+    for part in text.split(","):
+        name, sep, count = part.partition("=")
+        if not sep or not count.strip().isdigit():
+            raise argparse.ArgumentTypeError(f"expected REGION=COUNT pairs like hpc=8,pfc=4,pc=4, got '{text}'")
+        out[name.strip()] = int(count)
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m synth.generate",
+        description="Generate a synthetic session: a rat on the match-turn task with multi-tetrode LFP, LED "
+        "tracking and ground truth, written as a brainslam-ti session file (HDF5).",
+    )
+    d = GeneratorConfig()
+    p.add_argument("--out", required=True, help="output session file (.h5); written atomically")
+    p.add_argument("--minutes", type=float, default=d.minutes, help="session length in minutes (default %(default)s)")
+    p.add_argument("--seed", type=int, default=d.seed, help="random seed; same seed and version give an identical file (default %(default)s)")
+    p.add_argument("--maze", help="maze JSON file {name, nodes [[x, y] m], edges [[i, j]]} (default: the 1.3 x 1.7 m figure-8)")
+    p.add_argument("--fs", type=float, default=d.fs, help="LFP sample rate in Hz, >= 1000 (default %(default)s)")
+    p.add_argument("--tetrodes", type=_parse_tetrodes, default=dict(d.tetrodes),
+                   help="tetrodes per region as REGION=COUNT pairs, regions hpc, pfc, pc; one LFP channel each "
+                   "(default hpc=8,pfc=4,pc=4)")
+    p.add_argument("--difficulty", choices=sorted(DIFFICULTIES), default=d.difficulty,
+                   help="easy: 1.5x cells per tetrode, 1.5x spike amplitude, 0.5x background, 0.5x tracking "
+                   "noise; realistic: physiological ranges; hard: 0.5x cells, 0.5x spike amplitude, 2x background, "
+                   "2x tracking noise (default %(default)s)")
+    p.add_argument("--mains", type=float, default=d.mains_hz, metavar="HZ",
+                   help="add mains interference at HZ (50 or 60) plus its 3rd harmonic; 0 = none (default %(default)s)")
+    p.add_argument("--chunk-s", type=float, default=d.chunk_s, help="generation chunk length in seconds (default %(default)s)")
+    p.add_argument("--plot", metavar="DIR", help="also write PNG figures (trajectory, LFP, spectra, rate maps, theta vs speed) to DIR")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    started = time.perf_counter()
+    try:
+        maze = Maze.from_json(args.maze) if args.maze else None
+        config = GeneratorConfig(minutes=args.minutes, seed=args.seed, fs=args.fs, tetrodes=args.tetrodes,
+                                 difficulty=args.difficulty, maze=maze, mains_hz=args.mains, chunk_s=args.chunk_s)
+        session = generate_session(config, progress=not args.quiet)
+        path = session.save(args.out)
+        if args.plot:
+            plot_session(session, args.plot)
+    except (ValueError, MazeError, SessionError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(session_summary(session, path, time.perf_counter() - started))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
