@@ -21,6 +21,9 @@ class RatSLAMConfig:
       global_inhibition: psi, subtracted from every cell after local inhibition, then clamped at 0.
       centre_window: half-width of the window around the arg-max used for the circular-mean centre.
     View cells
+      match_median: view cells see the per-axis median of the last this-many decoded positions (causal),
+        not each raw decode (1: raw, as in the paper). With decodes as noisy as the match distance a
+        single stray decode otherwise jumps to a cell 10-15 cm away and back, adding two wrong map links.
       match_distance_m: a decode within this distance (m) of a view cell's decoded position re-activates it
         (the paper's 20 px, about 58 mm).
       inject_energy: E0 in OpenRatSLAM's injection E0 * (30 - exp(1.2 * decay)) / 30.
@@ -29,11 +32,23 @@ class RatSLAMConfig:
       exclude_recent: the this-many most recently created view cells still match but inject no energy and
         do not count as loop closures (OpenRatSLAM uses 10), so re-seeing the place just left is not a
         loop closure.
+      keep_active_cell: the active cell keeps being re-activated while a decode stays within its match
+        distance, even if another cell is nearer (hysteresis). Decode noise then cannot flip between
+        neighbouring cells; every such flip would add a map link measured from a premature switch, and
+        those links are biased short, so relaxation would shrink the map. False: always the nearest.
       loop_closure: False is the paper's ablation: a decode never matches an existing view cell.
+      inject_current_heading: inject at the view cell's (x, y) pose cell but in the current heading layer.
+        A decoded-position template says where, not which way: re-seeing a place on the way back must not
+        turn the bump round. False injects at the stored (x, y, theta) as OpenRatSLAM's visual templates do.
     Experience map
       exp_delta_pc: pose-cell distance (cells, x/y/theta together) beyond which the current view cell's
         experiences no longer match and a new experience is made.
       relax_loops: graph-relaxation iterations after every step; 0 is the paper's (uncorrected) map.
+      decode_offsets: on a loop closure, place the rat at the matched experience plus the offset between
+        this decode and the one that experience was made from (position and direction), instead of exactly
+        at it. A position template matches anywhere within match_distance_m, mostly as the rat enters its
+        radius, so OpenRatSLAM's exact snap (False) makes loop-closure links too short, and relaxation
+        then shrinks the map. This is the position analogue of OpenRatSLAM's template rotation offset.
       correction: fraction of each link's error removed per iteration (OpenRatSLAM's 0.5).
       final_relax_loops: extra iterations once the stream ends (only when relax_loops > 0), so the
         returned map is the settled one.
@@ -50,13 +65,17 @@ class RatSLAMConfig:
     inh_sigma: float = 2.0
     global_inhibition: float = 2e-5
     centre_window: int = 3
+    match_median: int = 5
     match_distance_m: float = 0.058
     inject_energy: float = 0.15
     active_decay: float = 1.0
     restore: float = 0.05
     exclude_recent: int = 10
+    keep_active_cell: bool = True
     loop_closure: bool = True
+    inject_current_heading: bool = True
     exp_delta_pc: float = 2.0
+    decode_offsets: bool = True
     relax_loops: int = 10
     correction: float = 0.5
     final_relax_loops: int = 200
@@ -81,6 +100,8 @@ class RatSLAMConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"RatSLAMConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if not isinstance(self.match_median, int) or self.match_median < 1:
+            raise ValueError(f"RatSLAMConfig.match_median must be an int >= 1, got {self.match_median!r}")
         non_negative = ("global_inhibition", "inject_energy", "active_decay", "restore", "centre_window",
                         "exclude_recent", "relax_loops", "final_relax_loops")
         for name in non_negative:

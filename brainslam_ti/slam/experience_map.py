@@ -1,0 +1,210 @@
+"""Experience map: nodes (x, y, theta, view cell) joined by odometry links, with graph relaxation.
+
+Creation and linking follow OpenRatSLAM. Odometry (vtrans m, vrot rad) accumulates from the current
+experience in the map frame. Each step, with the active view cell V and the pose-cell centre P:
+  - V has no experience yet: create one (linked from the current one);
+  - V changed, or P is more than `exp_delta_pc` cells from the current experience's pose: among V's other
+    experiences take the nearest in pose-cell space; within the threshold, link the current experience to it
+    and make it current (a loop closure); otherwise create a new experience;
+  - else stay.
+A new experience sits at the current experience plus the accumulated odometry. On a loop closure the rat
+is placed at the matched experience plus an offset (`ExperienceMap._close_loop`). A link stores the distance,
+the heading relative to its source's facing, the facing change and the time between them. Relaxation moves
+both ends of every link towards agreement by `correction` of the error per iteration, the update of
+OpenRatSLAM applied to all links at once (Jacobi) and averaged over each node's links, which keeps it stable
+whatever a node's degree. It only runs while the graph has a cycle with a residual above `RELAX_TOL_M`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .config import RatSLAMConfig
+from .posecells import circular_distance
+from .viewcells import _Growing
+
+RELAX_TOL_M = 1e-6  # residuals (m, and rad) below this are treated as converged
+
+
+def wrap_angle(a):
+    """Angle(s) wrapped to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+class ExperienceMap:
+    """The experience graph. `shape` is the pose grid (for wrapped pose-cell distances), `facing` the
+    initial map-frame heading (rad)."""
+
+    def __init__(self, config: RatSLAMConfig, shape, facing: float = 0.0) -> None:
+        self.config = config
+        self.shape = np.asarray(shape, dtype=np.float64)
+        self._x, self._y, self._th = _Growing(), _Growing(), _Growing()
+        self._pc = _Growing((3,))
+        self._vc = _Growing(dtype=np.int64)
+        self._step = _Growing(dtype=np.int64)
+        self._decoded = _Growing((3,))  # decode (x m, y m, direction rad) at each experience's creation
+        self._src, self._dst = _Growing(dtype=np.int64), _Growing(dtype=np.int64)
+        self._d, self._heading, self._facing, self._dt = _Growing(), _Growing(), _Growing(), _Growing()
+        self._by_view: dict[int, list[int]] = {}
+        self._linked: set[tuple[int, int]] = set()
+        self.current = -1
+        self._prev_view = -1
+        self._since = 0.0
+        self.accum = np.zeros(2)
+        self.facing = float(facing)
+        self._dirty = False
+        self._degree = None
+        self.loop_links = 0
+
+    def __len__(self) -> int:
+        return self._x.size
+
+    # ---- odometry and pose -------------------------------------------------------------------------------
+    def on_odometry(self, vtrans: float, vrot: float) -> None:
+        """Accumulate one step of odometry: rotate by vrot (rad), then move vtrans (m) along the new facing."""
+        self.facing = float(wrap_angle(self.facing + vrot))
+        self.accum += vtrans * np.array([np.cos(self.facing), np.sin(self.facing)])
+
+    def pose(self) -> tuple[float, float, float]:
+        """Current map pose (x m, y m, theta rad): the current experience plus the odometry since it."""
+        c = self.current
+        return self._x.data[c] + self.accum[0], self._y.data[c] + self.accum[1], self.facing
+
+    def local_offset(self) -> tuple[float, float, float]:
+        """The odometry since the current experience in that experience's own frame (dx, dy m, dtheta rad),
+        so a pose can be rebuilt after relaxation has moved and turned the experience."""
+        th = self._th.data[self.current]
+        c, s = np.cos(th), np.sin(th)
+        dx, dy = self.accum
+        return c * dx + s * dy, -s * dx + c * dy, float(wrap_angle(self.facing - th))
+
+    # ---- graph building ----------------------------------------------------------------------------------
+    def update(self, view_cell: int, pc_centre: np.ndarray, step: int, t: float,
+               decoded_xy=(0.0, 0.0), decoded_direction: float = 0.0) -> str:
+        """Create, link or keep the current experience; returns 'create', 'link' or 'stay'.
+
+        decoded_xy (m) and decoded_direction (rad) are this step's decode, kept with a new experience and,
+        with `decode_offsets`, used as the pose offset on a loop closure."""
+        view_changed = view_cell != self._prev_view
+        self._prev_view = view_cell
+        decoded = (float(decoded_xy[0]), float(decoded_xy[1]), float(decoded_direction))
+        candidates = self._by_view.get(view_cell, [])
+        if not candidates:
+            self._create(view_cell, pc_centre, step, t, decoded)
+            return "create"
+        if view_changed or self._pc_distance(pc_centre, [self.current])[0] > self.config.exp_delta_pc:
+            others = [e for e in candidates if e != self.current]
+            if others:
+                dist = self._pc_distance(pc_centre, others)
+                best = int(np.argmin(dist))
+                if dist[best] < self.config.exp_delta_pc:
+                    self._close_loop(others[best], t, decoded)
+                    return "link"
+            self._create(view_cell, pc_centre, step, t, decoded)
+            return "create"
+        return "stay"
+
+    def _pc_distance(self, pc_centre, experiences) -> np.ndarray:
+        delta = circular_distance(self._pc.data[experiences], np.asarray(pc_centre), self.shape)
+        return np.sqrt(np.sum(delta**2, axis=1))
+
+    def _create(self, view_cell, pc_centre, step, t, decoded) -> None:
+        if self.current < 0:
+            x, y = 0.0, 0.0
+        else:
+            x, y = self._x.data[self.current] + self.accum[0], self._y.data[self.current] + self.accum[1]
+        new = self._x.append(x)
+        self._y.append(y)
+        self._th.append(self.facing)
+        self._pc.append(pc_centre)
+        self._vc.append(view_cell)
+        self._step.append(step)
+        self._decoded.append(decoded)
+        self._by_view.setdefault(view_cell, []).append(new)
+        if self.current >= 0:
+            self._link(self.current, new, self.accum, self.facing, t, closes_loop=False)
+        self._set_current(new, np.zeros(2), 0.0, t)
+
+    def _close_loop(self, e: int, t: float, decoded) -> None:
+        """Link the current experience to experience e, which the rat is back at, and make e current.
+
+        The rat is at e plus an offset: zero as in OpenRatSLAM, or with `decode_offsets` the difference
+        between this decode and e's own decode (rotated from the world into the map frame by the current
+        map-facing minus decoded-direction), the position analogue of OpenRatSLAM's template rotation."""
+        offset, turn = np.zeros(2), 0.0
+        if self.config.decode_offsets:
+            ex, ey, edir = self._decoded.data[e]
+            turn = float(wrap_angle(decoded[2] - edir))
+            rot = self.facing - decoded[2]
+            c, s = np.cos(rot), np.sin(rot)
+            wx, wy = decoded[0] - ex, decoded[1] - ey
+            offset = np.array([c * wx - s * wy, s * wx + c * wy])
+        # where e lies from the current experience, and which way e faces
+        self._link(self.current, e, self.accum - offset, self.facing - turn, t, closes_loop=True)
+        self._set_current(e, offset, turn, t)
+
+    def _link(self, a: int, b: int, delta, facing_b: float, t: float, closes_loop: bool) -> None:
+        """Link a -> b: b lies at map displacement `delta` (m) from a and faces `facing_b` (rad)."""
+        if (a, b) in self._linked or (b, a) in self._linked:
+            return
+        th = self._th.data[a]
+        self._src.append(a)
+        self._dst.append(b)
+        self._d.append(float(np.hypot(delta[0], delta[1])))
+        self._heading.append(float(wrap_angle(np.arctan2(delta[1], delta[0]) - th)))
+        self._facing.append(float(wrap_angle(facing_b - th)))
+        self._dt.append(t - self._since)
+        self._linked.add((a, b))
+        self._degree = None
+        if closes_loop:
+            self.loop_links += 1
+            self._dirty = True
+
+    def _set_current(self, e: int, offset, turn: float, t: float) -> None:
+        self.current = e
+        self.accum = np.array(offset, dtype=np.float64)
+        self.facing = float(wrap_angle(self._th.data[e] + turn))
+        self._since = t
+
+    # ---- relaxation ---------------------------------------------------------------------------------------
+    def relax(self, loops: int) -> int:
+        """Up to `loops` relaxation iterations (stops early once converged); returns how many ran."""
+        if loops <= 0 or not self._dirty:
+            return 0
+        n, m = len(self), self._src.size
+        src, dst = self._src.view, self._dst.view
+        d, heading, facing = self._d.view, self._heading.view, self._facing.view
+        if self._degree is None:
+            self._ends = np.concatenate([src, dst])
+            self._degree = np.maximum(np.bincount(self._ends, minlength=n), 1).astype(np.float64)
+        gain = self.config.correction / self._degree
+        x, y, th = self._x.view, self._y.view, self._th.view
+        for done in range(1, loops + 1):
+            th_src = th[src]
+            ex = x[dst] - (x[src] + d * np.cos(th_src + heading))
+            ey = y[dst] - (y[src] + d * np.sin(th_src + heading))
+            ef = wrap_angle(th[dst] - (th_src + facing))
+            if max(np.abs(ex).max(), np.abs(ey).max(), np.abs(ef).max()) < RELAX_TOL_M:
+                self._dirty = False
+                return done - 1
+            # the source moves towards the error, the target away from it, each by its share
+            x += gain * np.bincount(self._ends, np.concatenate([ex, -ex]), n)
+            y += gain * np.bincount(self._ends, np.concatenate([ey, -ey]), n)
+            th[:] = wrap_angle(th + gain * np.bincount(self._ends, np.concatenate([ef, -ef]), n))
+        return loops
+
+    # ---- read-out -----------------------------------------------------------------------------------------
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Plain copies of the node and link arrays."""
+        return {
+            "exp_x": self._x.view.copy(), "exp_y": self._y.view.copy(), "exp_theta": self._th.view.copy(),
+            "exp_pc": self._pc.view.copy(), "exp_view_cell": self._vc.view.copy(),
+            "exp_step": self._step.view.copy(),
+            "link_source": self._src.view.copy(), "link_target": self._dst.view.copy(),
+            "link_distance": self._d.view.copy(), "link_heading": self._heading.view.copy(),
+            "link_facing": self._facing.view.copy(), "link_time": self._dt.view.copy(),
+        }
+
+    def node_xy_theta(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Views (K,) of the node positions (m) and facings (rad)."""
+        return self._x.view, self._y.view, self._th.view

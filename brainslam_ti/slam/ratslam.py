@@ -1,0 +1,207 @@
+"""RatSLAM orchestration: decodes in, per-step estimates and the final experience map out.
+
+Per step i (dt = t[i] - t[i-1], 0 for the first step):
+  odometry      vtrans = speed * dt (m), vrot = wrap(direction - pose-cell heading) (rad), as in the paper;
+  view cells    the decoded position (median of the last `match_median` decodes) re-activates or creates a view cell (energy to inject, if any, at the
+                cell's (x, y) pose in the current heading layer, or at its stored pose);
+  pose cells    inject, excite / inhibit / normalise, path-integrate by (vtrans / cell size, vrot);
+  map           accumulate odometry, create / link / keep an experience, relax the graph.
+The pose bump starts in the grid centre with the first decoded heading, and the map frame starts with the
+same heading, so the map comes out roughly aligned with the world up to a translation.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from tqdm import tqdm
+
+from ..decodes import Decodes
+from .config import RatSLAMConfig
+from .experience_map import ExperienceMap, wrap_angle
+from .posecells import make_pose_cells
+from .viewcells import ViewCells
+
+
+@dataclass
+class SlamResult:
+    """Everything a RatSLAM run produced, as plain arrays.
+
+    Per step (N,): t (s); pc_centre (N, 3) pose-cell centre in cells (x, y, theta); experience: current
+    experience id; map_xy (N, 2) m and map_theta (N,) rad: the current experience's final (relaxed) pose plus
+    the odometry accumulated since it; map_xy_online / map_theta_online: the same as known at that step;
+    view_cell: active view cell; vc_created: that decode created it; vc_injected: its energy was injected;
+    loop_closure_step: for a step that re-activated an existing view cell, the step that created the cell
+    (else -1).
+    Experience map (K nodes, L links): exp_x, exp_y (m), exp_theta (rad), exp_pc (K, 3) cells,
+    exp_view_cell, exp_step (creation step); link_source, link_target (node ids), link_distance (m),
+    link_heading (rad, relative to the source's facing), link_facing (rad, facing change), link_time (s).
+    View cells (V): vc_xy (V, 2) decoded position (m), vc_pose (V, 3) pose cells, vc_step (creation step).
+    n_reseeds: pose-cell re-seeds; n_loop_links: links that closed a loop; timings: seconds per phase.
+    """
+
+    t: np.ndarray
+    pc_centre: np.ndarray
+    experience: np.ndarray
+    map_xy: np.ndarray
+    map_theta: np.ndarray
+    map_xy_online: np.ndarray
+    map_theta_online: np.ndarray
+    view_cell: np.ndarray
+    vc_created: np.ndarray
+    vc_injected: np.ndarray
+    loop_closure_step: np.ndarray
+    exp_x: np.ndarray
+    exp_y: np.ndarray
+    exp_theta: np.ndarray
+    exp_pc: np.ndarray
+    exp_view_cell: np.ndarray
+    exp_step: np.ndarray
+    link_source: np.ndarray
+    link_target: np.ndarray
+    link_distance: np.ndarray
+    link_heading: np.ndarray
+    link_facing: np.ndarray
+    link_time: np.ndarray
+    vc_xy: np.ndarray
+    vc_pose: np.ndarray
+    vc_step: np.ndarray
+    n_reseeds: int = 0
+    n_loop_links: int = 0
+    timings: dict = field(default_factory=dict)
+    config: dict = field(default_factory=dict)
+
+    @property
+    def node_xy(self) -> np.ndarray:
+        """(K, 2) experience positions (m)."""
+        return np.column_stack([self.exp_x, self.exp_y])
+
+    def save(self, path) -> None:
+        """Write to an .npz file (via a temporary file and a rename)."""
+        arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("timings", "config")}
+        arrays["timings_json"] = np.array(_to_json(self.timings))
+        arrays["config_json"] = np.array(_to_json(self.config))
+        path = os.fspath(path)
+        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".npz.tmp")
+        os.close(fd)
+        try:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
+            os.replace(tmp, path)
+        except BaseException:
+            os.unlink(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path) -> "SlamResult":
+        import json
+
+        with np.load(path, allow_pickle=False) as z:
+            values = {k: z[k] for k in z.files}
+        timings = json.loads(str(values.pop("timings_json")))
+        config = json.loads(str(values.pop("config_json")))
+        for name in ("n_reseeds", "n_loop_links"):
+            values[name] = int(values[name])
+        return cls(**values, timings=timings, config=config)
+
+
+def causal_median(values: np.ndarray, window: int) -> np.ndarray:
+    """(N,) median of each value and the window - 1 before it (the first ones use what exists)."""
+    if window <= 1:
+        return values
+    padded = np.concatenate([np.full(window - 1, np.nan), values])
+    return np.nanmedian(sliding_window_view(padded, window), axis=1)
+
+
+def _to_json(d: dict) -> str:
+    import json
+
+    return json.dumps(d, sort_keys=True)
+
+
+class RatSLAM:
+    """The RatSLAM back end; `run` is stateless between calls."""
+
+    def __init__(self, config: RatSLAMConfig | None = None) -> None:
+        self.config = config or RatSLAMConfig()
+
+    def run(self, decodes: Decodes, progress: bool = True) -> SlamResult:
+        """Run over every decode; see `SlamResult` for the outputs."""
+        n = len(decodes)
+        if n == 0:
+            raise ValueError("RatSLAM.run needs at least one decode")
+        cfg = self.config
+        t_all = time.perf_counter()
+        pc = make_pose_cells(cfg, start=(cfg.nx // 2, cfg.ny // 2, decodes.direction[0] / (2 * np.pi / cfg.ntheta)))
+        vcells = ViewCells(cfg)
+        emap = ExperienceMap(cfg, pc.shape, facing=pc.theta_rad)
+        dt = np.diff(decodes.t, prepend=decodes.t[0])
+        vtrans = decodes.speed * dt
+        x, y = causal_median(decodes.x, cfg.match_median), causal_median(decodes.y, cfg.match_median)
+        direction = decodes.direction
+
+        pc_centre = np.zeros((n, 3))
+        experience = np.zeros(n, dtype=np.int64)
+        online = np.zeros((n, 3))
+        local = np.zeros((n, 3))
+        view_cell = np.zeros(n, dtype=np.int64)
+        created = np.zeros(n, dtype=bool)
+        injected = np.zeros(n, dtype=bool)
+        closure = np.full(n, -1, dtype=np.int64)
+        spent = dict.fromkeys(("view_cells_s", "pose_cells_s", "experience_map_s", "relaxation_s"), 0.0)
+        relax_loops = cfg.relax_loops
+
+        for i in tqdm(range(n), desc="RatSLAM", unit="step", disable=not progress, mininterval=0.5):
+            t0 = time.perf_counter()
+            vrot = float(wrap_angle(direction[i] - pc.theta_rad))
+            match = vcells.observe(x[i], y[i], pc.centre, i)
+            t1 = time.perf_counter()
+            inject = None
+            if match.energy > 0:
+                inject = pc.cell_of((*match.pose[:2], pc.centre[2]) if cfg.inject_current_heading else match.pose)
+            centre = pc.step(vtrans[i] / cfg.cell_size_m, vrot, inject, match.energy)
+            t2 = time.perf_counter()
+            emap.on_odometry(vtrans[i], vrot)
+            emap.update(match.cell, centre, i, decodes.t[i], (x[i], y[i]), direction[i])
+            t3 = time.perf_counter()
+            emap.relax(relax_loops)
+            t4 = time.perf_counter()
+            spent["view_cells_s"] += t1 - t0
+            spent["pose_cells_s"] += t2 - t1
+            spent["experience_map_s"] += t3 - t2
+            spent["relaxation_s"] += t4 - t3
+            pc_centre[i] = centre
+            experience[i] = emap.current
+            online[i] = emap.pose()
+            local[i] = emap.local_offset()
+            view_cell[i] = match.cell
+            created[i] = match.created
+            injected[i] = inject is not None
+            if not match.created:
+                closure[i] = match.created_step
+
+        t5 = time.perf_counter()
+        if cfg.relax_loops > 0:
+            emap.relax(cfg.final_relax_loops)
+        spent["relaxation_s"] += time.perf_counter() - t5
+        ex, ey, eth = emap.node_xy_theta()
+        th = eth[experience]
+        c, s = np.cos(th), np.sin(th)
+        map_xy = np.column_stack([ex[experience] + c * local[:, 0] - s * local[:, 1],
+                                  ey[experience] + s * local[:, 0] + c * local[:, 1]])
+        spent["total_s"] = time.perf_counter() - t_all
+        spent["ms_per_step"] = 1e3 * spent["total_s"] / n
+        return SlamResult(
+            t=decodes.t.copy(), pc_centre=pc_centre, experience=experience,
+            map_xy=map_xy, map_theta=wrap_angle(th + local[:, 2]),
+            map_xy_online=online[:, :2].copy(), map_theta_online=online[:, 2].copy(),
+            view_cell=view_cell, vc_created=created, vc_injected=injected, loop_closure_step=closure,
+            **emap.arrays(),
+            vc_xy=vcells.xy.copy(), vc_pose=vcells.pose.copy(), vc_step=vcells.created_step.copy(),
+            n_reseeds=int(pc.n_reseeds), n_loop_links=int(emap.loop_links), timings=spent, config=cfg.to_dict(),
+        )

@@ -1,0 +1,163 @@
+"""Experience map: OpenRatSLAM's create / link / stay logic, and relaxation (against a per-link reference
+and on a square loop with a known odometry error)."""
+
+from dataclasses import replace
+
+import numpy as np
+from brainslam_ti.slam.config import RatSLAMConfig
+from brainslam_ti.slam.experience_map import ExperienceMap, wrap_angle
+
+CFG = RatSLAMConfig()
+SHAPE = (CFG.nx, CFG.ny, CFG.ntheta)
+
+
+def kabsch(a, b):
+    """a (N, 2) rigidly moved onto b (least squares)."""
+    ca, cb = a.mean(0), b.mean(0)
+    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    rot = vt.T @ np.diag([1, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
+    return (a - ca) @ rot.T + cb
+
+
+def square_walk(em, step_m=0.05, side_m=1.0, scale=1.05, drift_rad=np.radians(0.4)):
+    """Walk a square once (counter-clockwise from (0, 0) heading east) with odometry that reads every
+    step `scale` too long and turns `drift_rad` too far per step, one view cell per step, the pose cells
+    following the true pose. Ends back at (0, 0) heading east. Returns the true position of each node."""
+    per_side = int(round(side_m / step_m))
+    heading, pos = 0.0, np.zeros(2)
+    truth = [pos.copy()]
+    em.update(0, pose_cells(pos, heading), 0, 0.0, pos, heading)
+    step = 0
+    for side in range(4):
+        for k in range(per_side):
+            turn = np.pi / 2 if (k == 0 and side > 0) else 0.0
+            heading += turn
+            pos = pos + step_m * np.array([np.cos(heading), np.sin(heading)])
+            em.on_odometry(scale * step_m, turn + drift_rad)
+            step += 1
+            last = side == 3 and k == per_side - 1
+            if last:
+                heading += np.pi / 2  # the last corner, back to heading east
+                em.on_odometry(0.0, np.pi / 2)
+            em.update(0 if last else step, pose_cells(pos, heading), step, float(step), pos, heading)
+            if not last:
+                truth.append(pos.copy())
+    return np.array(truth)
+
+
+def pose_cells(pos, heading):
+    return np.array([10 + pos[0] / CFG.cell_size_m, 10 + pos[1] / CFG.cell_size_m,
+                     (heading % (2 * np.pi)) / (2 * np.pi) * CFG.ntheta])
+
+
+def closing_gap(em):
+    """Distance between where the closing link puts the first node and where it is (m)."""
+    a = em.arrays()
+    i = int(np.flatnonzero(a["link_target"] == 0)[-1])
+    s = a["link_source"][i]
+    angle = a["exp_theta"][s] + a["link_heading"][i]
+    predicted = np.array([a["exp_x"][s], a["exp_y"][s]]) + a["link_distance"][i] * np.array([np.cos(angle), np.sin(angle)])
+    return float(np.hypot(*(predicted - [a["exp_x"][0], a["exp_y"][0]])))
+
+
+def test_square_loop_closes_after_relaxation():
+    em = ExperienceMap(CFG, SHAPE)
+    truth = square_walk(em)
+    assert em.current == 0 and em.loop_links == 1
+    before_gap = closing_gap(em)
+    before = em.arrays()
+    before_mae = np.linalg.norm(kabsch(np.column_stack([before["exp_x"], before["exp_y"]]), truth) - truth, axis=1).mean()
+    assert before_gap > 0.15  # 5 % scale and 0.4 deg/step turn error over 4 m
+    em.relax(2000)
+    after = em.arrays()
+    after_mae = np.linalg.norm(kabsch(np.column_stack([after["exp_x"], after["exp_y"]]), truth) - truth, axis=1).mean()
+    assert closing_gap(em) < before_gap / 5
+    assert after_mae < before_mae / 2
+
+
+def test_relaxation_matches_a_per_link_reference_iteration():
+    """One vectorised iteration == OpenRatSLAM's per-link update written as a loop, each node's
+    correction averaged over its links."""
+    em = ExperienceMap(CFG, SHAPE)
+    square_walk(em)
+    a = em.arrays()
+    x, y, th = a["exp_x"].copy(), a["exp_y"].copy(), a["exp_theta"].copy()
+    sums = np.zeros((len(x), 3))
+    count = np.zeros(len(x))
+    for s, d, dist, heading, facing in zip(a["link_source"], a["link_target"], a["link_distance"],
+                                           a["link_heading"], a["link_facing"]):
+        ex = x[d] - (x[s] + dist * np.cos(th[s] + heading))
+        ey = y[d] - (y[s] + dist * np.sin(th[s] + heading))
+        ef = wrap_angle(th[d] - (th[s] + facing))
+        sums[s] += (ex, ey, ef)
+        sums[d] -= (ex, ey, ef)
+        count[s] += 1
+        count[d] += 1
+    corr = CFG.correction * sums / count[:, None]
+    em.relax(1)
+    b = em.arrays()
+    np.testing.assert_allclose(b["exp_x"], x + corr[:, 0], atol=1e-12)
+    np.testing.assert_allclose(b["exp_y"], y + corr[:, 1], atol=1e-12)
+    np.testing.assert_allclose(wrap_angle(b["exp_theta"] - (th + corr[:, 2])), 0.0, atol=1e-12)
+
+
+def test_tree_is_consistent_and_relaxation_leaves_it_alone():
+    em = ExperienceMap(CFG, SHAPE)
+    truth = [np.zeros(2)]
+    em.update(0, np.zeros(3), 0, 0.0)
+    for i in range(1, 30):
+        em.on_odometry(0.05, 0.1)
+        em.update(i, np.array([i * 0.5, 0, 0]), i, float(i))
+    before = em.arrays()
+    assert em.relax(10) == 0
+    after = em.arrays()
+    for key in ("exp_x", "exp_y", "exp_theta"):
+        np.testing.assert_array_equal(before[key], after[key])
+    # every link reproduces its target exactly
+    s, d = before["link_source"], before["link_target"]
+    angle = before["exp_theta"][s] + before["link_heading"]
+    np.testing.assert_allclose(before["exp_x"][d], before["exp_x"][s] + before["link_distance"] * np.cos(angle), atol=1e-12)
+    np.testing.assert_allclose(before["exp_y"][d], before["exp_y"][s] + before["link_distance"] * np.sin(angle), atol=1e-12)
+    assert len(truth) == 1 and len(s) == 29
+
+
+def test_create_link_and_stay_follow_openratslam():
+    em = ExperienceMap(replace(CFG, decode_offsets=False), SHAPE)
+    assert em.update(0, np.array([5.0, 5, 0]), 0, 0.0) == "create"
+    em.on_odometry(0.1, 0.0)
+    assert em.update(0, np.array([5.5, 5, 0]), 1, 1.0) == "stay"  # same view cell, pose moved < 2 cells
+    assert em.update(0, np.array([7.5, 5, 0]), 2, 2.0) == "create"  # same view cell, moved > 2 cells
+    assert em.update(1, np.array([8.0, 5, 0]), 3, 3.0) == "create"  # new view cell
+    em.on_odometry(0.3, np.pi)
+    assert em.update(0, np.array([5.2, 5, 0]), 4, 4.0) == "link"  # back at view cell 0's first experience
+    assert em.current == 0 and em.loop_links == 1
+    np.testing.assert_allclose(em.pose(), (0.0, 0.0, 0.0))  # snapped onto experience 0 (no offsets)
+    assert em.update(2, np.array([5.2, 5, 0]), 5, 5.0) == "create"
+    assert em.update(0, np.array([5.2, 5, 18]), 6, 6.0) == "create"  # facing the other way: no match
+    a = em.arrays()
+    assert len(a["exp_x"]) == 5
+    np.testing.assert_array_equal(a["exp_view_cell"], [0, 0, 1, 2, 0])
+    np.testing.assert_array_equal(a["link_source"], [0, 1, 2, 0, 3])
+    np.testing.assert_array_equal(a["link_target"], [1, 2, 0, 3, 4])
+
+
+def test_repeated_transitions_are_linked_once():
+    em = ExperienceMap(CFG, SHAPE)
+    em.update(0, np.zeros(3), 0, 0.0)
+    em.update(1, np.zeros(3), 1, 1.0)
+    for i in range(2, 8):
+        em.update(i % 2, np.zeros(3), i, float(i))
+    assert len(em) == 2 and len(em.arrays()["link_source"]) == 1
+
+
+def test_decode_offsets_place_the_rat_where_the_decode_says():
+    em = ExperienceMap(CFG, SHAPE)
+    em.update(0, np.zeros(3), 0, 0.0, (1.0, 2.0), 0.0)
+    em.on_odometry(0.2, 0.0)
+    em.update(1, np.zeros(3), 1, 1.0, (1.2, 2.0), 0.0)
+    em.on_odometry(0.1, np.pi)  # turns round and walks 0.1 m back, but the decode says 0.15 m
+    em.update(0, np.array([0, 0, 0.5]), 2, 2.0, (1.05, 2.0), np.pi)
+    x, y, theta = em.pose()
+    np.testing.assert_allclose((x, y, wrap_angle(theta - np.pi)), (0.05, 0.0, 0.0), atol=1e-12)
+    assert em.current == 0
+    assert len(em.arrays()["link_source"]) == 1  # 1 -> 0 is the 0 -> 1 link walked backwards: not added

@@ -1,0 +1,142 @@
+"""View cells: matching and creation at the match distance, recency and hysteresis rules, and
+OpenRatSLAM's injection-energy rule against an eager per-step reference."""
+
+import math
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from brainslam_ti.slam.config import RatSLAMConfig
+from brainslam_ti.slam.viewcells import ViewCells
+
+PLAIN = RatSLAMConfig(exclude_recent=0, keep_active_cell=False)
+R = PLAIN.match_distance_m
+POSE = np.array([1.0, 2.0, 3.0])
+
+
+def test_match_and_creation_at_the_threshold_boundary():
+    vc = ViewCells(PLAIN)
+    a = vc.observe(0.0, 0.0, POSE, 0)
+    b = vc.observe(0.2, 0.0, POSE, 1)
+    assert a.created and b.created and (a.cell, b.cell) == (0, 1)
+    inside = vc.observe(R - 1e-9, 0.0, POSE, 2)
+    assert (inside.cell, inside.created) == (0, False)
+    on_edge = vc.observe(0.2, -R, POSE, 3)
+    assert (on_edge.cell, on_edge.created) == (1, False)
+    outside = vc.observe(0.0, R + 1e-9, POSE, 4)
+    assert outside.created and outside.cell == 2
+    assert len(vc) == 3
+    np.testing.assert_allclose(vc.xy, [[0, 0], [0.2, 0], [0, R + 1e-9]])
+    np.testing.assert_array_equal(vc.created_step, [0, 1, 4])
+
+
+def test_new_cell_keeps_the_pose_cell_centre_it_was_made_at():
+    vc = ViewCells(PLAIN)
+    vc.observe(0.0, 0.0, np.array([4.0, 5.0, 6.0]), 0)
+    match = vc.observe(0.01, 0.0, np.array([9.0, 9.0, 9.0]), 1)
+    np.testing.assert_array_equal(match.pose, [4, 5, 6])
+    assert match.created_step == 0
+
+
+def test_nearest_cell_wins_without_hysteresis_and_active_cell_wins_with_it():
+    for keep, expected in ((False, 1), (True, 0)):
+        vc = ViewCells(replace(PLAIN, keep_active_cell=keep))
+        vc.observe(0.0, 0.0, POSE, 0)
+        vc.observe(0.08, 0.0, POSE, 1)
+        vc.observe(0.0, 0.0, POSE, 2)  # cell 0 active again
+        assert vc.observe(0.05, 0.0, POSE, 3).cell == expected  # 0.05 from cell 0, 0.03 from cell 1
+
+
+def test_recent_cells_cannot_be_matched_but_block_duplicates():
+    vc = ViewCells(replace(PLAIN, exclude_recent=3))
+    for i, x in enumerate([0.0, 0.07, 0.14]):
+        assert vc.observe(x, 0.0, POSE, i).created
+    # near cell 0 (recent, not active): neither a match nor a new cell; the active cell 2 stays on
+    stay = vc.observe(0.01, 0.0, POSE, 3)
+    assert (stay.cell, stay.created, stay.energy) == (2, False, 0.0)
+    for i, x in enumerate([0.3, 0.4, 0.5]):  # three newer cells: cell 0 is no longer recent
+        vc.observe(x, 0.0, POSE, 4 + i)
+    back = vc.observe(0.01, 0.0, POSE, 7)
+    assert (back.cell, back.created) == (0, False)
+    assert back.energy == pytest.approx(PLAIN.inject_energy * (30 - math.exp(1.2)) / 30)
+
+
+def test_loop_closure_off_always_creates():
+    vc = ViewCells(replace(PLAIN, loop_closure=False))
+    cells = [vc.observe(0.0, 0.0, POSE, i) for i in range(4)]
+    assert all(c.created for c in cells) and len(vc) == 4
+
+
+class EagerDecay:
+    """OpenRatSLAM's rule written out step by step over every cell (the reference for the lazy version)."""
+
+    def __init__(self, cfg):
+        self.cfg, self.decay, self.active = cfg, [], -1
+
+    def step(self, cell, created, n_cells):
+        cfg, energy = self.cfg, 0.0
+        if created:
+            self.decay.append(cfg.active_decay)
+        elif cell < n_cells - cfg.exclude_recent:
+            if cell == self.active:
+                self.decay[cell] += cfg.active_decay
+            energy = max(cfg.inject_energy * (30 - math.exp(1.2 * self.decay[cell])) / 30, 0.0)
+        self.decay = [max(d - cfg.restore, cfg.active_decay) for d in self.decay]
+        self.active = cell
+        return energy
+
+
+def test_injection_energy_follows_openratslam_decay_and_restore():
+    cfg = replace(PLAIN, exclude_recent=2)
+    rng = np.random.default_rng(3)
+    sites = np.arange(12) * 0.2  # places far apart, visited in runs of random length
+    vc, ref = ViewCells(cfg), EagerDecay(cfg)
+    energies, step = [], 0
+    for _ in range(150):
+        site = sites[rng.integers(len(sites))]
+        for _ in range(rng.integers(1, 4)):
+            match = vc.observe(site, 0.0, POSE, step)
+            expected = ref.step(match.cell, match.created, len(vc))
+            assert match.energy == pytest.approx(expected, abs=1e-15), f"step {step}"
+            energies.append(match.energy)
+            step += 1
+    energies = np.array(energies)
+    first = cfg.inject_energy * (30 - math.exp(1.2)) / 30
+    assert np.isclose(energies, first).sum() > 10  # fresh re-activations
+    assert np.sum((energies > 0) & (energies < first - 1e-9)) > 10  # partly decayed ones
+    assert np.sum(energies == 0) > 50  # repeats that are fully decayed, and creations
+
+
+def test_grid_hash_agrees_with_brute_force():
+    rng = np.random.default_rng(0)
+    vc = ViewCells(PLAIN)
+    points = rng.uniform(0, 1.5, (400, 2))
+    for i, (x, y) in enumerate(points):
+        vc.observe(x, y, POSE, i)
+    queries = rng.uniform(-0.1, 1.6, (300, 2))
+    for x, y in queries:
+        d = np.hypot(*(vc.xy - (x, y)).T)
+        expected = int(np.argmin(d)) if d.min() <= R else -1
+        assert vc.nearest(x, y)[0] == expected
+
+
+def test_lookup_cost_does_not_grow_with_the_number_of_cells():
+    def lookup_time(n_cells):
+        rng = np.random.default_rng(1)
+        vc = ViewCells(PLAIN)
+        side = math.sqrt(n_cells) * 0.06  # same density
+        for i, (x, y) in enumerate(rng.uniform(0, side, (n_cells, 2))):
+            vc._xy.append((x, y))
+            vc._bins.setdefault(vc._bin(x, y), []).append(i)
+        queries = rng.uniform(0, side, (2000, 2))
+        best = math.inf
+        for _ in range(3):
+            start = time.perf_counter()
+            for x, y in queries:
+                vc.nearest(x, y)
+            best = min(best, time.perf_counter() - start)
+        return best
+
+    assert lookup_time(10_000) < 3 * lookup_time(100)
