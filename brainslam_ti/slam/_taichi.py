@@ -3,18 +3,19 @@
 `ti.init(arch=ti.cpu, offline_cache=True)` runs once, when this module is first imported (set
 TI_CPU_MAX_NUM_THREADS or TI_DEBUG=1 in the environment beforehand to change the runtime).
 
-The kernel works on two flat NumPy arrays, used in place (`allocate` lays them out):
-  F (float64): the dense activity P (nx*ny*ntheta, C order) and three scratch buffers of the same size,
-    the 1D kernels, per-layer heading cos/sin, per-axis cos/sin, and the parameter / output slots;
-  I (int32): a header of sizes and offsets, the active box, per-axis occupancy, per-axis tap tables and
-    the state (injection, re-seed cell, counters).
+The kernel works in place on one flat float64 NumPy array S (one array argument keeps the launch cheap;
+integers are stored as exact float values and read with `_int`). `allocate` lays it out: a header of sizes
+and offsets, the dense activity P (nx*ny*ntheta, C order), three scratch buffers of the same size, the 1D
+kernels, per-layer heading cos/sin, per-axis cos/sin, parameter / output slots, the active box, per-axis
+occupancy, per-axis tap tables and the state (injection, re-seed cell, counters).
+
 A step never touches the whole grid. The active box B is the smallest wrapped (x, y, theta) box holding
 every non-zero cell (from per-axis occupancy); the excited support R is B grown by the excitation radius.
 Every phase works in box-local frames: load B, three separable excitation passes B -> R, three separable
-inhibition passes on R (the last fused with global inhibition and the sum), then one fused
-normalise + rotate + translate scatter back into P that also records the new occupancy, the new box, and
-the centre search over it. The whole step is one serial task: no float atomics, no reduction whose order
-depends on the thread count, and a single kernel launch per step.
+inhibition passes on R followed by global inhibition and the sum, then one fused normalise + rotate +
+translate scatter back into P that also records the new occupancy, the new box, and the centre search
+over it. The step is one kernel launch of three serial tasks: no float atomics and no reduction whose
+order depends on the thread count.
 """
 
 import os
@@ -27,55 +28,59 @@ import taichi as ti  # noqa: E402
 ti.init(arch=ti.cpu, default_fp=ti.f64, offline_cache=True, log_level=ti.WARN)
 
 F64 = ti.types.ndarray(dtype=ti.f64, ndim=1)
-I32 = ti.types.ndarray(dtype=ti.i32, ndim=1)
 
-# I header slots: sizes, then offsets into F and I
+# header slots: sizes, then offsets of the regions in S
 (H_NX, H_NY, H_NT, H_NMAX, H_KE, H_KI, H_WIN,
  H_FA, H_FB, H_FC, H_FWE, H_FWI, H_FLCOS, H_FLSIN, H_FAXIS, H_FLAYER, H_FPAR,
  H_IBOX, H_IOCC, H_IEXC, H_IINH, H_ILAYER, H_ISTATE, HEADER) = range(24)
-# F parameter / output slots (offsets from H_FPAR)
+P0 = HEADER  # the activity P starts right after the header
+# parameter / output slots (offsets from H_FPAR)
 P_VTRANS, P_VROT, P_ENERGY, P_PSI, P_CX, P_CY, P_CT, P_TOTAL, N_PAR = range(9)
-# I state slots (offsets from H_ISTATE)
+# state slots (offsets from H_ISTATE)
 S_INJECT, S_IX, S_IY, S_IT, S_SEEDX, S_SEEDY, S_SEEDT, S_RESEEDS, S_RESEEDED, S_ACTIVE, N_STATE = range(11)
-# I box slots (offsets from H_IBOX): start and width of B per axis, then of R per axis
+# box slots (offsets from H_IBOX): start and width of B per axis, then of R per axis
 N_BOX = 12
 
 
 def allocate(shape, w_exc, w_inh, window, layer_cos, layer_sin, axis_cos, axis_sin, psi, start_cell):
-    """Flat (F, I) arrays for one pose-cell network with one unit of activity at `start_cell`."""
+    """The flat state array S for one pose-cell network with one unit of activity at `start_cell`."""
     nx, ny, nt = shape
     n = nx * ny * nt
     nmax = max(shape)
     ke, ki = len(w_exc), len(w_inh)
-    f_sizes = [("P", n), ("A", n), ("B", n), ("C", n), ("WE", ke), ("WI", ki), ("LCOS", nt), ("LSIN", nt),
-               ("AXIS", 6 * nmax), ("LAYER", 2 * nt), ("PAR", N_PAR)]
-    i_sizes = [("HEAD", HEADER), ("BOX", N_BOX), ("OCC", 3 * nmax), ("EXC", 3 * nmax * ke),
-               ("INH", 3 * nmax * ki), ("LAYER", 2 * nt), ("STATE", N_STATE)]
-    f_off = dict(zip([k for k, _ in f_sizes], np.cumsum([0] + [s for _, s in f_sizes])[:-1].tolist()))
-    i_off = dict(zip([k for k, _ in i_sizes], np.cumsum([0] + [s for _, s in i_sizes])[:-1].tolist()))
-    F = np.zeros(sum(s for _, s in f_sizes), dtype=np.float64)
-    I = np.zeros(sum(s for _, s in i_sizes), dtype=np.int32)
-    I[[H_NX, H_NY, H_NT, H_NMAX, H_KE, H_KI, H_WIN]] = [nx, ny, nt, nmax, ke, ki, window]
-    I[[H_FA, H_FB, H_FC, H_FWE, H_FWI, H_FLCOS, H_FLSIN, H_FAXIS, H_FLAYER, H_FPAR]] = [
-        f_off[k] for k in ("A", "B", "C", "WE", "WI", "LCOS", "LSIN", "AXIS", "LAYER", "PAR")]
-    I[[H_IBOX, H_IOCC, H_IEXC, H_IINH, H_ILAYER, H_ISTATE]] = [
-        i_off[k] for k in ("BOX", "OCC", "EXC", "INH", "LAYER", "STATE")]
-    F[f_off["WE"]:f_off["WE"] + ke] = w_exc
-    F[f_off["WI"]:f_off["WI"] + ki] = w_inh
-    F[f_off["LCOS"]:f_off["LCOS"] + nt] = layer_cos
-    F[f_off["LSIN"]:f_off["LSIN"] + nt] = layer_sin
+    sizes = [("HEAD", HEADER), ("P", n), ("A", n), ("B", n), ("C", n), ("WE", ke), ("WI", ki), ("LCOS", nt),
+             ("LSIN", nt), ("AXIS", 6 * nmax), ("LAYER", 2 * nt), ("PAR", N_PAR), ("BOX", N_BOX),
+             ("OCC", 3 * nmax), ("EXC", 3 * nmax * ke), ("INH", 3 * nmax * ki), ("ILAYER", 2 * nt),
+             ("STATE", N_STATE)]
+    off = dict(zip([k for k, _ in sizes], np.cumsum([0] + [s for _, s in sizes])[:-1].tolist()))
+    S = np.zeros(sum(s for _, s in sizes), dtype=np.float64)
+    S[[H_NX, H_NY, H_NT, H_NMAX, H_KE, H_KI, H_WIN]] = [nx, ny, nt, nmax, ke, ki, window]
+    slots = [H_FA, H_FB, H_FC, H_FWE, H_FWI, H_FLCOS, H_FLSIN, H_FAXIS, H_FLAYER, H_FPAR,
+             H_IBOX, H_IOCC, H_IEXC, H_IINH, H_ILAYER, H_ISTATE]
+    names = ["A", "B", "C", "WE", "WI", "LCOS", "LSIN", "AXIS", "LAYER", "PAR",
+             "BOX", "OCC", "EXC", "INH", "ILAYER", "STATE"]
+    S[slots] = [off[k] for k in names]
+    S[off["WE"]:off["WE"] + ke] = w_exc
+    S[off["WI"]:off["WI"] + ki] = w_inh
+    S[off["LCOS"]:off["LCOS"] + nt] = layer_cos
+    S[off["LSIN"]:off["LSIN"] + nt] = layer_sin
     for a in range(3):
-        base = f_off["AXIS"] + 2 * a * nmax
-        F[base:base + shape[a]] = axis_cos[a]
-        F[base + nmax:base + nmax + shape[a]] = axis_sin[a]
-    F[f_off["PAR"] + P_PSI] = psi
+        base = off["AXIS"] + 2 * a * nmax
+        S[base:base + shape[a]] = axis_cos[a]
+        S[base + nmax:base + nmax + shape[a]] = axis_sin[a]
+    S[off["PAR"] + P_PSI] = psi
     sx, sy, st = start_cell
-    F[(sx * ny + sy) * nt + st] = 1.0
+    S[P0 + (sx * ny + sy) * nt + st] = 1.0
     for a, c in enumerate(start_cell):
-        I[i_off["OCC"] + a * nmax + c] = 1
-    state = i_off["STATE"]
-    I[state + S_SEEDX:state + S_SEEDT + 1] = start_cell
-    return F, I
+        S[off["OCC"] + a * nmax + c] = 1
+    S[off["STATE"] + S_SEEDX:off["STATE"] + S_SEEDT + 1] = start_cell
+    return S
+
+
+@ti.func
+def _int(S: ti.template(), k):
+    """An integer slot of S."""
+    return ti.cast(S[k], ti.i32)
 
 
 @ti.func
@@ -90,15 +95,15 @@ def _wrap(v, n):
 
 
 @ti.func
-def _box_from_occupancy(I: ti.template()):
+def _box_from_occupancy(S: ti.template()):
     """B per axis = the shortest wrapped arc holding every occupied coordinate (the largest gap left out)."""
-    nmax = I[H_NMAX]
+    nmax = _int(S, H_NMAX)
     for a in range(3):
-        n = I[H_NX + a]
-        occ = I[H_IOCC] + a * nmax
+        n = _int(S, H_NX + a)
+        occ = _int(S, H_IOCC) + a * nmax
         first = -1
         for c in range(n):
-            if first < 0 and I[occ + c] != 0:
+            if first < 0 and _int(S, occ + c) != 0:
                 first = c
         if first < 0:
             first = 0
@@ -107,54 +112,54 @@ def _box_from_occupancy(I: ti.template()):
         run = 0
         for m in range(1, n + 1):
             c = _wrap(first + m, n)
-            if I[occ + c] == 0:
+            if _int(S, occ + c) == 0:
                 run += 1
             else:
                 if run > best_gap:
                     best_gap = run
                     best_start = c
                 run = 0
-        I[I[H_IBOX] + 2 * a] = best_start
-        I[I[H_IBOX] + 2 * a + 1] = n - best_gap
+        S[_int(S, H_IBOX) + 2 * a] = best_start
+        S[_int(S, H_IBOX) + 2 * a + 1] = n - best_gap
 
 
 @ti.func
-def _frames_and_tables(I: ti.template()):
+def _frames_and_tables(S: ti.template()):
     """R (B grown by the excitation radius, capped at the axis) and the per-axis tap tables.
 
     exc[a][i][q]: B-local source of R-local output i for excitation tap q (-1: outside B, i.e. zero);
     inh[a][i][q]: R-local source of R-local output i for inhibition tap q (-1: outside R).
     """
-    nmax = I[H_NMAX]
-    ke = I[H_KE]
-    ki = I[H_KI]
+    nmax = _int(S, H_NMAX)
+    ke = _int(S, H_KE)
+    ki = _int(S, H_KI)
     he = ke // 2
     hi = ki // 2
-    box = I[H_IBOX]
+    box = _int(S, H_IBOX)
     for a in range(3):
-        n = I[H_NX + a]
-        sb = I[box + 2 * a]
-        wb = I[box + 2 * a + 1]
+        n = _int(S, H_NX + a)
+        sb = _int(S, box + 2 * a)
+        wb = _int(S, box + 2 * a + 1)
         sr = 0
         wr = n
         if wb + 2 * he < n:
             sr = (sb - he) % n
             wr = wb + 2 * he
-        I[box + 6 + 2 * a] = sr
-        I[box + 6 + 2 * a + 1] = wr
-        exc = I[H_IEXC] + a * nmax * ke
-        inh = I[H_IINH] + a * nmax * ki
+        S[box + 6 + 2 * a] = sr
+        S[box + 6 + 2 * a + 1] = wr
+        exc = _int(S, H_IEXC) + a * nmax * ke
+        inh = _int(S, H_IINH) + a * nmax * ki
         for i in range(wr):
             for q in range(ke):
                 local = (sr + i + q - he - sb) % n
-                I[exc + i * ke + q] = local if local < wb else -1
+                S[exc + i * ke + q] = local if local < wb else -1
             for q in range(ki):
                 local = (i + q - hi) % n
-                I[inh + i * ki + q] = local if local < wr else -1
+                S[inh + i * ki + q] = local if local < wr else -1
 
 
 @ti.func
-def _separable_pass(F: ti.template(), I: ti.template(), src, dst, d0, d1, d2, wout, table, k, w,
+def _separable_pass(S: ti.template(), src, dst, d0, d1, d2, wout, table, k, w,
                     axis: ti.template()):
     """dst = 1D correlation of src (dims d0, d1, d2) along `axis`, whose output width is `wout`.
 
@@ -166,32 +171,32 @@ def _separable_pass(F: ti.template(), I: ti.template(), src, dst, d0, d1, d2, wo
     o1 = wout if ti.static(axis == 1) else d1
     o2 = wout if ti.static(axis == 2) else d2
     for i in range(o0 * o1 * o2):
-        F[dst + i] = 0.0
+        S[dst + i] = 0.0
     for i in range(wout):
         for q in range(k):
-            s = I[table + i * k + q]
+            s = _int(S, table + i * k + q)
             if s >= 0:
-                wq = F[w + q]
+                wq = S[w + q]
                 if ti.static(axis == 0):
                     plane = d1 * d2
                     for j in range(plane):
-                        F[dst + i * plane + j] = F[dst + i * plane + j] + wq * F[src + s * plane + j]
+                        S[dst + i * plane + j] = S[dst + i * plane + j] + wq * S[src + s * plane + j]
                 if ti.static(axis == 1):
                     for j0 in range(d0):
                         for j2 in range(d2):
-                            F[dst + (j0 * wout + i) * d2 + j2] = F[dst + (j0 * wout + i) * d2 + j2] + wq * F[src + (j0 * d1 + s) * d2 + j2]
+                            S[dst + (j0 * wout + i) * d2 + j2] = S[dst + (j0 * wout + i) * d2 + j2] + wq * S[src + (j0 * d1 + s) * d2 + j2]
                 if ti.static(axis == 2):
                     for line in range(d0 * d1):
-                        F[dst + line * wout + i] = F[dst + line * wout + i] + wq * F[src + line * d2 + s]
+                        S[dst + line * wout + i] = S[dst + line * wout + i] + wq * S[src + line * d2 + s]
 
 
 @ti.func
-def _deposit(F: ti.template(), I: ti.template(), gx, gy, gt, value):
+def _deposit(S: ti.template(), gx, gy, gt, value):
     """Rotate then translate `value` from global cell (gx, gy, gt) into P, recording the occupancy."""
-    nx, ny, nt, nmax = I[H_NX], I[H_NY], I[H_NT], I[H_NMAX]
-    par = I[H_FPAR]
-    occ = I[H_IOCC]
-    shift = F[par + P_VROT]
+    nx, ny, nt, nmax = _int(S, H_NX), _int(S, H_NY), _int(S, H_NT), _int(S, H_NMAX)
+    par = _int(S, H_FPAR)
+    occ = _int(S, H_IOCC)
+    shift = S[par + P_VROT]
     whole = ti.floor(shift)
     frac = shift - whole
     t1 = (gt + ti.cast(whole, ti.i32)) % nt
@@ -199,10 +204,10 @@ def _deposit(F: ti.template(), I: ti.template(), gx, gy, gt, value):
         tt = t1 if r == 0 else _wrap(t1 + 1, nt)
         wt = (1.0 - frac) if r == 0 else frac
         if wt > 0:
-            ix = I[I[H_ILAYER] + tt]
-            iy = I[I[H_ILAYER] + nt + tt]
-            fx = F[I[H_FLAYER] + tt]
-            fy = F[I[H_FLAYER] + nt + tt]
+            ix = _int(S, _int(S, H_ILAYER) + tt)
+            iy = _int(S, _int(S, H_ILAYER) + nt + tt)
+            fx = S[_int(S, H_FLAYER) + tt]
+            fy = S[_int(S, H_FLAYER) + nt + tt]
             for a in range(2):
                 x = _wrap(gx + ix + a, nx)
                 wx = (1.0 - fx) if a == 0 else fx
@@ -211,124 +216,124 @@ def _deposit(F: ti.template(), I: ti.template(), gx, gy, gt, value):
                     wy = (1.0 - fy) if b == 0 else fy
                     add = value * wt * wx * wy
                     if add > 0:
-                        F[(x * ny + y) * nt + tt] = F[(x * ny + y) * nt + tt] + add
-                        I[occ + x] = 1
-                        I[occ + nmax + y] = 1
-                        I[occ + 2 * nmax + tt] = 1
+                        S[P0 + (x * ny + y) * nt + tt] = S[P0 + (x * ny + y) * nt + tt] + add
+                        S[occ + x] = 1
+                        S[occ + nmax + y] = 1
+                        S[occ + 2 * nmax + tt] = 1
 
 
 @ti.func
-def _inject(F: ti.template(), I: ti.template()):
+def _inject(S: ti.template()):
     """Add the view-cell energy to its cell and mark that cell occupied."""
-    ny, nt, nmax = I[H_NY], I[H_NT], I[H_NMAX]
-    st = I[H_ISTATE]
-    occ = I[H_IOCC]
-    if I[st + S_INJECT] != 0:
-        jx, jy, jt = I[st + S_IX], I[st + S_IY], I[st + S_IT]
+    ny, nt, nmax = _int(S, H_NY), _int(S, H_NT), _int(S, H_NMAX)
+    st = _int(S, H_ISTATE)
+    occ = _int(S, H_IOCC)
+    if _int(S, st + S_INJECT) != 0:
+        jx, jy, jt = _int(S, st + S_IX), _int(S, st + S_IY), _int(S, st + S_IT)
         g = (jx * ny + jy) * nt + jt
-        F[g] = F[g] + F[I[H_FPAR] + P_ENERGY]
-        I[occ + jx] = 1
-        I[occ + nmax + jy] = 1
-        I[occ + 2 * nmax + jt] = 1
+        S[P0 + g] = S[P0 + g] + S[_int(S, H_FPAR) + P_ENERGY]
+        S[occ + jx] = 1
+        S[occ + nmax + jy] = 1
+        S[occ + 2 * nmax + jt] = 1
 
 
 @ti.func
-def _load_box(F: ti.template(), I: ti.template()):
+def _load_box(S: ti.template()):
     """Copy P over B into buffer A (B frame) and clear it there: P is then zero everywhere."""
-    nx, ny, nt = I[H_NX], I[H_NY], I[H_NT]
-    box = I[H_IBOX]
-    fa = I[H_FA]
-    sb0, wb0, sb1, wb1, sb2, wb2 = I[box], I[box + 1], I[box + 2], I[box + 3], I[box + 4], I[box + 5]
+    nx, ny, nt = _int(S, H_NX), _int(S, H_NY), _int(S, H_NT)
+    box = _int(S, H_IBOX)
+    fa = _int(S, H_FA)
+    sb0, wb0, sb1, wb1, sb2, wb2 = _int(S, box), _int(S, box + 1), _int(S, box + 2), _int(S, box + 3), _int(S, box + 4), _int(S, box + 5)
     for i0 in range(wb0):
         g0 = _wrap(sb0 + i0, nx)
         for i1 in range(wb1):
             g1 = _wrap(sb1 + i1, ny)
             for i2 in range(wb2):
                 g = (g0 * ny + g1) * nt + _wrap(sb2 + i2, nt)
-                F[fa + (i0 * wb1 + i1) * wb2 + i2] = F[g]
-                F[g] = 0.0
+                S[fa + (i0 * wb1 + i1) * wb2 + i2] = S[P0 + g]
+                S[P0 + g] = 0.0
 
 
 @ti.func
-def _excite_inhibit(F: ti.template(), I: ti.template()):
+def _excite_inhibit(S: ti.template()):
     """E = W_E * P (B -> R, into C), then A = max(E - W_I * E - psi, 0) on R; the total goes to P_TOTAL."""
-    nmax, ke, ki = I[H_NMAX], I[H_KE], I[H_KI]
-    fa, fb, fc = I[H_FA], I[H_FB], I[H_FC]
-    box = I[H_IBOX]
-    wb0, wb1, wb2 = I[box + 1], I[box + 3], I[box + 5]
-    wr0, wr1, wr2 = I[box + 7], I[box + 9], I[box + 11]
-    exc, inh = I[H_IEXC], I[H_IINH]
-    _separable_pass(F, I, fa, fb, wb0, wb1, wb2, wr0, exc, ke, I[H_FWE], 0)
-    _separable_pass(F, I, fb, fa, wr0, wb1, wb2, wr1, exc + nmax * ke, ke, I[H_FWE], 1)
-    _separable_pass(F, I, fa, fc, wr0, wr1, wb2, wr2, exc + 2 * nmax * ke, ke, I[H_FWE], 2)
-    _separable_pass(F, I, fc, fa, wr0, wr1, wr2, wr0, inh, ki, I[H_FWI], 0)
-    _separable_pass(F, I, fa, fb, wr0, wr1, wr2, wr1, inh + nmax * ki, ki, I[H_FWI], 1)
-    _separable_pass(F, I, fb, fa, wr0, wr1, wr2, wr2, inh + 2 * nmax * ki, ki, I[H_FWI], 2)
-    psi = F[I[H_FPAR] + P_PSI]
+    nmax, ke, ki = _int(S, H_NMAX), _int(S, H_KE), _int(S, H_KI)
+    fa, fb, fc = _int(S, H_FA), _int(S, H_FB), _int(S, H_FC)
+    box = _int(S, H_IBOX)
+    wb0, wb1, wb2 = _int(S, box + 1), _int(S, box + 3), _int(S, box + 5)
+    wr0, wr1, wr2 = _int(S, box + 7), _int(S, box + 9), _int(S, box + 11)
+    exc, inh = _int(S, H_IEXC), _int(S, H_IINH)
+    _separable_pass(S, fa, fb, wb0, wb1, wb2, wr0, exc, ke, _int(S, H_FWE), 0)
+    _separable_pass(S, fb, fa, wr0, wb1, wb2, wr1, exc + nmax * ke, ke, _int(S, H_FWE), 1)
+    _separable_pass(S, fa, fc, wr0, wr1, wb2, wr2, exc + 2 * nmax * ke, ke, _int(S, H_FWE), 2)
+    _separable_pass(S, fc, fa, wr0, wr1, wr2, wr0, inh, ki, _int(S, H_FWI), 0)
+    _separable_pass(S, fa, fb, wr0, wr1, wr2, wr1, inh + nmax * ki, ki, _int(S, H_FWI), 1)
+    _separable_pass(S, fb, fa, wr0, wr1, wr2, wr2, inh + 2 * nmax * ki, ki, _int(S, H_FWI), 2)
+    psi = S[_int(S, H_FPAR) + P_PSI]
     total = 0.0
     for i in range(wr0 * wr1 * wr2):
-        p = F[fc + i] - F[fa + i] - psi
+        p = S[fc + i] - S[fa + i] - psi
         if p > 0:
             total += p
         else:
             p = 0.0
-        F[fa + i] = p
-    F[I[H_FPAR] + P_TOTAL] = total
+        S[fa + i] = p
+    S[_int(S, H_FPAR) + P_TOTAL] = total
 
 
 @ti.func
-def _layer_shifts(F: ti.template(), I: ti.template()):
+def _layer_shifts(S: ti.template()):
     """Per layer: whole-cell translation (reduced to [0, n)) and sub-cell fraction along x and y."""
-    nx, ny, nt = I[H_NX], I[H_NY], I[H_NT]
-    vtrans = F[I[H_FPAR] + P_VTRANS]
+    nx, ny, nt = _int(S, H_NX), _int(S, H_NY), _int(S, H_NT)
+    vtrans = S[_int(S, H_FPAR) + P_VTRANS]
     for k in range(nt):
-        dx = vtrans * F[I[H_FLCOS] + k]
-        dy = vtrans * F[I[H_FLSIN] + k]
+        dx = vtrans * S[_int(S, H_FLCOS) + k]
+        dy = vtrans * S[_int(S, H_FLSIN) + k]
         fx0 = ti.floor(dx)
         fy0 = ti.floor(dy)
-        I[I[H_ILAYER] + k] = ti.cast(fx0, ti.i32) % nx
-        I[I[H_ILAYER] + nt + k] = ti.cast(fy0, ti.i32) % ny
-        F[I[H_FLAYER] + k] = dx - fx0
-        F[I[H_FLAYER] + nt + k] = dy - fy0
+        S[_int(S, H_ILAYER) + k] = ti.cast(fx0, ti.i32) % nx
+        S[_int(S, H_ILAYER) + nt + k] = ti.cast(fy0, ti.i32) % ny
+        S[_int(S, H_FLAYER) + k] = dx - fx0
+        S[_int(S, H_FLAYER) + nt + k] = dy - fy0
 
 
 @ti.func
-def _path_integrate(F: ti.template(), I: ti.template()):
+def _path_integrate(S: ti.template()):
     """Normalise + rotate + translate A (R frame) into P, or re-seed if nothing survived."""
-    nx, ny, nt, nmax = I[H_NX], I[H_NY], I[H_NT], I[H_NMAX]
-    box = I[H_IBOX]
-    fa = I[H_FA]
-    st = I[H_ISTATE]
-    occ = I[H_IOCC]
-    sr0, wr0, sr1, wr1, sr2, wr2 = I[box + 6], I[box + 7], I[box + 8], I[box + 9], I[box + 10], I[box + 11]
-    total = F[I[H_FPAR] + P_TOTAL]
+    nx, ny, nt, nmax = _int(S, H_NX), _int(S, H_NY), _int(S, H_NT), _int(S, H_NMAX)
+    box = _int(S, H_IBOX)
+    fa = _int(S, H_FA)
+    st = _int(S, H_ISTATE)
+    occ = _int(S, H_IOCC)
+    sr0, wr0, sr1, wr1, sr2, wr2 = _int(S, box + 6), _int(S, box + 7), _int(S, box + 8), _int(S, box + 9), _int(S, box + 10), _int(S, box + 11)
+    total = S[_int(S, H_FPAR) + P_TOTAL]
     for i in range(3 * nmax):
-        I[occ + i] = 0
-    I[st + S_RESEEDED] = 0
+        S[occ + i] = 0
+    S[st + S_RESEEDED] = 0
     if total > 0:
         for i0 in range(wr0):
             g0 = _wrap(sr0 + i0, nx)
             for i1 in range(wr1):
                 g1 = _wrap(sr1 + i1, ny)
                 for i2 in range(wr2):
-                    p = F[fa + (i0 * wr1 + i1) * wr2 + i2]
+                    p = S[fa + (i0 * wr1 + i1) * wr2 + i2]
                     if p > 0:
-                        _deposit(F, I, g0, g1, _wrap(sr2 + i2, nt), p / total)
+                        _deposit(S, g0, g1, _wrap(sr2 + i2, nt), p / total)
     else:
-        I[st + S_RESEEDS] = I[st + S_RESEEDS] + 1
-        I[st + S_RESEEDED] = 1
-        _deposit(F, I, I[st + S_SEEDX], I[st + S_SEEDY], I[st + S_SEEDT], 1.0)
+        S[st + S_RESEEDS] = _int(S, st + S_RESEEDS) + 1
+        S[st + S_RESEEDED] = 1
+        _deposit(S, _int(S, st + S_SEEDX), _int(S, st + S_SEEDY), _int(S, st + S_SEEDT), 1.0)
 
 
 @ti.func
-def _centre(F: ti.template(), I: ti.template()):
+def _centre(S: ti.template()):
     """Arg-max over B (ties: lowest flat index), circular mean per axis over the window around it, and
     the re-seed cell (the centre rounded) for a later all-dead step."""
-    nx, ny, nt, nmax = I[H_NX], I[H_NY], I[H_NT], I[H_NMAX]
-    box = I[H_IBOX]
-    st = I[H_ISTATE]
-    par = I[H_FPAR]
-    sb0, wb0, sb1, wb1, sb2, wb2 = I[box], I[box + 1], I[box + 2], I[box + 3], I[box + 4], I[box + 5]
+    nx, ny, nt, nmax = _int(S, H_NX), _int(S, H_NY), _int(S, H_NT), _int(S, H_NMAX)
+    box = _int(S, H_IBOX)
+    st = _int(S, H_ISTATE)
+    par = _int(S, H_FPAR)
+    sb0, wb0, sb1, wb1, sb2, wb2 = _int(S, box), _int(S, box + 1), _int(S, box + 2), _int(S, box + 3), _int(S, box + 4), _int(S, box + 5)
     best = -1.0
     best_flat = 0
     active = 0
@@ -338,18 +343,18 @@ def _centre(F: ti.template(), I: ti.template()):
             g1 = _wrap(sb1 + i1, ny)
             for i2 in range(wb2):
                 g = (g0 * ny + g1) * nt + _wrap(sb2 + i2, nt)
-                v = F[g]
+                v = S[P0 + g]
                 if v > 0:
                     active += 1
                 if v > best or (v == best and g < best_flat):
                     best = v
                     best_flat = g
-    I[st + S_ACTIVE] = active
+    S[st + S_ACTIVE] = active
     px = best_flat // (ny * nt)
     py = (best_flat // nt) % ny
     pt = best_flat % nt
-    win = I[H_WIN]
-    axis = I[H_FAXIS]
+    win = _int(S, H_WIN)
+    axis = _int(S, H_FAXIS)
     sx, cx, sy, cy, s_t, c_t = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     for dx in range(-win, win + 1):
         x = _wrap(px + dx, nx)
@@ -357,39 +362,39 @@ def _centre(F: ti.template(), I: ti.template()):
             y = _wrap(py + dy, ny)
             for dt in range(-win, win + 1):
                 t = _wrap(pt + dt, nt)
-                v = F[(x * ny + y) * nt + t]
-                sx += v * F[axis + nmax + x]
-                cx += v * F[axis + x]
-                sy += v * F[axis + 3 * nmax + y]
-                cy += v * F[axis + 2 * nmax + y]
-                s_t += v * F[axis + 5 * nmax + t]
-                c_t += v * F[axis + 4 * nmax + t]
+                v = S[P0 + (x * ny + y) * nt + t]
+                sx += v * S[axis + nmax + x]
+                cx += v * S[axis + x]
+                sy += v * S[axis + 3 * nmax + y]
+                cy += v * S[axis + 2 * nmax + y]
+                s_t += v * S[axis + 5 * nmax + t]
+                c_t += v * S[axis + 4 * nmax + t]
     two_pi = 2.0 * np.pi
     centre = ti.Vector([(ti.atan2(sx, cx) * nx / two_pi) % nx, (ti.atan2(sy, cy) * ny / two_pi) % ny,
                         (ti.atan2(s_t, c_t) * nt / two_pi) % nt])
     for a in ti.static(range(3)):
-        if centre[a] >= I[H_NX + a]:  # a tiny negative angle rounds to n
+        if centre[a] >= _int(S, H_NX + a):  # a tiny negative angle rounds to n
             centre[a] = 0.0
-        F[par + P_CX + a] = centre[a]
-        I[st + S_SEEDX + a] = ti.cast(ti.floor(centre[a] + 0.5), ti.i32) % I[H_NX + a]
+        S[par + P_CX + a] = centre[a]
+        S[st + S_SEEDX + a] = ti.cast(ti.floor(centre[a] + 0.5), ti.i32) % _int(S, H_NX + a)
 
 
 @ti.kernel
-def posecell_step(F: F64, I: I32):
-    """One pose-cell step in place (parameters and outputs in the F / I slots; see the module doc).
+def posecell_step(S: F64):
+    """One pose-cell step in place (parameters and outputs in the slots of S; see the module doc).
 
     Each phase is one serial task (a `for _ in range(1)` block): LLVM optimises these small tasks far
     better than one large one, and serial tasks make the result independent of the thread count.
     """
     for _ in range(1):
-        _inject(F, I)
-        _box_from_occupancy(I)
-        _frames_and_tables(I)
-        _load_box(F, I)
+        _inject(S)
+        _box_from_occupancy(S)
+        _frames_and_tables(S)
+        _load_box(S)
     for _ in range(1):
-        _excite_inhibit(F, I)
-        _layer_shifts(F, I)
+        _excite_inhibit(S)
+        _layer_shifts(S)
     for _ in range(1):
-        _path_integrate(F, I)
-        _box_from_occupancy(I)
-        _centre(F, I)
+        _path_integrate(S)
+        _box_from_occupancy(S)
+        _centre(S)

@@ -16,6 +16,8 @@ vectorised reference) and `TaichiPoseCells` (kernels that only touch the active 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.ndimage import correlate1d
 
@@ -78,13 +80,15 @@ class PoseCells:
     def step(self, vtrans: float, vrot: float, inject: tuple[int, int, int] | None = None,
              energy: float = 0.0) -> np.ndarray:
         """Advance one step; vtrans in cells (signed), vrot in rad (counter-clockwise). Returns the centre (3,)."""
-        if not (np.isfinite(vtrans) and np.isfinite(vrot) and np.isfinite(energy)):
+        vtrans, vrot, energy = float(vtrans), float(vrot), float(energy)
+        if not (math.isfinite(vtrans) and math.isfinite(vrot) and math.isfinite(energy)):
             raise ValueError(f"non-finite pose-cell input: vtrans={vtrans}, vrot={vrot}, energy={energy}")
         if inject is not None and energy > 0:
-            inject = tuple(int(v) % n for v, n in zip(inject, self.shape))
+            nx, ny, nt = self.shape
+            inject = (int(inject[0]) % nx, int(inject[1]) % ny, int(inject[2]) % nt)
         else:
             inject = None
-        self.centre = self._step(float(vtrans), float(vrot) / self.dtheta, inject, float(energy))
+        self.centre = self._step(vtrans, vrot / self.dtheta, inject, energy)
         return self.centre
 
     def _step(self, vtrans: float, vrot_cells: float, inject, energy: float) -> np.ndarray:
@@ -191,39 +195,45 @@ class TaichiPoseCells(PoseCells):
         from . import _taichi
 
         self._ti = _taichi
-        self._F, self._I = _taichi.allocate(
+        self._S = _taichi.allocate(
             self.shape, self.w_exc, self.w_inh, config.centre_window, self.layer_cos, self.layer_sin,
             self.axis_cos, self.axis_sin, config.global_inhibition, self.cell_of(start))
-        self._par = int(self._I[_taichi.H_FPAR])
-        self._state = int(self._I[_taichi.H_ISTATE])
-        self._box = int(self._I[_taichi.H_IBOX])
+        par = int(self._S[_taichi.H_FPAR])
+        self._state = int(self._S[_taichi.H_ISTATE])
+        self._box = int(self._S[_taichi.H_IBOX])
+        self._vtrans, self._vrot, self._energy = par + _taichi.P_VTRANS, par + _taichi.P_VROT, par + _taichi.P_ENERGY
+        self._centre = slice(par + _taichi.P_CX, par + _taichi.P_CT + 1)
+        self._inject = self._state + _taichi.S_INJECT
+        self._cell = slice(self._state + _taichi.S_IX, self._state + _taichi.S_IT + 1)
+        self._n = int(np.prod(self.shape))
 
     def _step(self, vtrans, vrot_cells, inject, energy):
-        ti_, F, I, par, state = self._ti, self._F, self._I, self._par, self._state
-        F[par + ti_.P_VTRANS] = vtrans
-        F[par + ti_.P_VROT] = vrot_cells
+        S = self._S
+        S[self._vtrans] = vtrans
+        S[self._vrot] = vrot_cells
         if inject is None:
-            I[state + ti_.S_INJECT] = 0
+            S[self._inject] = 0
         else:
-            I[state + ti_.S_INJECT] = 1
-            I[state + ti_.S_IX:state + ti_.S_IT + 1] = inject
-            F[par + ti_.P_ENERGY] = energy
-        ti_.posecell_step(F, I)
-        self.n_reseeds = int(I[state + ti_.S_RESEEDS])
-        return F[par + ti_.P_CX:par + ti_.P_CT + 1].copy()
+            S[self._inject] = 1
+            S[self._cell] = inject
+            S[self._energy] = energy
+        self._ti.posecell_step(S)
+        self.n_reseeds = int(S[self._state + self._ti.S_RESEEDS])
+        return S[self._centre].copy()
 
     @property
     def n_active(self) -> int:
         """Number of non-zero cells after the last step."""
-        return int(self._I[self._state + self._ti.S_ACTIVE])
+        return int(self._S[self._state + self._ti.S_ACTIVE])
 
     @property
     def box(self) -> np.ndarray:
         """Active box after the last step: (3, 2) start cell and width per axis."""
-        return self._I[self._box:self._box + 6].reshape(3, 2).copy()
+        return self._S[self._box:self._box + 6].reshape(3, 2).astype(np.int64)
 
     def activity(self) -> np.ndarray:
-        return self._F[: int(np.prod(self.shape))].reshape(self.shape).copy()
+        p0 = self._ti.P0
+        return self._S[p0:p0 + self._n].reshape(self.shape).copy()
 
 
 def make_pose_cells(config: RatSLAMConfig, start=(0, 0, 0)) -> PoseCells:
