@@ -9,46 +9,12 @@ import pytest
 from brainslam_ti.decodes import Decodes
 from brainslam_ti.slam import PRESETS, RatSLAM, RatSLAMConfig, SlamResult
 from brainslam_ti.slam.ratslam import causal_median
-
-NODES = np.array([(0, 0), (0.65, 0), (1.3, 0), (0, 1.7), (0.65, 1.7), (1.3, 1.7)])
-ROUTE = [1, 4, 3, 0, 1, 4, 5, 2]  # up the stem, left loop, up the stem, right loop
-
-
-def figure8(cycles, speed=0.3, rate=31.25):
-    """True path (t (N,), xy (N, 2), direction (N,), speed (N,)) round the figure-8 `cycles` times."""
-    corners = np.concatenate([NODES[ROUTE]] * cycles + [NODES[ROUTE[:1]]])
-    seg = np.diff(corners, axis=0)
-    length = np.linalg.norm(seg, axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(length)])
-    s = np.arange(0.0, cum[-1], speed / rate)
-    k = np.searchsorted(cum, s, side="right") - 1
-    xy = corners[k] + seg[k] * ((s - cum[k]) / length[k])[:, None]
-    return np.arange(len(s)) / rate, xy, np.arctan2(seg[k, 1], seg[k, 0]), np.full(len(s), speed)
-
-
-def noisy_decodes(t, xy, direction, speed, position_sd=0.03, seed=0):
-    """Ground truth with 3 cm position noise and odometry whose scale and heading bias drift slowly."""
-    rng = np.random.default_rng(seed)
-    scale = 1 + 0.1 * np.sin(2 * np.pi * t / 37.0)
-    bias = np.radians(8) * np.sin(2 * np.pi * t / 23.0)
-    return Decodes(
-        t=t, x=xy[:, 0] + rng.normal(0, position_sd, len(t)), y=xy[:, 1] + rng.normal(0, position_sd, len(t)),
-        speed=speed * scale * (1 + rng.normal(0, 0.05, len(t))),
-        direction=direction + bias + rng.normal(0, np.radians(3), len(t)),
-        ref_x=xy[:, 0], ref_y=xy[:, 1])
-
-
-def aligned_mae(estimate, truth):
-    """Mean distance (m) after the best rigid (rotation + translation) fit of estimate onto truth."""
-    ce, ct = estimate.mean(0), truth.mean(0)
-    u, _, vt = np.linalg.svd((estimate - ce).T @ (truth - ct))
-    rot = vt.T @ np.diag([1, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
-    return float(np.linalg.norm((estimate - ce) @ rot.T + ct - truth, axis=1).mean())
+from brainslam_ti.slam.synthetic import aligned_mae, figure8_walk, noisy_decodes
 
 
 @pytest.fixture(scope="module")
 def stream():
-    t, xy, direction, speed = figure8(cycles=3)
+    t, xy, direction, speed = figure8_walk(cycles=3)
     return xy, noisy_decodes(t, xy, direction, speed)
 
 
@@ -130,3 +96,12 @@ def test_bad_input_is_rejected():
     with pytest.raises(ValueError, match="smaller than a kernel"):
         RatSLAMConfig(nx=5)
     assert replace(RatSLAMConfig.paper(), relax_loops=3).relax_loops == 3
+
+
+def test_aligned_mae_ignores_rigid_motion_only():
+    rng = np.random.default_rng(0)
+    truth = rng.uniform(0, 1, (50, 2))
+    c, s = np.cos(0.7), np.sin(0.7)
+    moved = truth @ np.array([[c, -s], [s, c]]).T + [3.0, -2.0]
+    assert aligned_mae(moved, truth) < 1e-12
+    assert aligned_mae(moved * 1.1, truth) > 0.01  # a scale error is not aligned away

@@ -27,8 +27,9 @@ RELAX_TOL_M = 1e-6  # residuals (m, and rad) below this are treated as converged
 
 
 def wrap_angle(a):
-    """Angle(s) wrapped to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+    """Angle(s) wrapped to [-pi, pi] (rounding, not %, which is slow on large arrays)."""
+    a = np.asarray(a)
+    return a - (2.0 * np.pi) * np.round(a / (2.0 * np.pi))
 
 
 class ExperienceMap:
@@ -167,31 +168,45 @@ class ExperienceMap:
         self._since = t
 
     # ---- relaxation ---------------------------------------------------------------------------------------
+    def _relax_operators(self):
+        """Per-topology constants: each link's vector in its source's frame, and each node's share of the
+        correction (correction / number of links at the node)."""
+        if self._degree is None:
+            src, dst = self._src.view, self._dst.view
+            degree = np.bincount(src, minlength=len(self)) + np.bincount(dst, minlength=len(self))
+            self._gain = self.config.correction / np.maximum(degree, 1)
+            d, heading = self._d.view, self._heading.view
+            self._link_xy = np.stack([d * np.cos(heading), d * np.sin(heading)])
+            self._degree = degree
+        return self._gain, self._link_xy
+
     def relax(self, loops: int) -> int:
         """Up to `loops` relaxation iterations (stops early once converged); returns how many ran."""
         if loops <= 0 or not self._dirty:
             return 0
-        n, m = len(self), self._src.size
-        src, dst = self._src.view, self._dst.view
-        d, heading, facing = self._d.view, self._heading.view, self._facing.view
-        if self._degree is None:
-            self._ends = np.concatenate([src, dst])
-            self._degree = np.maximum(np.bincount(self._ends, minlength=n), 1).astype(np.float64)
-        gain = self.config.correction / self._degree
-        x, y, th = self._x.view, self._y.view, self._th.view
-        for done in range(1, loops + 1):
-            th_src = th[src]
-            ex = x[dst] - (x[src] + d * np.cos(th_src + heading))
-            ey = y[dst] - (y[src] + d * np.sin(th_src + heading))
-            ef = wrap_angle(th[dst] - (th_src + facing))
-            if max(np.abs(ex).max(), np.abs(ey).max(), np.abs(ef).max()) < RELAX_TOL_M:
+        gain, (lx, ly) = self._relax_operators()
+        src, dst, facing = self._src.view, self._dst.view, self._facing.view
+        n = len(self)
+        state = np.stack([self._x.view, self._y.view, self._th.view])  # (3, n)
+        x, y, th = state
+        error = np.empty((3, src.size))
+        done = 0
+        while done < loops:
+            c, s = np.cos(th), np.sin(th)
+            cs, ss = c[src], s[src]
+            error[0] = x[dst] - x[src] - (cs * lx - ss * ly)
+            error[1] = y[dst] - y[src] - (ss * lx + cs * ly)
+            error[2] = wrap_angle(th[dst] - th[src] - facing)
+            if np.abs(error).max() < RELAX_TOL_M:
                 self._dirty = False
-                return done - 1
-            # the source moves towards the error, the target away from it, each by its share
-            x += gain * np.bincount(self._ends, np.concatenate([ex, -ex]), n)
-            y += gain * np.bincount(self._ends, np.concatenate([ey, -ey]), n)
-            th[:] = wrap_angle(th + gain * np.bincount(self._ends, np.concatenate([ef, -ef]), n))
-        return loops
+                break
+            # the source moves towards the error, the target away from it, each by its node's share
+            for row, e in zip(state, error):
+                row += gain * (np.bincount(src, e, n) - np.bincount(dst, e, n))
+            th[:] = wrap_angle(th)
+            done += 1
+        self._x.data[:n], self._y.data[:n], self._th.data[:n] = state
+        return done
 
     # ---- read-out -----------------------------------------------------------------------------------------
     def arrays(self) -> dict[str, np.ndarray]:
