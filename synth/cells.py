@@ -354,14 +354,18 @@ def build_population(channel_regions: list[int], region_names: list[str], behavi
         place_rest_gain=config.place_rest_gain,
         cortex_theta_depth=config.cortex_theta_depth,
     )
-    # normalise each tetrode's summed distant-field rate by its mean over the session's running samples
-    t = np.arange(0.0, behaviour.duration_s, 0.1)
-    state = behaviour.state_at(t)
-    running = state["speed"] > _RUN_SPEED
-    if running.any() and len(mua_fields):
-        summed = population._mua_summed(state["pos"][running], state["direction"][running], state["speed"][running],
-                                        len(channel_regions))
-        population.mua_norm = summed.mean(axis=0)
+    # normalise each tetrode's summed distant-field rate by its mean over the session's running samples (10 Hz,
+    # in batches so that memory does not grow with the session length)
+    total, count = np.zeros(len(channel_regions)), 0
+    starts = np.arange(0.0, behaviour.duration_s, 600.0) if len(mua_fields) else np.zeros(0)
+    for start in starts:
+        state = behaviour.state_at(np.arange(start, min(start + 600.0, behaviour.duration_s), 0.1))
+        running = state["speed"] > _RUN_SPEED
+        total += population._mua_summed(state["pos"][running], state["direction"][running],
+                                        state["speed"][running], len(channel_regions)).sum(axis=0)
+        count += int(running.sum())
+    if count:
+        population.mua_norm = total / count
     return population
 
 

@@ -7,9 +7,10 @@ writer that accepts row ranges can stream a session of any length at constant me
 Random streams: every component draws from its own generator seeded by (seed, stream id[, chunk index]), so
 the same seed, version and config give the same session bit for bit.
 
+Per-sample arrays (Data/* except Timestamps, which is float64, and Truth/*) are float32 or integers.
 Truth keys (all from the true path unless stated): per LFP sample `pos`, `linear`, `edge`, `direction`,
 `direction_class`, `speed`, `epoch`, `trial`, `route` (goal index of the current epoch, -1 outside),
-`theta_phase` (HPC theta phase, rad, 0 = peak, float32); tables `trial_*` and `goal_nodes`, `home_node`
+`theta_phase` (HPC theta phase, rad, 0 = peak); tables `trial_*` and `goal_nodes`, `home_node`
 (behaviour.Behaviour.trial_table), `cell_*` and `place_*` (cells.Population.truth_tables), `spike_sample`
 (trough sample) and `spike_cell` of every simulated spike, `ripple_*` (lfp.Ripples.truth_tables).
 """
@@ -219,9 +220,9 @@ class SessionPlan:
             spikes_c.append(cell[keep])
             mua = pop.mua_gain(truth, self.n_channels, max(int(round(fs / 200.0)), 1))
             raw = synth.render(start, truth["speed"], phase, drive, onset, cell, mua, rng)
-            rows = {f"truth/{key}": value for key, value in truth.items()}
+            rows = {f"truth/{key}": _compact(value) for key, value in truth.items()}
             rows["truth/theta_phase"] = np.mod(phase, 2 * np.pi).astype(np.float32)
-            rows.update({f"data/{key}": value for key, value in self.labels.at(t, 1.0 / fs).items()})
+            rows.update({f"data/{key}": _compact(value) for key, value in self.labels.at(t, 1.0 / fs).items()})
             rows["data/timestamps"] = t
             yield Block(start, rows=rows)
             filtered = stream.push(raw)
@@ -256,6 +257,11 @@ class SessionPlan:
             "cell_kinds": list(KIND_NAMES),
             "region_index": list(self.region_names),
         }
+
+
+def _compact(value: np.ndarray) -> np.ndarray:
+    """Per-sample labels are stored as float32 (0.5 um at 8 m, 1e-7 rad); integers keep their type."""
+    return value.astype(np.float32) if value.dtype == np.float64 else value
 
 
 def generate_session(config: GeneratorConfig, progress: bool = True) -> Session:
@@ -375,7 +381,12 @@ def plot_session(session: Session, out_dir: str | Path) -> list[Path]:
     span = int(3 * fs)
     n_win = max(len(speed) // span, 1)
     windows = speed[: n_win * span].reshape(n_win, -1)
-    picks = ((int(np.argmax(windows.min(axis=1))) * span, "running"), (int(np.argmin(windows.max(axis=1))) * span, "still"))
+    still = int(np.argmin(windows.max(axis=1))) * span
+    ripple_t = np.asarray(tr["ripple_t_s"])
+    if len(ripple_t):  # centre the still window on the largest ripple
+        biggest = ripple_t[np.argmax(np.asarray(tr["ripple_amp_rel"]))]
+        still = int(np.clip((biggest - 1.5) * fs, 0, max(len(lfp) - span, 0)))
+    picks = ((int(np.argmax(windows.min(axis=1))) * span, "running"), (still, "still (largest ripple centred)"))
     fig, axes = plt.subplots(len(regions), 2, figsize=(11, 2.2 * len(regions)), squeeze=False)
     for row, r in enumerate(regions):
         ch = first[r]
@@ -393,7 +404,8 @@ def plot_session(session: Session, out_dir: str | Path) -> list[Path]:
     for r in regions:
         cols = [i for i, g in enumerate(session.regions) if g == r]
         f, p = welch(lfp[:, cols], fs=fs, nperseg=int(2 * fs), axis=0)
-        ax.loglog(f[1:], p[1:].mean(axis=1), label=r)
+        keep = (f >= 0.5) & (f <= 600)
+        ax.loglog(f[keep], p[keep].mean(axis=1), label=r)
     ax.set_xlabel("frequency (Hz)")
     ax.set_ylabel("PSD (uV^2/Hz)")
     ax.set_title("power spectra by region")

@@ -89,7 +89,7 @@ def test_cli_writes_file_plots_and_summary(tmp_path, capsys):
         assert s.maze.name == "tee" and s.regions == ["hpc", "hpc", "pc"]
         assert s.attrs["difficulty"] == "hard" and s.attrs["params"]["mains_hz"] == 50.0
         pos = np.asarray(s.truth["pos"])
-        assert Maze.from_json(maze).project(pos).distance.max() < 1e-9
+        assert Maze.from_json(maze).project(pos).distance.max() < 1e-6  # float32 on the skeleton
         assert np.linalg.norm(pos - [0.5, 1.0], axis=1).min() < 1e-3  # passes the junction
 
 
