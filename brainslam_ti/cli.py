@@ -87,6 +87,8 @@ def cmd_map(args: argparse.Namespace) -> int:
         segment=args.segment,
         mode=args.mode,
         preset=args.preset,
+        epochs=args.epochs,
+        train_minutes=args.train_minutes,
         model=args.model,
     )
     if args.model is not None and not args.model.exists():
@@ -183,6 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("improved", "paper"), default="improved",
                    help="SLAM drawn in map.png: improved (map relaxation) or paper (none); both are in metrics.json")
     p.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="CNN size when training (default cpu)")
+    p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the preset's)")
+    p.add_argument("--train-minutes", type=float, default=None, help="stop training after this many minutes")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_map)
 

@@ -44,6 +44,8 @@ class MapConfig:
     segment: str | None = None
     mode: str = "improved"
     preset: str = "cpu"
+    epochs: int | None = None
+    train_minutes: float | None = None
     model: Path | None = None
     train_fraction: float = 0.8
     slam: dict = field(default_factory=dict)
@@ -79,7 +81,7 @@ def get_decodes(session_path: Path, session: Session, cfg: MapConfig, out_dir: P
     model = cfg.model
     if model is None:
         model = out_dir / "model.pt"
-        train_decoder(session, model, preset=cfg.preset, progress=progress)
+        train_decoder(session, model, preset=cfg.preset, epochs=cfg.epochs, minutes=cfg.train_minutes, progress=progress)
     table = run_decode(session, model, stage / "decodes.csv", segment=cfg.resolved_segment,
                        table_path=stage / "decoder_table.json", progress=progress)
     return Decodes.from_csv(stage / "decodes.csv"), {"decoder": "cnn", "model": str(model), "preset": cfg.preset, "table": table}
