@@ -183,8 +183,10 @@ def _separable_pass(S: ti.template(), src, dst, d0, d1, d2, wout, table, k, w,
                         S[dst + i * plane + j] = S[dst + i * plane + j] + wq * S[src + s * plane + j]
                 if ti.static(axis == 1):
                     for j0 in range(d0):
+                        out = dst + (j0 * wout + i) * d2
+                        inp = src + (j0 * d1 + s) * d2
                         for j2 in range(d2):
-                            S[dst + (j0 * wout + i) * d2 + j2] = S[dst + (j0 * wout + i) * d2 + j2] + wq * S[src + (j0 * d1 + s) * d2 + j2]
+                            S[out + j2] = S[out + j2] + wq * S[inp + j2]
                 if ti.static(axis == 2):
                     for line in range(d0 * d1):
                         S[dst + line * wout + i] = S[dst + line * wout + i] + wq * S[src + line * d2 + s]
@@ -243,7 +245,8 @@ def _load_box(S: ti.template()):
     nx, ny, nt = _int(S, H_NX), _int(S, H_NY), _int(S, H_NT)
     box = _int(S, H_IBOX)
     fa = _int(S, H_FA)
-    sb0, wb0, sb1, wb1, sb2, wb2 = _int(S, box), _int(S, box + 1), _int(S, box + 2), _int(S, box + 3), _int(S, box + 4), _int(S, box + 5)
+    sb0, wb0, sb1, wb1, sb2, wb2 = (_int(S, box), _int(S, box + 1), _int(S, box + 2), _int(S, box + 3),
+                                    _int(S, box + 4), _int(S, box + 5))
     for i0 in range(wb0):
         g0 = _wrap(sb0 + i0, nx)
         for i1 in range(wb1):
@@ -305,7 +308,8 @@ def _path_integrate(S: ti.template()):
     fa = _int(S, H_FA)
     st = _int(S, H_ISTATE)
     occ = _int(S, H_IOCC)
-    sr0, wr0, sr1, wr1, sr2, wr2 = _int(S, box + 6), _int(S, box + 7), _int(S, box + 8), _int(S, box + 9), _int(S, box + 10), _int(S, box + 11)
+    sr0, wr0, sr1, wr1, sr2, wr2 = (_int(S, box + 6), _int(S, box + 7), _int(S, box + 8), _int(S, box + 9),
+                                    _int(S, box + 10), _int(S, box + 11))
     total = S[_int(S, H_FPAR) + P_TOTAL]
     for i in range(3 * nmax):
         S[occ + i] = 0
@@ -333,7 +337,8 @@ def _centre(S: ti.template()):
     box = _int(S, H_IBOX)
     st = _int(S, H_ISTATE)
     par = _int(S, H_FPAR)
-    sb0, wb0, sb1, wb1, sb2, wb2 = _int(S, box), _int(S, box + 1), _int(S, box + 2), _int(S, box + 3), _int(S, box + 4), _int(S, box + 5)
+    sb0, wb0, sb1, wb1, sb2, wb2 = (_int(S, box), _int(S, box + 1), _int(S, box + 2), _int(S, box + 3),
+                                    _int(S, box + 4), _int(S, box + 5))
     best = -1.0
     best_flat = 0
     active = 0

@@ -21,7 +21,7 @@ import numpy as np
 
 from .config import RatSLAMConfig
 from .posecells import circular_distance
-from .viewcells import _Growing
+from .viewcells import GrowingArray
 
 RELAX_TOL_M = 1e-6  # residuals (m, and rad) below this are treated as converged
 
@@ -39,13 +39,13 @@ class ExperienceMap:
     def __init__(self, config: RatSLAMConfig, shape, facing: float = 0.0) -> None:
         self.config = config
         self.shape = np.asarray(shape, dtype=np.float64)
-        self._x, self._y, self._th = _Growing(), _Growing(), _Growing()
-        self._pc = _Growing((3,))
-        self._vc = _Growing(dtype=np.int64)
-        self._step = _Growing(dtype=np.int64)
-        self._decoded = _Growing((3,))  # decode (x m, y m, direction rad) at each experience's creation
-        self._src, self._dst = _Growing(dtype=np.int64), _Growing(dtype=np.int64)
-        self._d, self._heading, self._facing, self._dt = _Growing(), _Growing(), _Growing(), _Growing()
+        self._x, self._y, self._th = GrowingArray(), GrowingArray(), GrowingArray()
+        self._pc = GrowingArray((3,))
+        self._vc = GrowingArray(dtype=np.int64)
+        self._step = GrowingArray(dtype=np.int64)
+        self._decoded = GrowingArray((3,))  # decode (x m, y m, direction rad) at each experience's creation
+        self._src, self._dst = GrowingArray(dtype=np.int64), GrowingArray(dtype=np.int64)
+        self._d, self._heading, self._facing, self._dt = GrowingArray(), GrowingArray(), GrowingArray(), GrowingArray()
         self._by_view: dict[int, list[int]] = {}
         self._linked: set[tuple[int, int]] = set()
         self.current = -1

@@ -2,8 +2,9 @@
 
 Per step i (dt = t[i] - t[i-1], 0 for the first step):
   odometry      vtrans = speed * dt (m), vrot = wrap(direction - pose-cell heading) (rad), as in the paper;
-  view cells    the decoded position (median of the last `match_median` decodes) re-activates or creates a view cell (energy to inject, if any, at the
-                cell's (x, y) pose in the current heading layer, or at its stored pose);
+  view cells    the decoded position (median of the last `match_median` decodes) re-activates or
+                creates a view cell (energy to inject, if any, at the cell's (x, y) pose in the current
+                heading layer, or at its stored pose);
   pose cells    inject, excite / inhibit / normalise, path-integrate by (vtrans / cell size, vrot);
   map           accumulate odometry, create / link / keep an experience, relax the graph.
 The pose bump starts in the grid centre with the first decoded heading, and the map frame starts with the
@@ -12,6 +13,7 @@ same heading, so the map comes out roughly aligned with the world up to a transl
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 import time
@@ -99,8 +101,7 @@ class SlamResult:
 
     @classmethod
     def load(cls, path) -> "SlamResult":
-        import json
-
+        """Read a file written by `save`."""
         with np.load(path, allow_pickle=False) as z:
             values = {k: z[k] for k in z.files}
         timings = json.loads(str(values.pop("timings_json")))
@@ -119,8 +120,6 @@ def causal_median(values: np.ndarray, window: int) -> np.ndarray:
 
 
 def _to_json(d: dict) -> str:
-    import json
-
     return json.dumps(d, sort_keys=True)
 
 

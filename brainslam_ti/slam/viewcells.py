@@ -36,7 +36,7 @@ class ViewCellMatch:
     energy: float
 
 
-class _Growing:
+class GrowingArray:
     """A (capacity, *shape) array that doubles when full; `view` is the filled part."""
 
     def __init__(self, shape=(), dtype=np.float64, capacity=256):
@@ -60,12 +60,12 @@ class ViewCells:
 
     def __init__(self, config: RatSLAMConfig) -> None:
         self.config = config
-        self._xy = _Growing((2,))
-        self._pose = _Growing((3,))
-        self._step = _Growing(dtype=np.int64)
+        self._xy = GrowingArray((2,))
+        self._pose = GrowingArray((3,))
+        self._step = GrowingArray(dtype=np.int64)
         # decay after the restore of step `_touched`; restores since then are applied lazily
-        self._decay = _Growing()
-        self._touched = _Growing(dtype=np.int64)
+        self._decay = GrowingArray()
+        self._touched = GrowingArray(dtype=np.int64)
         self._bins: dict[tuple[int, int], list[int]] = {}
         self.active = -1
 
