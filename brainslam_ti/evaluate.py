@@ -54,6 +54,8 @@ def align(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> Alignme
     dst = np.asarray(dst, dtype=np.float64)
     if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 2 or len(src) < 2:
         raise ValueError(f"align needs two (N >= 2, 2) arrays of equal shape, got {src.shape} and {dst.shape}")
+    if not (np.all(np.isfinite(src)) and np.all(np.isfinite(dst))):
+        raise ValueError("align got NaN or inf positions (a diverged map or a gap in the reference)")
     mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
     a, b = src - mu_s, dst - mu_d
     cov = b.T @ a / len(src)
@@ -186,24 +188,39 @@ def slam_metrics(
 
     t, map_xy, ref_xy, decoded_xy, matched_step: per SLAM step (N,) / (N, 2); node_xy (K, 2) map positions of
     the experiences and node_step (K,) the step each was created at; link_src / link_dst (L,) node indices.
-    The trajectory alignment is also applied to the nodes, so their errors are in the same frame.
+    The trajectory alignment is also applied to the nodes, so their errors are in the same frame. Steps whose
+    reference is NaN (tracking dropouts) are left out of every metric.
     """
     ref_xy = np.asarray(ref_xy, dtype=np.float64)
     node_step = np.asarray(node_step, dtype=np.int64)
-    out: dict = {"trajectory": trajectory_errors(map_xy, ref_xy), "decoded_positions": position_baseline(decoded_xy, ref_xy)}
-    rigid = align(map_xy, ref_xy)
+    valid = np.all(np.isfinite(ref_xy), axis=1)
+    if valid.sum() < 2:
+        raise ValueError("fewer than two steps have a reference position: nothing to score")
+    # steps without a reference (tracking dropouts) are left out of every metric
+    renumber = np.full(len(ref_xy), -1, dtype=np.int64)
+    renumber[valid] = np.arange(valid.sum())
+    matched = np.asarray(matched_step, dtype=np.int64)[valid]
+    matched = np.where(matched >= 0, renumber[np.maximum(matched, 0)], -1)
+    t, map_xy, ref, decoded_xy = np.asarray(t)[valid], np.asarray(map_xy)[valid], ref_xy[valid], np.asarray(decoded_xy)[valid]
+    out: dict = {"trajectory": trajectory_errors(map_xy, ref), "decoded_positions": position_baseline(decoded_xy, ref),
+                 "scored_steps": int(valid.sum())}
+    rigid = align(map_xy, ref)
     node_aligned = rigid.apply(node_xy)
     node_ref = ref_xy[node_step]
-    if len(node_xy) >= 2:
-        node_err = np.linalg.norm(node_aligned - node_ref, axis=1)
+    node_ok = np.all(np.isfinite(node_ref), axis=1)
+    if node_ok.sum() >= 2:
+        node_err = np.linalg.norm(node_aligned[node_ok] - node_ref[node_ok], axis=1)
         out["nodes"] = {
             "count": int(len(node_xy)),
             "mae_cm": 100 * float(node_err.mean()),
             "rmse_cm": 100 * float(np.sqrt(np.mean(node_err**2))),
-            "scale_factor": align(node_xy, node_ref, with_scale=True).scale,
+            "scale_factor": align(node_xy[node_ok], node_ref[node_ok], with_scale=True).scale,
         }
-    out["links"] = {"count": int(len(link_src)), "erroneous": erroneous_links(link_src, link_dst, node_ref, cfg)}
-    out["loop_closure"] = loop_closure(t, ref_xy, matched_step, cfg)
+    link_src, link_dst = np.asarray(link_src, dtype=np.int64), np.asarray(link_dst, dtype=np.int64)
+    scored = node_ok[link_src] & node_ok[link_dst] if len(link_src) else np.zeros(0, bool)
+    out["links"] = {"count": int(len(link_src)),
+                    "erroneous": erroneous_links(link_src[scored], link_dst[scored], np.nan_to_num(node_ref), cfg)}
+    out["loop_closure"] = loop_closure(t, ref, matched, cfg)
     if maze is not None:
         out["shape"] = map_shape(node_aligned, link_src, link_dst, maze, cfg)
     out["alignment"] = {"rotation": rigid.rotation.tolist(), "translation_m": rigid.translation.tolist()}

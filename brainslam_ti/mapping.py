@@ -161,7 +161,9 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
         links = (result.link_source, result.link_target)
         aligned = None
         if decodes.has_reference:
-            rigid = align(result.map_xy, np.c_[decodes.ref_x, decodes.ref_y])
+            ref = np.c_[decodes.ref_x, decodes.ref_y]
+            valid = np.all(np.isfinite(ref), axis=1)
+            rigid = align(result.map_xy[valid], ref[valid])
             aligned = rigid.apply(result.map_xy)
             inverse_maze = None
             if maze is not None:

@@ -97,3 +97,23 @@ def test_slam_metrics_perfect_map_in_a_rotated_frame():
     assert m["links"]["erroneous"] == 0
     assert m["decoded_positions"]["mae_cm"] == pytest.approx(np.sqrt(2))
     assert m["shape"]["link_to_skeleton_cm"] == pytest.approx(0, abs=1e-6)
+
+
+def test_steps_without_reference_are_left_out():
+    s = np.linspace(0, 1.7, 400)
+    ref = np.c_[np.full_like(s, 0.65), s]
+    est = ref + 0.01
+    holey = ref.copy()
+    holey[100:150] = np.nan
+    est_bad = est.copy()
+    est_bad[100:150] = 99.0  # whatever SLAM said there is not scored
+    matched = np.full(400, -1)
+    matched[300] = 120  # matched a step without a reference: not scorable
+    node_step = np.array([0, 120, 399])
+    m = slam_metrics(t=s * 100, map_xy=est_bad, ref_xy=holey, decoded_xy=est_bad, node_xy=est[node_step],
+                     node_step=node_step, link_src=[0, 1], link_dst=[1, 2], matched_step=matched, maze=None)
+    assert m["scored_steps"] == 350
+    assert m["trajectory"]["mae_cm"] == pytest.approx(0.0, abs=1e-9)
+    assert m["decoded_positions"]["mae_cm"] == pytest.approx(np.sqrt(2))
+    assert m["loop_closure"]["closures"] == 0
+    assert m["links"]["erroneous"] == 0
