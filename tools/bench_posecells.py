@@ -1,9 +1,11 @@
 """Pose-cell step cost: active-region Taichi kernels vs the dense NumPy reference, same run, same inputs.
 
 The drive is a rat-like stream: 0.1 cell/step along a slowly turning heading, decoded-heading jitter, and a
-view-cell injection near the bump every 5th step. Prints ms/step (median and mean over timed steps), the
-NumPy / Taichi ratio per grid, the 61/21 cost ratio, and the first-step time of a fresh process (import,
-ti.init, kernel compile or offline-cache load, first step).
+view-cell injection near the bump every 5th step. Each backend runs --rounds rounds per grid, the two
+backends alternating, and the round with the lowest median counts (other users of the machine only ever
+add time). Prints ms/step (median and mean over that round's timed steps), the NumPy / Taichi ratio per
+grid, the 61/21 cost ratio, and the first-step time of a fresh process (import, ti.init, kernel compile or
+offline-cache load, first step).
 
 Targets (issue 5): <= 0.5 ms/step at 61x61x36, >= 10x the NumPy reference, 61x61x36 <= 1.5x 21x21x36,
 first step < 2 s with a warm cache. OpenRatSLAM's C++: 0.63 / 0.96 / 4.0 ms/step on this kind of machine.
@@ -66,6 +68,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000, help="timed Taichi steps per grid")
     parser.add_argument("--numpy-steps", type=int, default=300, help="timed NumPy steps per grid")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds per backend and grid (best one counts)")
     args = parser.parse_args(argv)
 
     setup_s, first_s = first_step_times()
@@ -80,10 +83,13 @@ def main(argv=None):
     medians = {}
     for n in (21, 30, 61):
         cfg = replace(RatSLAMConfig(), nx=n, ny=n)
-        fast = TaichiPoseCells(cfg, start=(n // 2, n // 2, 0))
-        ref = NumpyPoseCells(cfg, start=(n // 2, n // 2, 0))
-        t_fast = time_steps(fast, args.steps)
-        t_ref = time_steps(ref, args.numpy_steps)
+        rounds = {"taichi": [], "numpy": []}
+        for _ in range(args.rounds):
+            fast = TaichiPoseCells(cfg, start=(n // 2, n // 2, 0))
+            rounds["taichi"].append(time_steps(fast, args.steps))
+            rounds["numpy"].append(time_steps(NumpyPoseCells(cfg, start=(n // 2, n // 2, 0)), args.numpy_steps))
+        t_fast = min(rounds["taichi"], key=np.median)
+        t_ref = min(rounds["numpy"], key=np.median)
         medians[n] = np.median(t_fast)
         box = "x".join(str(w) for w in fast.box[:, 1])
         print(f"{n:>4}x{n}x36 {np.median(t_fast):>10.3f} / {t_fast.mean():<8.3f} {np.median(t_ref):>9.3f} / "
