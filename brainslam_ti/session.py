@@ -295,58 +295,15 @@ class Session:
 
     def save(self, path: str | Path) -> Path:
         """Write atomically: a temporary file beside `path`, renamed over it only when complete."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        os.close(fd)
-        try:
-            with h5py.File(tmp, "w") as f:
-                self._write(f)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
-
-    def _write(self, f: h5py.File) -> None:
-        n, c = self.n_samples, self.n_channels
-        f.attrs["format"] = FORMAT_NAME
-        f.attrs["format_version"] = FORMAT_VERSION
-        f.attrs["fs"] = float(self.fs)
-        f.attrs["channel_names"] = json.dumps(list(self.channel_names))
-        f.attrs["regions"] = json.dumps(list(self.regions))
-        f.attrs["units"] = json.dumps(UNITS)
-        if self.maze is not None:
-            f.attrs["maze"] = self.maze.to_json()
-        json_attrs = []
-        for key, value in self.attrs.items():
-            if key in _RESERVED_ATTRS:
-                raise SessionError(f"attrs key '{key}' is reserved by the file format")
-            if isinstance(value, (str, int, float, bool, np.generic)):
-                f.attrs[key] = value
-            else:
-                f.attrs[key] = json.dumps(value)
-                json_attrs.append(key)
-        f.attrs["json_attrs"] = json.dumps(json_attrs)
-        data = f.create_group("Data")
-        out = data.create_dataset("LFP", shape=(n, c), dtype=np.float32, chunks=(min(n, 8192), c))
-        for start in range(0, n, _COPY_ROWS):
-            block = np.asarray(self.lfp[start : start + _COPY_ROWS], dtype=np.float32)
-            if not np.all(np.isfinite(block)):
-                raise SessionError(f"Data/LFP contains NaN or inf in samples {start}..{start + len(block) - 1}")
-            out[start : start + len(block)] = block
-        for name, key in DATA_KEYS.items():
-            value = getattr(self, name)
-            if value is not None:
-                data.create_dataset(key, data=np.asarray(value))
-        if self.tracking is not None:
-            g = f.create_group("Tracking")
-            g.create_dataset("t", data=self.tracking.t)
-            g.create_dataset("xy", data=self.tracking.xy)
-        if self.truth:
-            g = f.create_group("Truth")
-            for key, value in self.truth.items():
-                g.create_dataset(key, data=np.asarray(value))
+        with SessionWriter(path, self.n_samples, self.fs, self.channel_names, self.regions, self.maze, self.attrs,
+                           self.tracking) as writer:
+            for start in range(0, self.n_samples, _COPY_ROWS):
+                writer.write_lfp(start, self.lfp[start : start + _COPY_ROWS])
+            rows = {f"data/{name}": getattr(self, name) for name in DATA_KEYS if getattr(self, name) is not None}
+            truth = dict(self.truth or {})
+            rows.update({f"truth/{key}": truth.pop(key) for key in TRUTH_PER_SAMPLE if key in truth})
+            writer.write_rows(0, {key: np.asarray(value) for key, value in rows.items()})
+            return writer.finish({key: np.asarray(value) for key, value in truth.items()})
 
     def close(self) -> None:
         """Close the underlying file (lazy arrays become unusable)."""
@@ -388,3 +345,120 @@ class Session:
             if key in self.attrs:
                 out[key] = self.attrs[key]
         return out
+
+
+class SessionWriter:
+    """Streams a session of n_samples rows into `path` in blocks, at bounded memory.
+
+    Use as a context manager: `write_lfp` and `write_rows` in any order, then `finish()`, which checks every
+    LFP row was written and renames the temporary file into place. Leaving the block without `finish()`
+    (or with an exception) deletes the temporary file, so `path` is never half-written.
+    """
+
+    def __init__(self, path: str | Path, n_samples: int, fs: float, channel_names: list[str], regions: list[str],
+                 maze: Maze | None = None, attrs: dict[str, Any] | None = None, tracking: Tracking | None = None) -> None:
+        self.path = Path(path)
+        self.n_samples = int(n_samples)
+        if self.n_samples < 1:
+            raise SessionError(f"a session needs at least one sample, got n_samples={n_samples}")
+        if not (np.isfinite(fs) and fs > 0):
+            raise SessionError(f"sample rate fs must be a positive number of Hz, got {fs}")
+        if len(channel_names) != len(regions) or not channel_names:
+            raise SessionError(f"need one region per channel: {len(channel_names)} channel names, {len(regions)} regions")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        os.close(fd)
+        self._tmp = Path(tmp)
+        self._file = h5py.File(tmp, "w")
+        self._written = 0
+        f = self._file
+        try:
+            f.attrs["format"] = FORMAT_NAME
+            f.attrs["format_version"] = FORMAT_VERSION
+            f.attrs["fs"] = float(fs)
+            f.attrs["channel_names"] = json.dumps(list(channel_names))
+            f.attrs["regions"] = json.dumps(list(regions))
+            f.attrs["units"] = json.dumps(UNITS)
+            if maze is not None:
+                f.attrs["maze"] = maze.to_json()
+            json_attrs = []
+            for key, value in (attrs or {}).items():
+                if key in _RESERVED_ATTRS:
+                    raise SessionError(f"attrs key '{key}' is reserved by the file format")
+                if isinstance(value, (str, int, float, bool, np.generic)):
+                    f.attrs[key] = value
+                else:
+                    f.attrs[key] = json.dumps(value)
+                    json_attrs.append(key)
+            f.attrs["json_attrs"] = json.dumps(json_attrs)
+            c = len(channel_names)
+            self._lfp = f.create_group("Data").create_dataset(
+                "LFP", shape=(self.n_samples, c), dtype=np.float32, chunks=(min(self.n_samples, 8192), c))
+            if tracking is not None:
+                g = f.create_group("Tracking")
+                g.create_dataset("t", data=tracking.t)
+                g.create_dataset("xy", data=tracking.xy)
+        except BaseException:
+            self.abort()
+            raise
+
+    def write_lfp(self, start: int, block: Any) -> None:
+        """Rows [start, start + len(block)) of Data/LFP, (n, C) microvolts; NaN/inf are refused."""
+        block = np.asarray(block, dtype=np.float32)
+        if block.ndim != 2 or block.shape[1] != self._lfp.shape[1]:
+            raise SessionError(f"LFP block has shape {block.shape}, expected (n, {self._lfp.shape[1]})")
+        if start < 0 or start + len(block) > self.n_samples:
+            raise SessionError(f"LFP block rows {start}..{start + len(block) - 1} fall outside 0..{self.n_samples - 1}")
+        if not np.all(np.isfinite(block)):
+            raise SessionError(f"Data/LFP contains NaN or inf in samples {start}..{start + len(block) - 1}")
+        self._lfp[start : start + len(block)] = block
+        self._written += len(block)
+
+    def write_rows(self, start: int, rows: dict[str, np.ndarray]) -> None:
+        """Per-sample arrays keyed 'data/<Session field>' or 'truth/<key>', rows [start, start + n)."""
+        for key, value in rows.items():
+            group, _, name = key.partition("/")
+            if group == "data":
+                if name not in DATA_KEYS:
+                    raise SessionError(f"unknown per-sample data field '{name}' (known: {', '.join(DATA_KEYS)})")
+                h5name = f"Data/{DATA_KEYS[name]}"
+            elif group == "truth":
+                h5name = f"Truth/{name}"
+            else:
+                raise SessionError(f"row key '{key}' must start with 'data/' or 'truth/'")
+            value = np.asarray(value)
+            if start < 0 or start + len(value) > self.n_samples:
+                raise SessionError(f"{h5name} rows {start}..{start + len(value) - 1} fall outside 0..{self.n_samples - 1}")
+            if h5name not in self._file:
+                self._file.create_dataset(h5name, shape=(self.n_samples,) + value.shape[1:], dtype=value.dtype,
+                                          chunks=(min(self.n_samples, 65536),) + value.shape[1:])
+            self._file[h5name][start : start + len(value)] = value
+
+    def finish(self, truth_tables: dict[str, np.ndarray] | None = None) -> Path:
+        """Add free-length Truth tables, check completeness, close and rename into place."""
+        try:
+            for key, value in (truth_tables or {}).items():
+                self._file.create_dataset(f"Truth/{key}", data=np.asarray(value))
+            if self._written != self.n_samples:
+                raise SessionError(f"only {self._written} of {self.n_samples} LFP rows were written")
+            self._file.close()
+            os.replace(self._tmp, self.path)
+        except BaseException:
+            self.abort()
+            raise
+        self._file = None
+        return self.path
+
+    def abort(self) -> None:
+        """Discard the temporary file."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+        self._tmp.unlink(missing_ok=True)
+
+    def __enter__(self) -> "SessionWriter":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._file is not None:
+            self.abort()

@@ -29,7 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from brainslam_ti.maze import Maze, MazeError
-from brainslam_ti.session import Session, SessionError
+from brainslam_ti.session import Session, SessionError, SessionWriter
 
 from . import __version__
 from .behaviour import BehaviourConfig, simulate_behaviour
@@ -294,6 +294,20 @@ def generate_session(config: GeneratorConfig, progress: bool = True) -> Session:
     )
 
 
+def write_session(config: GeneratorConfig, path: str | Path, progress: bool = True) -> Path:
+    """Generate a session straight into a file, chunk by chunk (memory does not grow with the length)."""
+    plan = SessionPlan(config)
+    regions = [plan.region_names[r] for r in plan.channel_regions]
+    with SessionWriter(path, plan.n_samples, plan.fs, plan.channel_names, regions, plan.maze, plan.attrs(),
+                       plan.led.tracking) as writer:
+        for block in plan.blocks(progress):
+            if block.lfp is not None:
+                writer.write_lfp(block.start, block.lfp)
+            else:
+                writer.write_rows(block.start, block.rows)
+        return writer.finish(plan.tables())
+
+
 def session_summary(session: Session, path: Path | None = None, wall_s: float | None = None) -> str:
     """One screen of facts about a synthetic session."""
     tr = session.truth
@@ -494,14 +508,14 @@ def main(argv: list[str] | None = None) -> int:
         maze = Maze.from_json(args.maze) if args.maze else None
         config = GeneratorConfig(minutes=args.minutes, seed=args.seed, fs=args.fs, tetrodes=args.tetrodes,
                                  difficulty=args.difficulty, maze=maze, mains_hz=args.mains, chunk_s=args.chunk_s)
-        session = generate_session(config, progress=not args.quiet)
-        path = session.save(args.out)
-        if args.plot:
-            plot_session(session, args.plot)
+        path = write_session(config, args.out, progress=not args.quiet)
+        with Session.load(path, validate_values=False) as session:
+            if args.plot:
+                plot_session(session, args.plot)
+            print(session_summary(session, path, time.perf_counter() - started))
     except (ValueError, MazeError, SessionError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(session_summary(session, path, time.perf_counter() - started))
     return 0
 
 

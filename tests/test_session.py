@@ -165,3 +165,40 @@ def test_failed_write_leaves_old_file_intact(tmp_path):
 def test_mismatched_channel_metadata():
     with pytest.raises(SessionError, match="regions has 1 entries"):
         Session(lfp=np.zeros((10, 2), np.float32), fs=100.0, channel_names=["a", "b"], regions=["hpc"])
+
+
+def test_streamed_writer_equals_save(tmp_path):
+    s = make_session(n=10_000)
+    s.save(tmp_path / "saved.h5")
+    from brainslam_ti.session import SessionWriter
+
+    with SessionWriter(tmp_path / "streamed.h5", s.n_samples, s.fs, s.channel_names, s.regions, s.maze, s.attrs, s.tracking) as w:
+        for start in range(0, s.n_samples, 3000):  # blocks in a scrambled order are fine
+            stop = min(start + 3000, s.n_samples)
+            w.write_rows(start, {"data/pos": s.pos[start:stop], "truth/speed": s.truth["speed"][start:stop]})
+        for start in (9000, 0, 3000, 6000):
+            w.write_lfp(start, s.lfp[start : start + 3000])
+        w.write_rows(0, {"data/timestamps": s.timestamps, "data/speed": s.speed, "data/direction": s.direction,
+                         "data/direction_delta": s.direction_delta, "data/head_direction": s.head_direction,
+                         "truth/pos": s.truth["pos"], "truth/epoch": s.truth["epoch"]})
+        w.finish({"place_centres": s.truth["place_centres"]})
+    with Session.load(tmp_path / "saved.h5") as a, Session.load(tmp_path / "streamed.h5") as b:
+        assert np.array_equal(a.lfp[()], b.lfp[()]) and a.attrs == b.attrs
+        assert all(np.array_equal(a.truth[k][()], b.truth[k][()]) for k in a.truth) and set(a.truth) == set(b.truth)
+
+
+def test_streamed_writer_refuses_incomplete_or_bad_blocks(tmp_path):
+    from brainslam_ti.session import SessionWriter
+
+    target = tmp_path / "s.h5"
+    with pytest.raises(SessionError, match="only 100 of 200 LFP rows"):
+        with SessionWriter(target, 200, 100.0, ["a"], ["hpc"]) as w:
+            w.write_lfp(0, np.zeros((100, 1)))
+            w.finish()
+    with pytest.raises(SessionError, match="outside"):
+        with SessionWriter(target, 200, 100.0, ["a"], ["hpc"]) as w:
+            w.write_lfp(150, np.zeros((100, 1)))
+    with pytest.raises(SessionError, match="unknown per-sample data field"):
+        with SessionWriter(target, 200, 100.0, ["a"], ["hpc"]) as w:
+            w.write_rows(0, {"data/colour": np.zeros(200)})
+    assert list(tmp_path.iterdir()) == []
