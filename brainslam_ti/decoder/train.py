@@ -61,9 +61,9 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
 
-def set_threads() -> int:
-    """Use every CPU this process may run on; returns the count."""
-    n = len(os.sched_getaffinity(0))
+def set_threads(threads: int | None = None) -> int:
+    """Set torch's thread count (default: every CPU this process may run on); returns it."""
+    n = threads or len(os.sched_getaffinity(0))
     torch.set_num_threads(n)
     return n
 
@@ -110,7 +110,8 @@ def losses(model: Decoder, x: torch.Tensor, target: dict[str, torch.Tensor]) -> 
     }
 
 
-def _total(cfg: TrainConfig, parts: dict[str, torch.Tensor]) -> torch.Tensor:
+def total_loss(cfg: TrainConfig, parts: dict):
+    """The weighted sum of the per-head losses (tensors or floats)."""
     return cfg.w_position * parts["position"] + cfg.w_direction * parts["direction"] + cfg.w_speed * parts["speed"]
 
 
@@ -125,7 +126,7 @@ def evaluate_loss(model: Decoder, features: Features, idx: np.ndarray, cfg: Trai
         for k in sums:
             sums[k] += parts[k].item() * len(part)
     out = {k: v / len(idx) for k, v in sums.items()}
-    out["total"] = cfg.w_position * out["position"] + cfg.w_direction * out["direction"] + cfg.w_speed * out["speed"]
+    out["total"] = total_loss(cfg, out)
     return out
 
 
@@ -206,15 +207,17 @@ def fit(
     minutes: float | None = None,
     seed: int = 0,
     progress: bool = True,
+    threads: int | None = None,
 ) -> dict:
     """Train (or resume) a decoder on `features`, writing the checkpoint to out_path after every epoch.
 
     Stops after `epochs` epochs in all (default train_cfg.epochs) or once `minutes` of training time in all
-    have passed, whichever comes first. Returns the final checkpoint dict.
+    have passed, whichever comes first. threads: torch threads (default: all usable CPUs; results are
+    reproducible for a fixed seed and thread count). Returns the final checkpoint dict.
     """
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    set_threads()
+    set_threads(threads)
     epochs = train_cfg.epochs if epochs is None else int(epochs)
     budget_s = math.inf if minutes is None else 60.0 * float(minutes)
     resume = out_path.exists()
@@ -262,7 +265,7 @@ def fit(
                     x = x + train_cfg.input_noise_sd * torch.randn(x.shape, generator=noise_gen)
                 parts = losses(model, x, _batch_targets(model, features, idx))
                 optimiser.zero_grad()
-                _total(train_cfg, parts).backward()
+                total_loss(train_cfg, parts).backward()
                 optimiser.step()
                 for k in sums:
                     sums[k] += parts[k].item()

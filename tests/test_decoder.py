@@ -1,0 +1,241 @@
+"""CNN decoder: shapes, all-electrode gradient, training on a generated session, checkpoints, mismatches, table."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from brainslam_ti.decodes import Decodes
+from brainslam_ti.decoder.infer import as_decodes, decode, predict, run_decode
+from brainslam_ti.decoder.metrics import decoder_table, errors, ridge_decoder
+from brainslam_ti.decoder.model import Decoder, ModelConfig, TargetScale
+from brainslam_ti.decoder.train import DecoderError, TrainConfig, build_model, evaluate_loss, fit, load_checkpoint, split_validation
+from brainslam_ti.features import FeatureConfig, Features, Labels, build_features, compute_features
+from brainslam_ti.maze import Maze
+from brainslam_ti.session import Session, Tracking
+
+SCALE = TargetScale(pos_mean=(0.65, 0.85), pos_scale=0.4, speed_mean=0.1, speed_scale=0.1)
+TINY = ModelConfig(name="tiny", conv_filters=4, conv_layers=10, mix_filters=8, mix_layers=3, head_units=16)
+SMALL_MINDMAP = FeatureConfig.mindmap(average_samples=25, hop_samples=25, window_frames=8)
+FAST = TrainConfig(steps_per_epoch=10, val_max_windows=64)
+ONE = 1  # torch threads for the tiny models: fastest for them, and immune to busy-waiting on a shared machine
+
+
+@pytest.mark.parametrize("preset", ["cpu", "paper"])
+def test_output_shapes_and_physical_predictions(preset):
+    torch.manual_seed(0)
+    model = Decoder(ModelConfig.preset(preset), (64, 18, 16), SCALE)
+    x = torch.randn(3, 64, 18, 16)
+    pos, speed, vec = model(x)
+    assert pos.shape == (3, 2) and speed.shape == (3,) and vec.shape == (3, 2)
+    out = model.predict(x)
+    assert set(out) == {"x", "y", "speed", "direction"}
+    assert all(v.shape == (3,) for v in out.values())
+    assert torch.all(out["speed"] >= 0)
+    assert torch.all((out["direction"] >= 0) & (out["direction"] < 2 * np.pi))
+    np.testing.assert_allclose(out["x"], pos[:, 0].detach() * 0.4 + 0.65, rtol=1e-5)
+
+
+@pytest.mark.parametrize("preset", ["cpu", "paper"])
+def test_gradient_reaches_every_electrode_from_every_head(preset):
+    torch.manual_seed(1)
+    model = Decoder(ModelConfig.preset(preset), (64, 18, 16), SCALE)
+    for head in range(3):
+        x = torch.randn(1, 64, 18, 16, requires_grad=True)
+        model(x)[head].sum().backward()
+        per_electrode = x.grad.abs().sum(dim=(0, 1, 2))
+        assert torch.all(per_electrode > 0), f"head {head}: electrodes {torch.flatnonzero(per_electrode == 0).tolist()} never reach it"
+
+
+@pytest.mark.parametrize("electrodes", [1, 3, 5, 16])
+def test_every_electrode_reaches_the_output_for_any_electrode_count(electrodes):
+    torch.manual_seed(2)
+    model = Decoder(TINY, (8, 14, electrodes), SCALE)
+    x = torch.randn(2, 8, 14, electrodes, requires_grad=True)
+    model(x)[0].sum().backward()
+    assert torch.all(x.grad.abs().sum(dim=(0, 1, 2)) > 0)
+
+
+# ---- sessions built in the test ---------------------------------------------------------------------
+FS = 500.0
+
+
+def _session(seed=0, fs=FS, channels=3, names=None, seconds=60.0):
+    """A rat running up and down the stem; channel 0 carries a 60 Hz tone whose amplitude follows y."""
+    rng = np.random.default_rng(seed)
+    n = int(seconds * fs)
+    t = np.arange(n) / fs
+    y = 0.85 + 0.75 * np.sin(2 * np.pi * t / 10.0)
+    lfp = rng.standard_normal((n, channels))
+    lfp[:, 0] += (1.0 + 3.0 * y) * np.sin(2 * np.pi * 60.0 * t)
+    ft = np.arange(0.0, seconds, 0.04)
+    xy = np.column_stack([np.full_like(ft, 0.65), 0.85 + 0.75 * np.sin(2 * np.pi * ft / 10.0)])
+    return Session(lfp=lfp.astype(np.float32), fs=fs, channel_names=names or [], tracking=Tracking(ft, xy), maze=Maze.default())
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A session file and a tiny model trained on it for 3 short epochs."""
+    tmp = tmp_path_factory.mktemp("dec")
+    path = tmp / "a.h5"
+    _session().save(path)
+    feats = compute_features(path, SMALL_MINDMAP, progress=False)
+    ckpt = fit(feats, tmp / "m.pt", TINY, FAST, epochs=3, progress=False, threads=ONE)
+    return path, tmp / "m.pt", feats, ckpt
+
+
+def test_checkpoint_round_trip(trained):
+    _, model_path, feats, ckpt = trained
+    loaded = load_checkpoint(model_path)
+    assert loaded["step"] == 30 and len(loaded["history"]) == 3
+    assert loaded["fingerprint"] == feats.fingerprint()
+    np.testing.assert_array_equal(loaded["median"], feats.median)
+    np.testing.assert_array_equal(loaded["mad"], feats.mad)
+    a, b = build_model(ckpt), build_model(loaded)
+    x = torch.from_numpy(feats.windows(feats.test_idx[:5]))
+    for k, v in a.predict(x).items():
+        torch.testing.assert_close(v, b.predict(x)[k], rtol=0, atol=0)
+    best = min(h["val_total"] for h in loaded["history"])
+    assert loaded["best_val"] == best
+    assert loaded["history"][loaded["best_epoch"] - 1]["val_total"] == best
+
+
+def test_resumed_training_equals_an_uninterrupted_run(trained, tmp_path):
+    _, _, feats, _ = trained
+    whole = fit(feats, tmp_path / "whole.pt", TINY, FAST, epochs=2, seed=5, progress=False, threads=ONE)
+    fit(feats, tmp_path / "parts.pt", TINY, FAST, epochs=1, seed=5, progress=False, threads=ONE)
+    parts = fit(feats, tmp_path / "parts.pt", TINY, FAST, epochs=2, seed=5, progress=False, threads=ONE)
+    assert parts["step"] == whole["step"] == 20
+    for k, v in whole["state"].items():
+        torch.testing.assert_close(parts["state"][k], v, rtol=0, atol=0)
+    assert [h["val_total"] for h in parts["history"]] == [h["val_total"] for h in whole["history"]]
+    other = fit(feats, tmp_path / "other.pt", TINY, FAST, epochs=2, seed=6, progress=False, threads=ONE)
+    assert not torch.equal(other["state"]["position.2.weight"], whole["state"]["position.2.weight"])
+
+
+def test_time_budget_stops_training_early(trained, tmp_path):
+    _, _, feats, _ = trained
+    ckpt = fit(feats, tmp_path / "m.pt", TINY, FAST, epochs=50, minutes=1e-5, progress=False, threads=ONE)
+    assert 1 <= ckpt["step"] < FAST.steps_per_epoch and len(ckpt["history"]) == 1
+
+
+def test_resume_refuses_another_model_or_session(trained, tmp_path):
+    path, model_path, feats, _ = trained
+    with pytest.raises(DecoderError, match="not 'cpu'"):
+        fit(feats, model_path, ModelConfig.cpu(), FAST, epochs=1, progress=False, threads=ONE)
+    other = build_features(_session(seed=1), SMALL_MINDMAP, progress=False)
+    other = dataclasses.replace(other, session_hash="f" * 32)
+    with pytest.raises(DecoderError, match="different session"):
+        fit(other, model_path, TINY, FAST, epochs=4, progress=False, threads=ONE)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [({"fs": 400.0}, "sampled at 400 Hz"), ({"channels": 4}, "trained on 3 channels"), ({"names": ["a", "b", "c"]}, "channel names differ")],
+)
+def test_decode_refuses_mismatched_sessions(trained, tmp_path, kwargs, message):
+    _, model_path, _, _ = trained
+    with pytest.raises(DecoderError, match=message):
+        decode(_session(seed=2, **kwargs), model_path, progress=False)
+
+
+def test_decode_refuses_a_file_that_is_not_a_model(tmp_path):
+    bogus = tmp_path / "bogus.pt"
+    torch.save({"weights": 1}, bogus)
+    with pytest.raises(DecoderError, match="not a brainslam-ti decoder checkpoint"):
+        decode(_session(), bogus, progress=False)
+    with pytest.raises(DecoderError, match="does not exist"):
+        decode(_session(), tmp_path / "missing.pt", progress=False)
+
+
+def test_run_decode_writes_decodes_table_and_plots(trained, tmp_path):
+    path, model_path, feats, _ = trained
+    out = tmp_path / "d.csv"
+    table = run_decode(path, model_path, out, segment="all", progress=False)
+    back = Decodes.from_csv(out)
+    assert len(back) == len(feats)
+    np.testing.assert_allclose(back.t, feats.t, atol=1e-6)
+    np.testing.assert_allclose(back.ref_y, feats.labels.y, atol=1e-6)
+    assert {"cnn", "ridge", "shuffled"} <= set(table)
+    assert table["cnn"]["n_scored"] == feats.labels.valid[feats.test_idx].sum() > 0.9 * len(feats.test_idx)
+    assert (tmp_path / "d.table.json").exists()
+    assert (tmp_path / "d.directions.png").stat().st_size > 1000 and (tmp_path / "d.positions.png").stat().st_size > 1000
+    test_only = decode(path, model_path, segment="test", progress=False)
+    np.testing.assert_allclose(test_only.x, back.x[feats.test_idx], atol=1e-6)
+
+
+# ---- metrics ----------------------------------------------------------------------------------------
+def test_errors_on_hand_made_decodes():
+    ref_dir = np.radians([5.0, 90.0, 180.0, 270.0, 0.0])
+    d = Decodes(
+        t=np.arange(5.0), x=np.full(5, 0.03), y=np.full(5, 0.04), speed=np.array([0.1, 0.2, 0.3, 0.4, 0.0]),
+        direction=np.radians([355.0, 100.0, 170.0, 300.0, 90.0]),
+        ref_x=np.zeros(5), ref_y=np.zeros(5), ref_speed=np.array([0.1, 0.1, 0.3, 0.3, 0.0]), ref_direction=ref_dir,
+    )
+    e = errors(d, min_speed=0.05)
+    assert e["location_mae_cm"] == pytest.approx(5.0)
+    assert e["speed_mae_cm_s"] == pytest.approx(100 * 0.2 / 5)
+    assert e["direction_mae_deg"] == pytest.approx((10 + 10 + 10 + 30) / 4)  # the resting step is not scored
+    assert e["direction_mae_deg_by_class"] == pytest.approx({"east": 10.0, "north": 10.0, "west": 10.0, "south": 30.0})
+    assert e["n_scored"] == 5 and e["n_moving"] == 4
+
+
+def _coded_features(n=3000, noise=0.01, seed=0):
+    """Features whose band power encodes position linearly: a check that needs no wavelets."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * 0.125
+    x = 0.65 + 0.6 * np.sin(t / 7.0)
+    y = 0.85 + 0.8 * np.cos(t / 5.0)
+    frames = rng.normal(0.0, noise, (n, 6, 4))
+    frames[:, 0, 0] += x
+    frames[:, 1, 2] += y
+    frames[:, 2, 1] += x - y
+    speed = np.abs(np.gradient(x + y, t))
+    labels = Labels(x=x, y=y, speed=speed, direction=np.mod(np.arctan2(np.gradient(y, t), np.gradient(x, t)), 2 * np.pi), valid=np.ones(n, bool))
+    cut = int(0.8 * n)
+    return _features_from_frames(frames.astype(np.float16), t, labels, np.arange(cut), np.arange(cut, n))
+
+
+def _features_from_frames(frames, t, labels, train_idx, test_idx):
+    """One-frame windows over the given frames, normalised as they are."""
+    f, c = frames.shape[1:]
+    return Features(
+        config=FeatureConfig(window_frames=1, average_samples=1, hop_samples=1), fs=8.0, channel_names=[f"c{i}" for i in range(c)],
+        freqs=np.arange(1.0, f + 1.0), frames=frames, window_start=np.arange(len(t)), end_sample=np.arange(1, len(t) + 1), t=t,
+        labels=labels, train_idx=train_idx, test_idx=test_idx, split_time=float(t[test_idx[0]]),
+        median=np.zeros((f, c), np.float32), mad=np.ones((f, c), np.float32),
+    )
+
+
+def test_ridge_recovers_a_linear_band_power_code_and_the_shuffled_control_does_not():
+    feats = _coded_features()
+    ridge = errors(ridge_decoder(feats, feats.test_idx))
+    shuffled = errors(ridge_decoder(feats, feats.test_idx, shuffle=True))
+    assert ridge["location_mae_cm"] < 2.0
+    assert shuffled["location_mae_cm"] > 25.0
+    table = decoder_table(ridge_decoder(feats, feats.test_idx), feats, feats.test_idx)
+    assert table["ridge"]["location_mae_cm"] == pytest.approx(table["cnn"]["location_mae_cm"])
+
+
+# ---- a generated session ----------------------------------------------------------------------------
+def test_tiny_training_on_a_generated_session_lowers_the_loss_and_beats_the_shuffled_control(tmp_path):
+    """600 steps of the cpu model on a 5-min realistic session (1 kHz, 2 s windows), scored on its last minute."""
+    generate = pytest.importorskip("synth.generate")
+    session = generate.generate_session(generate.GeneratorConfig(minutes=5.0, seed=3, fs=1000.0), progress=False)
+    feats = build_features(session, FeatureConfig.mindmap(window_frames=16, average_samples=125, hop_samples=125), progress=False)
+    cfg = TrainConfig(steps_per_epoch=150, val_max_windows=256)
+    model_cfg = ModelConfig.cpu()
+    _, val = split_validation(feats, cfg.val_fraction)
+    val = val[np.linspace(0, len(val) - 1, min(len(val), cfg.val_max_windows)).round().astype(np.int64)]
+    ckpt = fit(feats, tmp_path / "m.pt", model_cfg, cfg, epochs=4, seed=0, progress=False)
+    torch.manual_seed(0)
+    untrained = Decoder(model_cfg, feats.window_shape, TargetScale(**ckpt["target_scale"]))
+    before = evaluate_loss(untrained, feats, val, cfg)["total"]
+    assert ckpt["best_val"] < 0.7 * before
+    train_loss = [h["train_position"] + h["train_direction"] + h["train_speed"] for h in ckpt["history"]]
+    assert train_loss[-1] < 0.7 * train_loss[0]
+    idx = feats.test_idx
+    table = decoder_table(as_decodes(feats, idx, predict(build_model(ckpt), feats, idx)), feats, idx)
+    for key in ("location_mae_cm", "direction_mae_deg", "speed_mae_cm_s"):
+        assert table["cnn"][key] < 0.75 * table["shuffled"][key], key

@@ -1,0 +1,78 @@
+"""Benchmark: decoder training step time (batch 8) and inference windows per second, per model preset.
+
+    .venv/bin/python tools/bench_decoder.py [--steps 40] [--presets cpu,paper]
+
+Windows are (64 frames, 18 bands, 16 electrodes), the shape of both feature presets at 2 kHz. Times are
+noisy on shared machines, so each result is also printed as a multiple of a reference workload timed in the
+same process (a 512 x 512 float32 matrix product, repeated 50 times).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import torch
+
+from brainslam_ti.decoder.model import Decoder, ModelConfig, TargetScale
+from brainslam_ti.decoder.train import TrainConfig, losses, total_loss, set_threads
+
+SHAPE = (64, 18, 16)
+
+
+def reference_s() -> float:
+    a = torch.randn(512, 512)
+    t0 = time.perf_counter()
+    for _ in range(50):
+        a @ a
+    return time.perf_counter() - t0
+
+
+def bench(preset: str, steps: int) -> dict:
+    torch.manual_seed(0)
+    model = Decoder(ModelConfig.preset(preset), SHAPE, TargetScale((0.65, 0.85), 0.4, 0.1, 0.1))
+    cfg = TrainConfig()
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, amsgrad=True)
+    x = torch.randn(cfg.batch_size, *SHAPE)
+    target = {"pos": torch.zeros(cfg.batch_size, 2), "speed": torch.zeros(cfg.batch_size), "direction": torch.zeros(cfg.batch_size), "moving": torch.ones(cfg.batch_size, dtype=torch.bool)}
+    model.train()
+    for i in range(steps + 3):
+        if i == 3:
+            t0 = time.perf_counter()
+        opt.zero_grad()
+        total_loss(cfg, losses(model, x, target)).backward()
+        opt.step()
+    step_s = (time.perf_counter() - t0) / steps
+    model.eval()
+    batch = torch.randn(256, *SHAPE)
+    model.predict(batch[:16])
+    t0 = time.perf_counter()
+    reps = 3
+    for _ in range(reps):
+        model.predict(batch)
+    infer_wps = reps * len(batch) / (time.perf_counter() - t0)
+    return {"params": sum(p.numel() for p in model.parameters()), "step_s": step_s, "infer_wps": infer_wps}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--presets", default="cpu,paper")
+    args = ap.parse_args()
+    threads = set_threads()
+    ref = reference_s()
+    print(f"torch {torch.__version__}, {threads} threads; reference workload {ref * 1000:.1f} ms")
+    print(f"{'preset':<8}{'params':>10}{'step ms':>10}{'x ref':>8}{'steps/min':>11}{'infer win/s':>13}{'x ref':>8}")
+    for preset in args.presets.split(","):
+        r = bench(preset, args.steps)
+        print(
+            f"{preset:<8}{r['params']:>10}{1000 * r['step_s']:>10.1f}{r['step_s'] / ref:>8.2f}{60 / r['step_s']:>11.0f}"
+            f"{r['infer_wps']:>13.0f}{r['infer_wps'] * ref:>8.2f}"
+        )
+    print("(step: one AMSGrad step on a batch of 8 windows; x ref: step time / reference, windows/s x reference)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
