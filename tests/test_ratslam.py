@@ -37,7 +37,8 @@ def test_result_arrays_are_consistent(stream, runs):
     _, decodes = stream
     r = runs["default"]
     n = len(decodes)
-    for name in ("t", "experience", "map_theta", "view_cell", "vc_created", "vc_injected", "loop_closure_step"):
+    for name in ("t", "experience", "map_theta", "view_cell", "vc_created", "vc_injected", "loop_closure_step",
+                 "revisit"):
         assert getattr(r, name).shape == (n,)
     assert r.pc_centre.shape == (n, 3) and r.map_xy.shape == (n, 2)
     assert np.all((r.pc_centre >= 0) & (r.pc_centre < [21, 21, 36]))
@@ -50,6 +51,7 @@ def test_result_arrays_are_consistent(stream, runs):
     reused = ~r.vc_created
     np.testing.assert_array_equal(r.loop_closure_step[reused], r.vc_step[r.view_cell[reused]])
     assert np.all(r.loop_closure_step[r.vc_created] == -1)
+    assert r.revisit.sum() > 20 and np.all(r.loop_closure_step[r.revisit] >= 0)
     # at the step an experience was made the rat is exactly on it (final, relaxed map)
     np.testing.assert_allclose(r.map_xy[r.exp_step], r.node_xy, atol=1e-12)
     # the view cells saw the causal median of the decodes
@@ -61,6 +63,7 @@ def test_loop_closure_off_gives_pure_odometry(stream, runs):
     _, decodes = stream
     r = runs["no_loop_closure"]
     assert np.all(r.vc_created) and np.all(r.loop_closure_step == -1) and not r.vc_injected.any()
+    assert not r.revisit.any()
     # dead reckoning: map displacement per step = speed * dt along the accumulated heading
     step = np.linalg.norm(np.diff(r.map_xy, axis=0), axis=1)
     np.testing.assert_allclose(step, decodes.speed[1:] * np.diff(decodes.t), rtol=1e-9)

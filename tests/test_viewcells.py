@@ -59,7 +59,8 @@ def test_recent_cells_cannot_be_matched_but_block_duplicates():
     for i, x in enumerate([0.3, 0.4, 0.5]):  # three newer cells: cell 0 is no longer recent
         vc.observe(x, 0.0, POSE, 4 + i)
     back = vc.observe(0.01, 0.0, POSE, 7)
-    assert (back.cell, back.created) == (0, False)
+    assert (back.cell, back.created, back.revisit) == (0, False, True)
+    assert not vc.observe(0.01, 0.0, POSE, 8).revisit  # staying on it is not a new return
     assert back.energy == pytest.approx(PLAIN.inject_energy * (30 - math.exp(1.2)) / 30)
 
 

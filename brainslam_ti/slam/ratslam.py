@@ -39,7 +39,9 @@ class SlamResult:
     the odometry accumulated since it; map_xy_online / map_theta_online: the same as known at that step;
     view_cell: active view cell; vc_created: that decode created it; vc_injected: its energy was injected;
     loop_closure_step: for a step that re-activated an existing view cell, the step that created the cell
-    (else -1).
+    (else -1; staying in the active cell counts, so filter by time gap or use `revisit`); revisit: the step
+    re-activated a cell older than the `exclude_recent` newest that was not active the step before (the
+    start of a return to a known place).
     Experience map (K nodes, L links): exp_x, exp_y (m), exp_theta (rad), exp_pc (K, 3) cells,
     exp_view_cell, exp_step (creation step); link_source, link_target (node ids), link_distance (m),
     link_heading (rad, relative to the source's facing), link_facing (rad, facing change), link_time (s).
@@ -58,6 +60,7 @@ class SlamResult:
     vc_created: np.ndarray
     vc_injected: np.ndarray
     loop_closure_step: np.ndarray
+    revisit: np.ndarray
     exp_x: np.ndarray
     exp_y: np.ndarray
     exp_theta: np.ndarray
@@ -152,6 +155,7 @@ class RatSLAM:
         created = np.zeros(n, dtype=bool)
         injected = np.zeros(n, dtype=bool)
         closure = np.full(n, -1, dtype=np.int64)
+        revisit = np.zeros(n, dtype=bool)
         spent = dict.fromkeys(("view_cells_s", "pose_cells_s", "experience_map_s", "relaxation_s"), 0.0)
         relax_loops = cfg.relax_loops
 
@@ -181,6 +185,7 @@ class RatSLAM:
             view_cell[i] = match.cell
             created[i] = match.created
             injected[i] = inject is not None
+            revisit[i] = match.revisit
             if not match.created:
                 closure[i] = match.created_step
 
@@ -200,6 +205,7 @@ class RatSLAM:
             map_xy=map_xy, map_theta=wrap_angle(th + local[:, 2]),
             map_xy_online=online[:, :2].copy(), map_theta_online=online[:, 2].copy(),
             view_cell=view_cell, vc_created=created, vc_injected=injected, loop_closure_step=closure,
+            revisit=revisit,
             **emap.arrays(),
             vc_xy=vcells.xy.copy(), vc_pose=vcells.pose.copy(), vc_step=vcells.created_step.copy(),
             n_reseeds=int(pc.n_reseeds), n_loop_links=int(emap.loop_links), timings=spent, config=cfg.to_dict(),

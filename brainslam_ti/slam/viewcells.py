@@ -26,7 +26,9 @@ class ViewCellMatch:
     """Outcome of one decode.
 
     cell: active view cell id; created: it was made by this decode; created_step: the step it was made at;
-    pose: (3,) pose-cell position (cells) linked to the cell; energy: energy to inject at `pose` (0: none).
+    pose: (3,) pose-cell position (cells) linked to the cell; energy: energy to inject at `pose` (0: none);
+    revisit: a cell older than the `exclude_recent` newest, not active the step before, was re-activated
+    (the start of a return to a known place).
     """
 
     cell: int
@@ -34,6 +36,7 @@ class ViewCellMatch:
     created_step: int
     pose: np.ndarray
     energy: float
+    revisit: bool = False
 
 
 class GrowingArray:
@@ -142,11 +145,13 @@ class ViewCells:
             return ViewCellMatch(cell, True, step, self._pose.data[cell].copy(), 0.0)
         energy = 0.0
         decay = self._decay_now(cell, step)
-        if cell < len(self) - cfg.exclude_recent:
+        old = cell < len(self) - cfg.exclude_recent
+        if old:
             if cell == self.active:
                 decay += cfg.active_decay
             energy = max(cfg.inject_energy * (30.0 - math.exp(1.2 * decay)) / 30.0, 0.0)
         self._decay.data[cell] = max(decay - cfg.restore, cfg.active_decay)
         self._touched.data[cell] = step
+        revisit = old and cell != self.active
         self.active = cell
-        return ViewCellMatch(cell, False, int(self._step.data[cell]), self._pose.data[cell].copy(), energy)
+        return ViewCellMatch(cell, False, int(self._step.data[cell]), self._pose.data[cell].copy(), energy, revisit)
