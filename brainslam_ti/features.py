@@ -368,10 +368,10 @@ def file_hash(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def cache_path(session_path: str | Path, session_hash: str, cfg: FeatureConfig) -> Path:
-    """Cache file next to the session: <session>.features-<key>.h5, key from the file hash and the config."""
+def cache_path(session_path: str | Path, session_key: str, cfg: FeatureConfig) -> Path:
+    """Cache file next to the session: <session>.features-<key>.h5, key from the session's key and the config."""
     key = hashlib.blake2b(
-        json.dumps({"v": CACHE_VERSION, "session": session_hash, "config": cfg.to_dict()}, sort_keys=True).encode(),
+        json.dumps({"v": CACHE_VERSION, "session": session_key, "config": cfg.to_dict()}, sort_keys=True).encode(),
         digest_size=8,
     ).hexdigest()
     session_path = Path(session_path)
@@ -485,26 +485,46 @@ def build_features(session: Session, cfg: FeatureConfig, progress: bool = True, 
     )
 
 
-def compute_features(session: Session | str | Path, config: FeatureConfig | None = None, cache: bool = True, progress: bool = True) -> Features:
-    """Features of a session (a path or an open Session), reusing the cache file next to it when valid.
+def label_source_digest(session: Session) -> str:
+    """Digest of what a loaded session adds to its file: the sample rate and the label arrays as scaled on load
+    (so a file read with another fs or metres_per_unit gets its own cache)."""
+    h = hashlib.blake2b(digest_size=8)
+    h.update(json.dumps({"fs": float(session.fs), "channels": list(session.channel_names)}).encode())
+    if session.tracking is not None:
+        h.update(np.ascontiguousarray(session.tracking.t).tobytes())
+        h.update(np.ascontiguousarray(session.tracking.xy).tobytes())
+    for name in ("pos", "speed", "direction"):
+        value = getattr(session, name)
+        if value is not None:
+            h.update(np.ascontiguousarray(np.asarray(value[:], dtype=np.float64)).tobytes())
+    return h.hexdigest()
 
-    The cache is used when the session comes from a file; it is keyed by the file's BLAKE2b hash and the
-    configuration, so an edited session or changed parameters recompute.
-    """
-    cfg = config or FeatureConfig()
-    path = Path(session) if isinstance(session, (str, Path)) else _session_file(session)
+
+def _compute(session: Session, path: Path | None, cfg: FeatureConfig, cache: bool, progress: bool, validate: bool) -> Features:
     digest = file_hash(path) if (cache and path is not None) else ""
-    target = cache_path(path, digest, cfg) if digest else None
+    target = cache_path(path, f"{digest}:{label_source_digest(session)}", cfg) if digest else None
     if target is not None and target.exists():
         try:
             return load_features(target)
         except (OSError, KeyError, FeatureError):
             target.unlink(missing_ok=True)
-    if isinstance(session, (str, Path)):
-        with Session.load(session) as opened:
-            features = build_features(opened, cfg, progress, digest)
-    else:
-        features = build_features(session, cfg, progress, digest)
+    if validate:
+        session.check_lfp_finite()
+    features = build_features(session, cfg, progress, digest)
     if target is not None:
         save_features(features, target)
     return features
+
+
+def compute_features(session: Session | str | Path, config: FeatureConfig | None = None, cache: bool = True, progress: bool = True) -> Features:
+    """Features of a session (a path or an open Session), reusing the cache file next to it when valid.
+
+    The cache is used when the session comes from a file; it is keyed by the file's BLAKE2b hash, the sample
+    rate and label arrays as loaded, and the configuration, so an edited session or changed parameters
+    recompute.
+    """
+    cfg = config or FeatureConfig()
+    if isinstance(session, (str, Path)):
+        with Session.load(session, validate_values=False) as opened:
+            return _compute(opened, Path(session), cfg, cache, progress, validate=True)
+    return _compute(session, _session_file(session), cfg, cache, progress, validate=False)

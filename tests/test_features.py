@@ -7,9 +7,9 @@ from brainslam_ti.features import (
     FeatureConfig,
     FeatureError,
     build_features,
-    cache_path,
     compute_features,
     file_hash,
+    label_source_digest,
     tracking_labels,
     window_ends,
 )
@@ -134,18 +134,29 @@ def test_cache_is_reused_and_keyed_by_file_and_config(tmp_path):
     path = tmp_path / "s.h5"
     _session(np.random.default_rng(4), seconds=30.0).save(path)
     first = compute_features(path, SMALL_MINDMAP, progress=False)
-    cached = cache_path(path, file_hash(path), SMALL_MINDMAP)
-    assert cached.exists() and first.session_hash == file_hash(path)
-    stamp = cached.stat().st_mtime_ns
-    again = compute_features(path, SMALL_MINDMAP, progress=False)
-    assert cached.stat().st_mtime_ns == stamp
+    caches = sorted(tmp_path.glob("s.h5.features-*.h5"))
+    assert len(caches) == 1 and first.session_hash == file_hash(path)
+    stamp = caches[0].stat().st_mtime_ns
+    with Session.load(path) as opened:
+        again = compute_features(opened, SMALL_MINDMAP, progress=False)
+    assert caches[0].stat().st_mtime_ns == stamp
     np.testing.assert_array_equal(again.frames, first.frames)
     np.testing.assert_array_equal(again.labels.y, first.labels.y)
     np.testing.assert_array_equal(again.median, first.median)
     assert again.config == first.config
-    other = FeatureConfig.mindmap(average_samples=25, hop_samples=50, window_frames=8)
-    assert cache_path(path, file_hash(path), other) != cached
+    compute_features(path, FeatureConfig.mindmap(average_samples=25, hop_samples=50, window_frames=8), progress=False)
+    assert len(list(tmp_path.glob("s.h5.features-*.h5"))) == 2
     _session(np.random.default_rng(5), seconds=30.0).save(path)
-    assert cache_path(path, file_hash(path), SMALL_MINDMAP) != cached
     fresh = compute_features(path, SMALL_MINDMAP, progress=False)
     assert not np.array_equal(fresh.frames, first.frames)
+    assert len(list(tmp_path.glob("s.h5.features-*.h5"))) == 3
+
+
+def test_cache_key_sees_labels_scaled_on_load():
+    base = _session(np.random.default_rng(6), seconds=2.0)
+    n = base.n_samples
+    pos = np.column_stack([np.full(n, 0.65), np.linspace(0.1, 0.2, n)])
+    with_pos = Session(lfp=base.lfp, fs=FS, pos=pos)
+    assert label_source_digest(with_pos) == label_source_digest(Session(lfp=base.lfp, fs=FS, pos=pos.copy()))
+    assert label_source_digest(with_pos) != label_source_digest(Session(lfp=base.lfp, fs=FS, pos=2 * pos))
+    assert label_source_digest(with_pos) != label_source_digest(Session(lfp=base.lfp, fs=2 * FS, pos=pos))

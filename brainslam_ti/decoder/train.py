@@ -28,6 +28,8 @@ CHECKPOINT_FORMAT = "brainslam-ti-decoder"
 CHECKPOINT_VERSION = 1
 #: The feature preset used when none is named (the one that decoded better on `realistic` sessions).
 DEFAULT_FEATURES = "mindmap"
+#: Epochs of `steps_per_epoch` steps when none are asked for: cpu ~10 min on 2 idle cores; paper as published.
+DEFAULT_EPOCHS = {"cpu": 80, "paper": 1000}
 
 
 class DecoderError(ValueError):
@@ -36,7 +38,7 @@ class DecoderError(ValueError):
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """lr: AMSGrad learning rate; batch_size: windows per step; steps_per_epoch; epochs: default run length;
+    """lr: AMSGrad learning rate; batch_size: windows per step; steps_per_epoch: steps between validations;
     input_noise_sd: s.d. of Gaussian noise added to the normalised input while training; val_fraction:
     trailing fraction of the training windows used for validation; val_max_windows: validation windows
     scored per epoch (evenly spaced); w_position, w_direction, w_speed: loss weights (Euclidean distance
@@ -46,7 +48,6 @@ class TrainConfig:
     lr: float = 7e-4
     batch_size: int = 8
     steps_per_epoch: int = 250
-    epochs: int = 60
     input_noise_sd: float = 1.0
     val_fraction: float = 0.1
     val_max_windows: int = 1024
@@ -203,7 +204,7 @@ def fit(
     out_path: str | Path,
     model_cfg: ModelConfig,
     train_cfg: TrainConfig = TrainConfig(),
-    epochs: int | None = None,
+    epochs: int,
     minutes: float | None = None,
     seed: int = 0,
     progress: bool = True,
@@ -211,14 +212,14 @@ def fit(
 ) -> dict:
     """Train (or resume) a decoder on `features`, writing the checkpoint to out_path after every epoch.
 
-    Stops after `epochs` epochs in all (default train_cfg.epochs) or once `minutes` of training time in all
-    have passed, whichever comes first. threads: torch threads (default: all usable CPUs; results are
+    Stops after `epochs` epochs in all or once `minutes` of training time (steps and validation, not
+    feature computation) in all have passed, whichever comes first. Ctrl-C keeps the last epoch's checkpoint. threads: torch threads (default: all usable CPUs; results are
     reproducible for a fixed seed and thread count). Returns the final checkpoint dict.
     """
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     set_threads(threads)
-    epochs = train_cfg.epochs if epochs is None else int(epochs)
+    epochs = int(epochs)
     budget_s = math.inf if minutes is None else 60.0 * float(minutes)
     resume = out_path.exists()
     if resume:
@@ -297,8 +298,11 @@ def fit(
             )
             _save(out_path, ckpt)
             bar.set_postfix({"val": f"{val['total']:.3f}", "best": f"{ckpt['best_val']:.3f}", "lr": f"{record['lr']:.1e}"})
-    finally:
+    except KeyboardInterrupt:
         bar.close()
+        print(f"interrupted; {out_path} holds the state after step {ckpt['step']}: rerun the same command to resume")
+        raise
+    bar.close()
     return ckpt
 
 
@@ -315,11 +319,34 @@ def train_decoder(
 ) -> dict:
     """Compute (or reuse cached) features of a session and train a `preset` decoder into out_path.
 
-    Rerunning with the same out_path resumes from its last completed epoch. `features` is a feature preset
-    name ('mindmap' or 'paper') or a FeatureConfig. Returns the checkpoint dict (see `fit`).
+    Rerunning with the same out_path resumes from its last completed epoch. epochs defaults to
+    DEFAULT_EPOCHS[preset]. `features` is a feature preset name ('mindmap' or 'paper') or a FeatureConfig.
+    Returns the checkpoint dict (see `fit`).
     """
     feature_cfg = features if isinstance(features, FeatureConfig) else FeatureConfig.preset(features)
     feats = compute_features(session_path, feature_cfg, cache=True, progress=progress)
     if not feats.labels.valid[feats.train_idx].any():
         raise DecoderError("the session has no labels (no Tracking/ and no Data/Pos): nothing to train on")
+    epochs = DEFAULT_EPOCHS.get(preset, DEFAULT_EPOCHS["cpu"]) if epochs is None else epochs
     return fit(feats, out_path, ModelConfig.preset(preset), train_config, epochs, minutes, seed, progress)
+
+
+def run_train(
+    session: str | Path | Session,
+    out_path: str | Path,
+    preset: str = "cpu",
+    features: str = DEFAULT_FEATURES,
+    epochs: int | None = None,
+    minutes: float | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
+    """`brainslam-ti train`: train (or resume) and print a one-paragraph summary; returns the checkpoint."""
+    ckpt = train_decoder(session, out_path, preset, epochs, minutes, seed, progress, features)
+    last = ckpt["history"][-1] if ckpt["history"] else {}
+    print(
+        f"{out_path}: '{preset}' model on '{ckpt['fingerprint']['config']['name']}' features, {ckpt['step']} steps "
+        f"in {ckpt['elapsed_s'] / 60:.1f} min; best epoch {ckpt['best_epoch']} (validation loss {ckpt['best_val']:.3f}); "
+        f"last learning rate {last.get('lr', float('nan')):.1e}"
+    )
+    return ckpt
