@@ -203,7 +203,7 @@ def fit(
     features: Features,
     out_path: str | Path,
     model_cfg: ModelConfig,
-    train_cfg: TrainConfig = TrainConfig(),
+    train_cfg: TrainConfig,
     epochs: int,
     minutes: float | None = None,
     seed: int = 0,
