@@ -71,7 +71,8 @@ def test_loop_closure_off_always_creates():
 
 
 class EagerDecay:
-    """OpenRatSLAM's rule written out step by step over every cell (the reference for the lazy version)."""
+    """OpenRatSLAM's rule written out step by step over every cell (the reference for the lazy version), with
+    the decay held at the level where injection reaches zero (exp(1.2 d) = 30)."""
 
     def __init__(self, cfg):
         self.cfg, self.decay, self.active = cfg, [], -1
@@ -82,7 +83,7 @@ class EagerDecay:
             self.decay.append(cfg.active_decay)
         elif cell < n_cells - cfg.exclude_recent:
             if cell == self.active:
-                self.decay[cell] += cfg.active_decay
+                self.decay[cell] = min(self.decay[cell] + cfg.active_decay, math.log(30) / 1.2)
             energy = max(cfg.inject_energy * (30 - math.exp(1.2 * self.decay[cell])) / 30, 0.0)
         self.decay = [max(d - cfg.restore, cfg.active_decay) for d in self.decay]
         self.active = cell
@@ -141,3 +142,19 @@ def test_lookup_cost_does_not_grow_with_the_number_of_cells():
         return best
 
     assert lookup_time(10_000) < 3 * lookup_time(100)
+
+
+def test_a_long_stay_on_one_cell_silences_it_without_overflow_and_it_recovers():
+    from brainslam_ti.slam.config import RatSLAMConfig
+    from brainslam_ti.slam.viewcells import DECAY_SILENT, ViewCells
+
+    cfg = RatSLAMConfig(exclude_recent=0)
+    vc = ViewCells(cfg)
+    pose = np.zeros(3)
+    vc.observe(0.0, 0.0, pose, 0)
+    energies = [vc.observe(0.0, 0.0, pose, step).energy for step in range(1, 5000)]  # a 160 s pause
+    assert energies[0] > 0 and energies[-1] == 0.0
+    assert all(e2 <= e1 for e1, e2 in zip(energies, energies[1:]))
+    vc.observe(1.0, 1.0, pose, 5000)  # leave for another place
+    back = int(np.ceil((DECAY_SILENT - cfg.active_decay) / cfg.restore)) + 2
+    assert vc.observe(0.0, 0.0, pose, 5000 + back).energy > 0.9 * cfg.inject_energy * (30 - np.exp(1.2 * 2 * cfg.active_decay)) / 30

@@ -20,6 +20,12 @@ import numpy as np
 
 from .config import RatSLAMConfig
 
+#: Decay at which injection reaches zero (exp(1.2 d) = 30). Decay is held there: OpenRatSLAM lets it grow
+#: without bound, so after a long pause on one cell (a reward stop) that cell stayed silent for minutes and
+#: exp() overflowed; holding it makes a cell silent while it stays active and lets it recover in
+#: (DECAY_SILENT - active_decay) / restore steps once the rat moves on.
+DECAY_SILENT = math.log(30.0) / 1.2
+
 
 @dataclass
 class ViewCellMatch:
@@ -149,8 +155,8 @@ class ViewCells:
         if old:
             if cell == self.active:
                 decay += cfg.active_decay
-            energy = max(cfg.inject_energy * (30.0 - math.exp(1.2 * decay)) / 30.0, 0.0)
-        self._decay.data[cell] = max(decay - cfg.restore, cfg.active_decay)
+            energy = max(cfg.inject_energy * (30.0 - math.exp(1.2 * min(decay, DECAY_SILENT))) / 30.0, 0.0)
+        self._decay.data[cell] = max(min(decay, DECAY_SILENT) - cfg.restore, cfg.active_decay)
         self._touched.data[cell] = step
         revisit = old and cell != self.active
         self.active = cell
