@@ -174,7 +174,7 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
                        title=f"{cfg.mode} map, aligned to truth")
             render_map(stage / "map_raw.png", node_xy, *links, path_xy=result.map_xy,
                        maze=inverse_maze, title=f"{cfg.mode} map as built (skeleton drawn in the map frame)")
-            closures = np.flatnonzero(result.loop_closure_step >= 0)
+            closures = np.flatnonzero(result.revisit)
             render_report(stage / "report.png", result.t, aligned, np.c_[decodes.ref_x, decodes.ref_y],
                           np.c_[decodes.x, decodes.y], (decodes.speed, decodes.ref_speed),
                           (decodes.direction, decodes.ref_direction), closures, maze=maze,
