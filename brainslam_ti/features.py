@@ -429,7 +429,8 @@ def load_features(path: str | Path) -> Features:
 
 
 # ---- the pipeline -----------------------------------------------------------------------------------
-def _session_file(session: Session) -> Path | None:
+def session_file(session: Session) -> Path | None:
+    """The file an open Session was loaded from, or None for a session built in memory."""
     handle = getattr(session, "_file", None)
     return Path(handle.filename) if handle is not None else None
 
@@ -527,4 +528,4 @@ def compute_features(session: Session | str | Path, config: FeatureConfig | None
     if isinstance(session, (str, Path)):
         with Session.load(session, validate_values=False) as opened:
             return _compute(opened, Path(session), cfg, cache, progress, validate=True)
-    return _compute(session, _session_file(session), cfg, cache, progress, validate=False)
+    return _compute(session, session_file(session), cfg, cache, progress, validate=False)

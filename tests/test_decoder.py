@@ -10,7 +10,16 @@ from brainslam_ti.decodes import Decodes
 from brainslam_ti.decoder.infer import as_decodes, decode, predict, run_decode
 from brainslam_ti.decoder.metrics import decoder_table, errors, ridge_decoder
 from brainslam_ti.decoder.model import Decoder, ModelConfig, TargetScale
-from brainslam_ti.decoder.train import DecoderError, TrainConfig, build_model, evaluate_loss, fit, load_checkpoint, split_validation
+from brainslam_ti.decoder.train import (
+    DecoderError,
+    TrainConfig,
+    build_model,
+    evaluate_loss,
+    fit,
+    load_checkpoint,
+    split_validation,
+    train_decoder,
+)
 from brainslam_ti.features import FeatureConfig, Features, Labels, build_features, compute_features
 from brainslam_ti.maze import Maze
 from brainslam_ti.session import Session, Tracking
@@ -128,6 +137,21 @@ def test_resume_refuses_another_model_or_session(trained, tmp_path):
     other = dataclasses.replace(other, session_hash="f" * 32)
     with pytest.raises(DecoderError, match="different session"):
         fit(other, model_path, TINY, FAST, epochs=4, progress=False, threads=ONE)
+
+
+def test_train_decoder_on_an_open_session_caches_features_and_resumes(trained, tmp_path):
+    path, _, _, _ = trained
+    out = tmp_path / "cpu.pt"
+    two_steps = TrainConfig(steps_per_epoch=2, val_max_windows=16)
+    with Session.load(path) as session:
+        first = train_decoder(session, out, epochs=1, features=SMALL_MINDMAP, train_config=two_steps, progress=False, threads=ONE)
+        again = train_decoder(session, out, epochs=2, features=SMALL_MINDMAP, train_config=two_steps, progress=False, threads=ONE)
+    assert first["step"] == 2 and again["step"] == 4 and again["model_config"]["name"] == "cpu"
+    assert len(list(path.parent.glob(f"{path.name}.features-*.h5"))) == 1
+    unlabelled = _session()
+    unlabelled.tracking = None
+    with pytest.raises(DecoderError, match="no labels"):
+        train_decoder(unlabelled, tmp_path / "x.pt", epochs=1, features=SMALL_MINDMAP, train_config=two_steps, progress=False, threads=ONE)
 
 
 @pytest.mark.parametrize(

@@ -61,11 +61,11 @@ def main() -> int:
     ap.add_argument("--presets", default="cpu,paper")
     args = ap.parse_args()
     threads = set_threads()
-    ref = reference_s()
+    results = {preset: bench(preset, args.steps) for preset in args.presets.split(",")}
+    ref = reference_s()  # timed last: running it first slowed the next model's steps ~20x on the 2-core VM
     print(f"torch {torch.__version__}, {threads} threads; reference workload {ref * 1000:.1f} ms")
     print(f"{'preset':<8}{'params':>10}{'step ms':>10}{'x ref':>8}{'steps/min':>11}{'infer win/s':>13}{'x ref':>8}")
-    for preset in args.presets.split(","):
-        r = bench(preset, args.steps)
+    for preset, r in results.items():
         print(
             f"{preset:<8}{r['params']:>10}{1000 * r['step_s']:>10.1f}{r['step_s'] / ref:>8.2f}{60 / r['step_s']:>11.0f}"
             f"{r['infer_wps']:>13.0f}{r['infer_wps'] * ref:>8.2f}"

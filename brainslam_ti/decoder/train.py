@@ -316,19 +316,20 @@ def train_decoder(
     progress: bool = True,
     features: str | FeatureConfig = DEFAULT_FEATURES,
     train_config: TrainConfig = TrainConfig(),
+    threads: int | None = None,
 ) -> dict:
     """Compute (or reuse cached) features of a session and train a `preset` decoder into out_path.
 
     Rerunning with the same out_path resumes from its last completed epoch. epochs defaults to
     DEFAULT_EPOCHS[preset]. `features` is a feature preset name ('mindmap' or 'paper') or a FeatureConfig.
-    Returns the checkpoint dict (see `fit`).
+    threads: torch threads (default: all usable CPUs). Returns the checkpoint dict (see `fit`).
     """
     feature_cfg = features if isinstance(features, FeatureConfig) else FeatureConfig.preset(features)
     feats = compute_features(session_path, feature_cfg, cache=True, progress=progress)
     if not feats.labels.valid[feats.train_idx].any():
         raise DecoderError("the session has no labels (no Tracking/ and no Data/Pos): nothing to train on")
     epochs = DEFAULT_EPOCHS.get(preset, DEFAULT_EPOCHS["cpu"]) if epochs is None else epochs
-    return fit(feats, out_path, ModelConfig.preset(preset), train_config, epochs, minutes, seed, progress)
+    return fit(feats, out_path, ModelConfig.preset(preset), train_config, epochs, minutes, seed, progress, threads)
 
 
 def run_train(
