@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from .atomic import atomic_path
 
 #: CSV columns (units: s, m, m, m/s, rad; ref_* empty when absent).
 CSV_COLUMNS = ("t", "x", "y", "speed", "direction", "ref_x", "ref_y", "ref_speed", "ref_direction")
@@ -67,16 +67,10 @@ class Decodes:
         cols = [getattr(self, c) for c in CSV_COLUMNS]
         present = [c is not None for c in cols]
         table = np.column_stack([c if c is not None else np.full(len(self), np.nan) for c in cols])
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                f.write(",".join(CSV_COLUMNS) + "\n")
-                for row in table:
-                    f.write(",".join(f"{v:.6f}" if p else "" for v, p in zip(row, present)) + "\n")
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_path(path) as tmp, open(tmp, "w") as f:
+            f.write(",".join(CSV_COLUMNS) + "\n")
+            for row in table:
+                f.write(",".join(f"{v:.6f}" if p else "" for v, p in zip(row, present)) + "\n")
         return path
 
     @classmethod
