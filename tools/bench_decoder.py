@@ -1,15 +1,18 @@
 """Benchmark: decoder training step time (batch 8) and inference windows per second, per model preset.
 
-    .venv/bin/python tools/bench_decoder.py [--steps 40] [--presets cpu,paper]
+    .venv/bin/python tools/bench_decoder.py [--steps 40] [--presets cpu,paper] [--threads 1,2]
 
 Windows are (64 frames, 18 bands, 16 electrodes), the shape of both feature presets at 2 kHz. Times are
 noisy on shared machines, so each result is also printed as a multiple of a reference workload timed in the
-same process (a 512 x 512 float32 matrix product, repeated 50 times).
+same process (a 512 x 512 float32 matrix product, repeated 50 times). --threads lists torch thread counts to
+compare (default: all usable CPUs only); while other processes load the cores, one thread can be far faster
+than two because OpenMP threads then spin at every barrier.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -59,15 +62,21 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--presets", default="cpu,paper")
+    ap.add_argument("--threads", default=None, help="comma-separated torch thread counts (default: all usable CPUs)")
     args = ap.parse_args()
-    threads = set_threads()
-    results = {preset: bench(preset, args.steps) for preset in args.presets.split(",")}
+    counts = [int(v) for v in args.threads.split(",")] if args.threads else [set_threads()]
+    results = {}
+    for threads in counts:
+        set_threads(threads)
+        for preset in args.presets.split(","):
+            results[preset, threads] = bench(preset, args.steps)
+    set_threads(max(counts))
     ref = reference_s()  # timed last: running it first slowed the next model's steps ~20x on the 2-core VM
-    print(f"torch {torch.__version__}, {threads} threads; reference workload {ref * 1000:.1f} ms")
-    print(f"{'preset':<8}{'params':>10}{'step ms':>10}{'x ref':>8}{'steps/min':>11}{'infer win/s':>13}{'x ref':>8}")
-    for preset, r in results.items():
+    print(f"torch {torch.__version__}; reference workload {ref * 1000:.1f} ms with {max(counts)} threads; load {os.getloadavg()[0]:.1f}")
+    print(f"{'preset':<8}{'threads':>8}{'params':>10}{'step ms':>10}{'x ref':>8}{'steps/min':>11}{'infer win/s':>13}{'x ref':>8}")
+    for (preset, threads), r in results.items():
         print(
-            f"{preset:<8}{r['params']:>10}{1000 * r['step_s']:>10.1f}{r['step_s'] / ref:>8.2f}{60 / r['step_s']:>11.0f}"
+            f"{preset:<8}{threads:>8}{r['params']:>10}{1000 * r['step_s']:>10.1f}{r['step_s'] / ref:>8.2f}{60 / r['step_s']:>11.0f}"
             f"{r['infer_wps']:>13.0f}{r['infer_wps'] * ref:>8.2f}"
         )
     print("(step: one AMSGrad step on a batch of 8 windows; x ref: step time / reference, windows/s x reference)")

@@ -63,7 +63,11 @@ class TrainConfig:
 
 
 def set_threads(threads: int | None = None) -> int:
-    """Set torch's thread count (default: every CPU this process may run on); returns it."""
+    """Set torch's thread count (default: every CPU this process may run on); returns it.
+
+    On cores shared with other busy processes, fewer threads can be much faster: OpenMP threads spin at
+    every barrier (measured on a loaded 2-core VM: cpu preset 1.5 s per step with 2 threads, 47 ms with 1).
+    """
     n = threads or len(os.sched_getaffinity(0))
     torch.set_num_threads(n)
     return n
@@ -328,26 +332,7 @@ def train_decoder(
     feats = compute_features(session_path, feature_cfg, cache=True, progress=progress)
     if not feats.labels.valid[feats.train_idx].any():
         raise DecoderError("the session has no labels (no Tracking/ and no Data/Pos): nothing to train on")
-    epochs = DEFAULT_EPOCHS.get(preset, DEFAULT_EPOCHS["cpu"]) if epochs is None else epochs
-    return fit(feats, out_path, ModelConfig.preset(preset), train_config, epochs, minutes, seed, progress, threads)
+    model_cfg = ModelConfig.preset(preset)
+    epochs = DEFAULT_EPOCHS[model_cfg.name] if epochs is None else epochs
+    return fit(feats, out_path, model_cfg, train_config, epochs, minutes, seed, progress, threads)
 
-
-def run_train(
-    session: str | Path | Session,
-    out_path: str | Path,
-    preset: str = "cpu",
-    features: str = DEFAULT_FEATURES,
-    epochs: int | None = None,
-    minutes: float | None = None,
-    seed: int = 0,
-    progress: bool = True,
-) -> dict:
-    """`brainslam-ti train`: train (or resume) and print a one-paragraph summary; returns the checkpoint."""
-    ckpt = train_decoder(session, out_path, preset, epochs, minutes, seed, progress, features)
-    last = ckpt["history"][-1] if ckpt["history"] else {}
-    print(
-        f"{out_path}: '{preset}' model on '{ckpt['fingerprint']['config']['name']}' features, {ckpt['step']} steps "
-        f"in {ckpt['elapsed_s'] / 60:.1f} min; best epoch {ckpt['best_epoch']} (validation loss {ckpt['best_val']:.3f}); "
-        f"last learning rate {last.get('lr', float('nan')):.1e}"
-    )
-    return ckpt
