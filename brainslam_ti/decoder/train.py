@@ -328,11 +328,11 @@ def train_decoder(
     DEFAULT_EPOCHS[preset]. `features` is a feature preset name ('mindmap' or 'paper') or a FeatureConfig.
     threads: torch threads (default: all usable CPUs). Returns the checkpoint dict (see `fit`).
     """
+    model_cfg = ModelConfig.preset(preset)
     feature_cfg = features if isinstance(features, FeatureConfig) else FeatureConfig.preset(features)
     feats = compute_features(session_path, feature_cfg, cache=True, progress=progress)
     if not feats.labels.valid[feats.train_idx].any():
         raise DecoderError("the session has no labels (no Tracking/ and no Data/Pos): nothing to train on")
-    model_cfg = ModelConfig.preset(preset)
     epochs = DEFAULT_EPOCHS[model_cfg.name] if epochs is None else epochs
     return fit(feats, out_path, model_cfg, train_config, epochs, minutes, seed, progress, threads)
 
