@@ -203,7 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--decodes", type=Path, default=None, help="decodes.csv from a map run instead of the ground truth")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: one per core)")
     p.add_argument("--repeats", type=int, default=None, help="seeds per configuration (default: the grid's, 3)")
-    p.add_argument("--step", type=float, default=0.032, help="SLAM step of the ground-truth stream, s (default 0.032)")
+    p.add_argument("--step", type=float, default=0.125,
+                   help="SLAM step of the ground-truth stream, s (default 0.125: the step of the default CNN feature "
+                   "preset, 250 samples at 2 kHz)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_stress)
     return parser
