@@ -4,6 +4,7 @@ and on a square loop with a known odometry error)."""
 from dataclasses import replace
 
 import numpy as np
+import pytest
 from brainslam_ti.slam.config import RatSLAMConfig
 from brainslam_ti.slam.experience_map import ExperienceMap, wrap_angle
 
@@ -19,29 +20,32 @@ def kabsch(a, b):
     return (a - ca) @ rot.T + cb
 
 
-def square_walk(em, step_m=0.05, side_m=1.0, scale=1.05, drift_rad=np.radians(0.4)):
-    """Walk a square once (counter-clockwise from (0, 0) heading east) with odometry that reads every
-    step `scale` too long and turns `drift_rad` too far per step, one view cell per step, the pose cells
-    following the true pose. Ends back at (0, 0) heading east. Returns the true position of each node."""
+def square_walk(em, step_m=0.05, side_m=1.0, scale=1.05, drift_rad=np.radians(0.4), laps=1):
+    """Walk a square `laps` times (counter-clockwise from (0, 0) heading east) with odometry that reads every
+    step `scale` too long (lap k: scale ** (k + 1)) and turns `drift_rad` too far per step, one view cell per
+    step (the same cells on every lap), the pose cells following the true pose. Ends back at (0, 0) heading
+    east. Returns the true position of each node."""
     per_side = int(round(side_m / step_m))
+    per_lap = 4 * per_side
     heading, pos = 0.0, np.zeros(2)
     truth = [pos.copy()]
     em.update(0, pose_cells(pos, heading), 0, 0.0, pos, heading)
     step = 0
-    for side in range(4):
-        for k in range(per_side):
-            turn = np.pi / 2 if (k == 0 and side > 0) else 0.0
-            heading += turn
-            pos = pos + step_m * np.array([np.cos(heading), np.sin(heading)])
-            em.on_odometry(scale * step_m, turn + drift_rad)
-            step += 1
-            last = side == 3 and k == per_side - 1
-            if last:
-                heading += np.pi / 2  # the last corner, back to heading east
-                em.on_odometry(0.0, np.pi / 2)
-            em.update(0 if last else step, pose_cells(pos, heading), step, float(step), pos, heading)
-            if not last:
-                truth.append(pos.copy())
+    for lap in range(laps):
+        for side in range(4):
+            for k in range(per_side):
+                turn = np.pi / 2 if (k == 0 and side > 0) else 0.0
+                heading += turn
+                pos = pos + step_m * np.array([np.cos(heading), np.sin(heading)])
+                em.on_odometry(scale ** (lap + 1) * step_m, turn + drift_rad)
+                step += 1
+                last = side == 3 and k == per_side - 1
+                if last:
+                    heading += np.pi / 2  # the last corner, back to heading east
+                    em.on_odometry(0.0, np.pi / 2)
+                em.update(step % per_lap, pose_cells(pos, heading), step, float(step), pos, heading)
+                if not last and lap == 0:
+                    truth.append(pos.copy())
     return np.array(truth)
 
 
@@ -77,28 +81,56 @@ def test_square_loop_closes_after_relaxation():
 
 def test_relaxation_matches_a_per_link_reference_iteration():
     """One vectorised iteration == OpenRatSLAM's per-link update written as a loop, each node's
-    correction averaged over its links."""
+    correction the weighted mean over its links (weight: the link's number of measurements)."""
     em = ExperienceMap(CFG, SHAPE)
-    square_walk(em)
+    square_walk(em, laps=2, scale=1.03)
+    for k in range(1, 6):  # a third run along part of the first side
+        em.on_odometry(0.048, 0.0)
+        em.update(k, pose_cells(np.array([0.05 * k, 0.0]), 0.0), 200 + k, 200.0 + k, (0.05 * k, 0.0), 0.0)
     a = em.arrays()
+    assert set(a["link_count"]) == {2, 3}  # every link re-measured, five of them twice
     x, y, th = a["exp_x"].copy(), a["exp_y"].copy(), a["exp_theta"].copy()
     sums = np.zeros((len(x), 3))
-    count = np.zeros(len(x))
-    for s, d, dist, heading, facing in zip(a["link_source"], a["link_target"], a["link_distance"],
-                                           a["link_heading"], a["link_facing"]):
+    weight = np.zeros(len(x))
+    for s, d, dist, heading, facing, w in zip(a["link_source"], a["link_target"], a["link_distance"],
+                                              a["link_heading"], a["link_facing"], a["link_count"]):
         ex = x[d] - (x[s] + dist * np.cos(th[s] + heading))
         ey = y[d] - (y[s] + dist * np.sin(th[s] + heading))
         ef = wrap_angle(th[d] - (th[s] + facing))
-        sums[s] += (ex, ey, ef)
-        sums[d] -= (ex, ey, ef)
-        count[s] += 1
-        count[d] += 1
-    corr = CFG.correction * sums / count[:, None]
+        sums[s] += w * np.array([ex, ey, ef])
+        sums[d] -= w * np.array([ex, ey, ef])
+        weight[s] += w
+        weight[d] += w
+    corr = CFG.correction * sums / weight[:, None]
     em.relax(1)
     b = em.arrays()
     np.testing.assert_allclose(b["exp_x"], x + corr[:, 0], atol=1e-12)
     np.testing.assert_allclose(b["exp_y"], y + corr[:, 1], atol=1e-12)
     np.testing.assert_allclose(wrap_angle(b["exp_theta"] - (th + corr[:, 2])), 0.0, atol=1e-12)
+
+
+def test_repeated_transitions_are_averaged_into_their_link_either_way():
+    em = ExperienceMap(CFG, SHAPE)
+    here, there = np.array([5.0, 5, 0]), np.array([6.0, 5, 0])
+    em.update(0, here, 0, 0.0, (0.0, 0.0), 0.0)
+    em.on_odometry(0.10, 0.0)
+    assert em.update(1, there, 1, 1.0, (0.10, 0.0), 0.0) == "create"  # link 0 -> 1 measured 0.10 m east
+    em.on_odometry(0.14, np.pi)  # turns round; odometry says 0.14 m back, the decode says it is at 0
+    assert em.update(0, here, 2, 2.0, (0.0, 0.0), np.pi) == "link"
+    em.on_odometry(0.13, np.pi)  # and out again, 0.13 m by odometry
+    assert em.update(1, there, 3, 3.0, (0.10, 0.0), 0.0) == "link"
+    a = em.arrays()
+    assert len(a["link_source"]) == 1 and a["link_count"][0] == 3
+    np.testing.assert_allclose(a["link_distance"][0], (0.10 + 0.14 + 0.13) / 3, atol=1e-12)
+    np.testing.assert_allclose([a["link_heading"][0], a["link_facing"][0]], 0.0, atol=1e-12)
+    plain = ExperienceMap(replace(CFG, link_averaging=False), SHAPE)
+    plain.update(0, here, 0, 0.0, (0.0, 0.0), 0.0)
+    plain.on_odometry(0.10, 0.0)
+    plain.update(1, there, 1, 1.0, (0.10, 0.0), 0.0)
+    plain.on_odometry(0.14, np.pi)
+    plain.update(0, here, 2, 2.0, (0.0, 0.0), np.pi)
+    b = plain.arrays()
+    assert b["link_count"][0] == 1 and b["link_distance"][0] == pytest.approx(0.10)  # OpenRatSLAM: the first
 
 
 def test_tree_is_consistent_and_relaxation_leaves_it_alone():

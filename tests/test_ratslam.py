@@ -8,7 +8,7 @@ import pytest
 
 from brainslam_ti.decodes import Decodes
 from brainslam_ti.slam import PRESETS, RatSLAM, RatSLAMConfig, SlamResult
-from brainslam_ti.slam.ratslam import causal_median
+from brainslam_ti.slam.ratslam import causal_median, front_end
 from brainslam_ti.slam.synthetic import aligned_mae, figure8_walk, noisy_decodes
 
 
@@ -30,7 +30,7 @@ def test_relaxation_and_loop_closure_each_improve_the_map(stream, runs):
     assert mae["default"] < 0.07
     assert mae["default"] < 0.8 * mae["paper"]
     assert mae["paper"] < 0.6 * mae["no_loop_closure"]
-    assert runs["no_loop_closure"].n_loop_links == 0 and runs["default"].n_loop_links > 20
+    assert runs["no_loop_closure"].n_loop_links == 0 and runs["default"].n_loop_links > 10
 
 
 def test_result_arrays_are_consistent(stream, runs):
@@ -54,8 +54,9 @@ def test_result_arrays_are_consistent(stream, runs):
     assert r.revisit.sum() > 20 and np.all(r.loop_closure_step[r.revisit] >= 0)
     # at the step an experience was made the rat is exactly on it (final, relaxed map)
     np.testing.assert_allclose(r.map_xy[r.exp_step], r.node_xy, atol=1e-12)
-    # the view cells saw the causal median of the decodes
-    np.testing.assert_allclose(r.vc_xy[:, 0], causal_median(decodes.x, 5)[r.vc_step])
+    # the view cells saw the front end's fused positions; the paper's saw the causal median of the decodes
+    np.testing.assert_allclose(r.vc_xy[:, 0], front_end(decodes, RatSLAMConfig()).x[r.vc_step])
+    np.testing.assert_allclose(runs["paper"].vc_xy[:, 0], causal_median(decodes.x, 5)[runs["paper"].vc_step])
     assert r.n_reseeds == 0 and r.timings["total_s"] > 0
 
 
@@ -64,9 +65,74 @@ def test_loop_closure_off_gives_pure_odometry(stream, runs):
     r = runs["no_loop_closure"]
     assert np.all(r.vc_created) and np.all(r.loop_closure_step == -1) and not r.vc_injected.any()
     assert not r.revisit.any()
-    # dead reckoning: map displacement per step = speed * dt along the accumulated heading
+    # dead reckoning: map displacement per step = speed * dt (the walk never stops) along the accumulated heading
     step = np.linalg.norm(np.diff(r.map_xy, axis=0), axis=1)
     np.testing.assert_allclose(step, decodes.speed[1:] * np.diff(decodes.t), rtol=1e-9)
+
+
+def reference_front_end(decodes, cfg):
+    """The front end written out step by step: still test, heading filter on unit vectors, complementary
+    position filter (the loop that `front_end` vectorises)."""
+    dt = np.median(np.diff(decodes.t))
+    g_head, g_pos = 1 - np.exp(-dt / cfg.heading_filter_s), 1 - np.exp(-dt / cfg.position_fusion_s)
+    vtrans, heading, fused = [], [], []
+    unit, started = np.array([np.cos(decodes.direction[0]), np.sin(decodes.direction[0])]), False
+    for i in range(len(decodes)):
+        moving = decodes.speed[i] >= cfg.still_speed_mps
+        v = decodes.speed[i] * (decodes.t[i] - decodes.t[i - 1]) if moving and i > 0 else 0.0
+        if moving:
+            new = np.array([np.cos(decodes.direction[i]), np.sin(decodes.direction[i])])
+            unit = unit + g_head * (new - unit) if started else new
+            started = True
+        h = np.arctan2(unit[1], unit[0])
+        xy = np.array([decodes.x[i], decodes.y[i]])
+        if i == 0:
+            p = xy
+        else:
+            predicted = p + v * np.array([np.cos(h), np.sin(h)])
+            p = predicted + g_pos * (xy - predicted)
+        vtrans.append(v), heading.append(h), fused.append(p)
+    return np.array(vtrans), np.array(heading), np.array(fused)
+
+
+def test_front_end_matches_a_step_by_step_reference(stream):
+    _, decodes = stream
+    rng = np.random.default_rng(4)
+    n = 600
+    speed = decodes.speed[:n].copy()
+    speed[100:250] = np.abs(rng.normal(0, 0.02, 150))  # a pause: clipped noise, mostly below 0.04 m/s
+    direction = decodes.direction[:n] + np.where(speed < 0.04, rng.uniform(-3, 3, n), 0.0)
+    d = Decodes(decodes.t[:n], decodes.x[:n], decodes.y[:n], speed, direction)
+    cfg = RatSLAMConfig()
+    front = front_end(d, cfg)
+    vtrans, heading, fused = reference_front_end(d, cfg)
+    np.testing.assert_allclose(front.vtrans, vtrans, atol=1e-15)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (front.heading - heading))), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.c_[front.x, front.y], fused, atol=1e-12)
+    still = speed < cfg.still_speed_mps
+    assert still[100:250].mean() > 0.9 and not still[:100].any()
+    assert np.all(front.vtrans[still] == 0)
+    held = np.flatnonzero(still[1:] & still[:-1]) + 1
+    np.testing.assert_array_equal(front.heading[held], front.heading[held - 1])  # heading held while still
+
+
+def test_position_fusion_removes_noise_without_lag():
+    """Straight run at 0.3 m/s, exact odometry, 3 cm decode noise: the fused error has zero mean (no lag)
+    and the s.d. of a first-order filter with per-step gain g: 3 cm * sqrt(g / (2 - g))."""
+    cfg = RatSLAMConfig()
+    rng = np.random.default_rng(5)
+    t = np.arange(20000) * 0.032
+    x = 0.3 * t
+    d = Decodes(t, x + rng.normal(0, 0.03, len(t)), rng.normal(0, 0.03, len(t)), np.full(len(t), 0.3),
+                np.zeros(len(t)))
+    front = front_end(d, cfg)
+    g = 1 - np.exp(-0.032 / cfg.position_fusion_s)
+    err = front.x[100:] - x[100:]
+    assert abs(err.mean()) < 0.001
+    assert np.std(err) == pytest.approx(0.03 * np.sqrt(g / (2 - g)), rel=0.1)
+    assert np.std(front.y[100:]) == pytest.approx(0.03 * np.sqrt(g / (2 - g)), rel=0.1)
+    raw = front_end(d, RatSLAMConfig.paper(match_median=1))
+    np.testing.assert_array_equal(raw.x, d.x)  # the paper: raw decodes
 
 
 def test_taichi_and_numpy_backends_agree(stream):

@@ -64,6 +64,23 @@ def test_recent_cells_cannot_be_matched_but_block_duplicates():
     assert back.energy == pytest.approx(PLAIN.inject_energy * (30 - math.exp(1.2)) / 30)
 
 
+def test_recent_cells_stop_being_recent_with_age():
+    """Three cells made 0.1 s apart are the three newest; once older than recent_max_age_s they match again
+    (with times), while without times recency is by count only, as in OpenRatSLAM."""
+    cfg = replace(PLAIN, exclude_recent=3, recent_max_age_s=2.0)
+    for times, expected in (([0.0, 0.1, 0.2, 1.0], (2, False, 0.0)), ([0.0, 0.1, 0.2, 2.5], (0, True, None)),
+                            (None, (2, False, 0.0))):
+        vc = ViewCells(cfg)
+        for i, x in enumerate([0.0, 0.07, 0.14]):
+            assert vc.observe(x, 0.0, POSE, i, None if times is None else times[i]).created
+        back = vc.observe(0.01, 0.0, POSE, 3, None if times is None else times[3])
+        assert (back.cell, back.revisit) == expected[:2] and not back.created
+        if expected[2] is not None:
+            assert back.energy == expected[2]
+        else:  # an old cell re-activated: injects as a fresh one
+            assert back.energy == pytest.approx(PLAIN.inject_energy * (30 - math.exp(1.2)) / 30)
+
+
 def test_loop_closure_off_always_creates():
     vc = ViewCells(replace(PLAIN, loop_closure=False))
     cells = [vc.observe(0.0, 0.0, POSE, i) for i in range(4)]

@@ -20,18 +20,37 @@ class RatSLAMConfig:
       inh_size, inh_sigma: inhibitory Gaussian kernel applied to the excited state.
       global_inhibition: psi, subtracted from every cell after local inhibition, then clamped at 0.
       centre_window: half-width of the window around the arg-max used for the circular-mean centre.
+    Decode front end (what the view cells, the pose cells and the map see)
+      still_speed_mps: a decoded speed below this (m/s) counts as standing still: no translation, and the
+        heading is held. The decoded speed of a resting rat is noise clipped at zero, i.e. always positive;
+        integrated over the pauses (half of a session) it is metres of spurious travel. 0: off (the paper).
+      heading_filter_s: time constant (s) of a causal low-pass of the decoded direction (an exponential
+        filter of its unit vector, advanced only on moving steps) before it drives the odometry. The
+        paper's vrot = wrap(direction - theta) makes the pose-cell heading copy each decode's noise (10 deg
+        per decode for the oracle, one theta cell); that jitter alone breaks the experience match
+        (`exp_delta_pc` counts theta cells) and doubles the experiences. 0: raw directions (the paper).
+      position_fusion_s: time constant (s) of a complementary filter that fuses the decoded positions with
+        the decoded odometry (world frame: filtered heading and speed): each step the estimate moves by the
+        odometry and then a fraction 1 - exp(-dt / this) of the way to the decode. It has no lag while the
+        rat runs (the odometry carries it) and the noise of ~(2 this / dt) decodes averaged. The view cells
+        match on it and the loop-closure offsets (`decode_offsets`) are measured on it. 0: off.
     View cells
-      match_median: view cells see the per-axis median of the last this-many decoded positions (causal),
-        not each raw decode (1: raw, as in the paper). With decodes as noisy as the match distance a
-        single stray decode otherwise jumps to a cell 10-15 cm away and back, adding two wrong map links.
+      match_median: view cells see the per-axis median of the last this-many decoded positions (causal,
+        before the fusion), not each raw decode (1: raw). The median lags a running rat by
+        (this - 1) / 2 steps, so it is off by default now that the fusion removes the noise without lag.
       match_distance_m: a decode within this distance (m) of a view cell's decoded position re-activates it
         (the paper's 20 px, about 58 mm).
       inject_energy: E0 in OpenRatSLAM's injection E0 * (30 - exp(1.2 * decay)) / 30.
       active_decay: added to a view cell's decay each step it stays the active cell.
       restore: subtracted from every view cell's decay each step (floor: active_decay).
-      exclude_recent: the this-many most recently created view cells still match but inject no energy and
-        do not count as loop closures (OpenRatSLAM uses 10), so re-seeing the place just left is not a
-        loop closure.
+      exclude_recent: the this-many most recently created view cells (other than the active one) cannot be
+        matched, inject no energy and do not count as loop closures (OpenRatSLAM uses 10), so re-seeing the
+        place just left is not a loop closure.
+      recent_max_age_s: a cell stops being recent once older than this (s). A camera makes templates all the time,
+        so OpenRatSLAM's newest 10 are always the last moments; position templates stop being made once
+        the maze is covered, and the newest 10 can then be minutes old: a return to the places they cover
+        could never close, and the active cell was dragged 20-30 cm along them, making links that join
+        places over 20 cm apart. inf: count only (OpenRatSLAM).
       keep_active_cell: the active cell keeps being re-activated while a decode stays within its match
         distance, even if another cell is nearer (hysteresis). Decode noise then cannot flip between
         neighbouring cells; every such flip would add a map link measured from a premature switch, and
@@ -49,6 +68,11 @@ class RatSLAMConfig:
         at it. A position template matches anywhere within match_distance_m, mostly as the rat enters its
         radius, so OpenRatSLAM's exact snap (False) makes loop-closure links too short, and relaxation
         then shrinks the map. This is the position analogue of OpenRatSLAM's template rotation offset.
+      link_averaging: every later transition between two linked experiences (either way) is another
+        measurement of their link: fold it into the link's running mean, and weight each link in the
+        relaxation by its number of measurements. OpenRatSLAM (False) keeps the first measurement only,
+        so the map is the first lap's dead reckoning plus the few links that close loops, however often
+        the rat runs the maze; averaging makes each lap refine it.
       correction: fraction of each link's error removed per iteration (OpenRatSLAM's 0.5).
       final_relax_loops: extra iterations once the stream ends (only when relax_loops > 0), so the
         returned map is the settled one.
@@ -65,17 +89,22 @@ class RatSLAMConfig:
     inh_sigma: float = 2.0
     global_inhibition: float = 2e-5
     centre_window: int = 3
-    match_median: int = 5
+    still_speed_mps: float = 0.04
+    heading_filter_s: float = 0.05
+    position_fusion_s: float = 0.5
+    match_median: int = 1
     match_distance_m: float = 0.058
     inject_energy: float = 0.15
     active_decay: float = 1.0
     restore: float = 0.05
     exclude_recent: int = 10
+    recent_max_age_s: float = 2.0
     keep_active_cell: bool = True
     loop_closure: bool = True
     inject_current_heading: bool = True
     exp_delta_pc: float = 2.0
     decode_offsets: bool = True
+    link_averaging: bool = True
     relax_loops: int = 10
     correction: float = 0.5
     final_relax_loops: int = 200
@@ -103,7 +132,8 @@ class RatSLAMConfig:
         if not isinstance(self.match_median, int) or self.match_median < 1:
             raise ValueError(f"RatSLAMConfig.match_median must be an int >= 1, got {self.match_median!r}")
         non_negative = ("global_inhibition", "inject_energy", "active_decay", "restore", "centre_window",
-                        "exclude_recent", "relax_loops", "final_relax_loops")
+                        "exclude_recent", "relax_loops", "final_relax_loops", "still_speed_mps", "heading_filter_s",
+                        "position_fusion_s", "recent_max_age_s")
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ValueError(f"RatSLAMConfig.{name} must be >= 0, got {getattr(self, name)!r}")
@@ -114,8 +144,12 @@ class RatSLAMConfig:
 
     @classmethod
     def paper(cls, **overrides) -> "RatSLAMConfig":
-        """The BrainSLAM paper's system: no experience-map relaxation."""
-        return replace(cls(relax_loops=0, final_relax_loops=0), **overrides)
+        """The BrainSLAM paper's system: no experience-map relaxation, raw decoded speed and direction as
+        odometry, no position fusion, count-only recency, first-measurement links (the 5-decode median, hysteresis, decode offsets
+        and current-heading injection stay, as before)."""
+        base = cls(relax_loops=0, final_relax_loops=0, still_speed_mps=0.0, heading_filter_s=0.0,
+                   position_fusion_s=0.0, match_median=5, recent_max_age_s=float("inf"), link_averaging=False)
+        return replace(base, **overrides)
 
     @classmethod
     def no_loop_closure(cls, **overrides) -> "RatSLAMConfig":

@@ -8,11 +8,14 @@ experience in the map frame. Each step, with the active view cell V and the pose
     and make it current (a loop closure); otherwise create a new experience;
   - else stay.
 A new experience sits at the current experience plus the accumulated odometry. On a loop closure the rat
-is placed at the matched experience plus an offset (`ExperienceMap._close_loop`). A link stores the distance,
-the heading relative to its source's facing, the facing change and the time between them. Relaxation moves
+is placed at the matched experience plus an offset (`ExperienceMap._close_loop`). A link stores the target's
+position in its source's frame (reported as distance and heading relative to the source's facing), the
+facing change, the time between them and how many measurements it holds: with `link_averaging` every later
+transition between the same two experiences (either way) is folded into a running mean. Relaxation moves
 both ends of every link towards agreement by `correction` of the error per iteration, the update of
-OpenRatSLAM applied to all links at once (Jacobi) and averaged over each node's links, which keeps it stable
-whatever a node's degree. It only runs while the graph has a cycle with a residual above `RELAX_TOL_M`.
+OpenRatSLAM applied to all links at once (Jacobi) and averaged over each node's links (weighted by their
+measurement counts with `link_averaging`), which keeps it stable whatever a node's degree. It only runs
+after a loop closure or a link update, until the residuals fall below `RELAX_TOL_M`.
 """
 
 from __future__ import annotations
@@ -45,16 +48,18 @@ class ExperienceMap:
         self._step = GrowingArray(dtype=np.int64)
         self._decoded = GrowingArray((3,))  # decode (x m, y m, direction rad) at each experience's creation
         self._src, self._dst = GrowingArray(dtype=np.int64), GrowingArray(dtype=np.int64)
-        self._d, self._heading, self._facing, self._dt = GrowingArray(), GrowingArray(), GrowingArray(), GrowingArray()
+        # each link: target position in the source's frame (m), facing change (rad), time (s), measurements
+        self._lx, self._ly, self._facing, self._dt = GrowingArray(), GrowingArray(), GrowingArray(), GrowingArray()
+        self._count = GrowingArray()
         self._by_view: dict[int, list[int]] = {}
-        self._linked: set[tuple[int, int]] = set()
+        self._linked: dict[tuple[int, int], int] = {}
         self.current = -1
         self._prev_view = -1
         self._since = 0.0
         self.accum = np.zeros(2)
         self.facing = float(facing)
         self._dirty = False
-        self._degree = None
+        self._gain = None
         self.loop_links = 0
 
     def __len__(self) -> int:
@@ -145,18 +150,37 @@ class ExperienceMap:
         self._set_current(e, offset, turn, t)
 
     def _link(self, a: int, b: int, delta, facing_b: float, t: float, closes_loop: bool) -> None:
-        """Link a -> b: b lies at map displacement `delta` (m) from a and faces `facing_b` (rad)."""
-        if (a, b) in self._linked or (b, a) in self._linked:
-            return
+        """Link a -> b: b lies at map displacement `delta` (m) from a and faces `facing_b` (rad).
+
+        A pair already linked (either way) gets no second link; with `link_averaging` the measurement is
+        folded into the link's running mean instead (a b -> a one turned round into a -> b first)."""
         th = self._th.data[a]
-        self._src.append(a)
+        c, s = np.cos(th), np.sin(th)
+        lx, ly = c * delta[0] + s * delta[1], -s * delta[0] + c * delta[1]
+        turn = float(wrap_angle(facing_b - th))
+        k = self._linked.get((a, b))
+        if k is None and (b, a) in self._linked:
+            k = self._linked[(b, a)]
+            c, s = np.cos(turn), np.sin(turn)  # the reverse link is at -R(-turn) (lx, ly), turning by -turn
+            lx, ly, turn = -(c * lx + s * ly), -(-s * lx + c * ly), -turn
+        if k is not None:
+            if self.config.link_averaging:
+                n = self._count.data[k] + 1.0
+                self._lx.data[k] += (lx - self._lx.data[k]) / n
+                self._ly.data[k] += (ly - self._ly.data[k]) / n
+                self._facing.data[k] = float(wrap_angle(self._facing.data[k] + wrap_angle(turn - self._facing.data[k]) / n))
+                self._count.data[k] = n
+                self._gain = None
+                self._dirty = True
+            return
+        self._linked[(a, b)] = self._src.append(a)
         self._dst.append(b)
-        self._d.append(float(np.hypot(delta[0], delta[1])))
-        self._heading.append(float(wrap_angle(np.arctan2(delta[1], delta[0]) - th)))
-        self._facing.append(float(wrap_angle(facing_b - th)))
+        self._lx.append(lx)
+        self._ly.append(ly)
+        self._facing.append(turn)
         self._dt.append(t - self._since)
-        self._linked.add((a, b))
-        self._degree = None
+        self._count.append(1.0)
+        self._gain = None
         if closes_loop:
             self.loop_links += 1
             self._dirty = True
@@ -168,24 +192,24 @@ class ExperienceMap:
         self._since = t
 
     # ---- relaxation ---------------------------------------------------------------------------------------
-    def _relax_operators(self):
-        """Per-topology constants: each link's vector in its source's frame, and each node's share of the
-        correction (correction / number of links at the node)."""
-        if self._degree is None:
-            src, dst = self._src.view, self._dst.view
-            degree = np.bincount(src, minlength=len(self)) + np.bincount(dst, minlength=len(self))
-            self._gain = self.config.correction / np.maximum(degree, 1)
-            d, heading = self._d.view, self._heading.view
-            self._link_xy = np.stack([d * np.cos(heading), d * np.sin(heading)])
-            self._degree = degree
-        return self._gain, self._link_xy
+    def _relax_gain(self) -> np.ndarray:
+        """Each node's share of the correction: correction / (summed weight of the links at the node)."""
+        if self._gain is None:
+            src, dst, w = self._src.view, self._dst.view, self._weights()
+            total = np.bincount(src, w, len(self)) + np.bincount(dst, w, len(self))
+            self._gain = self.config.correction / np.maximum(total, 1.0)
+        return self._gain
+
+    def _weights(self) -> np.ndarray:
+        """(L,) relaxation weight of each link: its number of measurements with `link_averaging`, else 1."""
+        return self._count.view if self.config.link_averaging else np.ones(self._count.size)
 
     def relax(self, loops: int) -> int:
         """Up to `loops` relaxation iterations (stops early once converged); returns how many ran."""
         if loops <= 0 or not self._dirty:
             return 0
-        gain, (lx, ly) = self._relax_operators()
-        src, dst, facing = self._src.view, self._dst.view, self._facing.view
+        gain, weight = self._relax_gain(), self._weights()
+        src, dst, facing, lx, ly = self._src.view, self._dst.view, self._facing.view, self._lx.view, self._ly.view
         n = len(self)
         state = np.stack([self._x.view, self._y.view, self._th.view])  # (3, n)
         x, y, th = state
@@ -201,6 +225,7 @@ class ExperienceMap:
                 self._dirty = False
                 break
             # the source moves towards the error, the target away from it, each by its node's share
+            error *= weight
             for row, e in zip(state, error):
                 row += gain * (np.bincount(src, e, n) - np.bincount(dst, e, n))
             th[:] = wrap_angle(th)
@@ -216,8 +241,9 @@ class ExperienceMap:
             "exp_pc": self._pc.view.copy(), "exp_view_cell": self._vc.view.copy(),
             "exp_step": self._step.view.copy(),
             "link_source": self._src.view.copy(), "link_target": self._dst.view.copy(),
-            "link_distance": self._d.view.copy(), "link_heading": self._heading.view.copy(),
+            "link_distance": np.hypot(self._lx.view, self._ly.view), "link_heading": np.arctan2(self._ly.view, self._lx.view),
             "link_facing": self._facing.view.copy(), "link_time": self._dt.view.copy(),
+            "link_count": self._count.view.astype(np.int64),
         }
 
     def node_xy_theta(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,10 +1,15 @@
 """RatSLAM orchestration: decodes in, per-step estimates and the final experience map out.
 
-Per step i (dt = t[i] - t[i-1], 0 for the first step):
-  odometry      vtrans = speed * dt (m), vrot = wrap(direction - pose-cell heading) (rad), as in the paper;
-  view cells    the decoded position (median of the last `match_median` decodes) re-activates or
-                creates a view cell (energy to inject, if any, at the cell's (x, y) pose in the current
-                heading layer, or at its stored pose);
+Front end (`front_end`, vectorised over the whole stream; dt = t[i] - t[i-1], 0 for the first step):
+  still         decoded speed < `still_speed_mps`: no translation, heading held;
+  heading       the decoded direction low-passed (`filter_heading`, time constant `heading_filter_s`);
+  position      the decoded position (median of the last `match_median` decodes), fused with the odometry
+                (`fuse_positions`, time constant `position_fusion_s`).
+Per step i:
+  odometry      vtrans = speed * dt (m, 0 when still), vrot = wrap(heading - pose-cell heading) (rad), the
+                paper's relative rotation;
+  view cells    the front-end position re-activates or creates a view cell (energy to inject, if any, at the
+                cell's (x, y) pose in the current heading layer, or at its stored pose);
   pose cells    inject, excite / inhibit / normalise, path-integrate by (vtrans / cell size, vrot);
   map           accumulate odometry, create / link / keep an experience, relax the graph.
 The pose bump starts in the grid centre with the first decoded heading, and the map frame starts with the
@@ -21,6 +26,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
+from scipy.signal import lfilter
 from tqdm import tqdm
 
 from ..decodes import Decodes
@@ -44,7 +50,8 @@ class SlamResult:
     start of a return to a known place).
     Experience map (K nodes, L links): exp_x, exp_y (m), exp_theta (rad), exp_pc (K, 3) cells,
     exp_view_cell, exp_step (creation step); link_source, link_target (node ids), link_distance (m),
-    link_heading (rad, relative to the source's facing), link_facing (rad, facing change), link_time (s).
+    link_heading (rad, relative to the source's facing), link_facing (rad, facing change), link_time (s),
+    link_count (measurements averaged into the link).
     View cells (V): vc_xy (V, 2) decoded position (m), vc_pose (V, 3) pose cells, vc_step (creation step).
     n_reseeds: pose-cell re-seeds; n_loop_links: links that closed a loop; timings: seconds per phase.
     """
@@ -73,6 +80,7 @@ class SlamResult:
     link_heading: np.ndarray
     link_facing: np.ndarray
     link_time: np.ndarray
+    link_count: np.ndarray
     vc_xy: np.ndarray
     vc_pose: np.ndarray
     vc_step: np.ndarray
@@ -122,6 +130,69 @@ def causal_median(values: np.ndarray, window: int) -> np.ndarray:
     return np.nanmedian(sliding_window_view(padded, window), axis=1)
 
 
+def step_gain(t: np.ndarray, time_constant_s: float) -> float:
+    """Per-step gain 1 - exp(-dt / time_constant_s) of a first-order filter, dt the median step (s) of the
+    (evenly spaced) decodes; 1 (no filtering) for a time constant of 0 or a single decode."""
+    if time_constant_s <= 0 or len(t) < 2:
+        return 1.0
+    return float(-np.expm1(-np.median(np.diff(t)) / time_constant_s))
+
+
+def _exponential(values: np.ndarray, gain: float, initial) -> np.ndarray:
+    """y[i] = y[i-1] + gain * (values[i] - y[i-1]) along axis 0, starting from y[-1] = initial."""
+    zi = (1.0 - gain) * np.asarray(initial, dtype=np.float64)[None]
+    return lfilter([gain], [1.0, gain - 1.0], values, axis=0, zi=zi)[0]
+
+
+def filter_heading(direction: np.ndarray, moving: np.ndarray, gain: float) -> np.ndarray:
+    """(N,) heading (rad, [-pi, pi]): the unit vector of `direction` (N,) rad low-passed with a per-step gain,
+    advanced on moving steps only and held on the others (before the first moving step: direction[0])."""
+    unit = np.column_stack([np.cos(direction), np.sin(direction)])
+    moving = np.asarray(moving, dtype=bool)
+    if not moving.any():
+        return np.full(len(direction), np.arctan2(unit[0, 1], unit[0, 0]))
+    smooth = _exponential(unit[moving], gain, unit[moving][0])
+    latest = np.cumsum(moving) - 1  # index into smooth of the last moving step so far (-1: none yet)
+    heading = np.arctan2(smooth[latest, 1], smooth[latest, 0])
+    heading[latest < 0] = np.arctan2(unit[0, 1], unit[0, 0])
+    return heading
+
+
+def fuse_positions(xy: np.ndarray, step_xy: np.ndarray, gain: float) -> np.ndarray:
+    """(N, 2) complementary filter of decoded positions xy (N, 2) m with odometry steps step_xy (N, 2) m (the
+    displacement into each step): p[i] = p[i-1] + step_xy[i] + gain * (xy[i] - p[i-1] - step_xy[i]),
+    p[0] = xy[0]. A gain of 1 returns the decodes."""
+    xy = np.asarray(xy, dtype=np.float64)
+    if gain >= 1.0 or len(xy) < 2:
+        return xy.copy()
+    # p[i] = (1 - gain) p[i-1] + u[i], u = gain * xy + (1 - gain) * step_xy: a first-order recursive filter
+    u = gain * xy[1:] + (1.0 - gain) * step_xy[1:]
+    rest = lfilter([1.0], [1.0, gain - 1.0], u, axis=0, zi=(1.0 - gain) * xy[:1])[0]
+    return np.concatenate([xy[:1], rest])
+
+
+@dataclass
+class FrontEnd:
+    """What the back end sees per step (N,): vtrans (m), heading (rad), x, y (m)."""
+
+    vtrans: np.ndarray
+    heading: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+
+
+def front_end(decodes: Decodes, cfg: RatSLAMConfig) -> FrontEnd:
+    """Still detection, heading filter and position fusion (see the module docstring)."""
+    dt = np.diff(decodes.t, prepend=decodes.t[0])
+    moving = decodes.speed >= cfg.still_speed_mps if cfg.still_speed_mps > 0 else np.ones(len(decodes), dtype=bool)
+    vtrans = np.where(moving, decodes.speed, 0.0) * dt
+    heading = filter_heading(decodes.direction, moving, step_gain(decodes.t, cfg.heading_filter_s))
+    xy = np.column_stack([causal_median(decodes.x, cfg.match_median), causal_median(decodes.y, cfg.match_median)])
+    steps = vtrans[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
+    fused = fuse_positions(xy, steps, step_gain(decodes.t, cfg.position_fusion_s))
+    return FrontEnd(vtrans, heading, fused[:, 0], fused[:, 1])
+
+
 def _to_json(d: dict) -> str:
     return json.dumps(d, sort_keys=True)
 
@@ -139,13 +210,12 @@ class RatSLAM:
             raise ValueError("RatSLAM.run needs at least one decode")
         cfg = self.config
         t_all = time.perf_counter()
-        pc = make_pose_cells(cfg, start=(cfg.nx // 2, cfg.ny // 2, decodes.direction[0] / (2 * np.pi / cfg.ntheta)))
+        front = front_end(decodes, cfg)
+        vtrans, x, y, direction = front.vtrans, front.x, front.y, front.heading
+        t = decodes.t
+        pc = make_pose_cells(cfg, start=(cfg.nx // 2, cfg.ny // 2, front.heading[0] / (2 * np.pi / cfg.ntheta)))
         vcells = ViewCells(cfg)
         emap = ExperienceMap(cfg, pc.shape, facing=pc.theta_rad)
-        dt = np.diff(decodes.t, prepend=decodes.t[0])
-        vtrans = decodes.speed * dt
-        x, y = causal_median(decodes.x, cfg.match_median), causal_median(decodes.y, cfg.match_median)
-        direction = decodes.direction
 
         pc_centre = np.zeros((n, 3))
         experience = np.zeros(n, dtype=np.int64)
@@ -162,7 +232,7 @@ class RatSLAM:
         for i in tqdm(range(n), desc="RatSLAM", unit="step", disable=not progress, mininterval=0.5):
             t0 = time.perf_counter()
             vrot = float(wrap_angle(direction[i] - pc.theta_rad))
-            match = vcells.observe(x[i], y[i], pc.centre, i)
+            match = vcells.observe(x[i], y[i], pc.centre, i, t[i])
             t1 = time.perf_counter()
             inject = None
             if match.energy > 0:
@@ -170,7 +240,7 @@ class RatSLAM:
             centre = pc.step(vtrans[i] / cfg.cell_size_m, vrot, inject, match.energy)
             t2 = time.perf_counter()
             emap.on_odometry(vtrans[i], vrot)
-            emap.update(match.cell, centre, i, decodes.t[i], (x[i], y[i]), direction[i])
+            emap.update(match.cell, centre, i, t[i], (x[i], y[i]), direction[i])
             t3 = time.perf_counter()
             emap.relax(relax_loops)
             t4 = time.perf_counter()
