@@ -28,7 +28,7 @@ SCALE = TargetScale(pos_mean=(0.65, 0.85), pos_scale=0.4, speed_mean=0.1, speed_
 TINY = ModelConfig(name="tiny", conv_filters=4, conv_layers=10, mix_filters=8, mix_layers=3, head_units=16)
 SMALL_MINDMAP = FeatureConfig.mindmap(average_samples=25, hop_samples=25, window_frames=8)
 FAST = TrainConfig(steps_per_epoch=10, val_max_windows=64)
-ONE = 1  # torch threads for the tiny models: fastest for them, and immune to busy-waiting on a shared machine
+ONE = 1  # torch threads in these tests: fastest for small models, and immune to OpenMP spinning on a loaded machine
 
 
 @pytest.mark.parametrize("preset", ["cpu", "paper"])
@@ -252,7 +252,7 @@ def test_tiny_training_on_a_generated_session_lowers_the_loss_and_beats_the_shuf
     model_cfg = ModelConfig.cpu()
     _, val = split_validation(feats, cfg.val_fraction)
     val = val[np.linspace(0, len(val) - 1, min(len(val), cfg.val_max_windows)).round().astype(np.int64)]
-    ckpt = fit(feats, tmp_path / "m.pt", model_cfg, cfg, epochs=4, seed=0, progress=False)
+    ckpt = fit(feats, tmp_path / "m.pt", model_cfg, cfg, epochs=4, seed=0, progress=False, threads=ONE)
     torch.manual_seed(0)
     untrained = Decoder(model_cfg, feats.window_shape, TargetScale(**ckpt["target_scale"]))
     before = evaluate_loss(untrained, feats, val, cfg)["total"]
