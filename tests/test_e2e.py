@@ -1,0 +1,69 @@
+"""End to end on generated sessions: python -m synth.generate, then brainslam-ti map (CNN and oracle).
+
+The oracle bounds are the project's targets for the SLAM back end (issue: `brainslam-ti map`).
+"""
+
+import csv
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from brainslam_ti.cli import main as cli
+from synth.generate import main as generate
+
+
+@pytest.fixture(scope="module")
+def short_session(tmp_path_factory):
+    path = tmp_path_factory.mktemp("e2e") / "short.h5"
+    assert generate(["--out", str(path), "--minutes", "4", "--seed", "11", "--quiet"]) == 0
+    return path
+
+
+@pytest.fixture(scope="module")
+def oracle_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("e2e_oracle")
+    session = root / "ten.h5"
+    assert generate(["--out", str(session), "--minutes", "10", "--seed", "5", "--quiet"]) == 0
+    out = root / "map"
+    assert cli(["map", str(session), "--out", str(out), "--decoder", "oracle", "--quiet"]) == 0
+    return out
+
+
+def test_cnn_map_beats_shuffled_control_and_writes_outputs(short_session, tmp_path):
+    out = tmp_path / "cnn"
+    assert cli(["map", str(short_session), "--out", str(out), "--epochs", "2", "--quiet"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    table = metrics["source"]["table"]
+    cnn, shuffled = table["cnn"], table["shuffled"]
+    assert cnn["location_mae_cm"] < shuffled["location_mae_cm"]
+    assert (out / "model.pt").exists()
+    with open(out / "decodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == metrics["steps"] and float(rows[-1]["t"]) > float(rows[0]["t"])
+    for name in ("map.png", "map_raw.png", "report.png"):
+        assert cv2.imread(str(out / name)) is not None
+
+
+def test_oracle_slam_meets_its_bounds(oracle_run):
+    modes = json.loads((oracle_run / "metrics.json").read_text())["modes"]
+    improved, paper, ablation = modes["improved"], modes["paper"], modes["no_loop_closure"]
+    assert improved["trajectory"]["mae_cm"] < 5.0
+    assert improved["trajectory"]["mae_cm"] < 0.5 * ablation["trajectory"]["mae_cm"]  # the loop-closure gain
+    assert improved["links"]["erroneous"] == 0
+    assert abs(improved["trajectory"]["scale_factor"] - 1) < 0.03
+    assert improved["loop_closure"]["precision"] > 0.95
+    assert paper["trajectory"]["mae_cm"] > 0  # the paper mode is reported beside it
+
+
+def test_oracle_map_pictures(oracle_run):
+    image = cv2.imread(str(oracle_run / "map.png"))
+    h, w, _ = image.shape
+    assert h > 500 and w > 400 and image.std() > 20
+    skeleton = np.all(image == (200, 200, 200), axis=2)
+    assert skeleton.mean() > 0.01  # the true skeleton is drawn
+    nodes = (image[:, :, 2] > 150) & (image[:, :, 0] < 80) & (image[:, :, 1] < 80)
+    assert nodes.sum() > 100  # experience nodes are drawn
+    report = cv2.imread(str(oracle_run / "report.png"))
+    assert report.shape[0] > 500 and report.std() > 10
