@@ -62,7 +62,9 @@ class RatSLAMConfig:
     Experience map
       exp_delta_pc: pose-cell distance (cells, x/y/theta together) beyond which the current view cell's
         experiences no longer match and a new experience is made.
-      relax_loops: graph-relaxation iterations after every step; 0 is the paper's (uncorrected) map.
+      relax_loops: graph-relaxation iterations after each step that changed the graph's loops (a new
+        loop-closing link, or a re-measured link); 0 is the paper's (uncorrected) map. (Iterating every
+        step while nothing changed cost half the run time and did not change the map's accuracy.)
       decode_offsets: on a loop closure, place the rat at the matched experience plus the offset between
         this decode and the one that experience was made from (position and direction), instead of exactly
         at it. A position template matches anywhere within match_distance_m, mostly as the rat enters its

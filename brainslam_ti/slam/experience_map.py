@@ -14,8 +14,9 @@ facing change, the time between them and how many measurements it holds: with `l
 transition between the same two experiences (either way) is folded into a running mean. Relaxation moves
 both ends of every link towards agreement by `correction` of the error per iteration, the update of
 OpenRatSLAM applied to all links at once (Jacobi) and averaged over each node's links (weighted by their
-measurement counts with `link_averaging`), which keeps it stable whatever a node's degree. It only runs
-after a loop closure or a link update, until the residuals fall below `RELAX_TOL_M`.
+measurement counts with `link_averaging`), which keeps it stable whatever a node's degree. A call runs only
+after a change to the graph's loops (a loop-closing link, or a re-measured link), for at most the given
+iterations (fewer once the residuals fall below `RELAX_TOL_M`).
 """
 
 from __future__ import annotations
@@ -29,10 +30,15 @@ from .viewcells import GrowingArray
 RELAX_TOL_M = 1e-6  # residuals (m, and rad) below this are treated as converged
 
 
+TWO_PI = 2.0 * np.pi
+
+
 def wrap_angle(a):
-    """Angle(s) wrapped to [-pi, pi] (rounding, not %, which is slow on large arrays)."""
+    """Angle(s) wrapped to [-pi, pi] (rounding, not %, which is slow on large arrays; a float stays a float)."""
+    if isinstance(a, float):
+        return a - TWO_PI * round(a / TWO_PI)
     a = np.asarray(a)
-    return a - (2.0 * np.pi) * np.round(a / (2.0 * np.pi))
+    return a - TWO_PI * np.round(a / TWO_PI)
 
 
 class ExperienceMap:
@@ -192,45 +198,51 @@ class ExperienceMap:
         self._since = t
 
     # ---- relaxation ---------------------------------------------------------------------------------------
-    def _relax_gain(self) -> np.ndarray:
-        """Each node's share of the correction: correction / (summed weight of the links at the node)."""
+    def _relax_operators(self):
+        """Per-topology constants: each node's share of the correction (correction / summed weight of its
+        links), repeated for x, y and theta (3n,), the link weights (L,), and the scatter index (6L,) that
+        adds each link's weighted error to its source's x/y/theta rows and subtracts it from its target's."""
         if self._gain is None:
             src, dst, w = self._src.view, self._dst.view, self._weights()
-            total = np.bincount(src, w, len(self)) + np.bincount(dst, w, len(self))
-            self._gain = self.config.correction / np.maximum(total, 1.0)
-        return self._gain
+            n = len(self)
+            total = np.bincount(src, w, n) + np.bincount(dst, w, n)
+            self._gain = np.tile(self.config.correction / np.maximum(total, 1.0), 3)
+            rows = n * np.arange(3)[:, None]
+            self._scatter = np.concatenate([(rows + src).ravel(), (rows + dst).ravel()])
+        return self._gain, self._weights(), self._scatter
 
     def _weights(self) -> np.ndarray:
         """(L,) relaxation weight of each link: its number of measurements with `link_averaging`, else 1."""
         return self._count.view if self.config.link_averaging else np.ones(self._count.size)
 
-    def relax(self, loops: int) -> int:
-        """Up to `loops` relaxation iterations (stops early once converged); returns how many ran."""
-        if loops <= 0 or not self._dirty:
+    def relax(self, loops: int, only_if_changed: bool = True) -> int:
+        """Up to `loops` relaxation iterations (stops early once converged), by default only if the graph's
+        loops changed since the last call; returns how many ran."""
+        if loops <= 0 or (only_if_changed and not self._dirty) or len(self._src.view) == 0:
             return 0
-        gain, weight = self._relax_gain(), self._weights()
+        self._dirty = False  # the next change to the graph starts another round
+        gain, weight, scatter = self._relax_operators()
         src, dst, facing, lx, ly = self._src.view, self._dst.view, self._facing.view, self._lx.view, self._ly.view
         n = len(self)
         state = np.stack([self._x.view, self._y.view, self._th.view])  # (3, n)
-        x, y, th = state
-        error = np.empty((3, src.size))
+        flat = state.reshape(-1)
+        signed = np.empty((2, 3, src.size))  # weighted errors, + for the sources and - for the targets
         done = 0
         while done < loops:
+            th = state[2, src]
             c, s = np.cos(th), np.sin(th)
-            cs, ss = c[src], s[src]
-            error[0] = x[dst] - x[src] - (cs * lx - ss * ly)
-            error[1] = y[dst] - y[src] - (ss * lx + cs * ly)
-            error[2] = wrap_angle(th[dst] - th[src] - facing)
+            error = state[:, dst] - state[:, src]
+            error[0] -= c * lx - s * ly
+            error[1] -= s * lx + c * ly
+            error[2] = wrap_angle(error[2] - facing)
             if np.abs(error).max() < RELAX_TOL_M:
-                self._dirty = False
                 break
             # the source moves towards the error, the target away from it, each by its node's share
-            error *= weight
-            for row, e in zip(state, error):
-                row += gain * (np.bincount(src, e, n) - np.bincount(dst, e, n))
-            th[:] = wrap_angle(th)
+            np.multiply(error, weight, out=signed[0])
+            np.negative(signed[0], out=signed[1])
+            flat += gain * np.bincount(scatter, signed.reshape(-1), 3 * n)
             done += 1
-        self._x.data[:n], self._y.data[:n], self._th.data[:n] = state
+        self._x.data[:n], self._y.data[:n], self._th.data[:n] = state[0], state[1], wrap_angle(state[2])
         return done
 
     # ---- read-out -----------------------------------------------------------------------------------------

@@ -261,7 +261,7 @@ class RatSLAM:
 
         t5 = time.perf_counter()
         if cfg.relax_loops > 0:
-            emap.relax(cfg.final_relax_loops)
+            emap.relax(cfg.final_relax_loops, only_if_changed=False)
         spent["relaxation_s"] += time.perf_counter() - t5
         ex, ey, eth = emap.node_xy_theta()
         th = eth[experience]
