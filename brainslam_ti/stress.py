@@ -125,7 +125,7 @@ def _normalise(params: dict) -> dict:
 
 
 def parse_grid(text: str, oracle_stream: bool = True) -> tuple[list[Cell], int]:
-    """Cells (the baseline first) and repeats of a TOML grid. For a stream that already carries decoder noise (oracle_stream=False)
+    """Cells (the baseline with and without relaxation first) and repeats of a TOML grid. For a stream that already carries decoder noise (oracle_stream=False)
     the baseline's noise keys are dropped, so the baseline is the stream as it is."""
     doc = tomllib.loads(text)
     repeats = int(doc.get("repeats", 3))
@@ -134,8 +134,9 @@ def parse_grid(text: str, oracle_stream: bool = True) -> tuple[list[Cell], int]:
         for k in ("pos_noise_m", "speed_noise_mps", "direction_noise_deg", "direction_noise_rad"):
             baseline.pop(k, None)
     baseline = _normalise(baseline)
-    cells: list[Cell] = [Cell("baseline", baseline)]
-    seen = {cells[0].key}
+    # the baseline with and without relaxation, so each series is judged against its own
+    cells: list[Cell] = [Cell("baseline", baseline), Cell("baseline", {**baseline, "relax": not baseline.get("relax", True)})]
+    seen = {c.key for c in cells}
     for i, sweep in enumerate(doc.get("sweep", [])):
         sweep = dict(sweep)
         name = str(sweep.pop("name", f"sweep{i}"))
@@ -147,7 +148,7 @@ def parse_grid(text: str, oracle_stream: bool = True) -> tuple[list[Cell], int]:
             if cell.key not in seen:
                 seen.add(cell.key)
                 cells.append(cell)
-    if len(cells) == 1:
+    if len(cells) == 2:
         raise ValueError("the grid has no [[sweep]] tables")
     return cells, repeats
 

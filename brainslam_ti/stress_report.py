@@ -9,9 +9,11 @@ from pathlib import Path
 import numpy as np
 
 #: A cell "breaks" when its mean SLAM MAE exceeds max(BREAK_MAE_FACTOR x baseline, baseline + BREAK_MAE_CM),
-#: or it makes erroneous links, or loop-closure precision drops below BREAK_PRECISION.
+#: or it makes on average at least BREAK_LINKS more erroneous links than the baseline, or loop-closure
+#: precision drops below BREAK_PRECISION.
 BREAK_MAE_FACTOR = 2.0
 BREAK_MAE_CM = 10.0
+BREAK_LINKS = 1.0
 BREAK_PRECISION = 0.9
 
 _METRICS = ("mae_cm", "scale_factor", "precision", "recall", "erroneous_links", "runtime_s", "decoded_mae_cm")
@@ -52,12 +54,41 @@ def _varying(entries: list[dict]) -> list[str]:
     return [k for k in keys if len({repr(e["params"][k]) for e in entries}) > 1]
 
 
-def breaks(entry: dict, baseline_mae: float) -> list[str]:
-    """Reasons a cell counts as broken (empty list: it holds)."""
+def _label(axis: str) -> str:
+    """Axis name as reported (cm, degrees)."""
+    return {"pos_noise_m": "position noise", "outlier_frac": "outliers", "bias_m": "slow bias",
+            "alias_radius_m": "aliasing radius", "speed_gain": "speed gain", "speed_noise_mps": "speed noise",
+            "direction_noise_rad": "direction noise", "drop_frac": "dropped windows",
+            "match_distance_m": "match distance", "grid": "pose grid"}.get(axis, axis)
+
+
+def _value(axis: str, v) -> str:
+    """A value in report units: cm for metres, degrees for radians, % for fractions."""
+    if isinstance(v, bool) or isinstance(v, str) and v in ("True", "False"):
+        return "on" if v in (True, "True") else "off"
+    x = _num(v)
+    if axis.endswith("_rad"):
+        return f"{np.degrees(x):.0f} deg"
+    if axis.endswith("_mps"):
+        return f"{100 * x:g} cm/s"
+    if axis.endswith("_m"):
+        return f"{100 * x:g} cm"
+    if axis.endswith("_frac") or axis == "speed_gain":
+        return f"{100 * x:+g} %" if axis == "speed_gain" else f"{100 * x:g} %"
+    return f"{x:g}"
+
+
+def _show(params: dict) -> str:
+    return ", ".join(f"{_label(k)} {_value(k, v)}" for k, v in params.items())
+
+
+def breaks(entry: dict, base: dict) -> list[str]:
+    """Reasons a cell counts as broken against the baseline entry (empty list: it holds)."""
     why = []
+    baseline_mae = base["mae_cm"]
     if entry["mae_cm"] > max(BREAK_MAE_FACTOR * baseline_mae, baseline_mae + BREAK_MAE_CM):
         why.append(f"MAE {entry['mae_cm']:.0f} cm")
-    if entry["erroneous_links"] > 0:
+    if entry["erroneous_links"] >= base["erroneous_links"] + BREAK_LINKS:
         why.append(f"{entry['erroneous_links']:.1f} erroneous links")
     if entry["precision"] < BREAK_PRECISION:
         why.append(f"closure precision {entry['precision']:.2f}")
@@ -74,14 +105,25 @@ def write_report(rows: list[dict], cells: list, out_dir: Path) -> None:
     entries = aggregate(rows, cells)
     if not entries:
         return
-    base = [e for e in entries if e["sweep"] == "baseline"]
-    baseline_mae = base[0]["mae_cm"] if base else min(e["mae_cm"] for e in entries)
-    lines = ["# Stress bench summary", "",
-             f"Baseline SLAM MAE {baseline_mae:.1f} cm (decoded positions alone: "
-             f"{base[0]['decoded_mae_cm']:.1f} cm)." if base else "", "",
+    found = [e for e in entries if e["sweep"] == "baseline"] or [min(entries, key=lambda e: e["mae_cm"])]
+    bases = {e["params"].get("relax", True): e for e in found}
+
+    def base_for(entry: dict) -> dict:
+        return bases.get(entry["params"].get("relax", True), found[0])
+
+    base = found[0]
+    baseline_mae = base["mae_cm"]
+    lines = ["# Stress bench summary", ""]
+    for b in found:
+        lines.append(f"Baseline ({_show(b['params'])}): SLAM MAE {b['mae_cm']:.1f} cm, {b['erroneous_links']:.1f} "
+                     f"erroneous links, closure precision {b['precision']:.3f} (decoded positions alone: "
+                     f"{b['decoded_mae_cm']:.1f} cm).")
+    lines += ["",
              f"A configuration breaks when its mean MAE exceeds max({BREAK_MAE_FACTOR:g} x baseline, baseline + "
-             f"{BREAK_MAE_CM:g} cm), it makes erroneous links (> 20 cm apart in truth), or loop-closure precision "
-             f"falls below {BREAK_PRECISION:g}. Means over repeats.", ""]
+             f"{BREAK_MAE_CM:g} cm), it makes on average {BREAK_LINKS:g} or more erroneous links (joining places > 20 cm "
+             f"apart in truth) than the baseline, or loop-closure precision falls below {BREAK_PRECISION:g}. Each series "
+             "is judged against the baseline with the same relaxation setting; means over repeats; the break point "
+             "is the value nearest the baseline at which the map breaks.", ""]
     sweeps = defaultdict(list)
     for e in entries:
         sweeps[e["sweep"]].append(e)
@@ -101,13 +143,18 @@ def write_report(rows: list[dict], cells: list, out_dir: Path) -> None:
                 ax[0].errorbar(x, [e["mae_cm"] for e in sub], yerr=[e["mae_cm_sd"] for e in sub], marker="o", capsize=3, label=label)
                 ax[1].plot(x, [e["precision"] for e in sub], marker="o", label=f"precision ({label})")
                 ax[1].plot(x, [e["recall"] for e in sub], marker="s", ls="--", label=f"recall ({label})")
-                broken = [(e["params"][axis], breaks(e, baseline_mae)) for e in sub]
-                first = next(((v, why) for v, why in broken if why), None)
-                values = ", ".join(f"{e['mae_cm']:.1f}" for e in sub)
+                values = ", ".join(f"{_value(axis, e['params'][axis])}: {e['mae_cm']:.1f}" for e in sub)
+                if isinstance(sub[0]["params"][axis], bool):
+                    lines.append(f"- **{_label(axis)}** ({label}): MAE (cm) {values}.")
+                    continue
+                ref = _num(base["params"].get(axis, 0.0))
+                nearest_first = sorted(sub, key=lambda e: abs(_num(e["params"][axis]) - ref))
+                first = next((e for e in nearest_first if breaks(e, base_for(e))), None)
                 if first:
-                    lines.append(f"- **{axis}** ({label}): MAE {values} cm at {x}; breaks at {first[0]} ({'; '.join(first[1])}).")
+                    lines.append(f"- **{_label(axis)}** ({label}): MAE (cm) {values}; breaks at "
+                                 f"{_value(axis, first['params'][axis])} ({'; '.join(breaks(first, base_for(first)))}).")
                 else:
-                    lines.append(f"- **{axis}** ({label}): MAE {values} cm at {x}; holds over the whole range.")
+                    lines.append(f"- **{_label(axis)}** ({label}): MAE (cm) {values}; holds over the whole range.")
             ax[0].axhline(baseline_mae, color="0.5", ls=":", label="baseline")
             ax[0].set_xlabel(axis)
             ax[0].set_ylabel("SLAM MAE (cm)")
@@ -144,13 +191,14 @@ def write_report(rows: list[dict], cells: list, out_dir: Path) -> None:
             fig.tight_layout()
             fig.savefig(out_dir / f"heatmap_{name}.png", dpi=80)
             plt.close(fig)
-            bad = [e for e in group if breaks(e, baseline_mae)]
+            bad = [e for e in group if breaks(e, base_for(e))]
             if bad:
-                edge = min(bad, key=lambda e: (_num(e["params"][a]) + _num(e["params"][b])))
-                lines.append(f"- **{a} x {b}**: {len(bad)} of {len(group)} cells break; the mildest broken cell is "
-                             f"{a}={edge['params'][a]}, {b}={edge['params'][b]} ({'; '.join(breaks(edge, baseline_mae))}).")
+                edge = min(bad, key=lambda e: (_num(e["params"][a]) / max(va) + _num(e["params"][b]) / max(vb)))
+                lines.append(f"- **{_label(a)} x {_label(b)}**: {len(bad)} of {len(group)} cells break; the mildest "
+                             f"broken cell is {_label(a)} {_value(a, edge['params'][a])}, {_label(b)} "
+                             f"{_value(b, edge['params'][b])} ({'; '.join(breaks(edge, base_for(edge)))}).")
             else:
-                lines.append(f"- **{a} x {b}**: every cell holds (max MAE {np.nanmax(grid):.1f} cm).")
+                lines.append(f"- **{_label(a)} x {_label(b)}**: every cell holds (max MAE {np.nanmax(grid):.1f} cm).")
         else:
             for e in group:
                 lines.append(f"- {name} {e['params']}: MAE {e['mae_cm']:.1f} cm, precision {e['precision']:.2f}")

@@ -24,10 +24,11 @@ relax = [true, false]
 def test_parse_grid_products_and_units():
     cells, repeats = parse_grid(GRID)
     assert repeats == 1
-    assert [c.sweep for c in cells] == ["baseline"] + ["two_by_two"] * 4
-    assert {(c.params["outlier_frac"], c.params["relax"]) for c in cells[1:]} == {(0.0, True), (0.0, False), (0.2, True), (0.2, False)}
+    assert [c.sweep for c in cells] == ["baseline"] * 2 + ["two_by_two"] * 4
+    assert [c.params["relax"] for c in cells[:2]] == [True, False]  # a baseline for each relaxation setting
+    assert {(c.params["outlier_frac"], c.params["relax"]) for c in cells[2:]} == {(0.0, True), (0.0, False), (0.2, True), (0.2, False)}
     cells, _ = parse_grid('[[sweep]]\ndirection_noise_deg = [90.0]\n')
-    assert cells[1].params["direction_noise_rad"] == pytest.approx(np.pi / 2)
+    assert cells[2].params["direction_noise_rad"] == pytest.approx(np.pi / 2)
     with pytest.raises(ValueError, match="unknown grid axis 'colour'"):
         parse_grid("[[sweep]]\ncolour = [1]\n")
     # a stream with decoder noise keeps no baseline noise
@@ -46,9 +47,9 @@ def test_two_by_two_grid_runs_and_resumes(tmp_path):
     decodes = oracle_decodes(session, clean)
     out = tmp_path / "stress"
     rows = run_stress(decodes, session.maze, out, GRID, jobs=2, progress=False)
-    assert len(rows) == 5
+    assert len(rows) == 6
     first = read(out / "results.csv")
-    assert len(first) == 5
+    assert len(first) == 6
     by = {(r["outlier_frac"], r["relax"]): r for r in first if r["sweep"] == "two_by_two"}
     # outliers must not help: the decoded-position baseline gets much worse with 20 % outliers
     assert float(by[("0.2", "True")]["decoded_mae_cm"]) > 2 * float(by[("0.0", "True")]["decoded_mae_cm"])
@@ -59,5 +60,5 @@ def test_two_by_two_grid_runs_and_resumes(tmp_path):
     (out / "results.csv").write_text("".join(lines[:3]) + lines[3][:20])
     rows = run_stress(decodes, session.maze, out, GRID, jobs=2, progress=False)
     second = read(out / "results.csv")
-    assert len(second) == 5 and len({(r["key"], r["repeat"]) for r in second}) == 5
+    assert len(second) == 6 and len({(r["key"], r["repeat"]) for r in second}) == 6
     assert second[:2] == first[:2]  # finished cells were kept, not redone (runtimes identical)
