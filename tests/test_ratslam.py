@@ -65,55 +65,93 @@ def test_loop_closure_off_gives_pure_odometry(stream, runs):
     r = runs["no_loop_closure"]
     assert np.all(r.vc_created) and np.all(r.loop_closure_step == -1) and not r.vc_injected.any()
     assert not r.revisit.any()
-    # dead reckoning: map displacement per step = speed * dt (the walk never stops) along the accumulated heading
+    # dead reckoning: map displacement per step = the front end's odometry (speed * dt, as the walk never
+    # stops, times the calibrated gain) along the accumulated heading
     step = np.linalg.norm(np.diff(r.map_xy, axis=0), axis=1)
-    np.testing.assert_allclose(step, decodes.speed[1:] * np.diff(decodes.t), rtol=1e-9)
+    front = front_end(decodes, RatSLAMConfig.no_loop_closure())
+    np.testing.assert_allclose(step, front.vtrans[1:], rtol=1e-9)
+    np.testing.assert_allclose(front.vtrans[1:], decodes.speed[1:] * np.diff(decodes.t) * front.odometry_gain[1:])
 
 
 def reference_front_end(decodes, cfg):
-    """The front end written out step by step: still test, heading filter on unit vectors, complementary
-    position filter (the loop that `front_end` vectorises)."""
+    """The front end written out step by step (the loops that `front_end` vectorises): still test, heading
+    filter on unit vectors, outlier test against the odometry-moved median of the recent decodes, running
+    least-squares odometry gain over windows, complementary position filter."""
+    n = len(decodes)
     dt = np.median(np.diff(decodes.t))
     g_head, g_pos = 1 - np.exp(-dt / cfg.heading_filter_s), 1 - np.exp(-dt / cfg.position_fusion_s)
-    vtrans, heading, fused = [], [], []
+    w_out = 2 * int(round(cfg.outlier_window_s / (2 * dt))) + 1
+    w_cal = int(round(cfg.speed_calibration_s / dt))
+    vtrans, heading, odo = np.zeros(n), np.zeros(n), np.zeros((n, 2))
     unit, started = np.array([np.cos(decodes.direction[0]), np.sin(decodes.direction[0])]), False
-    for i in range(len(decodes)):
-        moving = decodes.speed[i] >= cfg.still_speed_mps
-        v = decodes.speed[i] * (decodes.t[i] - decodes.t[i - 1]) if moving and i > 0 else 0.0
-        if moving:
+    for i in range(n):
+        if decodes.speed[i] >= cfg.still_speed_mps:
+            vtrans[i] = decodes.speed[i] * (decodes.t[i] - decodes.t[i - 1]) if i > 0 else 0.0
             new = np.array([np.cos(decodes.direction[i]), np.sin(decodes.direction[i])])
             unit = unit + g_head * (new - unit) if started else new
             started = True
-        h = np.arctan2(unit[1], unit[0])
-        xy = np.array([decodes.x[i], decodes.y[i]])
-        if i == 0:
-            p = xy
-        else:
-            predicted = p + v * np.array([np.cos(h), np.sin(h)])
-            p = predicted + g_pos * (xy - predicted)
-        vtrans.append(v), heading.append(h), fused.append(p)
-    return np.array(vtrans), np.array(heading), np.array(fused)
+        heading[i] = np.arctan2(unit[1], unit[0])
+        odo[i] = vtrans[i] * np.array([np.cos(heading[i]), np.sin(heading[i])])
+    clean = np.zeros((n, 2))
+    for i in range(n):
+        z = np.array([decodes.x[i], decodes.y[i]])
+        moved = [np.array([decodes.x[j], decodes.y[j]]) + odo[j + 1:i + 1].sum(axis=0)
+                 for j in range(max(0, i - w_out + 1), i + 1)]
+        median = np.median(moved, axis=0)
+        clean[i] = median if np.hypot(*(z - median)) > cfg.outlier_gate_m else z
+    gain, num, den = np.ones(n), 0.0, 0.0
+    for i in range(w_cal, n):
+        dz, do = clean[i] - clean[i - w_cal], odo[i - w_cal + 1:i + 1].sum(axis=0)
+        num, den = num + dz @ do / w_cal, den + do @ do / w_cal
+        gain[i] = np.clip((1.0 + num) / (1.0 + den), 0.5, 2.0)
+    fused = np.zeros((n, 2))
+    fused[0] = clean[0]
+    for i in range(1, n):
+        predicted = fused[i - 1] + gain[i] * odo[i]
+        fused[i] = predicted + g_pos * (clean[i] - predicted)
+    return vtrans * gain, heading, fused, gain
 
 
 def test_front_end_matches_a_step_by_step_reference(stream):
     _, decodes = stream
     rng = np.random.default_rng(4)
-    n = 600
+    n = 900
     speed = decodes.speed[:n].copy()
-    speed[100:250] = np.abs(rng.normal(0, 0.02, 150))  # a pause: clipped noise, mostly below 0.04 m/s
+    speed[100:250] = np.abs(rng.normal(0, 0.015, 150))  # a pause: clipped noise, mostly below 0.04 / 1.2 m/s
     direction = decodes.direction[:n] + np.where(speed < 0.04, rng.uniform(-3, 3, n), 0.0)
-    d = Decodes(decodes.t[:n], decodes.x[:n], decodes.y[:n], speed, direction)
+    x = decodes.x[:n].copy()
+    x[300::37] += 0.8  # stray decodes
+    d = Decodes(decodes.t[:n], x, decodes.y[:n], 1.2 * speed, direction)  # and speed decoded 20 % high
     cfg = RatSLAMConfig()
     front = front_end(d, cfg)
-    vtrans, heading, fused = reference_front_end(d, cfg)
+    vtrans, heading, fused, gain = reference_front_end(d, cfg)
+    np.testing.assert_allclose(front.odometry_gain, gain, atol=1e-12)
     np.testing.assert_allclose(front.vtrans, vtrans, atol=1e-15)
     np.testing.assert_allclose(np.angle(np.exp(1j * (front.heading - heading))), 0.0, atol=1e-12)
     np.testing.assert_allclose(np.c_[front.x, front.y], fused, atol=1e-12)
-    still = speed < cfg.still_speed_mps
+    still = speed < cfg.still_speed_mps / 1.2
     assert still[100:250].mean() > 0.9 and not still[:100].any()
     assert np.all(front.vtrans[still] == 0)
     held = np.flatnonzero(still[1:] & still[:-1]) + 1
     np.testing.assert_array_equal(front.heading[held], front.heading[held - 1])  # heading held while still
+    assert 0.75 < gain[-1] < 0.92  # on its way from 1 to 1 / 1.2 (the walk's own speed error is +-10 %)
+
+
+def test_odometry_calibration_recovers_a_speed_gain_error():
+    """A straight back-and-forth walk at 0.3 m/s with speed decoded 25 % high and 3 cm position noise:
+    after a minute the gain is 1 / 1.25 within 2 %; stray decodes 1 m off do not move it."""
+    rng = np.random.default_rng(6)
+    t = np.arange(4000) * 0.032
+    x = 0.65 + 0.6 * np.sin(0.3 / 0.6 * t)  # 0.3 m/s peak, turning at the ends
+    direction = np.where(np.cos(0.5 * t) >= 0, 0.0, np.pi)
+    speed = np.abs(0.3 * np.cos(0.5 * t))
+    noisy_x = x + rng.normal(0, 0.03, len(t))
+    noisy_x[::25] += 1.0
+    d = Decodes(t, noisy_x, rng.normal(0, 0.03, len(t)), 1.25 * speed, direction)
+    front = front_end(d, RatSLAMConfig())
+    assert front.odometry_gain[-1] == pytest.approx(1 / 1.25, rel=0.02)
+    assert np.all(np.abs(front.x - x)[100:] < 0.1)  # every stray decode rejected
+    assert np.all(front_end(d, RatSLAMConfig(speed_calibration_s=0.0)).odometry_gain == 1.0)
 
 
 def test_position_fusion_removes_noise_without_lag():

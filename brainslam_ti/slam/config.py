@@ -29,6 +29,16 @@ class RatSLAMConfig:
         paper's vrot = wrap(direction - theta) makes the pose-cell heading copy each decode's noise (10 deg
         per decode for the oracle, one theta cell); that jitter alone breaks the experience match
         (`exp_delta_pc` counts theta cells) and doubles the experiences. 0: raw directions (the paper).
+      outlier_gate_m, outlier_window_s: a decoded position further than outlier_gate_m (m) from the median
+        of the decodes of the last outlier_window_s (s), each moved forward by the odometry since it, is
+        replaced by that median before the fusion (0: off). A linear filter would follow a stray decode a
+        fraction of the way (a decoder's occasional jump to another arm), a median ignores it.
+      speed_calibration_s: the odometry (decoded speed) is scaled by a causal gain, the least-squares
+        factor between odometry displacement and decoded displacement over windows of this length (s),
+        accumulated over the session so far (0: off). The experience map's scale comes from the odometry
+        alone; this ties it to the decoded positions, which are unbiased: a decoder reading speed 20 %
+        high otherwise makes the map 15 % too large, and 30 deg of heading noise (cos-shortened steps)
+        makes it 10 % too small.
       position_fusion_s: time constant (s) of a complementary filter that fuses the decoded positions with
         the decoded odometry (world frame: filtered heading and speed): each step the estimate moves by the
         odometry and then a fraction 1 - exp(-dt / this) of the way to the decode. It has no lag while the
@@ -93,6 +103,9 @@ class RatSLAMConfig:
     centre_window: int = 3
     still_speed_mps: float = 0.04
     heading_filter_s: float = 0.05
+    outlier_gate_m: float = 0.25
+    outlier_window_s: float = 0.5
+    speed_calibration_s: float = 2.0
     position_fusion_s: float = 0.5
     match_median: int = 1
     match_distance_m: float = 0.058
@@ -135,7 +148,8 @@ class RatSLAMConfig:
             raise ValueError(f"RatSLAMConfig.match_median must be an int >= 1, got {self.match_median!r}")
         non_negative = ("global_inhibition", "inject_energy", "active_decay", "restore", "centre_window",
                         "exclude_recent", "relax_loops", "final_relax_loops", "still_speed_mps", "heading_filter_s",
-                        "position_fusion_s", "recent_max_age_s")
+                        "position_fusion_s", "recent_max_age_s", "outlier_gate_m", "outlier_window_s",
+                        "speed_calibration_s")
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ValueError(f"RatSLAMConfig.{name} must be >= 0, got {getattr(self, name)!r}")
@@ -146,11 +160,12 @@ class RatSLAMConfig:
 
     @classmethod
     def paper(cls, **overrides) -> "RatSLAMConfig":
-        """The BrainSLAM paper's system: no experience-map relaxation, raw decoded speed and direction as
-        odometry, no position fusion, count-only recency, first-measurement links (the 5-decode median, hysteresis, decode offsets
-        and current-heading injection stay, as before)."""
+        """The BrainSLAM paper's system: no experience-map relaxation; the raw decoded speed and direction as
+        odometry, the decoded position as the view cells' input (5-decode median), count-only recency and
+        first-measurement links. (Hysteresis, decode offsets and current-heading injection stay on.)"""
         base = cls(relax_loops=0, final_relax_loops=0, still_speed_mps=0.0, heading_filter_s=0.0,
-                   position_fusion_s=0.0, match_median=5, recent_max_age_s=float("inf"), link_averaging=False)
+                   outlier_gate_m=0.0, speed_calibration_s=0.0, position_fusion_s=0.0, match_median=5,
+                   recent_max_age_s=float("inf"), link_averaging=False)
         return replace(base, **overrides)
 
     @classmethod

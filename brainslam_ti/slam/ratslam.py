@@ -3,8 +3,12 @@
 Front end (`front_end`, vectorised over the whole stream; dt = t[i] - t[i-1], 0 for the first step):
   still         decoded speed < `still_speed_mps`: no translation, heading held;
   heading       the decoded direction low-passed (`filter_heading`, time constant `heading_filter_s`);
-  position      the decoded position (median of the last `match_median` decodes), fused with the odometry
-                (`fuse_positions`, time constant `position_fusion_s`).
+  position      the decoded position (median of the last `match_median` decodes), stray decodes replaced
+                (`reject_outliers`, `outlier_gate_m`);
+  calibration   the speed scaled by the causal gain that best maps odometry onto decoded displacement
+                (`calibrate_odometry`, windows of `speed_calibration_s`);
+  fusion        the position fused with the calibrated odometry (`fuse_positions`, time constant
+                `position_fusion_s`).
 Per step i:
   odometry      vtrans = speed * dt (m, 0 when still), vrot = wrap(heading - pose-cell heading) (rad), the
                 paper's relative rotation;
@@ -158,6 +162,48 @@ def filter_heading(direction: np.ndarray, moving: np.ndarray, gain: float) -> np
     return heading
 
 
+def reject_outliers(xy: np.ndarray, step_xy: np.ndarray, window: int, gate_m: float) -> np.ndarray:
+    """(N, 2) decoded positions xy (N, 2) m with each one further than gate_m (m) from the odometry-compensated
+    causal median of the last `window` decodes replaced by that median. The median is taken over the decodes
+    moved forward by the odometry steps step_xy (N, 2) m since them, so it does not lag a running rat; it
+    ignores fewer than window / 2 stray decodes. A window of 1 or a gate of 0 returns xy."""
+    xy = np.asarray(xy, dtype=np.float64)
+    if window <= 1 or gate_m <= 0 or len(xy) < 2:
+        return xy.copy()
+    travelled = np.cumsum(step_xy, axis=0)
+    reference = travelled + np.column_stack([causal_median(v, window) for v in (xy - travelled).T])
+    far = np.hypot(*(xy - reference).T) > gate_m
+    return np.where(far[:, None], reference, xy)
+
+
+#: Prior of the odometry-gain calibration: a gain of 1 counts as this much summed squared odometry (m^2),
+#: about three 2 s windows of running.
+CALIBRATION_PRIOR_M2 = 1.0
+#: The calibrated gain is kept within [1 / this, this]: a decoder whose speed is off by more is broken.
+CALIBRATION_LIMIT = 2.0
+
+
+def calibrate_odometry(xy: np.ndarray, step_xy: np.ndarray, window: int) -> np.ndarray:
+    """(N,) causal odometry gain: the least-squares factor k with dxy = k * dodo over every window of
+    `window` steps ending so far (dxy: decoded displacement (N, 2) m over the window, dodo: the summed
+    odometry steps step_xy (N, 2) m over it), each window weighted 1 / window so overlapping windows count
+    once, with the prior CALIBRATION_PRIOR_M2 at k = 1, clipped to [1 / CALIBRATION_LIMIT, CALIBRATION_LIMIT].
+
+    Decode noise projects onto the odometry with zero mean, so a speed decoder's gain error (or the
+    shortening that heading noise causes) is measured against the unbiased decoded positions."""
+    n = len(xy)
+    gain = np.ones(n)
+    if window < 1 or n <= window:
+        return gain
+    travelled = np.cumsum(step_xy, axis=0)
+    dxy = xy[window:] - xy[:-window]
+    dodo = travelled[window:] - travelled[:-window]
+    num = np.cumsum(np.sum(dxy * dodo, axis=1)) / window
+    den = np.cumsum(np.sum(dodo * dodo, axis=1)) / window
+    gain[window:] = (CALIBRATION_PRIOR_M2 + num) / (CALIBRATION_PRIOR_M2 + den)
+    return np.clip(gain, 1.0 / CALIBRATION_LIMIT, CALIBRATION_LIMIT)
+
+
 def fuse_positions(xy: np.ndarray, step_xy: np.ndarray, gain: float) -> np.ndarray:
     """(N, 2) complementary filter of decoded positions xy (N, 2) m with odometry steps step_xy (N, 2) m (the
     displacement into each step): p[i] = p[i-1] + step_xy[i] + gain * (xy[i] - p[i-1] - step_xy[i]),
@@ -173,24 +219,31 @@ def fuse_positions(xy: np.ndarray, step_xy: np.ndarray, gain: float) -> np.ndarr
 
 @dataclass
 class FrontEnd:
-    """What the back end sees per step (N,): vtrans (m), heading (rad), x, y (m)."""
+    """What the back end sees per step (N,): vtrans (m), heading (rad), x, y (m), and the odometry gain
+    that vtrans includes."""
 
     vtrans: np.ndarray
     heading: np.ndarray
     x: np.ndarray
     y: np.ndarray
+    odometry_gain: np.ndarray
 
 
 def front_end(decodes: Decodes, cfg: RatSLAMConfig) -> FrontEnd:
-    """Still detection, heading filter and position fusion (see the module docstring)."""
+    """Still detection, heading filter, outlier rejection, odometry calibration and position fusion (see the
+    module docstring)."""
     dt = np.diff(decodes.t, prepend=decodes.t[0])
     moving = decodes.speed >= cfg.still_speed_mps if cfg.still_speed_mps > 0 else np.ones(len(decodes), dtype=bool)
     vtrans = np.where(moving, decodes.speed, 0.0) * dt
     heading = filter_heading(decodes.direction, moving, step_gain(decodes.t, cfg.heading_filter_s))
     xy = np.column_stack([causal_median(decodes.x, cfg.match_median), causal_median(decodes.y, cfg.match_median)])
     steps = vtrans[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
-    fused = fuse_positions(xy, steps, step_gain(decodes.t, cfg.position_fusion_s))
-    return FrontEnd(vtrans, heading, fused[:, 0], fused[:, 1])
+    step_s = float(np.median(dt[1:])) if len(dt) > 1 else 1.0
+    xy = reject_outliers(xy, steps, 2 * int(round(cfg.outlier_window_s / (2 * step_s))) + 1, cfg.outlier_gate_m)
+    window = int(round(cfg.speed_calibration_s / step_s))
+    gain = calibrate_odometry(xy, steps, window) if window > 0 else np.ones(len(decodes))
+    fused = fuse_positions(xy, steps * gain[:, None], step_gain(decodes.t, cfg.position_fusion_s))
+    return FrontEnd(vtrans * gain, heading, fused[:, 0], fused[:, 1], gain)
 
 
 def _to_json(d: dict) -> str:
