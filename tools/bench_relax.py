@@ -4,11 +4,14 @@
    odometry reads 2 % long and turns 0.2 deg/node too far, with a loop-closure link to the first lap's
    node every 10th node from the second lap on. Times `relax(10)` (the vectorised Jacobi update over all
    links; OpenRatSLAM's C++ takes ~3 ms). Target: a few ms.
-2. RatSLAM().run on ~19k steps (10 min of decodes at 31.25 Hz): 20 cycles round the figure-8 with 3 cm
-   position noise and drifting odometry, for the default (relaxation) and paper (none) presets, with the
-   per-phase timings. Target: well under a minute.
+2. RatSLAM().run on ~19k steps (10 min of decodes at 31.25 Hz), for the default (improved) and paper
+   presets, with wall and process CPU time and the per-phase timings, on two streams:
+   - the figure-8 helper walk: 20 cycles at a constant 0.3 m/s, 3 cm position noise, drifting odometry;
+   - generated behaviour (`synth.behaviour`, the generator's own path model: pauses, corner slow-downs,
+     alternating loops; no LFP) with the oracle decoder's default noise (3 cm, 0.02 m/s, 10 deg).
+   Target: <= 6 s per improved run on an idle core (the stress bench's budget).
 
-    python tools/bench_relax.py [--nodes 10000] [--cycles 20]
+    python tools/bench_relax.py [--nodes 10000] [--cycles 20] [--minutes 10]
 """
 
 import argparse
@@ -54,31 +57,57 @@ def bench_relax(nodes, repeats=20):
           f"[target: a few ms; OpenRatSLAM C++ ~3 ms]")
 
 
-def bench_run(cycles):
+def generated_stream(minutes, seed=0):
+    """Decodes from the generator's behaviour model plus the oracle's default noise (at 32 ms steps)."""
+    from brainslam_ti.decodes import Decodes
+    from brainslam_ti.maze import Maze
+    from brainslam_ti.oracle import OracleConfig
+    from synth.behaviour import BehaviourConfig, simulate_behaviour
+
+    rng = np.random.default_rng(seed)
+    oracle = OracleConfig()
+    behaviour = simulate_behaviour(Maze.default(), 60.0 * minutes, BehaviourConfig(), rng)
+    t = np.arange(oracle.step_s, 60.0 * minutes, oracle.step_s)
+    truth = behaviour.state_at(t)
+    pos, speed, direction = truth["pos"], truth["speed"], truth["direction"]
+    return pos, Decodes(
+        t=t, x=pos[:, 0] + rng.normal(0, oracle.pos_noise_m, len(t)), y=pos[:, 1] + rng.normal(0, oracle.pos_noise_m, len(t)),
+        speed=np.maximum(speed + rng.normal(0, oracle.speed_noise_mps, len(t)), 0.0),
+        direction=np.mod(direction + rng.normal(0, oracle.direction_noise_rad, len(t)), 2 * np.pi),
+        ref_x=pos[:, 0], ref_y=pos[:, 1], ref_speed=speed, ref_direction=direction)
+
+
+def bench_run(cycles, minutes):
     from brainslam_ti.slam import RatSLAM, RatSLAMConfig
     from brainslam_ti.slam.synthetic import aligned_mae, figure8_walk, noisy_decodes
 
     t, xy, direction, speed = figure8_walk(cycles)
-    decodes = noisy_decodes(t, xy, direction, speed)
-    print(f"RatSLAM().run: {len(t)} steps ({t[-1] / 60:.1f} min at 31.25 Hz), figure-8 x {cycles}, "
-          f"3 cm position noise")
-    for name, cfg in (("default", RatSLAMConfig()), ("paper", RatSLAMConfig.paper())):
-        start = time.perf_counter()
-        result = RatSLAM(cfg).run(decodes, progress=False)
-        total = time.perf_counter() - start
-        phases = ", ".join(f"{k[:-2]} {v:.2f} s" for k, v in result.timings.items() if k.endswith("_s") and k != "total_s")
-        print(f"  {name:>7}: {total:.2f} s ({1e3 * total / len(t):.3f} ms/step; {phases}); "
-              f"{len(result.exp_x)} experiences, {result.n_loop_links} loop links, "
-              f"map MAE {100 * aligned_mae(result.map_xy, xy):.1f} cm  [target: well under 60 s]")
+    streams = [(f"figure-8 helper x {cycles}, constant 0.3 m/s, 3 cm noise, drifting odometry", xy,
+                noisy_decodes(t, xy, direction, speed)),
+               (f"generated behaviour ({minutes:g} min, pauses), oracle noise", *generated_stream(minutes))]
+    for label, truth, decodes in streams:
+        print(f"RatSLAM().run: {len(decodes)} steps ({decodes.t[-1] / 60:.1f} min at 31.25 Hz), {label}")
+        walls = {}
+        for name, cfg in (("default", RatSLAMConfig()), ("paper", RatSLAMConfig.paper())):
+            cpu, start = time.process_time(), time.perf_counter()
+            result = RatSLAM(cfg).run(decodes, progress=False)
+            walls[name] = time.perf_counter() - start
+            cpu = time.process_time() - cpu
+            phases = ", ".join(f"{k[:-2]} {v:.2f}" for k, v in result.timings.items() if k.endswith("_s") and k != "total_s")
+            print(f"  {name:>7}: {walls[name]:.2f} s wall, {cpu:.2f} s CPU ({1e3 * walls[name] / len(decodes):.3f} ms/step; "
+                  f"{phases} s); {len(result.exp_x)} experiences, {result.n_loop_links} loop links, "
+                  f"map MAE {100 * aligned_mae(result.map_xy, truth):.1f} cm")
+        print(f"  default / paper wall time: {walls['default'] / walls['paper']:.2f}  [target: default <= 6 s on an idle core]")
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--nodes", type=int, default=10_000)
     parser.add_argument("--cycles", type=int, default=20, help="figure-8 cycles for the full run (20 = ~19k steps)")
+    parser.add_argument("--minutes", type=float, default=10.0, help="length of the generated-behaviour stream")
     args = parser.parse_args(argv)
     bench_relax(args.nodes)
-    bench_run(args.cycles)
+    bench_run(args.cycles, args.minutes)
 
 
 if __name__ == "__main__":

@@ -229,9 +229,10 @@ class ExperienceMap:
         signed = np.empty((2, 3, src.size))  # weighted errors, + for the sources and - for the targets
         done = 0
         while done < loops:
-            th = state[2, src]
+            th = state[2].take(src)
             c, s = np.cos(th), np.sin(th)
-            error = state[:, dst] - state[:, src]
+            error = state.take(dst, axis=1)
+            error -= state.take(src, axis=1)
             error[0] -= c * lx - s * ly
             error[1] -= s * lx + c * ly
             error[2] = wrap_angle(error[2] - facing)

@@ -47,6 +47,7 @@ class SlamResult:
     Per step (N,): t (s); pc_centre (N, 3) pose-cell centre in cells (x, y, theta); experience: current
     experience id; map_xy (N, 2) m and map_theta (N,) rad: the current experience's final (relaxed) pose plus
     the odometry accumulated since it; map_xy_online / map_theta_online: the same as known at that step;
+    odometry_gain: the calibrated speed gain (`speed_calibration_s`) in that step's odometry;
     view_cell: active view cell; vc_created: that decode created it; vc_injected: its energy was injected;
     loop_closure_step: for a step that re-activated an existing view cell, the step that created the cell
     (else -1; staying in the active cell counts, so filter by time gap or use `revisit`); revisit: the step
@@ -67,6 +68,7 @@ class SlamResult:
     map_theta: np.ndarray
     map_xy_online: np.ndarray
     map_theta_online: np.ndarray
+    odometry_gain: np.ndarray
     view_cell: np.ndarray
     vc_created: np.ndarray
     vc_injected: np.ndarray
@@ -327,6 +329,7 @@ class RatSLAM:
             t=decodes.t.copy(), pc_centre=pc_centre, experience=experience,
             map_xy=map_xy, map_theta=wrap_angle(th + local[:, 2]),
             map_xy_online=online[:, :2].copy(), map_theta_online=online[:, 2].copy(),
+            odometry_gain=front.odometry_gain,
             view_cell=view_cell, vc_created=created, vc_injected=injected, loop_closure_step=closure,
             revisit=revisit,
             **emap.arrays(),
