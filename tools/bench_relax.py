@@ -70,8 +70,9 @@ def generated_stream(minutes, seed=0):
     t = np.arange(oracle.step_s, 60.0 * minutes, oracle.step_s)
     truth = behaviour.state_at(t)
     pos, speed, direction = truth["pos"], truth["speed"], truth["direction"]
+    noisy = pos + rng.normal(0, oracle.pos_noise_m, pos.shape)
     return pos, Decodes(
-        t=t, x=pos[:, 0] + rng.normal(0, oracle.pos_noise_m, len(t)), y=pos[:, 1] + rng.normal(0, oracle.pos_noise_m, len(t)),
+        t=t, x=noisy[:, 0], y=noisy[:, 1],
         speed=np.maximum(speed + rng.normal(0, oracle.speed_noise_mps, len(t)), 0.0),
         direction=np.mod(direction + rng.normal(0, oracle.direction_noise_rad, len(t)), 2 * np.pi),
         ref_x=pos[:, 0], ref_y=pos[:, 1], ref_speed=speed, ref_direction=direction)
@@ -93,11 +94,14 @@ def bench_run(cycles, minutes):
             result = RatSLAM(cfg).run(decodes, progress=False)
             walls[name] = time.perf_counter() - start
             cpu = time.process_time() - cpu
-            phases = ", ".join(f"{k[:-2]} {v:.2f}" for k, v in result.timings.items() if k.endswith("_s") and k != "total_s")
-            print(f"  {name:>7}: {walls[name]:.2f} s wall, {cpu:.2f} s CPU ({1e3 * walls[name] / len(decodes):.3f} ms/step; "
-                  f"{phases} s); {len(result.exp_x)} experiences, {result.n_loop_links} loop links, "
+            phases = ", ".join(f"{k[:-2]} {v:.2f}" for k, v in result.timings.items()
+                               if k.endswith("_s") and k != "total_s")
+            print(f"  {name:>7}: {walls[name]:.2f} s wall, {cpu:.2f} s CPU "
+                  f"({1e3 * walls[name] / len(decodes):.3f} ms/step; {phases} s); "
+                  f"{len(result.exp_x)} experiences, {result.n_loop_links} loop links, "
                   f"map MAE {100 * aligned_mae(result.map_xy, truth):.1f} cm")
-        print(f"  default / paper wall time: {walls['default'] / walls['paper']:.2f}  [target: default <= 6 s on an idle core]")
+        print(f"  default / paper wall time: {walls['default'] / walls['paper']:.2f}  "
+              f"[target: default <= 6 s on an idle core]")
 
 
 def main(argv=None):

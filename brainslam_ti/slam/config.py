@@ -43,7 +43,8 @@ class RatSLAMConfig:
         the decoded odometry (world frame: filtered heading and speed): each step the estimate moves by the
         odometry and then a fraction 1 - exp(-dt / this) of the way to the decode. It has no lag while the
         rat runs (the odometry carries it) and the noise of ~(2 this / dt) decodes averaged. The view cells
-        match on it and the loop-closure offsets (`decode_offsets`) are measured on it. 0: off.
+        match on it and the loop-closure offsets (`decode_offsets`) are measured on it. 0: off (raw decodes
+        with 3 cm noise, half the match distance, flip between cells every few steps).
     View cells
       match_median: view cells see the per-axis median of the last this-many decoded positions (causal,
         before the fusion), not each raw decode (1: raw). The median lags a running rat by
@@ -56,11 +57,11 @@ class RatSLAMConfig:
       exclude_recent: the this-many most recently created view cells (other than the active one) cannot be
         matched, inject no energy and do not count as loop closures (OpenRatSLAM uses 10), so re-seeing the
         place just left is not a loop closure.
-      recent_max_age_s: a cell stops being recent once older than this (s). A camera makes templates all the time,
-        so OpenRatSLAM's newest 10 are always the last moments; position templates stop being made once
-        the maze is covered, and the newest 10 can then be minutes old: a return to the places they cover
-        could never close, and the active cell was dragged 20-30 cm along them, making links that join
-        places over 20 cm apart. inf: count only (OpenRatSLAM).
+      recent_max_age_s: a cell stops being recent once older than this (s). A camera makes templates all
+        the time, so OpenRatSLAM's newest 10 are always the last moments; position templates stop being
+        made once the maze is covered, and the newest 10 can then be minutes old: a return to the places
+        they cover could never close, and the active cell was dragged 20-30 cm along them, making links
+        that join places over 20 cm apart. inf: count only (OpenRatSLAM).
       keep_active_cell: the active cell keeps being re-activated while a decode stays within its match
         distance, even if another cell is nearer (hysteresis). Decode noise then cannot flip between
         neighbouring cells; every such flip would add a map link measured from a premature switch, and

@@ -174,7 +174,8 @@ class ExperienceMap:
                 n = self._count.data[k] + 1.0
                 self._lx.data[k] += (lx - self._lx.data[k]) / n
                 self._ly.data[k] += (ly - self._ly.data[k]) / n
-                self._facing.data[k] = float(wrap_angle(self._facing.data[k] + wrap_angle(turn - self._facing.data[k]) / n))
+                mean = self._facing.data[k]
+                self._facing.data[k] = float(wrap_angle(mean + wrap_angle(turn - mean) / n))
                 self._count.data[k] = n
                 self._gain = None
                 self._dirty = True
@@ -254,7 +255,8 @@ class ExperienceMap:
             "exp_pc": self._pc.view.copy(), "exp_view_cell": self._vc.view.copy(),
             "exp_step": self._step.view.copy(),
             "link_source": self._src.view.copy(), "link_target": self._dst.view.copy(),
-            "link_distance": np.hypot(self._lx.view, self._ly.view), "link_heading": np.arctan2(self._ly.view, self._lx.view),
+            "link_distance": np.hypot(self._lx.view, self._ly.view),
+            "link_heading": np.arctan2(self._ly.view, self._lx.view),
             "link_facing": self._facing.view.copy(), "link_time": self._dt.view.copy(),
             "link_count": self._count.view.astype(np.int64),
         }

@@ -10,8 +10,8 @@ Front end (`front_end`, vectorised over the whole stream; dt = t[i] - t[i-1], 0 
   fusion        the position fused with the calibrated odometry (`fuse_positions`, time constant
                 `position_fusion_s`).
 Per step i:
-  odometry      vtrans = speed * dt (m, 0 when still), vrot = wrap(heading - pose-cell heading) (rad), the
-                paper's relative rotation;
+  odometry      vtrans = calibrated speed * dt (m, 0 when still), vrot = wrap(heading - pose-cell heading)
+                (rad), the paper's relative rotation;
   view cells    the front-end position re-activates or creates a view cell (energy to inject, if any, at the
                 cell's (x, y) pose in the current heading layer, or at its stored pose);
   pose cells    inject, excite / inhibit / normalise, path-integrate by (vtrans / cell size, vrot);
@@ -266,8 +266,9 @@ class RatSLAM:
         cfg = self.config
         t_all = time.perf_counter()
         front = front_end(decodes, cfg)
-        vtrans, x, y, direction = front.vtrans, front.x, front.y, front.heading
+        vtrans, x, y, heading = front.vtrans, front.x, front.y, front.heading
         t = decodes.t
+        front_s = time.perf_counter() - t_all
         pc = make_pose_cells(cfg, start=(cfg.nx // 2, cfg.ny // 2, front.heading[0] / (2 * np.pi / cfg.ntheta)))
         vcells = ViewCells(cfg)
         emap = ExperienceMap(cfg, pc.shape, facing=pc.theta_rad)
@@ -282,11 +283,12 @@ class RatSLAM:
         closure = np.full(n, -1, dtype=np.int64)
         revisit = np.zeros(n, dtype=bool)
         spent = dict.fromkeys(("view_cells_s", "pose_cells_s", "experience_map_s", "relaxation_s"), 0.0)
+        spent["front_end_s"] = front_s
         relax_loops = cfg.relax_loops
 
         for i in tqdm(range(n), desc="RatSLAM", unit="step", disable=not progress, mininterval=0.5):
             t0 = time.perf_counter()
-            vrot = float(wrap_angle(direction[i] - pc.theta_rad))
+            vrot = float(wrap_angle(heading[i] - pc.theta_rad))
             match = vcells.observe(x[i], y[i], pc.centre, i, t[i])
             t1 = time.perf_counter()
             inject = None
@@ -295,7 +297,7 @@ class RatSLAM:
             centre = pc.step(vtrans[i] / cfg.cell_size_m, vrot, inject, match.energy)
             t2 = time.perf_counter()
             emap.on_odometry(vtrans[i], vrot)
-            emap.update(match.cell, centre, i, t[i], (x[i], y[i]), direction[i])
+            emap.update(match.cell, centre, i, t[i], (x[i], y[i]), heading[i])
             t3 = time.perf_counter()
             emap.relax(relax_loops)
             t4 = time.perf_counter()
