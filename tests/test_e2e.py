@@ -54,6 +54,8 @@ def test_oracle_slam_meets_its_bounds(oracle_run):
     assert improved["links"]["erroneous"] == 0
     assert abs(improved["trajectory"]["scale_factor"] - 1) < 0.03
     assert improved["loop_closure"]["precision"] > 0.95
+    # the moonshot: fusing odometry and loop closure beats the decoded positions themselves
+    assert improved["trajectory"]["mae_cm"] < improved["decoded_positions"]["mae_cm"]
     assert paper["trajectory"]["mae_cm"] > 0  # the paper mode is reported beside it
 
 
