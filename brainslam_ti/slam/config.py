@@ -44,7 +44,9 @@ class RatSLAMConfig:
         odometry and then a fraction 1 - exp(-dt / this) of the way to the decode. It has no lag while the
         rat runs (the odometry carries it) and the noise of ~(2 this / dt) decodes averaged. The view cells
         match on it and the loop-closure offsets (`decode_offsets`) are measured on it. 0: off (raw decodes
-        with 3 cm noise, half the match distance, flip between cells every few steps).
+        with 3 cm noise, half the match distance, flip between cells every few steps). 1 s: the oracle's
+        32 ms decodes do as well with 0.5 s, but 8 Hz decodes with 8-12 cm noise (a CNN) need the longer
+        average (with 0.5 s their map came out twice as far off and 10 % small).
     View cells
       match_median: view cells see the per-axis median of the last this-many decoded positions (causal,
         before the fusion), not each raw decode (1: raw). The median lags a running rat by
@@ -107,7 +109,7 @@ class RatSLAMConfig:
     outlier_gate_m: float = 0.25
     outlier_window_s: float = 0.5
     speed_calibration_s: float = 2.0
-    position_fusion_s: float = 0.5
+    position_fusion_s: float = 1.0
     match_median: int = 1
     match_distance_m: float = 0.058
     inject_energy: float = 0.15
