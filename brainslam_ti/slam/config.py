@@ -46,7 +46,7 @@ class RatSLAMConfig:
         match on it and the loop-closure offsets (`decode_offsets`) are measured on it. 0: off (raw decodes
         with 3 cm noise, half the match distance, flip between cells every few steps). 1 s: the oracle's
         32 ms decodes do as well with 0.5 s, but 8 Hz decodes with 8-12 cm noise (a CNN) need the longer
-        average (with 0.5 s their map came out twice as far off and 10 % small).
+        average (with 0.5 s their map came out nearly twice as far off and 12 % small).
     View cells
       match_median: view cells see the per-axis median of the last this-many decoded positions (causal,
         before the fusion), not each raw decode (1: raw). The median lags a running rat by
