@@ -32,6 +32,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from .atomic import default_mode
 from .maze import Maze, MazeError
 
 FORMAT_NAME = "brainslam-ti-session"
@@ -368,6 +369,7 @@ class SessionWriter:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
         os.close(fd)
+        os.chmod(tmp, default_mode())
         self._tmp = Path(tmp)
         self._file = h5py.File(tmp, "w")
         self._written = 0

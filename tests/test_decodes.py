@@ -24,3 +24,17 @@ def test_bad_streams_rejected(tmp_path):
     (tmp_path / "bad.csv").write_text("t,x,y\n1,2,3\n")
     with pytest.raises(ValueError, match="lacks column"):
         Decodes.from_csv(tmp_path / "bad.csv")
+
+
+def test_atomic_files_get_normal_permissions(tmp_path):
+    import os
+    import stat
+
+    from brainslam_ti.atomic import atomic_path, default_mode
+
+    with atomic_path(tmp_path / "f.txt") as tmp:
+        tmp.write_text("x")
+    assert stat.S_IMODE(os.stat(tmp_path / "f.txt").st_mode) == default_mode()
+    with open(tmp_path / "plain.txt", "w") as f:
+        f.write("y")
+    assert default_mode() == stat.S_IMODE(os.stat(tmp_path / "plain.txt").st_mode)
