@@ -28,7 +28,9 @@ class RatSLAMConfig:
         filter of its unit vector, advanced only on moving steps) before it drives the odometry. The
         paper's vrot = wrap(direction - theta) makes the pose-cell heading copy each decode's noise (10 deg
         per decode for the oracle, one theta cell); that jitter alone breaks the experience match
-        (`exp_delta_pc` counts theta cells) and doubles the experiences. 0: raw directions (the paper).
+        (`exp_delta_pc` counts theta cells): 300 experiences instead of 180 on a 10-min session (without
+        the position fusion and link averaging it also made the map 10 % small). 0: raw directions (the
+        paper).
       outlier_gate_m, outlier_window_s: a decoded position further than outlier_gate_m (m) from the median
         of the decodes of the last outlier_window_s (s), each moved forward by the odometry since it, is
         replaced by that median before the fusion (0: off). A linear filter would follow a stray decode a
