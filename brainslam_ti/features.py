@@ -23,8 +23,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +31,7 @@ import numpy as np
 from scipy.ndimage import binary_dilation, gaussian_filter1d
 from tqdm import tqdm
 
+from .atomic import atomic_path
 from .maze import Maze, direction_class, travel_direction_speed
 from .session import Session, Tracking
 from .wavelets import auto_chunk_samples, band_frequencies, chunk_bounds, log_power_frames, wavelet_pad_samples
@@ -387,28 +386,20 @@ _LABELS = ("x", "y", "speed", "direction", "valid")
 
 def save_features(features: Features, path: str | Path) -> Path:
     """Write features to an HDF5 file atomically (temporary file + rename)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["cache_version"] = CACHE_VERSION
-            f.attrs["config"] = json.dumps(features.config.to_dict())
-            f.attrs["fs"] = features.fs
-            f.attrs["channel_names"] = json.dumps(features.channel_names)
-            f.attrs["split_time"] = features.split_time
-            f.attrs["session_hash"] = features.session_hash
-            for name in _ARRAYS:
-                f.create_dataset(name, data=getattr(features, name))
-            for name in _LABELS:
-                f.create_dataset(f"labels/{name}", data=getattr(features.labels, name))
-            for name, value in (features.truth or {}).items():
-                f.create_dataset(f"truth/{name}", data=value)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs["cache_version"] = CACHE_VERSION
+        f.attrs["config"] = json.dumps(features.config.to_dict())
+        f.attrs["fs"] = features.fs
+        f.attrs["channel_names"] = json.dumps(features.channel_names)
+        f.attrs["split_time"] = features.split_time
+        f.attrs["session_hash"] = features.session_hash
+        for name in _ARRAYS:
+            f.create_dataset(name, data=getattr(features, name))
+        for name in _LABELS:
+            f.create_dataset(f"labels/{name}", data=getattr(features.labels, name))
+        for name, value in (features.truth or {}).items():
+            f.create_dataset(f"truth/{name}", data=value)
+    return Path(path)
 
 
 def load_features(path: str | Path) -> Features:

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..atomic import atomic_path
 from ..decodes import Decodes
 from ..features import FeatureConfig, Features, compute_features, session_file
 from ..session import Session
@@ -91,17 +90,9 @@ def write_decodes_csv(decodes: Decodes, path: str | Path) -> Path:
 
 def write_json(obj: dict, path: str | Path) -> Path:
     """Write a JSON-able dict atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2))
+    return Path(path)
 
 
 def _session_maze(session: Session | str | Path):
