@@ -424,9 +424,8 @@ def load_features(path: str | Path) -> Features:
 
 # ---- the pipeline -----------------------------------------------------------------------------------
 def session_file(session: Session) -> Path | None:
-    """The file an open Session was loaded from, or None for a session built in memory."""
-    handle = getattr(session, "_file", None)
-    return Path(handle.filename) if handle is not None else None
+    """The file a Session was loaded from (`Session.path`), or None for a session built in memory."""
+    return session.path
 
 
 def build_features(session: Session, cfg: FeatureConfig, progress: bool = True, session_hash: str = "") -> Features:

@@ -119,6 +119,7 @@ class Session:
     attrs: dict[str, Any] = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)
     _file: h5py.File | None = field(default=None, repr=False)
+    _path: Path | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if not self.channel_names and getattr(self.lfp, "ndim", 0) == 2:
@@ -139,6 +140,11 @@ class Session:
     @property
     def duration_s(self) -> float:
         return self.n_samples / self.fs
+
+    @property
+    def path(self) -> Path | None:
+        """The file this session was loaded from (kept after `close()`), or None for one built in memory."""
+        return self._path
 
     @property
     def has_truth(self) -> bool:
@@ -291,6 +297,7 @@ class Session:
             attrs=meta,
             missing=missing,
             _file=f,
+            _path=path,
             **arrays,
         )
 
