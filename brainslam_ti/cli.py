@@ -22,6 +22,12 @@ def _add_session_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_run_args(p: argparse.ArgumentParser, seed_help: str) -> None:
+    """--seed (what it seeds is `seed_help`) and --quiet."""
+    p.add_argument("--seed", type=int, default=0, help=f"{seed_help} (default 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
 def _open(args: argparse.Namespace) -> Session:
     return Session.load(args.session, fs=args.fs, metres_per_unit=args.metres_per_unit)
 
@@ -61,7 +67,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     with _open(args) as session:
         ckpt = train_decoder(session, args.out, preset=args.preset, epochs=args.epochs, minutes=args.minutes,
-                             seed=args.seed, progress=not args.quiet, features=args.features)
+                             seed=args.seed, progress=not args.quiet, features=args.features, threads=args.threads)
     print(f"model written to {args.out} (best epoch {ckpt['best_epoch']}, {ckpt['elapsed_s'] / 60:.1f} min of training)")
     return 0
 
@@ -72,7 +78,8 @@ def cmd_decode(args: argparse.Namespace) -> int:
     if not args.model.exists():
         raise FileNotFoundError(f"model {args.model} does not exist")
     with _open(args) as session:
-        run_decode(session, args.model, args.out, segment=args.segment, seed=args.seed, progress=not args.quiet)
+        run_decode(session, args.model, args.out, segment=args.segment, table_path=args.table, plots=not args.no_plots,
+                   seed=args.seed, progress=not args.quiet)
     print(f"decodes written to {args.out}")
     return 0
 
@@ -146,8 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="window preset: mindmap (64 frames of 250-sample power) or paper (64 raw samples); default mindmap")
     p.add_argument("--epochs", type=int, default=None, help="epochs to train (default: the preset's)")
     p.add_argument("--minutes", type=float, default=None, help="stop after this much training time, minutes")
-    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: the machine's cores)")
+    _add_run_args(p, "seed of weights, batches and noise")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser(
@@ -161,8 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", type=Path, required=True, help="checkpoint from brainslam-ti train")
     p.add_argument("--out", type=Path, required=True, help="decodes CSV to write")
     p.add_argument("--segment", choices=("test", "all"), default="test", help="windows to decode (default test)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the shuffled control (default 0)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--table", type=Path, default=None, help="decoder table JSON to write (default: OUT's stem + .table.json)")
+    p.add_argument("--no-plots", action="store_true", help="skip the direction-histogram and position PNGs")
+    _add_run_args(p, "seed of the shuffled control")
     p.set_defaults(func=cmd_decode)
 
     p = sub.add_parser(
@@ -179,7 +187,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cnn: the trained decoder; oracle: the session's ground truth plus --oracle-noise (default cnn)")
     p.add_argument("--oracle-noise", default="pos=0.03,speed=0.02,dir=10",
                    help="oracle noise s.d.: pos in m, speed in m/s, dir in degrees (default pos=0.03,speed=0.02,dir=10)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the oracle noise (default 0)")
     p.add_argument("--segment", choices=("test", "all"), default=None,
                    help="decode the test 20 %% or the whole session (default: test for cnn, all for oracle)")
     p.add_argument("--mode", choices=("improved", "paper"), default="improved",
@@ -187,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="CNN size when training (default cpu)")
     p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the preset's)")
     p.add_argument("--train-minutes", type=float, default=None, help="stop training after this many minutes")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_run_args(p, "seed of the oracle noise")
     p.set_defaults(func=cmd_map)
 
     p = sub.add_parser(

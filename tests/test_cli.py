@@ -19,6 +19,13 @@ def test_help_lists_subcommands():
         assert sub.returncode == 0 and "--help" in sub.stdout, sub.stderr
 
 
+def test_train_passes_threads_through():
+    from brainslam_ti.cli import build_parser
+
+    args = build_parser().parse_args(["train", "s.h5", "--out", "m.pt", "--threads", "1"])
+    assert args.threads == 1 and args.func.__name__ == "cmd_train"
+
+
 def test_info_on_a_session(tmp_path, capsys):
     n, fs = 6000, 2000.0
     frames = np.arange(0, n / fs, 0.04)

@@ -45,6 +45,13 @@ def test_cnn_map_beats_shuffled_control_and_writes_outputs(short_session, tmp_pa
     for name in ("map.png", "map_raw.png", "report.png"):
         assert cv2.imread(str(out / name)) is not None
 
+    # the model trained by `map` serves `brainslam-ti decode`; --table and --no-plots as a user passes them
+    decoded, table_path = tmp_path / "dec" / "decodes.csv", tmp_path / "dec" / "table.json"
+    assert cli(["decode", str(short_session), "--model", str(out / "model.pt"), "--out", str(decoded),
+                "--table", str(table_path), "--no-plots", "--quiet"]) == 0
+    assert json.loads(table_path.read_text())["cnn"]["location_mae_cm"] == pytest.approx(cnn["location_mae_cm"], rel=1e-6)
+    assert sorted(p.name for p in decoded.parent.iterdir()) == ["decodes.csv", "table.json"]
+
 
 def test_oracle_slam_meets_its_bounds(oracle_run):
     modes = json.loads((oracle_run / "metrics.json").read_text())["modes"]
