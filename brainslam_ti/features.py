@@ -175,15 +175,21 @@ class Features:
         """(N,) bool: valid label with speed >= min_speed_mps (the travel direction is defined)."""
         return self.labels.valid & (np.nan_to_num(self.labels.speed) >= self.config.min_speed_mps)
 
+    def window_rows(self, idx: np.ndarray) -> np.ndarray:
+        """(len(idx), T) int64 rows of `frames` that windows idx are made of."""
+        return self.window_start[np.asarray(idx, dtype=np.int64)][:, None] + np.arange(self.config.window_frames)
+
+    def normalise(self, frames: np.ndarray) -> np.ndarray:
+        """float32 (log power - median) / MAD of (..., F, C) frames (a new array)."""
+        out = frames.astype(np.float32)
+        out -= self.median
+        out /= self.mad
+        return out
+
     def windows(self, idx: np.ndarray, normalise: bool = True) -> np.ndarray:
         """(len(idx), T, F, C) float32 windows; normalised as (log power - median) / MAD unless told not."""
-        idx = np.asarray(idx, dtype=np.int64)
-        rows = self.window_start[idx][:, None] + np.arange(self.config.window_frames)
-        out = self.frames[rows].astype(np.float32)
-        if normalise:
-            out -= self.median
-            out /= self.mad
-        return out
+        frames = self.frames[self.window_rows(idx)]
+        return self.normalise(frames) if normalise else frames.astype(np.float32)
 
     def with_stats(self, median: np.ndarray, mad: np.ndarray) -> "Features":
         """The same features normalised with other statistics (a trained model's)."""

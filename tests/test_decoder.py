@@ -13,6 +13,7 @@ from brainslam_ti.decoder.model import Decoder, ModelConfig, TargetScale
 from brainslam_ti.decoder.train import (
     DecoderError,
     TrainConfig,
+    TrainingData,
     build_model,
     evaluate_loss,
     fit,
@@ -255,7 +256,7 @@ def test_tiny_training_on_a_generated_session_lowers_the_loss_and_beats_the_shuf
     ckpt = fit(feats, tmp_path / "m.pt", model_cfg, cfg, epochs=4, seed=0, progress=False, threads=ONE)
     torch.manual_seed(0)
     untrained = Decoder(model_cfg, feats.window_shape, TargetScale(**ckpt["target_scale"]))
-    before = evaluate_loss(untrained, feats, val, cfg)["total"]
+    before = evaluate_loss(untrained, TrainingData(feats, untrained), val, cfg)["total"]
     assert ckpt["best_val"] < 0.7 * before
     train_loss = [h["train_position"] + h["train_direction"] + h["train_speed"] for h in ckpt["history"]]
     assert train_loss[-1] < 0.7 * train_loss[0]

@@ -84,12 +84,12 @@ class Decoder(nn.Module):
         channels = 1
         for i in range(cfg.conv_layers):
             stride = (2, 1) if i % 2 == 0 else (1, 2)
-            layers += [nn.Conv2d(channels, cfg.conv_filters, 3, stride=stride, padding=1), nn.ELU()]
+            layers += [nn.Conv2d(channels, cfg.conv_filters, 3, stride=stride, padding=1), nn.ELU(inplace=True)]
             channels = cfg.conv_filters
         self.shared = nn.Sequential(*layers)
         mix: list[nn.Module] = []
         for _ in range(cfg.mix_layers):
-            mix += [nn.Conv2d(channels, cfg.mix_filters, (1, 3), stride=(1, 2), padding=(0, 1)), nn.ELU()]
+            mix += [nn.Conv2d(channels, cfg.mix_filters, (1, 3), stride=(1, 2), padding=(0, 1)), nn.ELU(inplace=True)]
             channels = cfg.mix_filters
         self.mix = nn.Sequential(*mix)
         with torch.no_grad():

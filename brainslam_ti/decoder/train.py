@@ -29,7 +29,11 @@ CHECKPOINT_VERSION = 1
 #: The feature preset used when none is named (the one that decoded better on `realistic` sessions).
 DEFAULT_FEATURES = "mindmap"
 #: Epochs of `steps_per_epoch` steps when none are asked for: cpu ~10 min on 2 idle cores; paper as published.
-DEFAULT_EPOCHS = {"cpu": 80, "paper": 1000}
+DEFAULT_EPOCHS = {"cpu": 40, "paper": 1000}
+
+
+#: The per-head losses, in the order `losses` returns them.
+LOSS_NAMES = ("position", "direction", "speed")
 
 
 class DecoderError(ValueError):
@@ -58,17 +62,47 @@ class TrainConfig:
     plateau_patience: int = 3
     min_lr: float = 1e-6
 
+    @classmethod
+    def paper(cls) -> "TrainConfig":
+        """The issue's recipe (the defaults): 250-step epochs, up to 1024 validation windows per epoch."""
+        return cls()
+
+    @classmethod
+    def cpu(cls) -> "TrainConfig":
+        """The paper recipe with cheaper validation: 500-step epochs scoring 512 of the validation windows.
+
+        Scoring the ~950 validation windows of a 25-min session costs 2.4 ms of CPU each, i.e. 2.3 s, beside
+        8 s for 250 cpu-preset steps (22 % of a time budget); 512 windows every 500 steps cost 7 %. The
+        validation windows are 1/8 s apart with 8 s of context, so half of them carry almost the same
+        information.
+        """
+        return cls(steps_per_epoch=500, val_max_windows=512)
+
+    @classmethod
+    def preset(cls, name: str) -> "TrainConfig":
+        presets = {"paper": cls.paper, "cpu": cls.cpu}
+        if name not in presets:
+            raise ValueError(f"unknown training preset '{name}' (choose from {sorted(presets)})")
+        return presets[name]()
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
-def set_threads(threads: int | None = None) -> int:
-    """Set torch's thread count (default: every CPU this process may run on); returns it.
+def default_threads() -> int:
+    """Torch threads when none are asked for: the CPUs this process may use, less one (at least one).
 
-    On cores shared with other busy processes, fewer threads can be much faster: OpenMP threads spin at
-    every barrier (measured on a loaded 2-core VM: cpu preset 1.5 s per step with 2 threads, 47 ms with 1).
+    One core is left to the rest of the machine because OpenMP threads spin at every barrier: when another
+    process holds a core, a thread that waits for a descheduled one burns its time slice. Measured with the
+    cpu preset on the 2-core VM under a load average of 4-5: 1 thread 436-642 steps in 30 s of training, 2
+    threads 27-60 steps.
     """
-    n = threads or len(os.sched_getaffinity(0))
+    return max(1, len(os.sched_getaffinity(0)) - 1)
+
+
+def set_threads(threads: int | None = None) -> int:
+    """Set torch's thread count (default: `default_threads()`); returns it."""
+    n = threads or default_threads()
     torch.set_num_threads(n)
     return n
 
@@ -91,15 +125,41 @@ def split_validation(features: Features, fraction: float) -> tuple[np.ndarray, n
     return fit, val
 
 
-def _batch_targets(model: Decoder, features: Features, idx: np.ndarray) -> dict[str, torch.Tensor]:
-    lab = features.labels
-    pos, speed = model.standardise(*(torch.as_tensor(v[idx], dtype=torch.float32) for v in (lab.x, lab.y, lab.speed)))
-    return {
-        "pos": pos,
-        "speed": speed,
-        "direction": torch.as_tensor(lab.direction[idx], dtype=torch.float32),
-        "moving": torch.as_tensor(features.moving[idx]),
-    }
+#: Largest normalised frame table (bytes as float32) that training holds in memory; a larger one (the paper
+#: feature preset: 3.3 GB per 25-min session) is normalised batch by batch from the float16 frames.
+IN_MEMORY_MAX_BYTES = 1 << 30
+
+
+class TrainingData:
+    """Normalised windows and standardised targets of a feature set as tensors, gathered by window index.
+
+    The normalised frame table is computed once and held as a float32 tensor when it fits in max_bytes (a
+    25-min mindmap session: 14 MB), so a batch is one gather; the values equal `features.windows(idx)`.
+    """
+
+    def __init__(self, features: Features, model: Decoder, max_bytes: int = IN_MEMORY_MAX_BYTES) -> None:
+        self.features = features
+        fits = features.frames.size * 4 <= max_bytes
+        self.table = torch.from_numpy(features.normalise(features.frames)) if fits else None
+        lab = features.labels
+        pos, speed = model.standardise(*(torch.as_tensor(v, dtype=torch.float32) for v in (lab.x, lab.y, lab.speed)))
+        self.targets = {
+            "pos": pos,
+            "speed": speed,
+            "direction": torch.as_tensor(lab.direction, dtype=torch.float32),
+            "moving": torch.as_tensor(features.moving),
+        }
+
+    def windows(self, idx: np.ndarray) -> torch.Tensor:
+        """(len(idx), T, F, C) float32 normalised windows."""
+        if self.table is None:
+            return torch.from_numpy(self.features.windows(idx))
+        return self.table[torch.from_numpy(self.features.window_rows(idx))]
+
+    def targets_at(self, idx: np.ndarray) -> dict[str, torch.Tensor]:
+        """Standardised position (B, 2) and speed (B,), direction (B,) rad, moving (B,) bool."""
+        i = torch.from_numpy(np.asarray(idx, dtype=np.int64))
+        return {k: v[i] for k, v in self.targets.items()}
 
 
 def losses(model: Decoder, x: torch.Tensor, target: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -108,7 +168,7 @@ def losses(model: Decoder, x: torch.Tensor, target: dict[str, torch.Tensor]) -> 
     angle = torch.atan2(vec[:, 1], vec[:, 0])
     err = torch.remainder(angle - target["direction"] + math.pi, 2 * math.pi) - math.pi
     moving = target["moving"].float()
-    return {
+    return {  # in LOSS_NAMES order
         "position": torch.linalg.vector_norm(pos - target["pos"], dim=1).mean(),
         "direction": (err.abs() * moving).sum() / moving.sum().clamp(min=1.0),
         "speed": (speed - target["speed"]).abs().mean(),
@@ -120,17 +180,15 @@ def total_loss(cfg: TrainConfig, parts: dict):
     return cfg.w_position * parts["position"] + cfg.w_direction * parts["direction"] + cfg.w_speed * parts["speed"]
 
 
-@torch.no_grad()
-def evaluate_loss(model: Decoder, features: Features, idx: np.ndarray, cfg: TrainConfig, batch: int = 256) -> dict[str, float]:
+@torch.inference_mode()
+def evaluate_loss(model: Decoder, data: TrainingData, idx: np.ndarray, cfg: TrainConfig, batch: int = 256) -> dict[str, float]:
     """Mean losses over windows idx (no input noise), weighted by batch size."""
     model.eval()
-    sums = {"position": 0.0, "direction": 0.0, "speed": 0.0}
+    sums = torch.zeros(3)
     for start in range(0, len(idx), batch):
         part = idx[start : start + batch]
-        parts = losses(model, torch.from_numpy(features.windows(part)), _batch_targets(model, features, part))
-        for k in sums:
-            sums[k] += parts[k].item() * len(part)
-    out = {k: v / len(idx) for k, v in sums.items()}
+        sums += torch.stack(list(losses(model, data.windows(part), data.targets_at(part)).values())) * len(part)
+    out = dict(zip(LOSS_NAMES, (sums / len(idx)).tolist()))
     out["total"] = total_loss(cfg, out)
     return out
 
@@ -211,8 +269,9 @@ def fit(
     """Train (or resume) a decoder on `features`, writing the checkpoint to out_path after every epoch.
 
     Stops after `epochs` epochs in all or once `minutes` of training time (steps and validation, not
-    feature computation) in all have passed, whichever comes first. Ctrl-C keeps the last epoch's checkpoint. threads: torch threads (default: all usable CPUs; results are
-    reproducible for a fixed seed and thread count). Returns the final checkpoint dict.
+    feature computation) in all have passed, whichever comes first. Ctrl-C keeps the last epoch's checkpoint.
+    threads: torch threads (default: `default_threads()`; results are reproducible for a fixed seed and
+    thread count). Returns the final checkpoint dict.
     """
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -240,7 +299,8 @@ def fit(
         ckpt = _new_checkpoint(features, model_cfg, train_cfg, scale, seed)
         rng = np.random.default_rng(seed)
         noise_gen = torch.Generator().manual_seed(seed)
-    optimiser = torch.optim.Adam(model.parameters(), lr=train_cfg.lr, amsgrad=True)
+    data = TrainingData(features, model)
+    optimiser = torch.optim.Adam(model.parameters(), lr=train_cfg.lr, amsgrad=True, fused=True)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimiser, factor=train_cfg.plateau_factor, patience=train_cfg.plateau_patience, min_lr=train_cfg.min_lr
     )
@@ -255,32 +315,31 @@ def fit(
         while step < total_steps and elapsed < budget_s:
             model.train()
             started = time.perf_counter()
-            sums = {"position": 0.0, "direction": 0.0, "speed": 0.0}
+            sums = torch.zeros(3)
             n_steps = 0
             while n_steps < train_cfg.steps_per_epoch and step < total_steps:
                 idx = np.sort(rng.choice(fit_idx, size=train_cfg.batch_size))
-                x = torch.from_numpy(features.windows(idx))
+                x = data.windows(idx)
                 if train_cfg.input_noise_sd > 0:
                     x = x + train_cfg.input_noise_sd * torch.randn(x.shape, generator=noise_gen)
-                parts = losses(model, x, _batch_targets(model, features, idx))
+                parts = losses(model, x, data.targets_at(idx))
                 optimiser.zero_grad()
                 total_loss(train_cfg, parts).backward()
                 optimiser.step()
-                for k in sums:
-                    sums[k] += parts[k].item()
+                sums += torch.stack(list(parts.values())).detach()
                 step += 1
                 n_steps += 1
                 bar.update(1)
                 if n_steps % 25 == 0:
-                    bar.set_postfix({k: f"{v / n_steps:.3f}" for k, v in sums.items()})
+                    bar.set_postfix(dict(zip(LOSS_NAMES, (f"{v:.3f}" for v in (sums / n_steps).tolist()))))
                 if elapsed + time.perf_counter() - started >= budget_s:
                     break
-            val = evaluate_loss(model, features, val_idx, train_cfg)
+            val = evaluate_loss(model, data, val_idx, train_cfg)
             scheduler.step(val["total"])
             elapsed += time.perf_counter() - started
             epoch = math.ceil(step / train_cfg.steps_per_epoch)
             record = {"epoch": epoch, "step": step, "elapsed_s": elapsed, "lr": optimiser.param_groups[0]["lr"]}
-            record.update({f"train_{k}": v / max(n_steps, 1) for k, v in sums.items()})
+            record.update({f"train_{k}": v for k, v in zip(LOSS_NAMES, (sums / max(n_steps, 1)).tolist())})
             record.update({f"val_{k}": v for k, v in val.items()})
             ckpt["history"].append(record)
             if val["total"] < ckpt["best_val"]:
@@ -313,14 +372,15 @@ def train_decoder(
     seed: int = 0,
     progress: bool = True,
     features: str | FeatureConfig = DEFAULT_FEATURES,
-    train_config: TrainConfig = TrainConfig(),
+    train_config: TrainConfig | None = None,
     threads: int | None = None,
 ) -> dict:
     """Compute (or reuse cached) features of a session and train a `preset` decoder into out_path.
 
     Rerunning with the same out_path resumes from its last completed epoch. epochs defaults to
     DEFAULT_EPOCHS[preset]. `features` is a feature preset name ('mindmap' or 'paper') or a FeatureConfig.
-    threads: torch threads (default: all usable CPUs). Returns the checkpoint dict (see `fit`).
+    train_config defaults to TrainConfig.preset(preset). threads: torch threads (default:
+    `default_threads()`). Returns the checkpoint dict (see `fit`).
     """
     model_cfg = ModelConfig.preset(preset)
     feature_cfg = features if isinstance(features, FeatureConfig) else FeatureConfig.preset(features)
@@ -328,5 +388,6 @@ def train_decoder(
     if not feats.labels.valid[feats.train_idx].any():
         raise DecoderError("the session has no labels (no Tracking/ and no Data/Pos): nothing to train on")
     epochs = DEFAULT_EPOCHS[model_cfg.name] if epochs is None else epochs
+    train_config = train_config or TrainConfig.preset(model_cfg.name)
     return fit(feats, out_path, model_cfg, train_config, epochs, minutes, seed, progress, threads)
 
