@@ -1,5 +1,6 @@
 """Pose cells: attractor behaviour (NumPy reference and Taichi), and Taichi == NumPy step by step."""
 
+import functools
 import json
 import os
 import subprocess
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 
 from brainslam_ti.slam.config import RatSLAMConfig
+from brainslam_ti.slam import _taichi
 from brainslam_ti.slam.posecells import NumpyPoseCells, TaichiPoseCells, circular_distance, make_pose_cells
 
 BACKENDS = [NumpyPoseCells, TaichiPoseCells]
@@ -45,64 +47,86 @@ def heading_error_deg(moved, layer):
 
 
 @pytest.mark.parametrize("cls", BACKENDS)
-def test_lone_bump_stays_put_and_keeps_unit_sum(cls):
-    pc = settled(cls, start=(4, 17, 30))
-    start = pc.centre.copy()
+@pytest.mark.parametrize("start", [(4, 17, 30), (4.3, 16.8, 29.6)])
+def test_lone_bump_stays_put_and_keeps_unit_sum(cls, start):
+    pc = settled(cls, start=start)
+    np.testing.assert_allclose(pc.centre, start, atol=1e-9)  # a continuous start is kept exactly
     for _ in range(150):
         pc.step(0.0, 0.0)
         assert pc.activity().sum() == pytest.approx(1.0, abs=1e-12)
     np.testing.assert_allclose(pc.centre, start, atol=1e-9)
-    np.testing.assert_allclose(start, [4, 17, 30], atol=1e-9)
     assert pc.n_reseeds == 0
 
 
 @pytest.mark.parametrize("cls", BACKENDS)
-@pytest.mark.parametrize("layer,v", [(0, 0.5), (9, 0.5), (18, 0.5), (27, 0.5), (4, 1.0), (22, 1.0)])
+@pytest.mark.parametrize("v", [0.05, 0.1, 0.25, 0.5, 1.0, 1.7])
+@pytest.mark.parametrize("layer", [0, 2, 4, 9, 22])
 def test_translation_moves_n_times_v_across_the_wrap(cls, layer, v):
-    """60 steps of v = 0.5 or 1 cell move the bump 30-60 cells: more than the 21-cell axis (wraps).
-
-    OpenRatSLAM's four-neighbour shift is within 2 % of n * v when each axis moves by about half a cell
-    or more per step (see the slow-speed test below for what happens under that)."""
-    pc = settled(cls, start=(10, 10, layer))
-    n = 60
+    """n steps of v cells along layer `layer`'s heading move the centre by n * v (12 cells) within 2 %,
+    in that direction, at rat speeds (0.05-0.25 cell/step) as well as at more than a cell per step, on
+    axis and diagonal layers. The bump starts 8 cells from the grid middle along its heading, off-cell,
+    so the move crosses the wrap."""
+    heading = np.array([np.cos(layer * 2 * np.pi / CFG.ntheta), np.sin(layer * 2 * np.pi / CFG.ntheta)])
+    start = np.array([10.4, 10.4]) + 8 * heading
+    pc = settled(cls, start=(*start, layer))
+    n = int(np.ceil(12 / v))
     moved = travel(pc, v, 0.0, n)
+    expected = n * v * heading
     assert np.hypot(*moved[:2]) == pytest.approx(n * v, rel=0.02)
-    assert heading_error_deg(moved, layer) < 3.0
-    assert abs(moved[2]) < 0.5  # layers around a diagonal move unequally, so theta may creep a little
+    assert np.hypot(*(moved[:2] - expected)) < 0.02 * n * v  # also bounds the heading error (< 1.2 deg)
+    assert heading_error_deg(moved, layer) < 0.5
+    assert abs(moved[2]) < 0.05
+    end = start + moved[:2]
+    assert np.any((end < 0) | (end >= SHAPE[:2]))
+    np.testing.assert_allclose(circular_distance(pc.centre[:2], end, SHAPE[:2]), 0.0, atol=1e-9)
 
 
 @pytest.mark.parametrize("cls", BACKENDS)
-@pytest.mark.parametrize("layer", [0, 4])
-def test_moves_of_more_than_one_cell_per_step(cls, layer):
-    pc = settled(cls, start=(3, 3, layer))
-    v, n = 1.7, 25
-    moved = travel(pc, v, 0.0, n)
-    assert np.hypot(*moved[:2]) == pytest.approx(n * v, rel=0.02)
-    assert heading_error_deg(moved, layer) < 3.0
-
-
-@pytest.mark.parametrize("v,low", [(0.05, 0.80), (0.1, 0.84), (0.25, 0.89)])
-def test_slow_translation_undershoots_but_keeps_its_heading(v, low):
-    """A known property of OpenRatSLAM's dynamics, pinned here so a change shows: the four-neighbour
-    shift blurs the bump towards its trailing cell and the next excite/inhibit re-sharpens it towards the
-    old peak, so sub-cell steps cover only 80-95 % of the odometry (more loss for smaller steps and on
-    diagonals). The experience map integrates the odometry itself, so map geometry does not inherit it."""
-    pc = settled(NumpyPoseCells, start=(10, 10, 2))
-    n = 100
-    moved = travel(pc, v, 0.0, n)
-    assert low * n * v < np.hypot(*moved[:2]) < n * v
-    assert heading_error_deg(moved, 2) < 6.0
-
-
-@pytest.mark.parametrize("cls", BACKENDS)
-def test_pure_rotation_moves_theta_only(cls):
+@pytest.mark.parametrize("rate", [0.05, 0.25, 0.5])
+def test_pure_rotation_moves_theta_only(cls, rate):
+    """Rotation by `rate` theta cells per step is a shift of the grid frame: exact, at any rate."""
     pc = settled(cls, start=(6, 12, 30))
     dtheta = 2 * np.pi / CFG.ntheta
-    moved = travel(pc, 0.0, 0.5 * dtheta, 40)
-    assert moved[2] == pytest.approx(20.0, rel=0.02)
-    np.testing.assert_allclose(pc.centre[:2], [6, 12], atol=1e-9)
-    back = travel(pc, 0.0, -0.5 * dtheta, 40)
-    assert back[2] == pytest.approx(-20.0, rel=0.02)
+    n = int(round(10 / rate))
+    moved = travel(pc, 0.0, rate * dtheta, n)
+    assert moved[2] == pytest.approx(10.0, abs=1e-9)
+    np.testing.assert_allclose(pc.centre, [6, 12, 4], atol=1e-9)
+    back = travel(pc, 0.0, -rate * dtheta, n)
+    assert back[2] == pytest.approx(-10.0, abs=1e-9)
+    np.testing.assert_allclose(pc.centre, [6, 12, 30], atol=1e-9)
+
+
+@pytest.mark.parametrize("cls", BACKENDS)
+def test_turning_path_follows_the_dead_reckoning(cls):
+    """Moving 0.15 cell/step while turning 0.02 rad/step (two thirds of a circle) ends where the same
+    odometry dead-reckons (rotate, then move along the new heading): within 2 % of the 60-cell path."""
+    v, turn, n = 0.15, 0.02, 400
+    pc = settled(cls, start=(10, 10, 3))
+    moved = travel(pc, v, turn, n)
+    headings = 3 * 2 * np.pi / CFG.ntheta + turn * np.arange(1, n + 1)
+    reckoned = v * np.array([np.cos(headings).sum(), np.sin(headings).sum()])
+    assert np.hypot(*(moved[:2] - reckoned)) < 0.02 * n * v
+    assert moved[2] == pytest.approx(n * turn / (2 * np.pi / CFG.ntheta), abs=0.05)
+
+
+@pytest.mark.parametrize("cls", BACKENDS)
+def test_injection_lands_at_the_continuous_pose(cls):
+    """After sub-cell moves the grid frame is off-cell; `cell_of` picks the grid cell standing nearest to
+    a continuous pose, so a bump built by injections there sits at that pose (within half a cell per
+    axis, exactly where the cell stands)."""
+    pc = settled(cls, start=(5, 5, 0))
+    travel(pc, 0.1, 0.0, 33)  # 3.3 cells along +x
+    travel(pc, 0.0, 0.35 * 2 * np.pi / CFG.ntheta, 2)  # 0.7 theta cells
+    target = np.array([15.0, 14.0, 28.0])
+    cell = pc.cell_of(target)
+    stands_at = np.array(cell) + pc.offset
+    assert np.all(np.abs(circular_distance(stands_at, target, SHAPE)) <= 0.5)
+    assert np.abs(circular_distance(stands_at, target, SHAPE)).max() > 0.2  # off-cell: a real test
+    for _ in range(5):
+        pc.step(0.0, 0.0, cell, FIRST_ENERGY)
+    for _ in range(200):
+        pc.step(0.0, 0.0)
+    np.testing.assert_allclose(circular_distance(pc.centre, stands_at, SHAPE), 0.0, atol=0.05)
 
 
 @pytest.mark.parametrize("cls", BACKENDS)
@@ -213,6 +237,16 @@ def test_taichi_identical_with_one_and_two_threads():
     c2, p2 = run_taichi_subprocess(300, TI_CPU_MAX_NUM_THREADS="2")
     assert np.array_equal(c1, c2)
     assert np.array_equal(p1, p2)
+
+
+def test_fast_launcher_equals_the_plain_kernel_call():
+    """`_taichi.launcher` reuses one launch context; it must run the same kernel on the same array."""
+    pcs = [TaichiPoseCells(CFG, start=(3, 5, 7)) for _ in range(2)]
+    assert not isinstance(pcs[0]._launch, functools.partial)  # the fast path is active on this Taichi
+    pcs[1]._launch = functools.partial(_taichi.posecell_step, pcs[1]._S)
+    for a, b in zip(drive(pcs[0], 3, 300), drive(pcs[1], 3, 300)):
+        assert np.array_equal(a, b)
+    assert np.array_equal(pcs[0]._S, pcs[1]._S)
 
 
 def test_taichi_in_debug_mode_has_no_out_of_bounds_access():

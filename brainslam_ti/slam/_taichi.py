@@ -3,11 +3,11 @@
 `ti.init(arch=ti.cpu, offline_cache=True)` runs once, when this module is first imported (set
 TI_CPU_MAX_NUM_THREADS or TI_DEBUG=1 in the environment beforehand to change the runtime).
 
-The kernel works in place on one flat float64 NumPy array S (one array argument keeps the launch cheap;
-integers are stored as exact float values and read with `_int`). `allocate` lays it out: a header of sizes
-and offsets, the dense activity P (nx*ny*ntheta, C order), three scratch buffers of the same size, the 1D
-kernels, per-layer heading cos/sin, per-axis cos/sin, parameter / output slots, the active box, per-axis
-occupancy, per-axis tap tables and the state (injection, re-seed cell, counters).
+The kernel works in place on one flat float64 NumPy array S (integers are stored as exact float values
+and read with `_int`). `allocate` lays it out: a header of sizes and offsets, the dense activity P
+(nx*ny*ntheta, C order), three scratch buffers of the same size, the 1D kernels, per-axis cos/sin,
+parameter / output slots (inputs, centre, frame offset), the active box, per-axis occupancy, per-axis tap
+tables, per-layer moves and the state (injection, re-seed cell, counters).
 
 A step never touches the whole grid. The active box B is the smallest wrapped (x, y, theta) box holding
 every non-zero cell (from per-axis occupancy); the excited support R is B grown by the excitation radius.
@@ -15,9 +15,16 @@ Every phase works in box-local frames: load B, three separable excitation passes
 inhibition passes on R followed by global inhibition and the sum, then one fused normalise + rotate +
 translate scatter back into P that also records the new occupancy, the new box, and the centre search
 over it. The step is one kernel launch of three serial tasks: no float atomics and no reduction whose
-order depends on the thread count.
+order depends on the thread count. Path integration follows posecells.py's moving grid frame: the kernel
+advances the frame offset, rolls theta by whole cells and gives each layer its residual move.
+
+Launch cost: a plain call `posecell_step(S)` spends ~20-30 us in Taichi's Python dispatch (argument
+type lookup, launch-context set-up, cache lookup) around a ~8 us launch. S never moves, so `launcher(S)`
+builds the launch context once and returns a callable that only launches; it falls back to the plain call
+if Taichi's internals differ from 1.7.4's (the last release).
 """
 
+import functools
 import os
 
 import numpy as np
@@ -31,44 +38,45 @@ F64 = ti.types.ndarray(dtype=ti.f64, ndim=1)
 
 # header slots: sizes, then offsets of the regions in S
 (H_NX, H_NY, H_NT, H_NMAX, H_KE, H_KI, H_WIN,
- H_FA, H_FB, H_FC, H_FWE, H_FWI, H_FLCOS, H_FLSIN, H_FAXIS, H_FLAYER, H_FPAR,
- H_IBOX, H_IOCC, H_IEXC, H_IINH, H_ILAYER, H_ISTATE, HEADER) = range(24)
+ H_FA, H_FB, H_FC, H_FWE, H_FWI, H_FAXIS, H_FLAYER, H_FPAR,
+ H_IBOX, H_IOCC, H_IEXC, H_IINH, H_ILAYER, H_ISTATE, HEADER) = range(22)
 P0 = HEADER  # the activity P starts right after the header
-# parameter / output slots (offsets from H_FPAR)
-P_VTRANS, P_VROT, P_ENERGY, P_PSI, P_CX, P_CY, P_CT, P_TOTAL, N_PAR = range(9)
+# parameter / output slots (offsets from H_FPAR): inputs, centre (continuous), frame offset, theta roll
+P_VTRANS, P_VROT, P_ENERGY, P_PSI, P_CX, P_CY, P_CT, P_TOTAL, P_OX, P_OY, P_OT, P_ROLL, N_PAR = range(13)
 # state slots (offsets from H_ISTATE)
 S_INJECT, S_IX, S_IY, S_IT, S_SEEDX, S_SEEDY, S_SEEDT, S_RESEEDS, S_RESEEDED, S_ACTIVE, N_STATE = range(11)
 # box slots (offsets from H_IBOX): start and width of B per axis, then of R per axis
 N_BOX = 12
 
 
-def allocate(shape, w_exc, w_inh, window, layer_cos, layer_sin, axis_cos, axis_sin, psi, start_cell):
-    """The flat state array S for one pose-cell network with one unit of activity at `start_cell`."""
+def allocate(shape, w_exc, w_inh, window, axis_cos, axis_sin, psi, start_cell, offset, centre):
+    """The flat state array S for one pose-cell network with one unit of activity at `start_cell`, the
+    frame `offset` (3,) and the continuous `centre` (3,) (start_cell + offset, wrapped)."""
     nx, ny, nt = shape
     n = nx * ny * nt
     nmax = max(shape)
     ke, ki = len(w_exc), len(w_inh)
-    sizes = [("HEAD", HEADER), ("P", n), ("A", n), ("B", n), ("C", n), ("WE", ke), ("WI", ki), ("LCOS", nt),
-             ("LSIN", nt), ("AXIS", 6 * nmax), ("LAYER", 2 * nt), ("PAR", N_PAR), ("BOX", N_BOX),
+    sizes = [("HEAD", HEADER), ("P", n), ("A", n), ("B", n), ("C", n), ("WE", ke), ("WI", ki),
+             ("AXIS", 6 * nmax), ("LAYER", 2 * nt), ("PAR", N_PAR), ("BOX", N_BOX),
              ("OCC", 3 * nmax), ("EXC", 3 * nmax * ke), ("INH", 3 * nmax * ki), ("ILAYER", 2 * nt),
              ("STATE", N_STATE)]
     off = dict(zip([k for k, _ in sizes], np.cumsum([0] + [s for _, s in sizes])[:-1].tolist()))
     S = np.zeros(sum(s for _, s in sizes), dtype=np.float64)
     S[[H_NX, H_NY, H_NT, H_NMAX, H_KE, H_KI, H_WIN]] = [nx, ny, nt, nmax, ke, ki, window]
-    slots = [H_FA, H_FB, H_FC, H_FWE, H_FWI, H_FLCOS, H_FLSIN, H_FAXIS, H_FLAYER, H_FPAR,
+    slots = [H_FA, H_FB, H_FC, H_FWE, H_FWI, H_FAXIS, H_FLAYER, H_FPAR,
              H_IBOX, H_IOCC, H_IEXC, H_IINH, H_ILAYER, H_ISTATE]
-    names = ["A", "B", "C", "WE", "WI", "LCOS", "LSIN", "AXIS", "LAYER", "PAR",
+    names = ["A", "B", "C", "WE", "WI", "AXIS", "LAYER", "PAR",
              "BOX", "OCC", "EXC", "INH", "ILAYER", "STATE"]
     S[slots] = [off[k] for k in names]
     S[off["WE"]:off["WE"] + ke] = w_exc
     S[off["WI"]:off["WI"] + ki] = w_inh
-    S[off["LCOS"]:off["LCOS"] + nt] = layer_cos
-    S[off["LSIN"]:off["LSIN"] + nt] = layer_sin
     for a in range(3):
         base = off["AXIS"] + 2 * a * nmax
         S[base:base + shape[a]] = axis_cos[a]
         S[base + nmax:base + nmax + shape[a]] = axis_sin[a]
     S[off["PAR"] + P_PSI] = psi
+    S[off["PAR"] + P_CX:off["PAR"] + P_CT + 1] = centre
+    S[off["PAR"] + P_OX:off["PAR"] + P_OT + 1] = offset
     sx, sy, st = start_cell
     S[P0 + (sx * ny + sy) * nt + st] = 1.0
     for a, c in enumerate(start_cell):
@@ -194,34 +202,27 @@ def _separable_pass(S: ti.template(), src, dst, d0, d1, d2, wout, table, k, w,
 
 @ti.func
 def _deposit(S: ti.template(), gx, gy, gt, value):
-    """Rotate then translate `value` from global cell (gx, gy, gt) into P, recording the occupancy."""
+    """Roll theta by whole cells, then move `value` from global cell (gx, gy, gt) by its layer's move into
+    P (four-neighbour weights), recording the occupancy."""
     nx, ny, nt, nmax = _int(S, H_NX), _int(S, H_NY), _int(S, H_NT), _int(S, H_NMAX)
-    par = _int(S, H_FPAR)
     occ = _int(S, H_IOCC)
-    shift = S[par + P_VROT]
-    whole = ti.floor(shift)
-    frac = shift - whole
-    t1 = (gt + ti.cast(whole, ti.i32)) % nt
-    for r in range(2):
-        tt = t1 if r == 0 else _wrap(t1 + 1, nt)
-        wt = (1.0 - frac) if r == 0 else frac
-        if wt > 0:
-            ix = _int(S, _int(S, H_ILAYER) + tt)
-            iy = _int(S, _int(S, H_ILAYER) + nt + tt)
-            fx = S[_int(S, H_FLAYER) + tt]
-            fy = S[_int(S, H_FLAYER) + nt + tt]
-            for a in range(2):
-                x = _wrap(gx + ix + a, nx)
-                wx = (1.0 - fx) if a == 0 else fx
-                for b in range(2):
-                    y = _wrap(gy + iy + b, ny)
-                    wy = (1.0 - fy) if b == 0 else fy
-                    add = value * wt * wx * wy
-                    if add > 0:
-                        S[P0 + (x * ny + y) * nt + tt] = S[P0 + (x * ny + y) * nt + tt] + add
-                        S[occ + x] = 1
-                        S[occ + nmax + y] = 1
-                        S[occ + 2 * nmax + tt] = 1
+    tt = (gt + _int(S, _int(S, H_FPAR) + P_ROLL)) % nt
+    ix = _int(S, _int(S, H_ILAYER) + tt)
+    iy = _int(S, _int(S, H_ILAYER) + nt + tt)
+    fx = S[_int(S, H_FLAYER) + tt]
+    fy = S[_int(S, H_FLAYER) + nt + tt]
+    for a in range(2):
+        x = _wrap(gx + ix + a, nx)
+        wx = (1.0 - fx) if a == 0 else fx
+        for b in range(2):
+            y = _wrap(gy + iy + b, ny)
+            wy = (1.0 - fy) if b == 0 else fy
+            add = value * wx * wy
+            if add > 0:
+                S[P0 + (x * ny + y) * nt + tt] = S[P0 + (x * ny + y) * nt + tt] + add
+                S[occ + x] = 1
+                S[occ + nmax + y] = 1
+                S[occ + 2 * nmax + tt] = 1
 
 
 @ti.func
@@ -285,13 +286,37 @@ def _excite_inhibit(S: ti.template()):
 
 
 @ti.func
-def _layer_shifts(S: ti.template()):
-    """Per layer: whole-cell translation (reduced to [0, n)) and sub-cell fraction along x and y."""
+def _snap(v):
+    """posecells.SNAP: rounding residue counts as 0."""
+    return 0.0 if ti.abs(v) < 1e-12 else v
+
+
+@ti.func
+def _plan_motion(S: ti.template()):
+    """Advance the frame offset (posecells.NumpyPoseCells._plan_motion): the whole-cell theta roll, and per
+    layer the whole-cell move (reduced to [0, n)) and sub-cell fraction along x and y."""
     nx, ny, nt = _int(S, H_NX), _int(S, H_NY), _int(S, H_NT)
-    vtrans = S[_int(S, H_FPAR) + P_VTRANS]
+    par = _int(S, H_FPAR)
+    vtrans = S[par + P_VTRANS]
+    vrot = S[par + P_VROT]
+    dtheta = 2.0 * np.pi / nt
+    turned = S[par + P_OT] + vrot
+    roll = ti.floor(turned + 0.5)
+    S[par + P_OT] = turned - roll
+    S[par + P_ROLL] = roll % nt
+    heading = (S[par + P_CT] + vrot) * dtheta
+    common_x = vtrans * _snap(ti.cos(heading))
+    common_y = vtrans * _snap(ti.sin(heading))
+    moved_x = S[par + P_OX] + common_x
+    moved_y = S[par + P_OY] + common_y
+    whole_x = ti.floor(moved_x + 0.5)
+    whole_y = ti.floor(moved_y + 0.5)
+    S[par + P_OX] = moved_x - whole_x
+    S[par + P_OY] = moved_y - whole_y
     for k in range(nt):
-        dx = vtrans * S[_int(S, H_FLCOS) + k]
-        dy = vtrans * S[_int(S, H_FLSIN) + k]
+        layer = (k + S[par + P_OT]) * dtheta
+        dx = whole_x + _snap(vtrans * _snap(ti.cos(layer)) - common_x)
+        dy = whole_y + _snap(vtrans * _snap(ti.sin(layer)) - common_y)
         fx0 = ti.floor(dx)
         fy0 = ti.floor(dy)
         S[_int(S, H_ILAYER) + k] = ti.cast(fx0, ti.i32) % nx
@@ -331,8 +356,9 @@ def _path_integrate(S: ti.template()):
 
 @ti.func
 def _centre(S: ti.template()):
-    """Arg-max over B (ties: lowest flat index), circular mean per axis over the window around it, and
-    the re-seed cell (the centre rounded) for a later all-dead step."""
+    """Arg-max over B (ties: lowest flat index), circular mean per axis over the window around it (the
+    grid centre; plus the frame offset: the continuous centre), and the re-seed cell (the grid centre
+    rounded) for a later all-dead step."""
     nx, ny, nt, nmax = _int(S, H_NX), _int(S, H_NY), _int(S, H_NT), _int(S, H_NMAX)
     box = _int(S, H_IBOX)
     st = _int(S, H_ISTATE)
@@ -375,13 +401,15 @@ def _centre(S: ti.template()):
                 s_t += v * S[axis + 5 * nmax + t]
                 c_t += v * S[axis + 4 * nmax + t]
     two_pi = 2.0 * np.pi
-    centre = ti.Vector([(ti.atan2(sx, cx) * nx / two_pi) % nx, (ti.atan2(sy, cy) * ny / two_pi) % ny,
-                        (ti.atan2(s_t, c_t) * nt / two_pi) % nt])
+    grid = ti.Vector([ti.atan2(sx, cx) * nx / two_pi, ti.atan2(sy, cy) * ny / two_pi,
+                      ti.atan2(s_t, c_t) * nt / two_pi])
     for a in ti.static(range(3)):
-        if centre[a] >= _int(S, H_NX + a):  # a tiny negative angle rounds to n
-            centre[a] = 0.0
-        S[par + P_CX + a] = centre[a]
-        S[st + S_SEEDX + a] = ti.cast(ti.floor(centre[a] + 0.5), ti.i32) % _int(S, H_NX + a)
+        n = _int(S, H_NX + a)
+        centre = (grid[a] + S[par + P_OX + a]) % n
+        if centre >= n:  # a tiny negative value rounds to n
+            centre = 0.0
+        S[par + P_CX + a] = centre
+        S[st + S_SEEDX + a] = ti.cast(ti.floor(grid[a] + 0.5), ti.i32) % n
 
 
 @ti.kernel
@@ -398,8 +426,32 @@ def posecell_step(S: F64):
         _load_box(S)
     for _ in range(1):
         _excite_inhibit(S)
-        _layer_shifts(S)
+        _plan_motion(S)
     for _ in range(1):
         _path_integrate(S)
         _box_from_occupancy(S)
         _centre(S)
+
+
+def launcher(S: np.ndarray):
+    """A no-argument callable that runs `posecell_step(S)` (S must stay alive and in place; it does here,
+    the pose-cell object owns it). It reuses one launch context instead of redoing Taichi's per-call
+    argument handling; on a Taichi whose internals differ it is the plain call."""
+    try:
+        from taichi.lang import impl
+
+        primal = posecell_step._primal
+        t_kernel = primal.compiled_kernels[primal.ensure_compiled(S)]
+        context = t_kernel.make_launch_context()
+        context.set_arg_external_array_with_shape((0,), int(S.ctypes.data), S.nbytes, S.shape, 0)
+        prog = impl.get_runtime().prog
+        compiled = prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel)
+        launch = prog.launch_kernel
+    except (AttributeError, KeyError, TypeError, ImportError):
+        return functools.partial(posecell_step, S)
+
+    def step():
+        launch(compiled, context)
+
+    step.array = S  # keeps the array the context points at alive as long as the callable
+    return step
