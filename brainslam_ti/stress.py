@@ -154,16 +154,20 @@ def parse_grid(text: str, oracle_stream: bool = True) -> tuple[list[Cell], int]:
 
 
 def slam_config(params: dict):
-    """RatSLAMConfig of a cell."""
+    """RatSLAMConfig of a cell: the default system with `relax` false switching off relaxation only (and with it
+    the position priors, which act through it), `loop_closure` false giving the odometry-only ablation."""
     from .slam.config import RatSLAMConfig
 
-    base = RatSLAMConfig() if params.get("relax", True) else RatSLAMConfig.paper()
     changes = {"loop_closure": bool(params.get("loop_closure", True))}
+    if not changes["loop_closure"]:
+        changes["position_prior"] = 0.0  # odometry only, as RatSLAMConfig.no_loop_closure
+    if not params.get("relax", True):
+        changes["relax_loops"] = changes["final_relax_loops"] = 0
     if "match_distance_m" in params:
         changes["match_distance_m"] = float(params["match_distance_m"])
     if "grid" in params:
         changes["nx"] = changes["ny"] = int(params["grid"])
-    return replace(base, **changes)
+    return replace(RatSLAMConfig(), **changes)
 
 
 _WORKER: dict = {}

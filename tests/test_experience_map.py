@@ -23,8 +23,8 @@ def kabsch(a, b):
 def square_walk(em, step_m=0.05, side_m=1.0, scale=1.05, drift_rad=np.radians(0.4), laps=1):
     """Walk a square `laps` times (counter-clockwise from (0, 0) heading east) with odometry that reads every
     step `scale` too long (lap k: scale ** (k + 1)) and turns `drift_rad` too far per step, one view cell per
-    step (the same cells on every lap), the pose cells following the true pose. Ends back at (0, 0) heading
-    east. Returns the true position of each node."""
+    step (the same cells on every lap), the pose cells following the true pose, the decoded positions exact.
+    Ends back at (0, 0) heading east. Returns the true position of each node."""
     per_side = int(round(side_m / step_m))
     per_lap = 4 * per_side
     heading, pos = 0.0, np.zeros(2)
@@ -44,6 +44,7 @@ def square_walk(em, step_m=0.05, side_m=1.0, scale=1.05, drift_rad=np.radians(0.
                     heading += np.pi / 2  # the last corner, back to heading east
                     em.on_odometry(0.0, np.pi / 2)
                 em.update(step % per_lap, pose_cells(pos, heading), step, float(step), pos, heading)
+                em.observe(pos)
                 if not last and lap == 0:
                     truth.append(pos.copy())
     return np.array(truth)
@@ -82,7 +83,7 @@ def test_square_loop_closes_after_relaxation():
 def test_relaxation_matches_a_per_link_reference_iteration():
     """One vectorised iteration == OpenRatSLAM's per-link update written as a loop, each node's
     correction the weighted mean over its links (weight: the link's number of measurements)."""
-    em = ExperienceMap(CFG, SHAPE)
+    em = ExperienceMap(replace(CFG, position_prior=0.0), SHAPE)
     square_walk(em, laps=2, scale=1.03)
     for k in range(1, 6):  # a third run along part of the first side
         em.on_odometry(0.048, 0.0)
@@ -193,3 +194,59 @@ def test_decode_offsets_place_the_rat_where_the_decode_says():
     np.testing.assert_allclose((x, y, wrap_angle(theta - np.pi)), (0.05, 0.0, 0.0), atol=1e-12)
     assert em.current == 0
     assert len(em.arrays()["link_source"]) == 1  # 1 -> 0 is the 0 -> 1 link walked backwards: not added
+
+
+def similarity_scale(a, b):
+    """Least-squares scale s of a similarity transform taking a (N, 2) onto b (N, 2)."""
+    a, b = a - a.mean(0), b - b.mean(0)
+    return float(np.linalg.svd(a.T @ b, compute_uv=False).sum() / np.sum(a**2))
+
+
+@pytest.mark.parametrize("scale", [0.9, 1.1])
+def test_position_priors_fix_the_map_scale_in_the_world_frame(scale):
+    """Odometry 10 % off: relaxation alone keeps the wrong scale; with the decoded positions as priors the
+    map lands on the truth itself (the map frame is the world frame), with no alignment."""
+    maps = {}
+    for prior in (0.0, 0.3):
+        em = ExperienceMap(replace(CFG, position_prior=prior), SHAPE)
+        truth = square_walk(em, scale=scale, drift_rad=0.0)
+        em.relax(2000, only_if_changed=False)
+        a = em.arrays()
+        maps[prior] = np.column_stack([a["exp_x"], a["exp_y"]])
+    assert abs(similarity_scale(maps[0.0], truth) * scale - 1) < 0.02  # the odometry's scale
+    assert abs(similarity_scale(maps[0.3], truth) - 1) < 0.02
+    assert np.linalg.norm(maps[0.3] - truth, axis=1).mean() < 0.01
+    assert np.linalg.norm(kabsch(maps[0.0], truth) - truth, axis=1).mean() > 0.03
+
+
+def test_relaxation_with_priors_matches_a_per_node_reference():
+    """One iteration with priors == the per-link update plus, for each node, a pull towards the mean of its
+    observed positions weighted by position_prior x its visits (in the same weighted mean)."""
+    cfg = replace(CFG, position_prior=0.5)
+    em = ExperienceMap(cfg, SHAPE, origin=(0.0, 0.0))
+    square_walk(em, laps=2, scale=1.04)
+    for k in range(3):  # biased extra observations of the current node
+        em.observe((0.02 * k, -0.01))
+    a = em.arrays()
+    x, y, th = a["exp_x"].copy(), a["exp_y"].copy(), a["exp_theta"].copy()
+    prior_xy, prior_w = em.position_priors()
+    visits = np.full(len(x), 2.0)  # once per lap, and the start node also at the very start
+    visits[0] = 3.0
+    np.testing.assert_allclose(prior_w, cfg.position_prior * visits)
+    sums = np.zeros((len(x), 3))
+    weight = prior_w.copy()
+    sums[:, :2] = prior_w[:, None] * (prior_xy - np.column_stack([x, y]))
+    for s, d, dist, heading, facing, w in zip(a["link_source"], a["link_target"], a["link_distance"],
+                                              a["link_heading"], a["link_facing"], a["link_count"]):
+        e = np.array([x[d] - (x[s] + dist * np.cos(th[s] + heading)), y[d] - (y[s] + dist * np.sin(th[s] + heading)),
+                      wrap_angle(th[d] - (th[s] + facing))])
+        sums[s] += w * e
+        sums[d] -= w * e
+        weight[s] += w
+        weight[d] += w
+    corr = cfg.correction * sums / np.maximum(weight, 1.0)[:, None]
+    em.relax(1, only_if_changed=False)
+    b = em.arrays()
+    np.testing.assert_allclose(b["exp_x"], x + corr[:, 0], atol=1e-12)
+    np.testing.assert_allclose(b["exp_y"], y + corr[:, 1], atol=1e-12)
+    np.testing.assert_allclose(wrap_angle(b["exp_theta"] - (th + corr[:, 2])), 0.0, atol=1e-12)

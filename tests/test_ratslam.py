@@ -122,7 +122,7 @@ def test_front_end_matches_a_step_by_step_reference(stream):
     x = decodes.x[:n].copy()
     x[300::37] += 0.8  # stray decodes
     d = Decodes(decodes.t[:n], x, decodes.y[:n], 1.2 * speed, direction)  # and speed decoded 20 % high
-    cfg = RatSLAMConfig()
+    cfg = RatSLAMConfig(speed_calibration_s=2.0)
     front = front_end(d, cfg)
     vtrans, heading, fused, gain = reference_front_end(d, cfg)
     np.testing.assert_allclose(front.odometry_gain, gain, atol=1e-12)
@@ -148,10 +148,10 @@ def test_odometry_calibration_recovers_a_speed_gain_error():
     noisy_x = x + rng.normal(0, 0.03, len(t))
     noisy_x[::25] += 1.0
     d = Decodes(t, noisy_x, rng.normal(0, 0.03, len(t)), 1.25 * speed, direction)
-    front = front_end(d, RatSLAMConfig())
+    front = front_end(d, RatSLAMConfig(speed_calibration_s=2.0))
     assert front.odometry_gain[-1] == pytest.approx(1 / 1.25, rel=0.02)
     assert np.all(np.abs(front.x - x)[100:] < 0.1)  # every stray decode rejected
-    assert np.all(front_end(d, RatSLAMConfig(speed_calibration_s=0.0)).odometry_gain == 1.0)
+    assert np.all(front_end(d, RatSLAMConfig()).odometry_gain == 1.0)  # off by default
 
 
 def test_position_fusion_removes_noise_without_lag():

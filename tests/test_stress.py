@@ -62,3 +62,16 @@ def test_two_by_two_grid_runs_and_resumes(tmp_path):
     second = read(out / "results.csv")
     assert len(second) == 6 and len({(r["key"], r["repeat"]) for r in second}) == 6
     assert second[:2] == first[:2]  # finished cells were kept, not redone (runtimes identical)
+
+
+def test_slam_axes_change_only_what_they_name():
+    from dataclasses import replace
+
+    from brainslam_ti.slam.config import RatSLAMConfig
+    from brainslam_ti.stress import slam_config
+
+    default = RatSLAMConfig()
+    assert slam_config({}) == default
+    assert slam_config({"relax": False}) == replace(default, relax_loops=0, final_relax_loops=0)
+    assert slam_config({"loop_closure": False}) == RatSLAMConfig.no_loop_closure()
+    assert slam_config({"grid": 31, "match_distance_m": 0.1}) == replace(default, nx=31, ny=31, match_distance_m=0.1)

@@ -37,10 +37,12 @@ class RatSLAMConfig:
         fraction of the way (a decoder's occasional jump to another arm), a median ignores it.
       speed_calibration_s: the odometry (decoded speed) is scaled by a causal gain, the least-squares
         factor between odometry displacement and decoded displacement over windows of this length (s),
-        accumulated over the session so far (0: off). The experience map's scale comes from the odometry
-        alone; this ties it to the decoded positions, which are unbiased: a decoder reading speed 20 %
-        high otherwise makes the map 15 % too large, and 30 deg of heading noise (cos-shortened steps)
-        makes it 10 % too small.
+        accumulated over the session so far (0: off, the default). On decodes with white position noise it
+        corrects a biased speed decoder (oracle +-20 % speed gain: 1.5-1.7 cm instead of 3-4 cm), but a CNN
+        whose 7.8 s feature windows smooth its positions in time moves its decoded position less than the
+        rat over short windows (measured: 0.73-0.89 of the true displacement over 1-2 s on two realistic
+        25-min sessions), so the gain came out 0.83-0.85 for speed decodes that were right to 2-6 %, and the
+        map 8-24 % too small. `position_prior` ties the scale to the decoded positions without that bias.
       position_fusion_s: time constant (s) of a complementary filter that fuses the decoded positions with
         the decoded odometry (world frame: filtered heading and speed): each step the estimate moves by the
         odometry and then a fraction 1 - exp(-dt / this) of the way to the decode. It has no lag while the
@@ -75,6 +77,15 @@ class RatSLAMConfig:
         A decoded-position template says where, not which way: re-seeing a place on the way back must not
         turn the bump round. False injects at the stored (x, y, theta) as OpenRatSLAM's visual templates do.
     Experience map
+      position_prior: weight, in link measurements, of one visit's decoded position as a prior on an
+        experience's map position in the relaxation (0: off, the paper and OpenRatSLAM). The prior is the
+        mean of the front-end positions seen while the experience was current, each taken back by the
+        odometry since it, and the map frame becomes the world frame. Odometry alone sets a map's scale
+        and drifts between loop closures; the decoded positions are noisy and correlated in time but
+        drift-free. CNN decodes of two realistic 25-min sessions (no speed calibration): 0 -> 0.3 changed
+        the map from 13.0 cm / scale 1.071 to 11.5 cm / 1.021 and from 8.9 cm / 0.965 to 10.7 cm / 1.045
+        (that decoder's own positions were 4.9 % small, and the map takes their scale); the oracle map
+        went from 1.0 to 0.8 cm. 0.1-1 made little difference.
       exp_delta_pc: pose-cell distance (cells, x/y/theta together) beyond which the current view cell's
         experiences no longer match and a new experience is made.
       relax_loops: graph-relaxation iterations after each step that changed the graph's loops (a new
@@ -110,7 +121,7 @@ class RatSLAMConfig:
     heading_filter_s: float = 0.05
     outlier_gate_m: float = 0.25
     outlier_window_s: float = 0.5
-    speed_calibration_s: float = 2.0
+    speed_calibration_s: float = 0.0
     position_fusion_s: float = 1.0
     match_median: int = 1
     match_distance_m: float = 0.058
@@ -125,6 +136,7 @@ class RatSLAMConfig:
     exp_delta_pc: float = 2.0
     decode_offsets: bool = True
     link_averaging: bool = True
+    position_prior: float = 0.3
     relax_loops: int = 10
     correction: float = 0.5
     final_relax_loops: int = 200
@@ -154,7 +166,7 @@ class RatSLAMConfig:
         non_negative = ("global_inhibition", "inject_energy", "active_decay", "restore", "centre_window",
                         "exclude_recent", "relax_loops", "final_relax_loops", "still_speed_mps", "heading_filter_s",
                         "position_fusion_s", "recent_max_age_s", "outlier_gate_m", "outlier_window_s",
-                        "speed_calibration_s")
+                        "speed_calibration_s", "position_prior")
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ValueError(f"RatSLAMConfig.{name} must be >= 0, got {getattr(self, name)!r}")
@@ -165,18 +177,20 @@ class RatSLAMConfig:
 
     @classmethod
     def paper(cls, **overrides) -> "RatSLAMConfig":
-        """The BrainSLAM paper's system: no experience-map relaxation; the raw decoded speed and direction as
-        odometry, the decoded position as the view cells' input (5-decode median), count-only recency and
-        first-measurement links. (Hysteresis, decode offsets and current-heading injection stay on.)"""
+        """The BrainSLAM paper's system: no experience-map relaxation and no position priors; the raw decoded
+        speed and direction as odometry, the decoded position as the view cells' input (5-decode median),
+        count-only recency and first-measurement links. (Hysteresis, decode offsets and current-heading
+        injection stay on.)"""
         base = cls(relax_loops=0, final_relax_loops=0, still_speed_mps=0.0, heading_filter_s=0.0,
                    outlier_gate_m=0.0, speed_calibration_s=0.0, position_fusion_s=0.0, match_median=5,
-                   recent_max_age_s=float("inf"), link_averaging=False)
+                   recent_max_age_s=float("inf"), link_averaging=False, position_prior=0.0)
         return replace(base, **overrides)
 
     @classmethod
     def no_loop_closure(cls, **overrides) -> "RatSLAMConfig":
-        """The paper's ablation: odometry only, decodes never re-activate a view cell."""
-        return replace(cls(loop_closure=False), **overrides)
+        """The paper's ablation: odometry only, decodes never re-activate a view cell (nor, as position
+        priors, pull the map)."""
+        return replace(cls(loop_closure=False, position_prior=0.0), **overrides)
 
     def to_dict(self) -> dict:
         return asdict(self)

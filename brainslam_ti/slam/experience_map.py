@@ -14,9 +14,12 @@ facing change, the time between them and how many measurements it holds: with `l
 transition between the same two experiences (either way) is folded into a running mean. Relaxation moves
 both ends of every link towards agreement by `correction` of the error per iteration, the update of
 OpenRatSLAM applied to all links at once (Jacobi) and averaged over each node's links (weighted by their
-measurement counts with `link_averaging`), which keeps it stable whatever a node's degree. A call runs only
-after a change to the graph's loops (a loop-closing link, or a re-measured link), for at most the given
-iterations (fewer once the residuals fall below `RELAX_TOL_M`).
+measurement counts with `link_averaging`), which keeps it stable whatever a node's degree. With
+`position_prior` > 0 every node also has a unary term: the mean of the decoded positions observed while it
+was the current experience, each moved back by the odometry since the node (`observe`), weighted by
+position_prior times its number of visits; the map frame is then the world frame (the first node sits at
+the first decode). A call runs only after a change to the graph's loops (a loop-closing link, or a
+re-measured link), for at most the given iterations (fewer once the residuals fall below `RELAX_TOL_M`).
 """
 
 from __future__ import annotations
@@ -43,9 +46,9 @@ def wrap_angle(a):
 
 class ExperienceMap:
     """The experience graph. `shape` is the pose grid (for wrapped pose-cell distances), `facing` the
-    initial map-frame heading (rad)."""
+    initial map-frame heading (rad), `origin` the first node's position (m)."""
 
-    def __init__(self, config: RatSLAMConfig, shape, facing: float = 0.0) -> None:
+    def __init__(self, config: RatSLAMConfig, shape, facing: float = 0.0, origin=(0.0, 0.0)) -> None:
         self.config = config
         self.shape = np.asarray(shape, dtype=np.float64)
         self._x, self._y, self._th = GrowingArray(), GrowingArray(), GrowingArray()
@@ -57,6 +60,9 @@ class ExperienceMap:
         # each link: target position in the source's frame (m), facing change (rad), time (s), measurements
         self._lx, self._ly, self._facing, self._dt = GrowingArray(), GrowingArray(), GrowingArray(), GrowingArray()
         self._count = GrowingArray()
+        # position prior per node: summed implied positions (m), their number, and the node's visits
+        self._prior_sum, self._prior_n, self._visits = GrowingArray((2,)), GrowingArray(), GrowingArray()
+        self.origin = (float(origin[0]), float(origin[1]))
         self._by_view: dict[int, list[int]] = {}
         self._linked: dict[tuple[int, int], int] = {}
         self.current = -1
@@ -90,6 +96,13 @@ class ExperienceMap:
         dx, dy = self.accum
         return c * dx + s * dy, -s * dx + c * dy, float(wrap_angle(self.facing - th))
 
+    def observe(self, decoded_xy) -> None:
+        """A decoded position (x, y) m of the current step: with the odometry since the current experience
+        taken off, a measurement of that experience's own position (for `position_prior`)."""
+        if self.current >= 0:
+            self._prior_sum.data[self.current] += np.asarray(decoded_xy, dtype=np.float64) - self.accum
+            self._prior_n.data[self.current] += 1.0
+
     # ---- graph building ----------------------------------------------------------------------------------
     def update(self, view_cell: int, pc_centre: np.ndarray, step: int, t: float,
                decoded_xy=(0.0, 0.0), decoded_direction: float = 0.0) -> str:
@@ -122,7 +135,7 @@ class ExperienceMap:
 
     def _create(self, view_cell, pc_centre, step, t, decoded) -> None:
         if self.current < 0:
-            x, y = 0.0, 0.0
+            x, y = self.origin
         else:
             x, y = self._x.data[self.current] + self.accum[0], self._y.data[self.current] + self.accum[1]
         new = self._x.append(x)
@@ -132,25 +145,32 @@ class ExperienceMap:
         self._vc.append(view_cell)
         self._step.append(step)
         self._decoded.append(decoded)
+        self._prior_sum.append((0.0, 0.0))
+        self._prior_n.append(0.0)
+        self._visits.append(0.0)
         self._by_view.setdefault(view_cell, []).append(new)
         if self.current >= 0:
             self._link(self.current, new, self.accum, self.facing, t, closes_loop=False)
         self._set_current(new, np.zeros(2), 0.0, t)
 
-    def _close_loop(self, e: int, t: float, decoded) -> None:
-        """Link the current experience to experience e, which the rat is back at, and make e current.
+    def _closure_offset(self, e: int, decoded) -> tuple[np.ndarray, float]:
+        """Where the rat is relative to experience e on a loop closure into it: map offset (2,) m, turn rad.
 
-        The rat is at e plus an offset: zero as in OpenRatSLAM, or with `decode_offsets` the difference
-        between this decode and e's own decode (rotated from the world into the map frame by the current
-        map-facing minus decoded-direction), the position analogue of OpenRatSLAM's template rotation."""
-        offset, turn = np.zeros(2), 0.0
-        if self.config.decode_offsets:
-            ex, ey, edir = self._decoded.data[e]
-            turn = float(wrap_angle(decoded[2] - edir))
-            rot = self.facing - decoded[2]
-            c, s = np.cos(rot), np.sin(rot)
-            wx, wy = decoded[0] - ex, decoded[1] - ey
-            offset = np.array([c * wx - s * wy, s * wx + c * wy])
+        Zero as in OpenRatSLAM, or with `decode_offsets` the difference between this decode and e's own
+        decode (rotated from the world into the map frame by the current map-facing minus decoded-direction),
+        the position analogue of OpenRatSLAM's template rotation."""
+        if not self.config.decode_offsets:
+            return np.zeros(2), 0.0
+        ex, ey, edir = self._decoded.data[e]
+        rot = self.facing - decoded[2]
+        c, s = np.cos(rot), np.sin(rot)
+        wx, wy = decoded[0] - ex, decoded[1] - ey
+        return np.array([c * wx - s * wy, s * wx + c * wy]), float(wrap_angle(decoded[2] - edir))
+
+    def _close_loop(self, e: int, t: float, decoded) -> None:
+        """Link the current experience to experience e, which the rat is back at (at `_closure_offset`
+        from it), and make e current."""
+        offset, turn = self._closure_offset(e, decoded)
         # where e lies from the current experience, and which way e faces
         self._link(self.current, e, self.accum - offset, self.facing - turn, t, closes_loop=True)
         self._set_current(e, offset, turn, t)
@@ -193,6 +213,8 @@ class ExperienceMap:
             self._dirty = True
 
     def _set_current(self, e: int, offset, turn: float, t: float) -> None:
+        self._visits.data[e] += 1.0
+        self._dirty |= self.config.position_prior > 0  # a visit adds to e's prior
         self.current = e
         self.accum = np.array(offset, dtype=np.float64)
         self.facing = float(wrap_angle(self._th.data[e] + turn))
@@ -206,11 +228,17 @@ class ExperienceMap:
         if self._gain is None:
             src, dst, w = self._src.view, self._dst.view, self._weights()
             n = len(self)
-            total = np.bincount(src, w, n) + np.bincount(dst, w, n)
-            self._gain = np.tile(self.config.correction / np.maximum(total, 1.0), 3)
+            self._gain = np.bincount(src, w, n) + np.bincount(dst, w, n)
             rows = n * np.arange(3)[:, None]
             self._scatter = np.concatenate([(rows + src).ravel(), (rows + dst).ravel()])
         return self._gain, self._weights(), self._scatter
+
+    def position_priors(self) -> tuple[np.ndarray, np.ndarray]:
+        """(K, 2) mean implied position (m) of each node and (K,) its prior weight (0 for a node with no
+        observation, and for all with `position_prior` = 0)."""
+        n = self._prior_n.view
+        weight = self.config.position_prior * self._visits.view * (n > 0)
+        return self._prior_sum.view / np.maximum(n, 1.0)[:, None], weight
 
     def _weights(self) -> np.ndarray:
         """(L,) relaxation weight of each link: its number of measurements with `link_averaging`, else 1."""
@@ -222,7 +250,10 @@ class ExperienceMap:
         if loops <= 0 or (only_if_changed and not self._dirty) or len(self._src.view) == 0:
             return 0
         self._dirty = False  # the next change to the graph starts another round
-        gain, weight, scatter = self._relax_operators()
+        link_total, weight, scatter = self._relax_operators()
+        prior_xy, prior_w = self.position_priors()
+        gain = np.tile(self.config.correction / np.maximum(link_total + prior_w, 1.0), 3)
+        use_prior = bool(prior_w.any())
         src, dst, facing, lx, ly = self._src.view, self._dst.view, self._facing.view, self._lx.view, self._ly.view
         n = len(self)
         state = np.stack([self._x.view, self._y.view, self._th.view])  # (3, n)
@@ -237,12 +268,16 @@ class ExperienceMap:
             error[0] -= c * lx - s * ly
             error[1] -= s * lx + c * ly
             error[2] = wrap_angle(error[2] - facing)
-            if np.abs(error).max() < RELAX_TOL_M:
+            pull = (prior_xy.T - state[:2]) * prior_w if use_prior else None
+            if np.abs(error).max() < RELAX_TOL_M and (pull is None or np.abs(pull).max() < RELAX_TOL_M):
                 break
             # the source moves towards the error, the target away from it, each by its node's share
             np.multiply(error, weight, out=signed[0])
             np.negative(signed[0], out=signed[1])
-            flat += gain * np.bincount(scatter, signed.reshape(-1), 3 * n)
+            step = np.bincount(scatter, signed.reshape(-1), 3 * n)
+            if pull is not None:
+                step[:2 * n] += pull.reshape(-1)
+            flat += gain * step
             done += 1
         self._x.data[:n], self._y.data[:n], self._th.data[:n] = state[0], state[1], wrap_angle(state[2])
         return done

@@ -271,7 +271,7 @@ class RatSLAM:
         front_s = time.perf_counter() - t_all
         pc = make_pose_cells(cfg, start=(cfg.nx // 2, cfg.ny // 2, front.heading[0] / (2 * np.pi / cfg.ntheta)))
         vcells = ViewCells(cfg)
-        emap = ExperienceMap(cfg, pc.shape, facing=pc.theta_rad)
+        emap = ExperienceMap(cfg, pc.shape, facing=pc.theta_rad, origin=(x[0], y[0]))
 
         pc_centre = np.zeros((n, 3))
         experience = np.zeros(n, dtype=np.int64)
@@ -298,6 +298,7 @@ class RatSLAM:
             t2 = time.perf_counter()
             emap.on_odometry(vtrans[i], vrot)
             emap.update(match.cell, centre, i, t[i], (x[i], y[i]), heading[i])
+            emap.observe((x[i], y[i]))
             t3 = time.perf_counter()
             emap.relax(relax_loops)
             t4 = time.perf_counter()
