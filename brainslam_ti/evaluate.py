@@ -155,14 +155,20 @@ def loop_closure(t: np.ndarray, ref_xy: np.ndarray, matched_step: np.ndarray, cf
     }
 
 
-def erroneous_links(link_src: np.ndarray, link_dst: np.ndarray, node_ref_xy: np.ndarray, cfg: EvalConfig = EvalConfig()) -> int:
-    """Number of map links joining nodes whose true positions (at creation) are > cfg.erroneous_link_m apart."""
+def erroneous_links(link_src: np.ndarray, link_dst: np.ndarray, node_ref_xy: np.ndarray, node_step: np.ndarray | None = None,
+                    cfg: EvalConfig = EvalConfig()) -> int:
+    """Number of map links joining nodes whose true positions (at creation) are > cfg.erroneous_link_m apart.
+
+    With node_step (K,), the SLAM step each node was made at, a link between nodes made at consecutive steps
+    is never counted: it is one step of odometry, however far the rat went in it (a gap in the decodes)."""
     link_src = np.asarray(link_src, dtype=np.int64)
     link_dst = np.asarray(link_dst, dtype=np.int64)
     if len(link_src) == 0:
         return 0
-    gap = np.linalg.norm(node_ref_xy[link_src] - node_ref_xy[link_dst], axis=1)
-    return int(np.sum(gap > cfg.erroneous_link_m))
+    far = np.linalg.norm(node_ref_xy[link_src] - node_ref_xy[link_dst], axis=1) > cfg.erroneous_link_m
+    if node_step is not None:
+        far &= np.abs(node_step[link_src] - node_step[link_dst]) != 1
+    return int(np.sum(far))
 
 
 def position_baseline(decoded_xy: np.ndarray, ref_xy: np.ndarray) -> dict[str, float]:
@@ -219,7 +225,7 @@ def slam_metrics(
     link_src, link_dst = np.asarray(link_src, dtype=np.int64), np.asarray(link_dst, dtype=np.int64)
     scored = node_ok[link_src] & node_ok[link_dst] if len(link_src) else np.zeros(0, bool)
     out["links"] = {"count": int(len(link_src)),
-                    "erroneous": erroneous_links(link_src[scored], link_dst[scored], np.nan_to_num(node_ref), cfg)}
+                    "erroneous": erroneous_links(link_src[scored], link_dst[scored], np.nan_to_num(node_ref), node_step, cfg)}
     out["loop_closure"] = loop_closure(t, ref, matched, cfg)
     if maze is not None:
         out["shape"] = map_shape(node_aligned, link_src, link_dst, maze, cfg)

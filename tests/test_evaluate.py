@@ -67,6 +67,9 @@ def test_loop_closure_precision_recall_hand_made():
 def test_erroneous_links():
     node_ref = np.array([[0, 0], [0.1, 0], [0.5, 0]])
     assert erroneous_links([0, 1, 0], [1, 2, 2], node_ref) == 2
+    # made at consecutive steps (1 -> 2 over a gap in the decodes): one odometry step, not an error
+    assert erroneous_links([0, 1, 0], [1, 2, 2], node_ref, node_step=np.array([10, 39, 40])) == 1
+    assert erroneous_links([0, 1, 0], [1, 2, 2], node_ref, node_step=np.array([10, 38, 40])) == 2
 
 
 def test_map_shape_on_the_skeleton_itself():

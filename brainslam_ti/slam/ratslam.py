@@ -23,8 +23,6 @@ same heading, so the map comes out roughly aligned with the world up to a transl
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field, fields
 
@@ -33,6 +31,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 from scipy.signal import lfilter
 from tqdm import tqdm
 
+from ..atomic import atomic_path
 from ..decodes import Decodes
 from .config import RatSLAMConfig
 from .experience_map import ExperienceMap, wrap_angle
@@ -105,16 +104,8 @@ class SlamResult:
         arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("timings", "config")}
         arrays["timings_json"] = np.array(_to_json(self.timings))
         arrays["config_json"] = np.array(_to_json(self.config))
-        path = os.fspath(path)
-        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".npz.tmp")
-        os.close(fd)
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            os.unlink(tmp)
-            raise
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
 
     @classmethod
     def load(cls, path) -> "SlamResult":
