@@ -418,15 +418,20 @@ def posecell_step(S: F64):
 
     Each phase is one serial task (a `for _ in range(1)` block): LLVM optimises these small tasks far
     better than one large one, and serial tasks make the result independent of the thread count.
+    `serialize=True` runs each task in the calling thread: without it every task goes through the
+    thread pool, ~4 us each on a 2-core machine (more under load) for work that is serial anyway.
     """
+    ti.loop_config(serialize=True)
     for _ in range(1):
         _inject(S)
         _box_from_occupancy(S)
         _frames_and_tables(S)
         _load_box(S)
+    ti.loop_config(serialize=True)
     for _ in range(1):
         _excite_inhibit(S)
         _plan_motion(S)
+    ti.loop_config(serialize=True)
     for _ in range(1):
         _path_integrate(S)
         _box_from_occupancy(S)
