@@ -28,6 +28,13 @@ def _add_run_args(p: argparse.ArgumentParser, seed_help: str) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def _add_training_args(p: argparse.ArgumentParser, minutes_flag: str) -> None:
+    """--preset, --epochs and the training-time budget (named `minutes_flag`)."""
+    p.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="CNN size (default cpu: trains in minutes on 2 cores)")
+    p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the preset's)")
+    p.add_argument(minutes_flag, type=float, default=None, help="stop training after this many minutes")
+
+
 def _open(args: argparse.Namespace) -> Session:
     return Session.load(args.session, fs=args.fs, metres_per_unit=args.metres_per_unit)
 
@@ -148,12 +155,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_session_args(p)
     p.add_argument("--out", type=Path, required=True, help="checkpoint file to write, e.g. model.pt")
-    p.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="model size (default cpu: trains in minutes on 2 cores)")
+    _add_training_args(p, "--minutes")
     p.add_argument("--features", choices=("mindmap", "paper"), default="mindmap",
                    help="window preset: mindmap (64 frames of 250-sample power) or paper (64 raw samples); default mindmap")
-    p.add_argument("--epochs", type=int, default=None, help="epochs to train (default: the preset's)")
-    p.add_argument("--minutes", type=float, default=None, help="stop after this much training time, minutes")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: the machine's cores)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: the usable CPUs less one, at least one; OpenMP threads spin when a core is busy)")
     _add_run_args(p, "seed of weights, batches and noise")
     p.set_defaults(func=cmd_train)
 
@@ -191,9 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="decode the test 20 %% or the whole session (default: test for cnn, all for oracle)")
     p.add_argument("--mode", choices=("improved", "paper"), default="improved",
                    help="SLAM drawn in map.png: improved (map relaxation) or paper (none); both are in metrics.json")
-    p.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="CNN size when training (default cpu)")
-    p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the preset's)")
-    p.add_argument("--train-minutes", type=float, default=None, help="stop training after this many minutes")
+    _add_training_args(p, "--train-minutes")
     _add_run_args(p, "seed of the oracle noise")
     p.set_defaults(func=cmd_map)
 
