@@ -4,8 +4,8 @@ The drive is a rat-like stream: 0.1 cell/step along a slowly turning heading, de
 view-cell injection near the bump every 5th step. Each backend runs --rounds rounds per grid, the two
 backends alternating, and the round with the lowest median counts (other users of the machine only ever
 add time). Prints ms/step (median and mean over that round's timed steps), the NumPy / Taichi ratio per
-grid, the 61/21 cost ratio, and the first-step time of a fresh process (import, ti.init, kernel compile or
-offline-cache load, first step).
+grid, the 61/21 cost ratio, and the start-up of a fresh process: import + ti.init, then construction (which
+compiles the kernel or loads it from the offline cache, and builds the launch context) + the first step.
 
 Targets (issue 5): <= 0.5 ms/step at 61x61x36, >= 10x the NumPy reference, 61x61x36 <= 1.5x 21x21x36,
 first step < 2 s with a warm cache. OpenRatSLAM's C++: 0.63 / 0.96 / 4.0 ms/step on this kind of machine.
@@ -25,10 +25,11 @@ import numpy as np
 FIRST_STEP = """
 import time
 t0 = time.perf_counter()
+from brainslam_ti.slam import _taichi
 from brainslam_ti.slam.config import RatSLAMConfig
 from brainslam_ti.slam.posecells import TaichiPoseCells
-pc = TaichiPoseCells(RatSLAMConfig(), start=(10, 10, 0))
 t1 = time.perf_counter()
+pc = TaichiPoseCells(RatSLAMConfig(), start=(10, 10, 0))
 pc.step(0.1, 0.0)
 t2 = time.perf_counter()
 print(f"{t1 - t0:.3f} {t2 - t1:.3f}")
@@ -36,7 +37,7 @@ print(f"{t1 - t0:.3f} {t2 - t1:.3f}")
 
 
 def first_step_times():
-    """(import + init + allocate s, first step s) in a fresh interpreter."""
+    """(import + ti.init s, construction + first step s) in a fresh interpreter."""
     out = subprocess.run([sys.executable, "-c", FIRST_STEP], capture_output=True, text=True, check=True,
                          env={**os.environ, "TI_SKIP_VERSION_CHECK": "ON"})
     setup, first = (float(v) for v in out.stdout.split()[-2:])
@@ -72,7 +73,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
 
     setup_s, first_s = first_step_times()
-    print(f"fresh process: import + ti.init + allocate {setup_s:.2f} s, first step (compile / cache load) "
+    print(f"fresh process: import + ti.init {setup_s:.2f} s, construction (compile / cache load) + first step "
           f"{first_s:.2f} s  [target < 2 s warm]")
 
     from brainslam_ti.slam.config import RatSLAMConfig
