@@ -164,6 +164,8 @@ def test_bad_input_raises():
     pc = NumpyPoseCells(CFG)
     with pytest.raises(ValueError, match="non-finite"):
         pc.step(float("nan"), 0.0)
+    with pytest.raises(ValueError, match="start"):
+        NumpyPoseCells(CFG, start=(1.0, 2.0, float("nan")))
 
 
 def random_drive(seed, steps, shape):

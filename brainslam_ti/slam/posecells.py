@@ -65,6 +65,12 @@ def _snap(values: np.ndarray) -> np.ndarray:
     return np.where(np.abs(values) < SNAP, 0.0, values)
 
 
+def wrap_cells(values: np.ndarray, shape) -> np.ndarray:
+    """Continuous cell coordinates (3,) wrapped into [0, n) per axis (a tiny negative value would round to n)."""
+    wrapped = np.mod(values, shape)
+    return np.where(wrapped >= shape, 0.0, wrapped)
+
+
 def circular_distance(a: np.ndarray, b: np.ndarray, n: int | np.ndarray) -> np.ndarray:
     """Signed shortest difference a - b on a circle of n cells, in [-n/2, n/2)."""
     return (np.asarray(a) - np.asarray(b) + 0.5 * n) % n - 0.5 * n
@@ -93,7 +99,7 @@ class PoseCells:
         nearest = np.floor(start + 0.5)
         self.offset = start - nearest
         self.start_cell = tuple(int(v) for v in np.mod(nearest.astype(np.int64), self.shape))
-        self.centre = np.mod(start, self.shape)
+        self.centre = wrap_cells(start, self.shape)
         self.n_reseeds = 0
 
     @property
@@ -183,8 +189,7 @@ class NumpyPoseCells(PoseCells):
         self.P = P
         grid = self._centre(P)
         self._seed = tuple(int(v) for v in np.mod(np.floor(grid + 0.5).astype(np.int64), self.shape))
-        centre = np.mod(grid + self.offset, self.shape)
-        return np.where(centre >= self.shape, 0.0, centre)  # a tiny negative value rounds to n
+        return wrap_cells(grid + self.offset, self.shape)
 
     def _plan_motion(self, vtrans, vrot_cells):
         """Advance the frame offset; return the whole-cell theta roll and per-layer grid moves dx, dy (nt,)."""
