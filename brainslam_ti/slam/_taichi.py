@@ -11,15 +11,16 @@ tables, per-layer moves and the state (injection, re-seed cell, counters).
 
 A step never touches the whole grid. The active box B is the smallest wrapped (x, y, theta) box holding
 every non-zero cell (from per-axis occupancy); the excited support R is B grown by the excitation radius.
-Every phase works in box-local frames: load B, three separable excitation passes B -> R, three separable
-inhibition passes on R followed by global inhibition and the sum, then one fused normalise + rotate +
-translate scatter back into P that also records the new occupancy, the new box, and the centre search
-over it. The step is one kernel launch of three serial tasks: no float atomics and no reduction whose
+Every phase works in box-local frames: load B, three separable excitation passes B -> R, the box O of R
+where the excitation exceeds psi (nothing else can survive the global inhibition), three separable
+inhibition passes R -> O followed by global inhibition and the sum on O, then one fused normalise + rotate
++ translate scatter from O back into P that also records the new occupancy, the new box, and the centre
+search over it. The step is one kernel launch of three serial tasks: no float atomics and no reduction whose
 order depends on the thread count. Path integration follows posecells.py's moving grid frame: the kernel
 advances the frame offset, rolls theta by whole cells and gives each layer its residual move.
 
 Launch cost: a plain call `posecell_step(S)` spends ~20-30 us in Taichi's Python dispatch (argument
-type lookup, launch-context set-up, cache lookup) around a ~8 us launch. S never moves, so `launcher(S)`
+type lookup, launch-context set-up, cache lookup) around a launch of under 1 us (serialized tasks). S never moves, so `launcher(S)`
 builds the launch context once and returns a callable that only launches; it falls back to the plain call
 if Taichi's internals differ from 1.7.4's (the last release).
 """
@@ -45,8 +46,9 @@ P0 = HEADER  # the activity P starts right after the header
 P_VTRANS, P_VROT, P_ENERGY, P_PSI, P_CX, P_CY, P_CT, P_TOTAL, P_OX, P_OY, P_OT, P_ROLL, N_PAR = range(13)
 # state slots (offsets from H_ISTATE)
 S_INJECT, S_IX, S_IY, S_IT, S_SEEDX, S_SEEDY, S_SEEDT, S_RESEEDS, S_RESEEDED, S_ACTIVE, N_STATE = range(11)
-# box slots (offsets from H_IBOX): start and width of B per axis, then of R per axis
-N_BOX = 12
+# box slots (offsets from H_IBOX): start and width of B per axis, then of R per axis, then of O per axis
+# (O's start is R-local)
+N_BOX = 18
 
 
 def allocate(shape, w_exc, w_inh, window, axis_cos, axis_sin, psi, start_cell, offset, centre):
@@ -260,28 +262,49 @@ def _load_box(S: ti.template()):
 
 @ti.func
 def _excite_inhibit(S: ti.template()):
-    """E = W_E * P (B -> R, into C), then A = max(E - W_I * E - psi, 0) on R; the total goes to P_TOTAL."""
+    """E = W_E * P (B -> R, into C); O = the box of R where E > psi; then A = max(E - W_I * E - psi, 0)
+    on O (O frame); the total goes to P_TOTAL.
+
+    Outside O the result is 0 without computing W_I * E: it is >= 0, so E - W_I * E - psi <= E - psi <= 0.
+    The inhibition passes shrink the domain axis by axis (R -> O), each output still summing the same taps
+    in the same order as a pass over all of R.
+    """
     nmax, ke, ki = _int(S, H_NMAX), _int(S, H_KE), _int(S, H_KI)
     fa, fb, fc = _int(S, H_FA), _int(S, H_FB), _int(S, H_FC)
     box = _int(S, H_IBOX)
     wb0, wb1, wb2 = _int(S, box + 1), _int(S, box + 3), _int(S, box + 5)
     wr0, wr1, wr2 = _int(S, box + 7), _int(S, box + 9), _int(S, box + 11)
     exc, inh = _int(S, H_IEXC), _int(S, H_IINH)
+    psi = S[_int(S, H_FPAR) + P_PSI]
     _separable_pass(S, fa, fb, wb0, wb1, wb2, wr0, exc, ke, _int(S, H_FWE), 0)
     _separable_pass(S, fb, fa, wr0, wb1, wb2, wr1, exc + nmax * ke, ke, _int(S, H_FWE), 1)
     _separable_pass(S, fa, fc, wr0, wr1, wb2, wr2, exc + 2 * nmax * ke, ke, _int(S, H_FWE), 2)
-    _separable_pass(S, fc, fa, wr0, wr1, wr2, wr0, inh, ki, _int(S, H_FWI), 0)
-    _separable_pass(S, fa, fb, wr0, wr1, wr2, wr1, inh + nmax * ki, ki, _int(S, H_FWI), 1)
-    _separable_pass(S, fb, fa, wr0, wr1, wr2, wr2, inh + 2 * nmax * ki, ki, _int(S, H_FWI), 2)
-    psi = S[_int(S, H_FPAR) + P_PSI]
+    lo = ti.Vector([wr0, wr1, wr2])
+    hi = ti.Vector([-1, -1, -1])
+    for i0 in range(wr0):
+        for i1 in range(wr1):
+            for i2 in range(wr2):
+                if S[fc + (i0 * wr1 + i1) * wr2 + i2] > psi:
+                    lo = ti.min(lo, ti.Vector([i0, i1, i2]))
+                    hi = ti.max(hi, ti.Vector([i0, i1, i2]))
+    wo = ti.max(hi - lo + 1, 0)
+    for a in ti.static(range(3)):
+        S[box + 12 + 2 * a] = lo[a] if wo[a] > 0 else 0
+        S[box + 12 + 2 * a + 1] = wo[a]
+    _separable_pass(S, fc, fa, wr0, wr1, wr2, wo[0], inh + lo[0] * ki, ki, _int(S, H_FWI), 0)
+    _separable_pass(S, fa, fb, wo[0], wr1, wr2, wo[1], inh + (nmax + lo[1]) * ki, ki, _int(S, H_FWI), 1)
+    _separable_pass(S, fb, fa, wo[0], wo[1], wr2, wo[2], inh + (2 * nmax + lo[2]) * ki, ki, _int(S, H_FWI), 2)
     total = 0.0
-    for i in range(wr0 * wr1 * wr2):
-        p = S[fc + i] - S[fa + i] - psi
-        if p > 0:
-            total += p
-        else:
-            p = 0.0
-        S[fa + i] = p
+    for j0 in range(wo[0]):
+        for j1 in range(wo[1]):
+            for j2 in range(wo[2]):
+                i = (j0 * wo[1] + j1) * wo[2] + j2
+                p = S[fc + ((lo[0] + j0) * wr1 + lo[1] + j1) * wr2 + lo[2] + j2] - S[fa + i] - psi
+                if p > 0:
+                    total += p
+                else:
+                    p = 0.0
+                S[fa + i] = p
     S[_int(S, H_FPAR) + P_TOTAL] = total
 
 
@@ -327,27 +350,28 @@ def _plan_motion(S: ti.template()):
 
 @ti.func
 def _path_integrate(S: ti.template()):
-    """Normalise + rotate + translate A (R frame) into P, or re-seed if nothing survived."""
+    """Normalise + rotate + translate A (O frame) into P, or re-seed if nothing survived."""
     nx, ny, nt, nmax = _int(S, H_NX), _int(S, H_NY), _int(S, H_NT), _int(S, H_NMAX)
     box = _int(S, H_IBOX)
     fa = _int(S, H_FA)
     st = _int(S, H_ISTATE)
     occ = _int(S, H_IOCC)
-    sr0, wr0, sr1, wr1, sr2, wr2 = (_int(S, box + 6), _int(S, box + 7), _int(S, box + 8), _int(S, box + 9),
-                                    _int(S, box + 10), _int(S, box + 11))
+    s0, s1, s2 = (_int(S, box + 6) + _int(S, box + 12), _int(S, box + 8) + _int(S, box + 14),
+                  _int(S, box + 10) + _int(S, box + 16))
+    wo0, wo1, wo2 = _int(S, box + 13), _int(S, box + 15), _int(S, box + 17)
     total = S[_int(S, H_FPAR) + P_TOTAL]
     for i in range(3 * nmax):
         S[occ + i] = 0
     S[st + S_RESEEDED] = 0
     if total > 0:
-        for i0 in range(wr0):
-            g0 = _wrap(sr0 + i0, nx)
-            for i1 in range(wr1):
-                g1 = _wrap(sr1 + i1, ny)
-                for i2 in range(wr2):
-                    p = S[fa + (i0 * wr1 + i1) * wr2 + i2]
+        for i0 in range(wo0):
+            g0 = _wrap(s0 + i0, nx)
+            for i1 in range(wo1):
+                g1 = _wrap(s1 + i1, ny)
+                for i2 in range(wo2):
+                    p = S[fa + (i0 * wo1 + i1) * wo2 + i2]
                     if p > 0:
-                        _deposit(S, g0, g1, _wrap(sr2 + i2, nt), p / total)
+                        _deposit(S, g0, g1, _wrap(s2 + i2, nt), p / total)
     else:
         S[st + S_RESEEDS] = _int(S, st + S_RESEEDS) + 1
         S[st + S_RESEEDED] = 1
