@@ -245,7 +245,7 @@ def test_fast_launcher_equals_the_plain_kernel_call():
     """`_taichi.launcher` reuses one launch context; it must run the same kernel on the same array."""
     pcs = [TaichiPoseCells(CFG, start=(3, 5, 7)) for _ in range(2)]
     assert not isinstance(pcs[0]._launch, functools.partial)  # the fast path is active on this Taichi
-    pcs[1]._launch = functools.partial(_taichi.posecell_step, pcs[1]._S)
+    pcs[1]._launch = functools.partial(_taichi.run_step, pcs[1]._S)
     for a, b in zip(drive(pcs[0], 3, 300), drive(pcs[1], 3, 300)):
         assert np.array_equal(a, b)
     assert np.array_equal(pcs[0]._S, pcs[1]._S)

@@ -4,7 +4,8 @@
 TI_CPU_MAX_NUM_THREADS or TI_DEBUG=1 in the environment beforehand to change the runtime).
 
 The kernel works in place on one flat float64 NumPy array S (integers are stored as exact float values
-and read with `_int`). `allocate` lays it out: a header of sizes and offsets, the dense activity P
+and read with `_int`; updates of S are written as explicit read-add-write, because `S[i] += v` would
+compile to an atomic add). `allocate` lays it out: a header of sizes and offsets, the dense activity P
 (nx*ny*ntheta, C order), three scratch buffers of the same size, the 1D kernels, per-axis cos/sin,
 parameter / output slots (inputs, centre, frame offset), the active box, per-axis occupancy, per-axis tap
 tables, per-layer moves and the state (injection, re-seed cell, counters).
@@ -19,7 +20,7 @@ search over it. The step is one kernel launch of three serial tasks: no float at
 order depends on the thread count. Path integration follows posecells.py's moving grid frame: the kernel
 advances the frame offset, rolls theta by whole cells and gives each layer its residual move.
 
-Launch cost: a plain call `posecell_step(S)` spends ~20-30 us in Taichi's Python dispatch (argument
+Launch cost: a plain kernel call (`run_step(S)`) spends ~20-30 us in Taichi's Python dispatch (argument
 type lookup, launch-context set-up, cache lookup) around a launch of under 1 us (serialized tasks). S never moves, so `launcher(S)`
 builds the launch context once and returns a callable that only launches; it falls back to the plain call
 if Taichi's internals differ from 1.7.4's (the last release).
@@ -169,37 +170,44 @@ def _frames_and_tables(S: ti.template()):
 
 
 @ti.func
-def _separable_pass(S: ti.template(), src, dst, d0, d1, d2, wout, table, k, w,
+def _separable_pass(S: ti.template(), src, dst, d0, d1, d2, wout, table, k: ti.template(), w,
                     axis: ti.template()):
     """dst = 1D correlation of src (dims d0, d1, d2) along `axis`, whose output width is `wout`.
 
-    Loops over the valid (output, tap) pairs of the table and streams the other two axes, so the inner
-    loops carry no branch; each output still sums its taps in tap order. (Global `x += y` would compile
-    to an atomic add in Taichi, hence the explicit read-add-write everywhere in this module.)
+    The k taps are unrolled (k is a compile-time size): per output row its sources and weights sit in
+    registers (a tap outside the source gets weight 0 and source 0, adding an exact 0.0), and each output
+    sums its taps in tap order in a register, then is stored once.
     """
-    o0 = wout if ti.static(axis == 0) else d0
-    o1 = wout if ti.static(axis == 1) else d1
-    o2 = wout if ti.static(axis == 2) else d2
-    for i in range(o0 * o1 * o2):
-        S[dst + i] = 0.0
+    weights = ti.Vector([S[w + q] for q in ti.static(range(k))])
     for i in range(wout):
-        for q in range(k):
+        src_q = ti.Vector([0] * k)
+        w_q = ti.Vector([0.0] * k)
+        for q in ti.static(range(k)):
             s = _int(S, table + i * k + q)
             if s >= 0:
-                wq = S[w + q]
-                if ti.static(axis == 0):
-                    plane = d1 * d2
-                    for j in range(plane):
-                        S[dst + i * plane + j] = S[dst + i * plane + j] + wq * S[src + s * plane + j]
-                if ti.static(axis == 1):
-                    for j0 in range(d0):
-                        out = dst + (j0 * wout + i) * d2
-                        inp = src + (j0 * d1 + s) * d2
-                        for j2 in range(d2):
-                            S[out + j2] = S[out + j2] + wq * S[inp + j2]
-                if ti.static(axis == 2):
-                    for line in range(d0 * d1):
-                        S[dst + line * wout + i] = S[dst + line * wout + i] + wq * S[src + line * d2 + s]
+                src_q[q] = s
+                w_q[q] = weights[q]
+        if ti.static(axis == 0):
+            plane = d1 * d2
+            for j in range(plane):
+                acc = 0.0
+                for q in ti.static(range(k)):
+                    acc += w_q[q] * S[src + src_q[q] * plane + j]
+                S[dst + i * plane + j] = acc
+        if ti.static(axis == 1):
+            for j0 in range(d0):
+                out = dst + (j0 * wout + i) * d2
+                for j2 in range(d2):
+                    acc = 0.0
+                    for q in ti.static(range(k)):
+                        acc += w_q[q] * S[src + (j0 * d1 + src_q[q]) * d2 + j2]
+                    S[out + j2] = acc
+        if ti.static(axis == 2):
+            for line in range(d0 * d1):
+                acc = 0.0
+                for q in ti.static(range(k)):
+                    acc += w_q[q] * S[src + line * d2 + src_q[q]]
+                S[dst + line * wout + i] = acc
 
 
 @ti.func
@@ -261,7 +269,7 @@ def _load_box(S: ti.template()):
 
 
 @ti.func
-def _excite_inhibit(S: ti.template()):
+def _excite_inhibit(S: ti.template(), ke: ti.template(), ki: ti.template()):
     """E = W_E * P (B -> R, into C); O = the box of R where E > psi; then A = max(E - W_I * E - psi, 0)
     on O (O frame); the total goes to P_TOTAL.
 
@@ -269,7 +277,7 @@ def _excite_inhibit(S: ti.template()):
     The inhibition passes shrink the domain axis by axis (R -> O), each output still summing the same taps
     in the same order as a pass over all of R.
     """
-    nmax, ke, ki = _int(S, H_NMAX), _int(S, H_KE), _int(S, H_KI)
+    nmax = _int(S, H_NMAX)
     fa, fb, fc = _int(S, H_FA), _int(S, H_FB), _int(S, H_FC)
     box = _int(S, H_IBOX)
     wb0, wb1, wb2 = _int(S, box + 1), _int(S, box + 3), _int(S, box + 5)
@@ -437,7 +445,7 @@ def _centre(S: ti.template()):
 
 
 @ti.kernel
-def posecell_step(S: F64):
+def posecell_step(S: F64, ke: ti.template(), ki: ti.template()):
     """One pose-cell step in place (parameters and outputs in the slots of S; see the module doc).
 
     Each phase is one serial task (a `for _ in range(1)` block): LLVM optimises these small tasks far
@@ -453,7 +461,7 @@ def posecell_step(S: F64):
         _load_box(S)
     ti.loop_config(serialize=True)
     for _ in range(1):
-        _excite_inhibit(S)
+        _excite_inhibit(S, ke, ki)
         _plan_motion(S)
     ti.loop_config(serialize=True)
     for _ in range(1):
@@ -462,22 +470,32 @@ def posecell_step(S: F64):
         _centre(S)
 
 
+def run_step(S: np.ndarray) -> None:
+    """One step through Taichi's ordinary kernel call (the kernel sizes, compile-time, come from S)."""
+    posecell_step(S, _int_slot(S, H_KE), _int_slot(S, H_KI))
+
+
+def _int_slot(S: np.ndarray, slot: int) -> int:
+    return int(S[slot])
+
+
 def launcher(S: np.ndarray):
-    """A no-argument callable that runs `posecell_step(S)` (S must stay alive and in place; it does here,
-    the pose-cell object owns it). It reuses one launch context instead of redoing Taichi's per-call
-    argument handling; on a Taichi whose internals differ it is the plain call."""
+    """A no-argument callable that runs `run_step(S)` (S must stay alive and in place; it does here, the
+    pose-cell object owns it). It reuses one launch context instead of redoing Taichi's per-call argument
+    handling; on a Taichi whose internals differ it is `run_step` itself."""
     try:
         from taichi.lang import impl
 
         primal = posecell_step._primal
-        t_kernel = primal.compiled_kernels[primal.ensure_compiled(S)]
+        key = primal.ensure_compiled(S, _int_slot(S, H_KE), _int_slot(S, H_KI))
+        t_kernel = primal.compiled_kernels[key]
         context = t_kernel.make_launch_context()
         context.set_arg_external_array_with_shape((0,), int(S.ctypes.data), S.nbytes, S.shape, 0)
         prog = impl.get_runtime().prog
         compiled = prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel)
         launch = prog.launch_kernel
     except (AttributeError, KeyError, TypeError, ImportError):
-        return functools.partial(posecell_step, S)
+        return functools.partial(run_step, S)
 
     def step():
         launch(compiled, context)
