@@ -193,9 +193,11 @@ def drive(pc, seed, steps):
         yield pc.step(vtrans[i], vrot[i], inject, energy[i])
 
 
-@pytest.mark.parametrize("shape,steps", [((21, 21, 36), 1200), ((23, 17, 30), 500)])
-def test_taichi_matches_numpy_step_by_step(shape, steps):
-    config = replace(CFG, nx=shape[0], ny=shape[1], ntheta=shape[2])
+@pytest.mark.parametrize("shape,steps,kernels", [((21, 21, 36), 1200, (7, 5)), ((23, 17, 30), 500, (7, 5)),
+                                                 ((21, 21, 36), 300, (5, 7))])
+def test_taichi_matches_numpy_step_by_step(shape, steps, kernels):
+    """Also with other kernel sizes: they are compile-time arguments of the Taichi kernel."""
+    config = replace(CFG, nx=shape[0], ny=shape[1], ntheta=shape[2], exc_size=kernels[0], inh_size=kernels[1])
     ref = NumpyPoseCells(config, start=(3, 5, 7))
     fast = TaichiPoseCells(config, start=(3, 5, 7))
     for i, (a, b) in enumerate(zip(drive(ref, 1, steps), drive(fast, 1, steps))):

@@ -20,10 +20,13 @@ search over it. The step is one kernel launch of three serial tasks: no float at
 order depends on the thread count. Path integration follows posecells.py's moving grid frame: the kernel
 advances the frame offset, rolls theta by whole cells and gives each layer its residual move.
 
+The excitation and inhibition sizes are compile-time (template) arguments, so the taps unroll; one
+compiled kernel per (exc_size, inh_size), kept in the offline cache.
+
 Launch cost: a plain kernel call (`run_step(S)`) spends ~20-30 us in Taichi's Python dispatch (argument
-type lookup, launch-context set-up, cache lookup) around a launch of under 1 us (serialized tasks). S never moves, so `launcher(S)`
-builds the launch context once and returns a callable that only launches; it falls back to the plain call
-if Taichi's internals differ from 1.7.4's (the last release).
+type lookup, launch-context set-up, cache lookup) around a launch of under 1 us (serialized tasks). S never
+moves, so `launcher(S)` builds the launch context once and returns a callable that only launches; it falls
+back to the plain call if Taichi's internals differ from 1.7.4's (the last release).
 """
 
 import functools
@@ -470,13 +473,14 @@ def posecell_step(S: F64, ke: ti.template(), ki: ti.template()):
         _centre(S)
 
 
+def _kernel_sizes(S: np.ndarray) -> tuple[int, int]:
+    """(exc_size, inh_size) from the header of S: the kernel's compile-time arguments."""
+    return int(S[H_KE]), int(S[H_KI])
+
+
 def run_step(S: np.ndarray) -> None:
-    """One step through Taichi's ordinary kernel call (the kernel sizes, compile-time, come from S)."""
-    posecell_step(S, _int_slot(S, H_KE), _int_slot(S, H_KI))
-
-
-def _int_slot(S: np.ndarray, slot: int) -> int:
-    return int(S[slot])
+    """One step through Taichi's ordinary kernel call."""
+    posecell_step(S, *_kernel_sizes(S))
 
 
 def launcher(S: np.ndarray):
@@ -487,7 +491,7 @@ def launcher(S: np.ndarray):
         from taichi.lang import impl
 
         primal = posecell_step._primal
-        key = primal.ensure_compiled(S, _int_slot(S, H_KE), _int_slot(S, H_KI))
+        key = primal.ensure_compiled(S, *_kernel_sizes(S))
         t_kernel = primal.compiled_kernels[key]
         context = t_kernel.make_launch_context()
         context.set_arg_external_array_with_shape((0,), int(S.ctypes.data), S.nbytes, S.shape, 0)
