@@ -10,8 +10,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from brainslam_ti.slam.config import RatSLAMConfig
 from brainslam_ti.slam import _taichi
+from brainslam_ti.slam.config import RatSLAMConfig
 from brainslam_ti.slam.posecells import NumpyPoseCells, TaichiPoseCells, circular_distance, make_pose_cells
 
 BACKENDS = [NumpyPoseCells, TaichiPoseCells]
