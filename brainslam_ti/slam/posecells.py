@@ -33,9 +33,10 @@ offset in [-0.5, 0.5) per axis.
   - The reported centre is the circular-mean centre of the grid plus the offset; `cell_of` maps a
     continuous pose to the grid cell that stands nearest to it, so injections land where asked (to the
     nearest cell, as in OpenRatSLAM); the re-seed cell is the grid centre rounded.
-Measured: the centre moves n * v within 1 % at 0.05-1.7 cell/step on axis and diagonal layers (what is
-left is the bump's side layers, heading up to 30 deg off, holding it back), and rotation is exact. Zero
-odometry moves nothing, and the excite / inhibit / normalise phases are untouched: the frame only
+Measured over 12 and 60 cells: the centre moves n * v within 1 % at 0.05-1.7 cell/step on axis and
+diagonal layers (what is left, a constant ~0.04 cell at 0.05 cell/step and ~0.9 % of the distance at 1
+cell/step, is the bump's side layers, heading up to 30 deg off, holding it back), and rotation is exact.
+Zero odometry moves nothing, and the excite / inhibit / normalise phases are untouched: the frame only
 relabels cells.
 """
 
