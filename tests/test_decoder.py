@@ -14,7 +14,9 @@ from brainslam_ti.decoder.train import (
     DecoderError,
     TrainConfig,
     TrainingData,
+    augment,
     build_model,
+    cosine_lr,
     evaluate_loss,
     fit,
     load_checkpoint,
@@ -128,6 +130,45 @@ def test_time_budget_stops_training_early(trained, tmp_path):
     _, _, feats, _ = trained
     ckpt = fit(feats, tmp_path / "m.pt", TINY, FAST, epochs=50, minutes=1e-5, progress=False, threads=ONE)
     assert 1 <= ckpt["step"] < FAST.steps_per_epoch and len(ckpt["history"]) == 1
+
+
+def test_cosine_schedule_anneals_to_the_floor_by_the_last_step(trained, tmp_path):
+    _, _, feats, _ = trained
+    cfg = dataclasses.replace(FAST, lr_schedule="cosine", min_lr=1e-5)
+    assert cosine_lr(cfg, 0.0) == cfg.lr and cosine_lr(cfg, 1.0) == cfg.min_lr
+    assert cosine_lr(cfg, 0.5) == pytest.approx((cfg.lr + cfg.min_lr) / 2)
+    ckpt = fit(feats, tmp_path / "m.pt", TINY, cfg, epochs=4, progress=False, threads=ONE)
+    lrs = [h["lr"] for h in ckpt["history"]]
+    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+    assert lrs[-1] == pytest.approx(cosine_lr(cfg, 39 / 40))  # the rate the last of the 40 steps used
+    with pytest.raises(ValueError, match="lr_schedule"):
+        TrainConfig(lr_schedule="step")
+
+
+def test_augmentation_adds_frame_noise_and_window_offsets():
+    x = torch.zeros(64, 32, 6, 4)
+    offsets = augment(x, TrainConfig(input_noise_sd=0.0, input_offset_sd=2.0), torch.Generator().manual_seed(0))
+    assert torch.equal(offsets, offsets[:, :1].expand_as(offsets))  # one offset per window, band and electrode
+    assert offsets[:, 0].std().item() == pytest.approx(2.0, rel=0.1)
+    noise = augment(x, TrainConfig(input_noise_sd=0.5), torch.Generator().manual_seed(0))
+    assert noise.std().item() == pytest.approx(0.5, rel=0.05)
+    assert noise[:, 1:].sub(noise[:, :-1]).std().item() == pytest.approx(0.5 * np.sqrt(2), rel=0.05)  # independent frames
+    assert torch.equal(augment(x, TrainConfig(input_noise_sd=0.0), torch.Generator()), x)
+
+
+@pytest.mark.parametrize("max_bytes", [1 << 30, 0], ids=["in memory", "per batch"])
+def test_training_data_equals_the_features_windows_and_labels(trained, max_bytes):
+    _, _, feats, ckpt = trained
+    model = build_model(ckpt)
+    data = TrainingData(feats, model, max_bytes=max_bytes)
+    assert (data.table is None) == (max_bytes == 0)
+    idx = np.array([5, 0, 17, 17, len(feats) - 1])
+    np.testing.assert_array_equal(data.windows(idx).numpy(), feats.windows(idx))
+    target = data.targets_at(idx)
+    lab = feats.labels
+    pos = target["pos"].numpy() * float(model.pos_scale) + model.pos_mean.numpy()
+    np.testing.assert_allclose(pos, np.column_stack([lab.x[idx], lab.y[idx]]), rtol=1e-5)
+    np.testing.assert_array_equal(target["moving"].numpy(), feats.moving[idx])
 
 
 def test_resume_refuses_another_model_or_session(trained, tmp_path):

@@ -32,6 +32,7 @@ DEFAULT_FEATURES = "mindmap"
 DEFAULT_EPOCHS = {"cpu": 40, "paper": 1000}
 
 
+LR_SCHEDULES = ("plateau", "cosine")
 #: The per-head losses, in the order `losses` returns them.
 LOSS_NAMES = ("position", "direction", "speed")
 
@@ -43,24 +44,34 @@ class DecoderError(ValueError):
 @dataclass(frozen=True)
 class TrainConfig:
     """lr: AMSGrad learning rate; batch_size: windows per step; steps_per_epoch: steps between validations;
-    input_noise_sd: s.d. of Gaussian noise added to the normalised input while training; val_fraction:
+    input_noise_sd: s.d. of Gaussian noise added to the normalised input while training (independent per
+    frame, band and electrode); input_offset_sd: s.d. of a Gaussian offset per window, band and electrode,
+    the same for all frames of the window, added while training (a slow gain drift); val_fraction:
     trailing fraction of the training windows used for validation; val_max_windows: validation windows
     scored per epoch (evenly spaced); w_position, w_direction, w_speed: loss weights (Euclidean distance
-    in position-scale units, cyclic MAE in rad, MAE in speed-scale units); plateau_factor / plateau_patience:
-    learning-rate reduction after that many epochs without a better validation loss; min_lr: floor."""
+    in position-scale units, cyclic MAE in rad, MAE in speed-scale units); lr_schedule: 'plateau' (reduce
+    by plateau_factor after plateau_patience epochs without a better validation loss) or 'cosine' (fall from
+    lr to min_lr along a half cosine of the run's progress: the larger of the fraction of steps done and the
+    fraction of the time budget used, so a time-limited run ends annealed); min_lr: floor (both schedules)."""
 
     lr: float = 7e-4
     batch_size: int = 8
     steps_per_epoch: int = 250
     input_noise_sd: float = 1.0
+    input_offset_sd: float = 0.0
     val_fraction: float = 0.1
     val_max_windows: int = 1024
     w_position: float = 1.0
     w_direction: float = 1.0
     w_speed: float = 1.0
+    lr_schedule: str = "plateau"
     plateau_factor: float = 0.2
     plateau_patience: int = 3
     min_lr: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got '{self.lr_schedule}'")
 
     @classmethod
     def paper(cls) -> "TrainConfig":
@@ -87,6 +98,12 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def cosine_lr(cfg: TrainConfig, progress: float) -> float:
+    """Learning rate of the 'cosine' schedule at run progress in [0, 1]."""
+    p = min(max(progress, 0.0), 1.0)
+    return cfg.min_lr + (cfg.lr - cfg.min_lr) * 0.5 * (1.0 + math.cos(math.pi * p))
 
 
 def default_threads() -> int:
@@ -160,6 +177,15 @@ class TrainingData:
         """Standardised position (B, 2) and speed (B,), direction (B,) rad, moving (B,) bool."""
         i = torch.from_numpy(np.asarray(idx, dtype=np.int64))
         return {k: v[i] for k, v in self.targets.items()}
+
+
+def augment(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor:
+    """Training input (B, T, F, C) with the configured Gaussian noise and per-window offsets added."""
+    if cfg.input_noise_sd > 0:
+        x = x + cfg.input_noise_sd * torch.randn(x.shape, generator=gen)
+    if cfg.input_offset_sd > 0:
+        x = x + cfg.input_offset_sd * torch.randn((x.shape[0], 1, *x.shape[2:]), generator=gen)
+    return x
 
 
 def losses(model: Decoder, x: torch.Tensor, target: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -309,6 +335,7 @@ def fit(
         scheduler.load_state_dict(ckpt["scheduler"])
 
     total_steps = epochs * train_cfg.steps_per_epoch
+    cosine = train_cfg.lr_schedule == "cosine"
     step, elapsed = int(ckpt["step"]), float(ckpt["elapsed_s"])
     bar = tqdm(total=total_steps, initial=min(step, total_steps), desc=f"train {model_cfg.name}", unit="step", disable=not progress)
     try:
@@ -318,10 +345,13 @@ def fit(
             sums = torch.zeros(3)
             n_steps = 0
             while n_steps < train_cfg.steps_per_epoch and step < total_steps:
+                if cosine:
+                    lr = cosine_lr(train_cfg, max(step / total_steps, (elapsed + time.perf_counter() - started) / budget_s))
+                    for group in optimiser.param_groups:
+                        group["lr"] = lr
                 idx = np.sort(rng.choice(fit_idx, size=train_cfg.batch_size))
                 x = data.windows(idx)
-                if train_cfg.input_noise_sd > 0:
-                    x = x + train_cfg.input_noise_sd * torch.randn(x.shape, generator=noise_gen)
+                x = augment(x, train_cfg, noise_gen)
                 parts = losses(model, x, data.targets_at(idx))
                 optimiser.zero_grad()
                 total_loss(train_cfg, parts).backward()
@@ -335,7 +365,8 @@ def fit(
                 if elapsed + time.perf_counter() - started >= budget_s:
                     break
             val = evaluate_loss(model, data, val_idx, train_cfg)
-            scheduler.step(val["total"])
+            if not cosine:
+                scheduler.step(val["total"])
             elapsed += time.perf_counter() - started
             epoch = math.ceil(step / train_cfg.steps_per_epoch)
             record = {"epoch": epoch, "step": step, "elapsed_s": elapsed, "lr": optimiser.param_groups[0]["lr"]}
