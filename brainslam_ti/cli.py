@@ -22,17 +22,23 @@ def _add_session_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+#: `map`'s default training budget (minutes): with decoding and SLAM the whole run stays within 15 min on 2 cores.
+MAP_TRAIN_MINUTES = 10.0
+
+
 def _add_run_args(p: argparse.ArgumentParser, seed_help: str) -> None:
     """--seed (what it seeds is `seed_help`) and --quiet."""
     p.add_argument("--seed", type=int, default=0, help=f"{seed_help} (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def _add_training_args(p: argparse.ArgumentParser, minutes_flag: str) -> None:
-    """--preset, --epochs and the training-time budget (named `minutes_flag`)."""
+def _add_training_args(p: argparse.ArgumentParser, minutes_flag: str, minutes: float | None) -> None:
+    """--preset, --epochs and the training-time budget (named `minutes_flag`, default `minutes`)."""
     p.add_argument("--preset", choices=("cpu", "paper"), default="cpu", help="CNN size (default cpu: trains in minutes on 2 cores)")
     p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the preset's)")
-    p.add_argument(minutes_flag, type=float, default=None, help="stop training after this many minutes")
+    budget = "none: until the epochs are done" if minutes is None else f"{minutes:g}"
+    p.add_argument(minutes_flag, type=float, default=minutes,
+                   help=f"stop training after this many minutes, whichever of epochs and time ends first (default {budget})")
 
 
 def _open(args: argparse.Namespace) -> Session:
@@ -155,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_session_args(p)
     p.add_argument("--out", type=Path, required=True, help="checkpoint file to write, e.g. model.pt")
-    _add_training_args(p, "--minutes")
+    _add_training_args(p, "--minutes", None)
     p.add_argument("--features", choices=("mindmap", "paper"), default="mindmap",
                    help="window preset: mindmap (64 frames of 250-sample power) or paper (64 raw samples); default mindmap")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: the usable CPUs less one, at least one; OpenMP threads spin when a core is busy)")
@@ -196,7 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="decode the test 20 %% or the whole session (default: test for cnn, all for oracle)")
     p.add_argument("--mode", choices=("improved", "paper"), default="improved",
                    help="SLAM drawn in map.png: improved (map relaxation) or paper (none); both are in metrics.json")
-    _add_training_args(p, "--train-minutes")
+    _add_training_args(p, "--train-minutes", MAP_TRAIN_MINUTES)
     _add_run_args(p, "seed of the oracle noise")
     p.set_defaults(func=cmd_map)
 
