@@ -145,11 +145,8 @@ def test_cosine_schedule_anneals_to_the_floor_by_the_last_step(trained, tmp_path
         TrainConfig(lr_schedule="step")
 
 
-def test_augmentation_adds_frame_noise_and_window_offsets():
+def test_augmentation_adds_independent_noise_of_the_configured_size():
     x = torch.zeros(64, 32, 6, 4)
-    offsets = augment(x, TrainConfig(input_noise_sd=0.0, input_offset_sd=2.0), torch.Generator().manual_seed(0))
-    assert torch.equal(offsets, offsets[:, :1].expand_as(offsets))  # one offset per window, band and electrode
-    assert offsets[:, 0].std().item() == pytest.approx(2.0, rel=0.1)
     noise = augment(x, TrainConfig(input_noise_sd=0.5), torch.Generator().manual_seed(0))
     assert noise.std().item() == pytest.approx(0.5, rel=0.05)
     assert noise[:, 1:].sub(noise[:, :-1]).std().item() == pytest.approx(0.5 * np.sqrt(2), rel=0.05)  # independent frames
@@ -169,6 +166,15 @@ def test_training_data_equals_the_features_windows_and_labels(trained, max_bytes
     pos = target["pos"].numpy() * float(model.pos_scale) + model.pos_mean.numpy()
     np.testing.assert_allclose(pos, np.column_stack([lab.x[idx], lab.y[idx]]), rtol=1e-5)
     np.testing.assert_array_equal(target["moving"].numpy(), feats.moving[idx])
+
+
+def test_a_checkpoint_from_before_the_schedule_option_resumes(trained, tmp_path):
+    _, model_path, feats, _ = trained
+    old = load_checkpoint(model_path)
+    del old["train_config"]["lr_schedule"]
+    torch.save(old, tmp_path / "old.pt")
+    resumed = fit(feats, tmp_path / "old.pt", TINY, FAST, epochs=4, progress=False, threads=ONE)
+    assert resumed["step"] == 40 and resumed["train_config"]["lr_schedule"] == "plateau"
 
 
 def test_resume_refuses_another_model_or_session(trained, tmp_path):

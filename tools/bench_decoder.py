@@ -19,7 +19,7 @@ import time
 import torch
 
 from brainslam_ti.decoder.model import Decoder, ModelConfig, TargetScale
-from brainslam_ti.decoder.train import TrainConfig, losses, total_loss, set_threads
+from brainslam_ti.decoder.train import TrainConfig, losses, make_optimiser, set_threads, total_loss
 
 SHAPE = (64, 18, 16)
 
@@ -35,8 +35,8 @@ def reference_s() -> float:
 def bench(preset: str, steps: int) -> dict:
     torch.manual_seed(0)
     model = Decoder(ModelConfig.preset(preset), SHAPE, TargetScale((0.65, 0.85), 0.4, 0.1, 0.1))
-    cfg = TrainConfig()
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, amsgrad=True)
+    cfg = TrainConfig.preset(preset)
+    opt = make_optimiser(model, cfg)
     x = torch.randn(cfg.batch_size, *SHAPE)
     target = {"pos": torch.zeros(cfg.batch_size, 2), "speed": torch.zeros(cfg.batch_size), "direction": torch.zeros(cfg.batch_size), "moving": torch.ones(cfg.batch_size, dtype=torch.bool)}
     model.train()
@@ -62,7 +62,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--presets", default="cpu,paper")
-    ap.add_argument("--threads", default=None, help="comma-separated torch thread counts (default: all usable CPUs)")
+    ap.add_argument("--threads", default=None, help="comma-separated torch thread counts (default: default_threads(), the usable CPUs less one)")
     args = ap.parse_args()
     counts = [int(v) for v in args.threads.split(",")] if args.threads else [set_threads()]
     results = {}

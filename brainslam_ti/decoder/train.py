@@ -1,4 +1,5 @@
-"""Training the CNN decoder: random windows, input noise, weighted losses, AMSGrad, plateau LR, checkpoints.
+"""Training the CNN decoder: random windows, input noise, weighted losses, AMSGrad, plateau or cosine LR,
+checkpoints. Training presets: `paper` (the issue's recipe) and `cpu` (see `TrainConfig.cpu`).
 
 The checkpoint (one file, rewritten atomically after every epoch) holds the best weights (lowest validation
 loss), the last training state (weights, optimiser, scheduler, random generators, elapsed time) so that an
@@ -28,8 +29,9 @@ CHECKPOINT_FORMAT = "brainslam-ti-decoder"
 CHECKPOINT_VERSION = 1
 #: The feature preset used when none is named (the one that decoded better on `realistic` sessions).
 DEFAULT_FEATURES = "mindmap"
-#: Epochs of `steps_per_epoch` steps when none are asked for: cpu ~10 min on 2 idle cores; paper as published.
-DEFAULT_EPOCHS = {"cpu": 40, "paper": 1000}
+#: Epochs of `steps_per_epoch` steps when none are asked for: cpu 16k steps, ~10 min on the 2-core VM at a load
+#: average of 1-2 (15.4k steps measured); paper: 250k steps as published.
+DEFAULT_EPOCHS = {"cpu": 32, "paper": 1000}
 
 
 LR_SCHEDULES = ("plateau", "cosine")
@@ -44,9 +46,7 @@ class DecoderError(ValueError):
 @dataclass(frozen=True)
 class TrainConfig:
     """lr: AMSGrad learning rate; batch_size: windows per step; steps_per_epoch: steps between validations;
-    input_noise_sd: s.d. of Gaussian noise added to the normalised input while training (independent per
-    frame, band and electrode); input_offset_sd: s.d. of a Gaussian offset per window, band and electrode,
-    the same for all frames of the window, added while training (a slow gain drift); val_fraction:
+    input_noise_sd: s.d. of Gaussian noise added to the normalised input while training; val_fraction:
     trailing fraction of the training windows used for validation; val_max_windows: validation windows
     scored per epoch (evenly spaced); w_position, w_direction, w_speed: loss weights (Euclidean distance
     in position-scale units, cyclic MAE in rad, MAE in speed-scale units); lr_schedule: 'plateau' (reduce
@@ -58,7 +58,6 @@ class TrainConfig:
     batch_size: int = 8
     steps_per_epoch: int = 250
     input_noise_sd: float = 1.0
-    input_offset_sd: float = 0.0
     val_fraction: float = 0.1
     val_max_windows: int = 1024
     w_position: float = 1.0
@@ -80,14 +79,19 @@ class TrainConfig:
 
     @classmethod
     def cpu(cls) -> "TrainConfig":
-        """The paper recipe with cheaper validation: 500-step epochs scoring 512 of the validation windows.
+        """The paper recipe with cheaper validation, a cosine schedule and more input noise.
 
-        Scoring the ~950 validation windows of a 25-min session costs 2.4 ms of CPU each, i.e. 2.3 s, beside
-        8 s for 250 cpu-preset steps (22 % of a time budget); 512 windows every 500 steps cost 7 %. The
-        validation windows are 1/8 s apart with 8 s of context, so half of them carry almost the same
-        information.
+        Validation: scoring the ~950 validation windows of a 25-min session costs 2.4 ms of CPU each (2.3 s)
+        beside 8 s for 250 cpu-preset steps, 22 % of a time budget; 512 windows every 500 steps cost 7 % (the
+        windows are 1/8 s apart with 8 s of context, so neighbours carry almost the same information).
+        Measured on the validation split of the default realistic 25-min session (seed 0), 10 min on the
+        2-core VM (load average 1-2, 14-16k steps), location / direction / speed MAE: plateau LR with noise
+        1.0 4.79 cm / 11.5 deg / 2.59 cm/s (the plateau rule first cut the rate after 12.7k steps); cosine,
+        noise 1.0 4.28 / 12.4 / 2.55; cosine, noise 2.0 3.75 / 11.8 / 2.41; cosine, noise 3.0 4.49 / 12.1 /
+        2.58. A per-window offset (s.d. 0.5, constant over the window's frames) on top of noise 2.0 did
+        worse (4.07 / 12.1 / 2.46) and was dropped.
         """
-        return cls(steps_per_epoch=500, val_max_windows=512)
+        return cls(steps_per_epoch=500, val_max_windows=512, lr_schedule="cosine", input_noise_sd=2.0)
 
     @classmethod
     def preset(cls, name: str) -> "TrainConfig":
@@ -179,12 +183,15 @@ class TrainingData:
         return {k: v[i] for k, v in self.targets.items()}
 
 
+def make_optimiser(model: Decoder, cfg: TrainConfig) -> torch.optim.Adam:
+    """AMSGrad at cfg.lr, fused (one kernel for all parameters: 3.5 ms -> 0.3 ms per cpu-preset step under load)."""
+    return torch.optim.Adam(model.parameters(), lr=cfg.lr, amsgrad=True, fused=True)
+
+
 def augment(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor:
-    """Training input (B, T, F, C) with the configured Gaussian noise and per-window offsets added."""
+    """Training input (B, T, F, C) with Gaussian noise of s.d. cfg.input_noise_sd added."""
     if cfg.input_noise_sd > 0:
         x = x + cfg.input_noise_sd * torch.randn(x.shape, generator=gen)
-    if cfg.input_offset_sd > 0:
-        x = x + cfg.input_offset_sd * torch.randn((x.shape[0], 1, *x.shape[2:]), generator=gen)
     return x
 
 
@@ -309,6 +316,7 @@ def fit(
         ckpt = load_checkpoint(out_path)
         _check_resumable(ckpt, features, model_cfg, out_path)
         train_cfg = TrainConfig(**ckpt["train_config"])
+        ckpt["train_config"] = train_cfg.to_dict()  # an older checkpoint gains the newer fields' defaults
     fit_idx, val_idx = split_validation(features, train_cfg.val_fraction)
     if len(val_idx) > train_cfg.val_max_windows:
         val_idx = val_idx[np.linspace(0, len(val_idx) - 1, train_cfg.val_max_windows).round().astype(np.int64)]
@@ -326,7 +334,7 @@ def fit(
         rng = np.random.default_rng(seed)
         noise_gen = torch.Generator().manual_seed(seed)
     data = TrainingData(features, model)
-    optimiser = torch.optim.Adam(model.parameters(), lr=train_cfg.lr, amsgrad=True, fused=True)
+    optimiser = make_optimiser(model, train_cfg)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimiser, factor=train_cfg.plateau_factor, patience=train_cfg.plateau_patience, min_lr=train_cfg.min_lr
     )
