@@ -19,6 +19,13 @@ import torch
 from torch import nn
 
 
+def choose_preset(presets: dict, name: str, kind: str):
+    """presets[name]() for a dict of preset constructors; a readable error naming `kind` for an unknown name."""
+    if name not in presets:
+        raise ValueError(f"unknown {kind} preset '{name}' (choose from {sorted(presets)})")
+    return presets[name]()
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """conv_filters: filters of the electrode-shared layers; conv_layers: their number; mix_filters and
@@ -43,10 +50,7 @@ class ModelConfig:
 
     @classmethod
     def preset(cls, name: str) -> "ModelConfig":
-        presets = {"paper": cls.paper, "cpu": cls.cpu}
-        if name not in presets:
-            raise ValueError(f"unknown model preset '{name}' (choose from {sorted(presets)})")
-        return presets[name]()
+        return choose_preset({"paper": cls.paper, "cpu": cls.cpu}, name, "model")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

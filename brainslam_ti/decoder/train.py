@@ -23,7 +23,7 @@ from tqdm import tqdm
 from ..atomic import atomic_path
 from ..features import FeatureConfig, Features, compute_features
 from ..session import Session
-from .model import Decoder, ModelConfig, TargetScale
+from .model import Decoder, ModelConfig, TargetScale, choose_preset
 
 CHECKPOINT_FORMAT = "brainslam-ti-decoder"
 CHECKPOINT_VERSION = 1
@@ -95,10 +95,7 @@ class TrainConfig:
 
     @classmethod
     def preset(cls, name: str) -> "TrainConfig":
-        presets = {"paper": cls.paper, "cpu": cls.cpu}
-        if name not in presets:
-            raise ValueError(f"unknown training preset '{name}' (choose from {sorted(presets)})")
-        return presets[name]()
+        return choose_preset({"paper": cls.paper, "cpu": cls.cpu}, name, "training")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
