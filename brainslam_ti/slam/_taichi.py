@@ -214,11 +214,21 @@ def _separable_pass(S: ti.template(), src, dst, d0, d1, d2, wout, table, k: ti.t
 
 
 @ti.func
+def _add(S: ti.template(), x, y, t, value):
+    """Add `value` to P at global cell (x, y, t) and mark the cell's x, y and theta occupied."""
+    ny, nt, nmax = _int(S, H_NY), _int(S, H_NT), _int(S, H_NMAX)
+    occ = _int(S, H_IOCC)
+    S[P0 + (x * ny + y) * nt + t] = S[P0 + (x * ny + y) * nt + t] + value
+    S[occ + x] = 1
+    S[occ + nmax + y] = 1
+    S[occ + 2 * nmax + t] = 1
+
+
+@ti.func
 def _deposit(S: ti.template(), gx, gy, gt, value):
     """Roll theta by whole cells, then move `value` from global cell (gx, gy, gt) by its layer's move into
     P (four-neighbour weights), recording the occupancy."""
-    nx, ny, nt, nmax = _int(S, H_NX), _int(S, H_NY), _int(S, H_NT), _int(S, H_NMAX)
-    occ = _int(S, H_IOCC)
+    nx, ny, nt = _int(S, H_NX), _int(S, H_NY), _int(S, H_NT)
     tt = (gt + _int(S, _int(S, H_FPAR) + P_ROLL)) % nt
     ix = _int(S, _int(S, H_ILAYER) + tt)
     iy = _int(S, _int(S, H_ILAYER) + nt + tt)
@@ -232,25 +242,15 @@ def _deposit(S: ti.template(), gx, gy, gt, value):
             wy = (1.0 - fy) if b == 0 else fy
             add = value * wx * wy
             if add > 0:
-                S[P0 + (x * ny + y) * nt + tt] = S[P0 + (x * ny + y) * nt + tt] + add
-                S[occ + x] = 1
-                S[occ + nmax + y] = 1
-                S[occ + 2 * nmax + tt] = 1
+                _add(S, x, y, tt, add)
 
 
 @ti.func
 def _inject(S: ti.template()):
     """Add the view-cell energy to its cell and mark that cell occupied."""
-    ny, nt, nmax = _int(S, H_NY), _int(S, H_NT), _int(S, H_NMAX)
     st = _int(S, H_ISTATE)
-    occ = _int(S, H_IOCC)
     if _int(S, st + S_INJECT) != 0:
-        jx, jy, jt = _int(S, st + S_IX), _int(S, st + S_IY), _int(S, st + S_IT)
-        g = (jx * ny + jy) * nt + jt
-        S[P0 + g] = S[P0 + g] + S[_int(S, H_FPAR) + P_ENERGY]
-        S[occ + jx] = 1
-        S[occ + nmax + jy] = 1
-        S[occ + 2 * nmax + jt] = 1
+        _add(S, _int(S, st + S_IX), _int(S, st + S_IY), _int(S, st + S_IT), S[_int(S, H_FPAR) + P_ENERGY])
 
 
 @ti.func
