@@ -71,7 +71,7 @@ class ExperienceMap:
         self.accum = np.zeros(2)
         self.facing = float(facing)
         self._dirty = False
-        self._gain = None
+        self._link_total = None
         self.loop_links = 0
 
     def __len__(self) -> int:
@@ -197,7 +197,7 @@ class ExperienceMap:
                 mean = self._facing.data[k]
                 self._facing.data[k] = float(wrap_angle(mean + wrap_angle(turn - mean) / n))
                 self._count.data[k] = n
-                self._gain = None
+                self._link_total = None
                 self._dirty = True
             return
         self._linked[(a, b)] = self._src.append(a)
@@ -207,7 +207,7 @@ class ExperienceMap:
         self._facing.append(turn)
         self._dt.append(t - self._since)
         self._count.append(1.0)
-        self._gain = None
+        self._link_total = None
         if closes_loop:
             self.loop_links += 1
             self._dirty = True
@@ -222,16 +222,16 @@ class ExperienceMap:
 
     # ---- relaxation ---------------------------------------------------------------------------------------
     def _relax_operators(self):
-        """Per-topology constants: each node's share of the correction (correction / summed weight of its
-        links), repeated for x, y and theta (3n,), the link weights (L,), and the scatter index (6L,) that
-        adds each link's weighted error to its source's x/y/theta rows and subtracts it from its target's."""
-        if self._gain is None:
+        """Per-topology constants: each node's summed link weight (n,), the link weights (L,), and the scatter
+        index (6L,) that adds each link's weighted error to its source's x/y/theta rows and subtracts it from
+        its target's."""
+        if self._link_total is None:
             src, dst, w = self._src.view, self._dst.view, self._weights()
             n = len(self)
-            self._gain = np.bincount(src, w, n) + np.bincount(dst, w, n)
+            self._link_total = np.bincount(src, w, n) + np.bincount(dst, w, n)
             rows = n * np.arange(3)[:, None]
             self._scatter = np.concatenate([(rows + src).ravel(), (rows + dst).ravel()])
-        return self._gain, self._weights(), self._scatter
+        return self._link_total, self._weights(), self._scatter
 
     def position_priors(self) -> tuple[np.ndarray, np.ndarray]:
         """(K, 2) mean implied position (m) of each node and (K,) its prior weight (0 for a node with no
