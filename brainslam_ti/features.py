@@ -13,8 +13,9 @@ Two window presets (the paper's text and the authors' code disagree):
 On the default realistic 25-min session (seed 0, test 20 %) the cpu model trained for 10 min on 2 cores
 decodes location / direction / speed to 4.9 cm / 8.0 deg / 2.6 cm/s with mindmap windows and 45.6 cm /
 43.1 deg / 2.7 cm/s with paper windows (ridge on the same windows: 36.9 and 71.4 cm; shuffled ~80 cm), so
-mindmap is the default: 32 ms of LFP carries speed but little of where the rat is. The paper preset keeps the raw-rate
-power of every sample: 1.6 GB (float16) per 25 min of 16 channels, in memory and in the cache file.
+mindmap is the default: 32 ms of LFP carries speed but little of where the rat is. The paper preset
+keeps the raw-rate power of every sample: 1.6 GB (float16) per 25 min of 16 channels, in memory and in the
+cache file.
 The first `train_fraction` of the session trains, the rest tests; median / MAD statistics per (band,
 channel) use training windows only. Features are cached next to the session file, keyed by the file's hash
 and the configuration.
@@ -431,11 +432,6 @@ def load_features(path: str | Path) -> Features:
 
 
 # ---- the pipeline -----------------------------------------------------------------------------------
-def session_file(session: Session) -> Path | None:
-    """The file a Session was loaded from (`Session.path`), or None for a session built in memory."""
-    return session.path
-
-
 def build_features(session: Session, cfg: FeatureConfig, progress: bool = True, session_hash: str = "") -> Features:
     """Compute features for a session (no cache): wavelet frames chunk by chunk, labels, split, statistics."""
     fs = float(session.fs)
@@ -529,4 +525,4 @@ def compute_features(session: Session | str | Path, config: FeatureConfig | None
     if isinstance(session, (str, Path)):
         with Session.load(session, validate_values=False) as opened:
             return _compute(opened, Path(session), cfg, cache, progress, validate=True)
-    return _compute(session, session_file(session), cfg, cache, progress, validate=False)
+    return _compute(session, session.path, cfg, cache, progress, validate=False)

@@ -158,16 +158,15 @@ def slam_config(params: dict):
     the position priors, which act through it), `loop_closure` false giving the odometry-only ablation."""
     from .slam.config import RatSLAMConfig
 
-    changes = {"loop_closure": bool(params.get("loop_closure", True))}
-    if not changes["loop_closure"]:
-        changes["position_prior"] = 0.0  # odometry only, as RatSLAMConfig.no_loop_closure
+    base = RatSLAMConfig() if params.get("loop_closure", True) else RatSLAMConfig.no_loop_closure()
+    changes = {}
     if not params.get("relax", True):
         changes["relax_loops"] = changes["final_relax_loops"] = 0
     if "match_distance_m" in params:
         changes["match_distance_m"] = float(params["match_distance_m"])
     if "grid" in params:
         changes["nx"] = changes["ny"] = int(params["grid"])
-    return replace(RatSLAMConfig(), **changes)
+    return replace(base, **changes)
 
 
 _WORKER: dict = {}

@@ -10,7 +10,6 @@ from brainslam_ti.features import (
     compute_features,
     file_hash,
     label_source_digest,
-    session_file,
     tracking_labels,
     window_ends,
 )
@@ -165,11 +164,11 @@ def test_cache_key_sees_labels_scaled_on_load():
 
 def test_session_path_names_the_loaded_file_and_keys_the_cache(tmp_path):
     built = _session(np.random.default_rng(8), seconds=4.0)
-    assert built.path is None and session_file(built) is None
+    assert built.path is None
     path = tmp_path / "p.h5"
     built.save(path)
     with Session.load(path) as opened:
-        assert opened.path == path and session_file(opened) == path
+        assert opened.path == path
         compute_features(opened, SMALL_MINDMAP, progress=False)
     assert opened.path == path  # still known after close
     assert len(list(tmp_path.glob("p.h5.features-*.h5"))) == 1

@@ -11,7 +11,7 @@ from tqdm import tqdm
 
 from ..atomic import atomic_path
 from ..decodes import Decodes
-from ..features import FeatureConfig, Features, compute_features, session_file
+from ..features import FeatureConfig, Features, compute_features
 from ..session import Session
 from .model import Decoder
 from .train import DecoderError, build_model, load_checkpoint, set_threads
@@ -129,7 +129,7 @@ def run_decode(
     first_test = int(np.searchsorted(idx, features.test_idx[0]))
     test = decodes.slice(first_test, len(decodes))
     info = {
-        "session": str(session if not isinstance(session, Session) else session_file(session) or "<in memory>"),
+        "session": str(session if not isinstance(session, Session) else session.path or "<in memory>"),
         "model": str(model_path),
         "model_preset": ckpt["model_config"]["name"],
         "features": features.config.name,

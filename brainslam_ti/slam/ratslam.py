@@ -16,8 +16,9 @@ Per step i:
                 cell's (x, y) pose in the current heading layer, or at its stored pose);
   pose cells    inject, excite / inhibit / normalise, path-integrate by (vtrans / cell size, vrot);
   map           accumulate odometry, create / link / keep an experience, relax the graph.
-The pose bump starts in the grid centre with the first decoded heading, and the map frame starts with the
-same heading, so the map comes out roughly aligned with the world up to a translation.
+The pose bump starts in the grid centre with the first decoded heading; the map starts at the first
+front-end position with that heading, so it comes out roughly in the world frame (held there by the
+position priors, `position_prior`).
 """
 
 from __future__ import annotations
@@ -233,8 +234,7 @@ def front_end(decodes: Decodes, cfg: RatSLAMConfig) -> FrontEnd:
     steps = vtrans[:, None] * np.column_stack([np.cos(heading), np.sin(heading)])
     step_s = float(np.median(dt[1:])) if len(dt) > 1 else 1.0
     xy = reject_outliers(xy, steps, 2 * int(round(cfg.outlier_window_s / (2 * step_s))) + 1, cfg.outlier_gate_m)
-    window = int(round(cfg.speed_calibration_s / step_s))
-    gain = calibrate_odometry(xy, steps, window) if window > 0 else np.ones(len(decodes))
+    gain = calibrate_odometry(xy, steps, int(round(cfg.speed_calibration_s / step_s)))
     fused = fuse_positions(xy, steps * gain[:, None], step_gain(decodes.t, cfg.position_fusion_s))
     return FrontEnd(vtrans * gain, heading, fused[:, 0], fused[:, 1], gain)
 
