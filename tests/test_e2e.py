@@ -63,7 +63,8 @@ def test_oracle_slam_meets_its_bounds(oracle_run):
     assert improved["loop_closure"]["precision"] > 0.95
     # the moonshot: fusing odometry and loop closure beats the decoded positions themselves
     assert improved["trajectory"]["mae_cm"] < improved["decoded_positions"]["mae_cm"]
-    assert paper["trajectory"]["mae_cm"] > 0  # the paper mode is reported beside it
+    # the paper mode (no relaxation, raw decodes) is reported beside it and is the weaker system (13 vs 1 cm)
+    assert paper["trajectory"]["mae_cm"] > 2 * improved["trajectory"]["mae_cm"]
 
 
 def test_oracle_map_pictures(oracle_run):
