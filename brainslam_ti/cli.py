@@ -341,7 +341,7 @@ def cmd_stress(args: argparse.Namespace) -> int:
     if args.search == "bisect":
         from .stress_search import run_search
 
-        found = run_search(decodes, maze, args.out, grid, **run)
+        found = run_search(decodes, maze, args.out, grid, **run, verdicts=args.verdicts)
         print(f"bisection: {found['runs']} runs (the full grid takes {found['grid_runs']}); results in "
               f"{args.out / 'results.csv'}, break points in {args.out / 'summary.md'} and {args.out / 'search.json'}")
         return 0
@@ -556,7 +556,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--search", choices=("grid", "bisect"), default="grid",
                    help="grid: every cell of every sweep (default); bisect: per axis, the mildest value at which the map "
                    "breaks, by bisection over the axis's values (to one grid step) with the other axes at the baseline, "
-                   "each probe's repeats stopped once its verdict is certain (fewer runs; search.json)")
+                   "each probe's repeats stopped once its verdict is known (fewer runs; search.json)")
+    p.add_argument("--verdicts", choices=("confident", "exact"), default="confident",
+                   help="with --search bisect, when a probe stops: confident (default): when its verdict is certain or "
+                   "predicted with 99 %% confidence from the pooled run-to-run spread; exact: only when no further "
+                   "repeat can change it (a hold then takes every repeat)")
     _add_noise_arg(p, None, "default: the grid's [baseline] noise, cnn-like in the default grid")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_stress)

@@ -112,15 +112,82 @@ def search_lines(grid: Grid) -> list[Line]:
     return lines
 
 
-def verdict(runs: dict[str, list[float]], base: dict, repeats: int) -> bool | None:
+#: How probes stop early (module docstring).
+VERDICTS = ("confident", "exact")
+#: One-sided z of a confident verdict (99 %).
+CONFIDENT_Z = 2.326
+#: Floors of the pooled spread: coefficient of variation for MAE and links, s.d. for precision.
+SPREAD_FLOOR = {"final_world_mae_cm": 0.1, "erroneous_links": 0.1, "precision": 0.03}
+
+
+@dataclass(frozen=True)
+class Spread:
+    """Run-to-run spread of the break metrics among repeats of one configuration, pooled over the configurations
+    with two or more finite runs so far: `relative` per metric, the coefficient of variation (MAE and link counts,
+    whose spread grows with their size) or the s.d. (precision); each at least its SPREAD_FLOOR."""
+
+    values: dict
+
+    @classmethod
+    def pooled(cls, runs_by_cell: list[dict[str, list[float]]]) -> "Spread":
+        out = {}
+        for metric, floor in SPREAD_FLOOR.items():
+            num = dof = 0.0
+            for runs in runs_by_cell:
+                v = np.asarray(runs[metric], dtype=float)
+                v = v[np.isfinite(v)]
+                if v.size < 2:
+                    continue
+                scale = 1.0 if metric == "precision" else max(abs(float(v.mean())), 1e-9)
+                num += float(np.sum((v / scale - v.mean() / scale) ** 2))
+                dof += v.size - 1
+            out[metric] = max(float(np.sqrt(num / dof)) if dof else 0.0, floor)
+        return cls(out)
+
+    def sd(self, metric: str, mean: float) -> float:
+        """The s.d. of one run of `metric` around a configuration mean of `mean`."""
+        return self.values[metric] * (1.0 if metric == "precision" else abs(mean))
+
+
+def verdict(runs: dict[str, list[float]], base: dict, repeats: int, spread: Spread | None = None) -> bool | None:
     """Whether a probe breaks once all `repeats` of its runs are in, judged from the runs so far (`runs`: metric ->
     one value per run, NaN for a missing one): the `breaks` verdict on the means over repeats when all are in; True
     earlier when a rule passes its limit whatever values (in `BREAK_METRIC_RANGE`, or NaN) the remaining runs give;
-    else None. A rule cannot be cleared early, as MAE and link counts have no upper bound."""
+    with a `spread`, also True when a rule's final mean is predicted past its limit, or False when every rule's is
+    predicted within its limit, at CONFIDENT_Z (`_confident`); else None."""
     done = len(runs["final_world_mae_cm"])
     left = repeats - done
     if left <= 0:
         return bool(breaks({m: mean_over_repeats(v) for m, v in runs.items()}, base))
+    exact = _certain_break(runs, base, left)
+    if exact or spread is None:
+        return exact
+    return _confident(runs, base, left, spread)
+
+
+def _confident(runs: dict[str, list[float]], base: dict, left: int, spread: Spread) -> bool | None:
+    """The verdict predicted with CONFIDENT_Z: after n finite runs of mean m, the final mean over n + left runs has
+    s.d. s * sqrt(left^2 / n + left) / (n + left) (the unknown true mean and the remaining runs' own spread, s =
+    `spread.sd`); True if a rule is past its limit by z s.d., False if every rule is within it by z s.d."""
+    holds = True
+    for metric, (op, limit) in break_limits(base).items():
+        v = np.asarray(runs[metric], dtype=float)
+        v = v[np.isfinite(v)]
+        if not v.size:
+            return None
+        n, m = v.size, float(v.mean())
+        margin = CONFIDENT_Z * spread.sd(metric, m) * np.sqrt(left ** 2 / n + left) / (n + left)
+        past = m - margin > limit if op == ">" else m + margin < limit
+        within = m + margin < limit if op == ">" else m - margin > limit
+        if past:
+            return True
+        holds &= bool(within)
+    return False if holds else None
+
+
+def _certain_break(runs: dict[str, list[float]], base: dict, left: int) -> bool | None:
+    """True when a rule passes its limit whatever values (in `BREAK_METRIC_RANGE`, or NaN) the `left` remaining
+    runs give; else None (a rule cannot be cleared early, as MAE and link counts have no upper bound)."""
     for metric, (op, limit) in break_limits(base).items():
         vals = np.asarray(runs[metric], dtype=float)
         vals = vals[np.isfinite(vals)]
@@ -145,11 +212,14 @@ def break_point(line_group: list[Line]):
 
 def run_search(decodes: Decodes, maze: Maze, out_dir: str | Path, grid_text: str = DEFAULT_GRID, jobs: int | None = None,
                repeats: int | None = None, noise: Perturbation | None = None, progress: bool = True,
-               scheduler: str = "processes") -> dict:
+               scheduler: str = "processes", verdicts: str = "confident") -> dict:
     """Bisect every axis of the grid (runs cached in out_dir/results.csv like `run_stress`), write summary.md (the
     probes' curves and break points, then the search's table) and search.json; returns search.json's content:
     'axes' (sweep, axis, relax, break point or None, and per line its values, break point and probes: value,
-    breaks, runs), 'runs' used and 'grid_runs' of the full grid."""
+    breaks, runs), 'runs' used and 'grid_runs' of the full grid. verdicts: 'confident' or 'exact' (module
+    docstring)."""
+    if verdicts not in VERDICTS:
+        raise ValueError(f"verdicts must be one of {VERDICTS}, got {verdicts!r}")
     grid = read_grid(grid_text, noise)
     repeats = check_repeats(repeats, grid.repeats)
     lines = search_lines(grid)
@@ -169,13 +239,14 @@ def run_search(decodes: Decodes, maze: Maze, out_dir: str | Path, grid_text: str
             results.run(sched, [(c, k) for c in cells for k in range(asked[c.key])], bar)
             rows = _asked_rows(results.path, asked)
             found = baselines(_entries(rows, bases))
+            by_cell = _runs_by_cell(rows)
+            spread = Spread.pooled(list(by_cell.values())) if verdicts == "confident" else None
             for ln, v, c in probes:
-                mine = [r for r in rows if r["key"] == c.key]
-                said = verdict({m: [as_number(r[m]) for r in mine] for m in BREAK_METRIC_RANGE}, base_for(
-                    {"params": c.params}, found), repeats)
+                said = verdict(by_cell[c.key], base_for({"params": c.params}, found), repeats, spread)
                 if said is not None:
                     ln.record(v, said, asked[c.key])
-    out = {"axes": [], "runs": sum(asked.values()), "grid_runs": len(grid.cells()) * repeats, "repeats": repeats}
+    out = {"axes": [], "runs": sum(asked.values()), "grid_runs": len(grid.cells()) * repeats, "repeats": repeats,
+           "verdicts": verdicts}
     groups: dict = {}
     for ln in lines:
         groups.setdefault((ln.sweep, ln.axis, ln.fixed.get("relax")), []).append(ln)
@@ -196,6 +267,16 @@ def _asked_rows(path: Path, asked: dict) -> list[dict]:
     return [r for r in read_results(path) if int(r["repeat"]) < asked.get(r["key"], 0)]
 
 
+def _runs_by_cell(rows: list[dict]) -> dict[str, dict[str, list[float]]]:
+    """cell key -> break metric -> its runs' values (NaN for a missing one), in repeat order."""
+    out: dict = {}
+    for r in sorted(rows, key=lambda r: int(r["repeat"])):
+        cell = out.setdefault(r["key"], {m: [] for m in BREAK_METRIC_RANGE})
+        for m in BREAK_METRIC_RANGE:
+            cell[m].append(as_number(r[m]))
+    return out
+
+
 def _entries(rows: list[dict], cells: list[Cell]) -> list[dict]:
     """aggregate's entries with each cell's key."""
     by_key = {c.key: c for c in cells}
@@ -213,7 +294,9 @@ def _summary(out: dict) -> list[str]:
                            for line in a["lines"] for v, b, n in line["probes"])
         said = f"breaks at {format_value(a['axis'], a['break'])}" if a["break"] is not None else "holds over the whole range"
         lines.append(f"- **{axis_label(a['axis'])}** [{a['sweep']}]{series}: {said} (probes: {probes}).")
+    stop = ("once no further repeat could change its verdict" if out["verdicts"] == "exact" else
+            "once its verdict was certain or predicted with 99 % confidence from the pooled run-to-run spread")
     lines += ["", f"{out['runs']} runs (baselines included; each probe up to {out['repeats']} repeat"
-              f"{'s' if out['repeats'] > 1 else ''}, stopped once no further repeat could change its verdict) where the "
+              f"{'s' if out['repeats'] > 1 else ''}, stopped {stop}) where the "
               f"full grid takes {out['grid_runs']} ({out['runs'] / out['grid_runs']:.0%})."]
     return lines

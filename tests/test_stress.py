@@ -132,7 +132,7 @@ def test_bisection_finds_the_grid_break_with_a_third_of_the_runs(tmp_path):
     grid_breaks = {e["params"]["speed_gain"]: bool(breaks(e, base)) for e in entries if e["sweep"] == "gain"}
     broken = sorted(v for v, b in grid_breaks.items() if b)
     assert broken and 0.02 < broken[0] < 0.45  # it breaks inside the range
-    found = run_search(decodes, session.maze, tmp_path / "bisect", grid, jobs=2, progress=False)
+    found = run_search(decodes, session.maze, tmp_path / "bisect", grid, jobs=2, progress=False, verdicts="exact")
     (axis,) = found["axes"]
     (line,) = axis["lines"]
     assert axis["axis"] == "speed_gain" and axis["relax"] is False
@@ -146,8 +146,12 @@ def test_bisection_finds_the_grid_break_with_a_third_of_the_runs(tmp_path):
     assert len(read(tmp_path / "bisect" / "results.csv")) == found["runs"]
     assert "Break points by bisection" in (tmp_path / "bisect" / "summary.md").read_text()
     # resumed, the search replays its probes from results.csv and runs nothing new
-    again = run_search(decodes, session.maze, tmp_path / "bisect", grid, jobs=2, progress=False)
+    again = run_search(decodes, session.maze, tmp_path / "bisect", grid, jobs=2, progress=False, verdicts="exact")
     assert again == found and len(read(tmp_path / "bisect" / "results.csv")) == found["runs"]
+    # confident verdicts: the same break point within one grid step, with no more runs than the exact ones
+    sure = run_search(decodes, session.maze, tmp_path / "confident", grid, jobs=2, progress=False)
+    assert sure["verdicts"] == "confident" and sure["runs"] <= found["runs"]
+    assert sure["axes"][0]["break"] in (broken[0], round(broken[0] + 0.02, 2))
 
 
 def test_early_stopped_verdict_equals_the_full_repeats_verdict():
@@ -195,6 +199,50 @@ def test_early_stopped_verdict_equals_the_full_repeats_verdict():
                 early += 1
                 assert said is True and judged(full) and judged(mild)
     assert early > 300
+
+
+def test_pooled_spread_and_its_floors():
+    from brainslam_ti.stress_search import SPREAD_FLOOR, Spread
+
+    cells = [{"final_world_mae_cm": [10.0, 14.0], "erroneous_links": [0.0, 0.0], "precision": [0.5, 0.9]},
+             {"final_world_mae_cm": [20.0, 20.0, math.nan], "erroneous_links": [2.0], "precision": [0.7, 0.7, 0.7]}]
+    spread = Spread.pooled(cells)
+    # MAE: CV pooled over 1 + 1 degrees of freedom: ((10/12 - 1)^2 + (14/12 - 1)^2 + 0) / 2
+    assert spread.values["final_world_mae_cm"] == pytest.approx(math.sqrt((2 * (2 / 12) ** 2) / 2))
+    assert spread.values["erroneous_links"] == SPREAD_FLOOR["erroneous_links"]  # no spread seen: the floor
+    assert spread.values["precision"] == pytest.approx(math.sqrt((0.2 ** 2 * 2) / 3))
+    assert spread.sd("final_world_mae_cm", 30.0) == pytest.approx(30.0 * spread.values["final_world_mae_cm"])
+    assert spread.sd("precision", 0.2) == spread.values["precision"]
+
+
+def test_confident_verdicts_stop_early_and_agree_with_the_full_repeats():
+    from brainslam_ti.stress_report import breaks
+    from brainslam_ti.stress_search import Spread, verdict
+
+    base = {"final_world_mae_cm": 10.0, "erroneous_links": 2.0, "precision": 0.9}  # limits: 20 cm, 4 links, 0.8
+    spread = Spread({"final_world_mae_cm": 0.1, "erroneous_links": 0.1, "precision": 0.03})
+
+    def runs(mae, links, precision):
+        return {"final_world_mae_cm": list(mae), "erroneous_links": list(links), "precision": list(precision)}
+
+    # one run far inside every limit holds; one near a limit waits; one far past it breaks (exact would wait)
+    assert verdict(runs([8], [1], [0.95]), base, 3, spread) is False
+    assert verdict(runs([8], [1], [0.95]), base, 3) is None
+    assert verdict(runs([18], [1], [0.95]), base, 3, spread) is None
+    assert verdict(runs([40], [1], [0.95]), base, 3, spread) is True and verdict(runs([40], [1], [0.95]), base, 3) is None
+    # runs drawn with the assumed spread: the early verdict is the verdict over all repeats nearly always
+    rng = np.random.default_rng(0)
+    agree = early = total = 0
+    for _ in range(4000):
+        mean = {"final_world_mae_cm": rng.uniform(5, 40), "erroneous_links": rng.uniform(0.5, 8), "precision": rng.uniform(0.6, 1)}
+        full = {m: list(mu + spread.sd(m, mu) * rng.normal(size=3)) for m, mu in mean.items()}
+        truth = bool(breaks({m: float(np.mean(v)) for m, v in full.items()}, base))
+        said = verdict({m: v[:1] for m, v in full.items()}, base, 3, spread)
+        if said is not None:
+            early += 1
+            agree += said is truth
+        total += 1
+    assert early > 0.5 * total and agree >= 0.98 * early
 
 
 def test_search_lines_cover_both_sides_and_booleans():

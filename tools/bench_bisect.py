@@ -1,4 +1,5 @@
-"""Break points of the default stress grid: the full grid against `stress --search bisect`, and the runs each used.
+"""Break points of the default stress grid: the full grid against `stress --search bisect` (with confident and with
+exact verdicts), and the runs each used.
 
 The stream: the generator's behaviour model (`bench_scheduler.clean_stream`, no LFP) every 0.125 s for --minutes,
 under the default grid (cnn-like baseline) with --repeats seeds (default: the grid's 3). Runs the full grid, then
@@ -42,7 +43,7 @@ def main(argv=None) -> int:
     from bench_scheduler import clean_stream
 
     from brainslam_ti.stress import DEFAULT_GRID, parse_grid, read_grid, run_stress
-    from brainslam_ti.stress_report import aggregate, baselines, format_value
+    from brainslam_ti.stress_report import aggregate, baselines
     from brainslam_ti.stress_search import run_search, search_lines
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -59,12 +60,25 @@ def main(argv=None) -> int:
         start = time.perf_counter()
         rows = run_stress(decodes, maze, f"{tmp}/grid", repeats=args.repeats, jobs=args.jobs, progress=False)
         grid_s = time.perf_counter() - start
-        start = time.perf_counter()
-        found = run_search(decodes, maze, f"{tmp}/bisect", repeats=args.repeats, jobs=args.jobs, progress=False)
-        bisect_s = time.perf_counter() - start
+        searches = {}
+        for mode in ("confident", "exact"):
+            start = time.perf_counter()
+            found = run_search(decodes, maze, f"{tmp}/bisect_{mode}", repeats=args.repeats, jobs=args.jobs, progress=False,
+                               verdicts=mode)
+            searches[mode] = found, time.perf_counter() - start
     entries = aggregate(rows, parse_grid(DEFAULT_GRID)[0])
     bases = baselines(entries)
     lines = search_lines(read_grid(DEFAULT_GRID))
+    for mode, (found, bisect_s) in searches.items():
+        print(f"\n{mode} verdicts")
+        compare(found, lines, entries, bases, len(rows), grid_s, bisect_s)
+    return 0
+
+
+def compare(found, lines, entries, bases, grid_runs, grid_s, bisect_s) -> None:
+    """Print each search line's grid and bisection break points and the runs used."""
+    from brainslam_ti.stress_report import format_value
+
     agree = total = 0
     for a in found["axes"]:
         show = lambda v: "holds" if v is None else format_value(a["axis"], v)  # noqa: E731
@@ -78,9 +92,8 @@ def main(argv=None) -> int:
             print(f"  {a['sweep']:>16} {a['axis']:>20} relax={a['relax']!s:>5} to {show(line.values[-1]):>7}: grid "
                   f"{show(g):>7}  bisect {show(b):>7}  {'same within one step' if ok else 'DIFFERENT'}  "
                   f"(probes: {', '.join(f'{show(v)} in {n}' for v, _, n in done['probes'])})")
-    print(f"{agree} of {total} search lines agree; runs: grid {len(rows)} in {grid_s:.0f} s, bisection {found['runs']} in "
-          f"{bisect_s:.0f} s ({found['runs'] / len(rows):.0%} of the grid's)")
-    return 0
+    print(f"{agree} of {total} search lines agree; runs: grid {grid_runs} in {grid_s:.0f} s, bisection {found['runs']} in "
+          f"{bisect_s:.0f} s ({found['runs'] / grid_runs:.0%} of the grid's)")
 
 
 if __name__ == "__main__":
