@@ -19,8 +19,11 @@ How a route is chosen on a maze (any maze JSON works):
 
 Speed: a log-normal stochastic process in distance along the run (correlation length = coherence time x mean
 speed, so ~0.7 s at running speed), capped by a constant-acceleration ramp out of and into every stop, and
-slowed near every turn (in proportion to the turn angle) and, more strongly, at the choice node in choice runs.
-Time follows from integrating 1 / speed over distance, so the path is exact and needs no per-sample loop.
+slowed near every turn (in proportion to the turn angle) and, at least as deeply and over a longer stretch, at
+the choice node in choice runs. Time follows from integrating 1 / speed over distance, so the path is exact and
+needs no per-sample loop. The speed process's median and log s.d. and the choice slowdown are calibrated to the
+real rat R042 (synth.calibration: its lap times, running-speed percentiles and time at the choice point);
+`with_realism` keeps the values before that calibration at realism 0.
 
 Realism effects (each scales with the generator's realism factor through `BehaviourConfig.with_realism`; all
 off at 0, which gives the path above bit for bit; their draws come from a separate generator):
@@ -49,6 +52,8 @@ from scipy.signal import lfilter
 
 from brainslam_ti.maze import Maze, direction_class
 
+from .calibration import calibrated
+
 #: Epoch codes in truth["epoch"].
 PAUSE, FORCED, CHOICE = 0, 1, 2
 
@@ -58,14 +63,15 @@ class BehaviourConfig:
     """Task and locomotion parameters. Units: m, s, m/s, m/s^2."""
 
     p_correct: float = 0.8  #: probability of repeating the forced goal in the choice epoch
-    speed_mean_m_s: float = 0.30  #: median of the running-speed process (m/s)
-    speed_log_sd: float = 0.25  #: standard deviation of log speed (20-40 cm/s typical at 0.30 / 0.25)
+    speed_mean_m_s: float = 0.40  #: median of the running-speed process (m/s; R042-calibrated, 0.30 at realism 0)
+    speed_log_sd: float = 0.55  #: standard deviation of log speed (R042-calibrated, 0.25 at realism 0)
     speed_coherence_s: float = 0.7  #: correlation time of the speed process at the median speed (s)
     speed_range_m_s: tuple[float, float] = (0.05, 0.9)  #: hard limits of the speed process (m/s)
     accel_m_s2: float = 0.6  #: acceleration out of / deceleration into each stop (m/s^2)
     corner_speed_fraction: float = 0.5  #: speed factor at a 90-degree turn (scaled by the turn angle)
     corner_length_m: float = 0.12  #: e-folding distance of the corner slowdown (m)
-    choice_speed_fraction: float = 0.3  #: speed factor at the choice node in choice runs
+    choice_speed_fraction: float = 0.5  #: speed factor at the choice node in choice runs (R042-calibrated, 0.3 at
+    #: realism 0; the deeper of it and the corner's applies)
     choice_length_m: float = 0.2  #: e-folding distance of the choice-point slowdown (m)
     start_pause_mean_s: float = 12.0  #: mean start-box pause before each epoch (s)
     reward_pause_mean_s: float = 8.0  #: mean pause at a rewarded goal (s)
@@ -91,10 +97,11 @@ class BehaviourConfig:
 
     def with_realism(self, k: float) -> "BehaviourConfig":
         """A copy with every realism effect's magnitude or rate multiplied by k (k = 0: all off): lateral head
-        s.d., scan probability (capped at 1), reversal rate and pause log s.d."""
+        s.d., scan probability (capped at 1), reversal rate and pause log s.d.; and the R042-calibrated speed
+        knobs blended from their values before the calibration (synth.calibration)."""
         if not (np.isfinite(k) and k >= 0):
             raise ValueError(f"realism must be a finite number >= 0, got {k}")
-        return replace(self, head_lateral_sd_m=self.head_lateral_sd_m * k,
+        return replace(calibrated(self, k), head_lateral_sd_m=self.head_lateral_sd_m * k,
                        scan_probability=min(1.0, self.scan_probability * k),
                        reversal_rate_per_m=self.reversal_rate_per_m * k, pause_log_sd=self.pause_log_sd * k)
 

@@ -8,7 +8,15 @@ Place cells (HPC): one field, or two with probability `place_second_field_prob`;
 field centre, sigma 6-15 cm, peak 5-20 Hz, centres uniform along the route the rat runs, preferred direction
 along that route; firing against the preferred direction keeps a fraction 0-25 % of the rate; while paused
 (outside ripples) the field rate drops to `place_rest_gain`. Theta phase precession: the preferred theta phase
-moves from late to early by 180-360 degrees as the rat crosses the field (+-2 sigma). Baseline 0.1-0.8 Hz.
+moves from late to early by 180-360 degrees as the rat crosses the field (+-2 sigma). Out-of-field (baseline)
+rate 0.03-0.23 Hz. Only a share `place_active_fraction` = 0.6 of the place cells has fields in an environment;
+the others are silent there (baseline only), as many CA1 cells are in any one environment (Thompson & Best 1989,
+J Neurosci 9:2382). Both are calibrated to the real rat R042 (synth.calibration: its share of cells with a field,
+0.60, and its median out-of-field rate, 0.13 Hz); `with_realism` keeps the values before that calibration (every
+cell active, 0.1-0.8 Hz) at realism 0. Which cells are active is drawn per environment from its own stream
+(`Setting.rng`), independently in each environment (global remapping: a cell active in one environment is often
+silent in another, Leutgeb et al. 2005 Science 309:619) and the same on every day of one environment; the
+distant cells of the hum stand for the active ones.
 The multi-unit hum of each HPC tetrode stands for the many distant cells (too small to resolve); a share
 `mua_place_fraction` of its power follows the summed rate of `mua_fields_per_tetrode` distant place fields
 drawn like the resolved ones, so the hum is position-tuned as real CA1 multi-unit activity is.
@@ -67,6 +75,7 @@ import numpy as np
 from brainslam_ti.maze import Maze
 
 from .behaviour import Behaviour
+from .calibration import calibrated
 
 PLACE, SPEED, DIRECTION, TRAJECTORY = 0, 1, 2, 3
 KIND_NAMES = ("place", "speed", "direction", "trajectory")
@@ -74,7 +83,7 @@ KIND_NAMES = ("place", "speed", "direction", "trajectory")
 TEMPLATE_PRE_S = 0.003
 TEMPLATE_POST_S = 0.004
 _RUN_SPEED = 0.05  # m/s at which "running" gains saturate
-_ENVIRONMENT, _DRIFT, _DAY = range(3)  # remapping streams (Setting.rng)
+_ENVIRONMENT, _DRIFT, _DAY, _ACTIVITY = range(4)  # remapping streams (Setting.rng)
 _DRIFT_REFERENCE_S = 1500.0  # within-session drift sizes are given at 25 min
 
 
@@ -86,7 +95,10 @@ class CellConfig:
     place_cells_per_tetrode: int = 10
     place_sigma_m: tuple[float, float] = (0.06, 0.15)
     place_peak_hz: tuple[float, float] = (5.0, 20.0)
-    place_baseline_hz: tuple[float, float] = (0.1, 0.8)
+    place_baseline_hz: tuple[float, float] = (0.03, 0.23)  #: out-of-field rate (R042-calibrated; (0.1, 0.8) at
+    #: realism 0)
+    place_active_fraction: float = 0.6  #: share of place cells with fields in an environment (R042-calibrated, 1
+    #: at realism 0); the others fire only at their out-of-field rate there
     place_second_field_prob: float = 0.2
     place_off_direction_gain: tuple[float, float] = (0.0, 0.25)
     place_rest_gain: float = 0.3
@@ -119,7 +131,7 @@ class CellConfig:
     def __post_init__(self) -> None:
         if min(self.place_cells_per_tetrode, self.cortex_cells_per_tetrode, self.mua_fields_per_tetrode) < 0:
             raise ValueError("cells and fields per tetrode must be >= 0")
-        for name in ("mua_place_fraction", "day_keep_fraction"):
+        for name in ("mua_place_fraction", "day_keep_fraction", "place_active_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
         if not 0 <= self.pass_silence_prob <= 1:
@@ -133,10 +145,13 @@ class CellConfig:
 
     def with_realism(self, k: float) -> "CellConfig":
         """This config with every within-session effect (drift, pass gain variability, silences) scaled by k
-        (0 = all off: stationary fields, Poisson passes); the silence probability is capped at 1."""
+        (0 = all off: stationary fields, Poisson passes), the silence probability capped at 1; and the
+        R042-calibrated knobs (active fraction, out-of-field rate) blended from their values before the
+        calibration (synth.calibration)."""
         if not (np.isfinite(k) and k >= 0):
             raise ValueError(f"realism must be a finite number >= 0, got {k}")
-        return replace(self, drift_centre_m=k * self.drift_centre_m, drift_rate_log_sd=k * self.drift_rate_log_sd,
+        return replace(calibrated(self, k), drift_centre_m=k * self.drift_centre_m,
+                       drift_rate_log_sd=k * self.drift_rate_log_sd,
                        pass_gain_cv=k * self.pass_gain_cv, pass_silence_prob=min(k * self.pass_silence_prob, 1.0))
 
     @property
@@ -226,6 +241,10 @@ class Fields:
         pick = {name: np.where(keep.reshape((-1,) + (1,) * (value.ndim - 1)), value, getattr(other, name))
                 for name, value in self.__dict__.items()}
         return Fields(**pick)
+
+    def subset(self, keep: np.ndarray) -> "Fields":
+        """The fields where `keep` (F,) is true."""
+        return Fields(**{name: value[keep] for name, value in self.__dict__.items()})
 
     def table(self, prefix: str) -> dict[str, np.ndarray]:
         return {
@@ -537,6 +556,11 @@ def build_population(channel_regions: list[int], region_names: list[str], behavi
         cat["pref"][direction] = np.mod(cat["pref"][direction] + g.uniform(0.0, 2 * np.pi), 2 * np.pi)
         layers = draw(g)
     fields, mua_fields = _on_day(layers, maze, behaviour, config, setting)
+    if config.place_active_fraction < 1:  # silent place cells of this environment (its own stream)
+        place = np.flatnonzero(cat["kind"] == PLACE)
+        active = np.zeros(n_cells, dtype=bool)
+        active[place] = setting.rng(_ACTIVITY).random(len(place)) < config.place_active_fraction
+        fields = fields.subset(active[fields.owner])
     population = Population(
         region=cat["region"].astype(np.int64),
         channel=cat["channel"].astype(np.int64),

@@ -203,7 +203,7 @@ def test_compare_real_on_r042_fills_every_row(tmp_path, capsys):
     for row in rows:
         assert "n/a" not in row[1:3], row  # every statistic has a value for both rats
     assert set(cr.KNOBS) >= {n for n, r in zip(names, rows) if r[3] != "n/a"}
-    assert "Calibration to do next" in text
+    assert "Rows that differ, the knobs that move them" in text
 
 
 def test_compare_real_names_bad_input(tmp_path, capsys):

@@ -18,7 +18,8 @@ from synth.cells import DIRECTION, PLACE, SPEED, TRAJECTORY, CellConfig
 from synth.generate import main
 
 SMALL = ["--tetrodes", "hpc=8,pfc=1,pc=1", "--quiet"]
-#: name -> CLI arguments of the figure-8 sessions (3 min, the same cells: cells seed 1 throughout)
+#: name -> CLI arguments of the figure-8 sessions (5 min, the same cells: cells seed 1 throughout; 5 rather than 3 min
+#: so that the few fields a later day keeps show through the spikes of the 60 % of place cells that are active)
 RUNS = {
     "reference": ["--seed", "1"],
     "other_seed": ["--seed", "2", "--cells-seed", "1"],
@@ -46,7 +47,7 @@ def figure8(tmp_path_factory):
     d = tmp_path_factory.mktemp("environments")
     out = {}
     for name, argv in RUNS.items():
-        assert main(["--out", str(d / f"{name}.h5"), "--minutes", "3", *SMALL, *argv]) == 0
+        assert main(["--out", str(d / f"{name}.h5"), "--minutes", "5", *SMALL, *argv]) == 0
         out[name] = _truth(d / f"{name}.h5")
     return out
 
@@ -128,7 +129,7 @@ def test_same_cells_seed_gives_the_same_cells_and_fields(figure8):
     for key in CELL_KEYS + ("cell_tuning_pref",) + tuple(f"place_{k}" for k in PLACE_KEYS):
         np.testing.assert_array_equal(ref[key], other[key], err_msg=key)
     assert pv_correlation(truth_rate_maps(ref), truth_rate_maps(other)) == pytest.approx(1.0)
-    assert spike_pv(ref, other) > 0.6  # measured 0.79: the same fields seen through Poisson spikes of 3 min
+    assert spike_pv(ref, other) > 0.6  # measured 0.74: the same fields seen through Poisson spikes of 5 min
 
 
 def test_another_environment_remaps_the_place_fields_globally(figure8):
@@ -138,8 +139,8 @@ def test_another_environment_remaps_the_place_fields_globally(figure8):
         np.testing.assert_array_equal(ref[key], env[key], err_msg=key)
     assert not np.array_equal(ref["place_centres"], env["place_centres"])
     assert not np.array_equal(ref["mua_field_centres"], env["mua_field_centres"])
-    assert abs(pv_correlation(truth_rate_maps(ref), truth_rate_maps(env))) < 0.1  # measured 0.01
-    assert abs(spike_pv(ref, env)) < 0.15  # measured -0.00
+    assert abs(pv_correlation(truth_rate_maps(ref), truth_rate_maps(env))) < 0.1  # measured 0.02
+    assert abs(spike_pv(ref, env)) < 0.15  # measured -0.01
 
 
 def test_a_later_day_remaps_partially_and_drifts(figure8):
@@ -160,9 +161,30 @@ def test_a_later_day_remaps_partially_and_drifts(figure8):
     # kept centres took one step of 3 cm s.d. along the track: RMS shift ~3 cm (chance nearby remaps add a bit)
     assert 0.015 < np.sqrt(np.mean(kept_m**2)) < 0.05  # measured 3.8 cm
     r_day = pv_correlation(truth_rate_maps(ref), truth_rate_maps(day))
-    assert 0.1 < r_day < 0.5  # measured 0.19
-    spike_day = spike_pv(ref, day)  # measured 0.10, between environment 1 (-0.00) and the same fields (0.79)
+    assert 0.1 < r_day < 0.5  # measured 0.15
+    spike_day = spike_pv(ref, day)  # measured 0.08, between environment 1 (-0.01) and the same fields (0.74)
     assert spike_pv(ref, figure8["environment_1"]) + 0.05 < spike_day < spike_pv(ref, figure8["other_seed"]) - 0.3
+
+
+def test_each_environment_draws_its_own_active_place_cells(figure8):
+    """A share place_active_fraction of the place cells owns fields in an environment, drawn independently for each
+    environment and kept on a later day of the same one; a silent cell fires at its out-of-field rate alone."""
+    place = np.flatnonzero(figure8["reference"]["cell_kind"] == PLACE)
+    active = {name: np.isin(place, tr["place_owner"]) for name, tr in figure8.items()}
+    p, n = CellConfig().place_active_fraction, len(place)
+    for name in ("reference", "environment_1"):
+        assert abs(active[name].mean() - p) < 3 * np.sqrt(p * (1 - p) / n)  # measured 0.64 in both
+    for name in ("day_1", "other_seed"):
+        np.testing.assert_array_equal(active[name], active["reference"], err_msg=name)
+    both = np.mean(active["reference"] & active["environment_1"])
+    assert abs(both - p**2) < 3 * np.sqrt(p**2 * (1 - p**2) / n)  # independent draws: measured 0.39 (expected 0.36)
+    assert both < active["reference"].mean() - 0.1  # some cells active in the reference are silent in environment 1
+    ref = figure8["reference"]
+    silent = place[~active["reference"]]
+    running = ref["speed"] > 0.05
+    sample = ref["spike_sample"][np.isin(ref["spike_cell"], silent)]
+    expected = ref["cell_baseline_hz"][silent].sum() * running.sum() / ref["fs"]
+    assert np.sum(running[sample]) == pytest.approx(expected, rel=4 / np.sqrt(expected))  # within 4 s.e.: 549 vs 530
 
 
 def test_speed_cells_keep_their_tuning_and_direction_cells_rotate_together(figure8, tmp_path):

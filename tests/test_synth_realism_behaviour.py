@@ -113,8 +113,9 @@ def test_scan_sweeps_have_the_configured_amplitude_on_a_noise_free_tracker():
     led = track(b, quiet, np.random.default_rng(3))
     t = led.tracking.t
     travel = b.state_at(t)["direction"]
-    assert len(b.scan_start_s) >= 4
-    for start, end in zip(b.scan_start_s, b.scan_end_s):
+    tracked = b.scan_end_s + 2.0 < t[-1]  # the last run may finish (and scan) after the tracked session's end
+    assert tracked.sum() >= 4
+    for start, end in zip(b.scan_start_s[tracked], b.scan_end_s[tracked]):
         inside = (t > start) & (t < end)
         dev = np.angle(np.exp(1j * (led.head_direction[inside] - travel[inside])))
         assert 0.6 * config.scan_sweep_rad < np.abs(dev).max() <= config.scan_sweep_rad + 1e-6

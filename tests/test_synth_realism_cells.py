@@ -77,12 +77,14 @@ STILL = replace(DRIFT_ONLY, drift_centre_m=0.0, drift_rate_log_sd=0.0)
 
 @pytest.fixture(scope="module")
 def sessions(tmp_path_factory):
-    """Realism 0, 1 and 2, and realism 2 with the drift alone or with no cell effect (the other stages' effects on,
-    so that only the drift tells these two apart), saved and read back."""
+    """Realism 0, 1 and 2, realism 2 with the drift alone or with no cell effect (the other stages' effects on,
+    so that only the drift tells these two apart), and realism 1 with no cell effect (the calibrated cells of
+    realism 1, synth.calibration, without drift or pass variability), saved and read back."""
     out = {}
     for name, config in (("r0", replace(SHORT, realism=0.0)), ("r1", replace(SHORT, realism=1.0)),
                          ("r2", replace(SHORT, realism=2.0)), ("drift2", replace(SHORT, realism=2.0, cells=DRIFT_ONLY)),
-                         ("still2", replace(SHORT, realism=2.0, cells=STILL))):
+                         ("still2", replace(SHORT, realism=2.0, cells=STILL)),
+                         ("still1", replace(SHORT, realism=1.0, cells=STILL))):
         path = write_session(config, tmp_path_factory.mktemp(name) / "s.h5", progress=False)
         with Session.load(path) as s:
             out[name] = _measure(s)
@@ -108,8 +110,10 @@ def _measure(s: Session) -> dict:
 
 def test_drift_lowers_the_first_vs_last_pv_correlation(sessions):
     pv = {k: v["pv"] for k, v in sessions.items()}
-    assert pv["r0"] > 0.4  # sampling noise of 2.7-min windows alone
-    assert pv["r2"] < pv["r1"] - 0.04 < pv["r0"] - 0.08  # drift and pass variability together
+    assert pv["r0"] > 0.4 and pv["still1"] > 0.4  # sampling noise of 2.7-min windows alone (measured 0.49, 0.59)
+    # drift and pass variability together (measured 0.37, 0.54), against the same calibrated cells without them
+    # (not realism 0: its cells differ, all active with higher out-of-field rates)
+    assert pv["r2"] < pv["r1"] - 0.04 < pv["still1"] - 0.08
     # the drift alone, with the same behaviour and sampling: 10 cm bins, where its 11 cm (s.d. after 8 min) tells
     still, drift = sessions["still2"]["pv_10cm"], sessions["drift2"]["pv_10cm"]
     assert still > 0.6 and drift < still - 0.1

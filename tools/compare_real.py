@@ -334,9 +334,7 @@ KNOBS = {
     "time at the choice point per lap (s)": (B + "choice_speed_fraction, scan_probability, scan_duration_mean_s",
                                              lambda r, s, v: f"choice-point time x{r / s:.2f}"),
     "lateral head offset at the choice point, RMS (cm)": (B + "scan_reach_m, head_lateral_sd_m", None),
-    "fraction of cells with a field": ("none yet: every synthetic place cell has a field (synth/cells.py "
-                                       "build_population); a share of silent place cells would be a new knob",
-                                       lambda r, s, v: f"{r:.2f} of the cells active"),
+    "fraction of cells with a field": (C + "place_active_fraction", lambda r, s, v: f"{r:.2f} of the cells active"),
     "place fields per active cell (mean)": (C + "place_second_field_prob", lambda r, s, v: f"{min(max(r - 1, 0), 1):.2f}"),
     "field size along the track (cm)": (C + "place_sigma_m (size at 20 % of peak = 3.6 sigma)",
                                         lambda r, s, v: _scaled(_c.place_sigma_m, r, s, "m")),
@@ -378,7 +376,8 @@ def markdown(rows, real_name: str, synthetic_name: str) -> str:
             knob, suggest = KNOBS[name]
             calibration.append(f"- {name}: real {_fmt(real)} vs synthetic {_fmt(synth)}; {knob}"
                                + (f"; the real data suggest {suggest(real, synth, real_values)}" if suggest else ""))
-    lines += ["", "Calibration to do next (the generator's defaults are unchanged):", *(calibration or ["- none"])]
+    lines += ["", "Rows that differ, the knobs that move them and the values the real data suggest (the calibrated "
+              "defaults: synth/calibration.py):", *(calibration or ["- none"])]
     return "\n".join(lines) + "\n"
 
 
