@@ -105,7 +105,9 @@ class LfpConfig:
     # acceleration rather than speed (Long et al. 2014 PLoS ONE 9:e97987; Kropff et al. 2021 Neuron 109:1029),
     # and the speed slope differs between sessions and animals (Jeewajee et al. 2008 Hippocampus 18:340). The
     # defaults bring r(speed, theta frequency over 1-s running windows) from ~0.9 at realism 0 to ~0.5 (0.25 at
-    # realism 2), and r(speed, log theta power) from ~0.6 to ~0.45.
+    # realism 2) at the running speeds of realism 0, and r(speed, log theta power) from ~0.6 to ~0.45; at the
+    # twice as spread R042-calibrated speeds of realism >= 1 (synth.calibration) the same scatter about the speed
+    # relation (s.d. ~0.4 Hz at realism 1) leaves r at ~0.85 (0.7 at realism 2).
     theta_intercept_sd_hz: float = 0.3  #: s.d. of the slow wander of the theta intercept (Hz)
     theta_slope_log_sd: float = 0.3  #: s.d. of the slow log-normal factor on theta_hz_per_m_s
     theta_power_log_sd: float = 0.4  #: s.d. of the slow log-normal factor on the running theta amplitude
