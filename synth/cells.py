@@ -504,8 +504,10 @@ def build_population(channel_regions: list[int], region_names: list[str], behavi
                      fs: float, rng: np.random.Generator, amplitude_scale: float = 1.0,
                      setting: Setting = Setting(), dynamics_rng: np.random.Generator | None = None) -> Population:
     """Cells for every channel: place cells on 'hpc' channels, cortical cells on the others, with their fields in
-    `setting`'s environment and day (the cells themselves come from `rng` alone). If `config.nonstationary`,
-    the fields (resolved and distant) get within-session dynamics drawn from `dynamics_rng` (required then)."""
+    `setting`'s environment and day (the cells themselves come from `rng` alone); only a share
+    `place_active_fraction` of the place cells keeps fields there (drawn per environment from `setting`'s own
+    activity stream, so a fraction of 1 draws nothing). If `config.nonstationary`, the fields (resolved and
+    distant) get within-session dynamics drawn from `dynamics_rng` (required then)."""
     maze = behaviour.maze
     cells = {k: [] for k in ("region", "channel", "kind", "amp", "base", "r0", "gain", "pref", "kappa", "other")}
     for ch, reg in enumerate(channel_regions):

@@ -106,7 +106,8 @@ class GeneratorConfig:
     so that 475 Hz is below Nyquist); tetrodes: region -> tetrode count (regions 'hpc', 'pfc', 'pc'; one LFP
     channel each); difficulty: a key of DIFFICULTIES; maze: skeleton (None = Maze.default()); mains_hz: mains
     frequency (0 = none); chunk_s: generation chunk length (s); realism: multiplier of the non-stationary effects
-    (None = the difficulty's; 0 reproduces sessions generated before those effects existed, bit for bit);
+    (None = the difficulty's; 0 reproduces sessions generated before those effects existed, bit for bit) and of
+    the R042 calibration (synth.calibration: blended in up to 1);
     behaviour / tracking / cells / lfp / electrode: stage configs (lfp's theta scatter and electrode are given at
     realism 1 and scaled by `realism_value`); trajectory: a t, x, y CSV file (s, m) whose recorded path replaces
     the simulated behaviour (synth.recorded; None = simulate; minutes must not exceed the file's length).
@@ -505,8 +506,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realism", type=float, default=None, metavar="K",
                    help="multiplier of the non-stationary effects (representational drift, rate variability, theta "
                    "scatter, electrode gain drift and faults, head scanning, reversals, pauses): 0 = off, 1 = "
-                   "published ranges, 2 = doubled (default: 0 at easy, 1 at realistic, 2 at hard; 0 reproduces "
-                   "sessions made before these effects)")
+                   "published ranges, 2 = doubled; also the calibration to the real rat R042 (running speeds, "
+                   "active share and out-of-field rate of place cells), blended in up to 1 and kept above "
+                   "(default: 0 at easy, 1 at realistic, 2 at hard; 0 reproduces sessions made before these effects)")
     p.add_argument("--mains", type=float, default=d.mains_hz, metavar="HZ",
                    help="add mains interference at HZ (50 or 60) plus its 3rd harmonic; 0 = none (default %(default)s)")
     p.add_argument("--chunk-s", type=float, default=d.chunk_s, help="generation chunk length in seconds (default %(default)s)")
