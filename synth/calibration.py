@@ -1,8 +1,9 @@
 """The R042 calibration (issue 16): generator defaults moved to a real rat's measured values.
 
 `python tools/compare_real.py` measures the same statistics on R042 (van der Meer lab, right dorsal CA1, task
-epoch of a T-maze) and on a synthetic session; the knobs below are the ones whose synthetic value differed from
-R042's by more than R042's own spread. Each config field holds the calibrated value; the generator before the
+epoch of a T-maze) and on a synthetic session; the knobs below moved the rows that differed by more than R042's
+own spread (lap time, share of cells with a field, out-of-field rate) and, with the speeds, the time at the choice
+point and the fast end of the running speeds. Each config field holds the calibrated value; the generator before the
 calibration used the value in `BEFORE`. `calibrated(config, k)` blends the two with the realism factor k,
 linearly from the old value at k = 0 (so realism 0 reproduces the old generator bit for bit) to the config's at
 k >= 1; beyond 1 the value stays (a measured value is not an effect size that `hard` doubles).
@@ -19,7 +20,8 @@ Sources: each target is R042's own measured value (its spread is in the README t
 published ranges: the running-speed median is still 24 cm/s (rats run tracks at 20-40 cm/s); many CA1 pyramidal
 cells have no field in a given environment and fire only sparsely there (Thompson & Best 1989, J Neurosci
 9:2382), and a cell active in one environment is often silent in another (global remapping, Leutgeb et al. 2005,
-Science 309:619), hence the activity draw per environment in `synth.cells`.
+Science 309:619), hence the activity draw per environment in `synth.cells`. Trial time is not moved: R042's
+trials are one run each (the rat is carried back), the synthetic ones a forced and a choice run out and back.
 """
 
 from __future__ import annotations
