@@ -3,10 +3,13 @@
 Each sweep axis of a grid becomes search lines: for each value of the sweep's `relax` series (when it lists
 relax beside other axes) and each side of the baseline's value that the axis's values reach, the line holds that
 side's listed values from the nearest to the farthest, every other axis at the baseline. The baseline's value
-holds by definition. A line probes its farthest value first (holds: the axis holds over its range); then it
-bisects the listed values between the farthest known to hold and the mildest known to break until at most one
-listed value lies between them, and reports the mildest break: the full grid's break point is that value or the
-listed value just before it (within one grid step). Probes are the grid's own configurations with its seeds, so
+holds by definition. A line bisects its listed values, the range open beyond the farthest (as if one more value
+there broke): it probes the middle of the values between the farthest known to hold and the mildest known to
+break (at first: the middle of the line, rounded outwards, so a line of one or two values probes its farthest)
+until at most one listed value lies between them, or the farthest value holds; it reports the mildest break: the
+full grid's break point is that value or the listed value just before it (within one grid step). Axes are
+listed to span mild to severe, so most break inside their range, where starting in the middle settles a line of
+three values in one probe. Probes are the grid's own configurations with its seeds, so
 they repeat its runs. A probe runs its repeats one at a time and stops as soon as no remaining repeat can change
 its verdict (`verdict`): `stress_report.breaks` on the means over all repeats against the baseline of the same
 relaxation setting, exactly as in the full grid. All lines advance together, one run per open probe per round,
@@ -72,11 +75,10 @@ class Line:
 
     def next_probe(self):
         """The value to probe next, or None when the line is settled."""
-        if not self.probes:
-            return self.values[-1]
-        if self.broken is None or self.broken - self.held <= 2:
+        upper = len(self.values) + 1 if self.broken is None else self.broken  # open beyond the farthest value
+        if self.held == len(self.values) or (self.broken is not None and self.broken - self.held <= 2):
             return None
-        return self.point((self.held + self.broken + 1) // 2)  # the outer middle: a break can stop early
+        return self.point((self.held + upper + 1) // 2)  # the outer middle: a break can stop early
 
     def record(self, value, broken: bool, runs: int) -> None:
         """A probe's verdict, found after `runs` repeats."""
