@@ -108,3 +108,71 @@ def sequence_templates(vectors: np.ndarray, distance_m: np.ndarray, length: int,
     idx = np.clip(np.searchsorted(distance_m, back + 1e-12, side="right") - 1, 0, len(distance_m) - 1)
     idx[:, 0] = np.arange(len(distance_m))
     return (unit[idx].reshape(len(vectors), -1) / np.sqrt(length)).astype(np.float32)
+
+
+def partner_edges(n_edges: int) -> np.ndarray:
+    """(E,) the edge each edge's places are aliased with: 0 <-> 1, 2 <-> 3, ...; the last of an odd count stays
+    itself (unaliased)."""
+    partner = np.arange(n_edges) ^ 1
+    partner[partner >= n_edges] = n_edges - 1
+    return partner
+
+
+def draw_places(key: np.ndarray, fraction: np.ndarray, target: np.ndarray, rng: np.random.Generator,
+                tolerance: float = 0.05, t: np.ndarray | None = None, min_gap_s: float = 0.0, tries: int = 20) -> np.ndarray:
+    """(N,) for each window i a window j drawn at random among those with key[j] == target[i] and a fraction
+    within `tolerance` of fraction[i] (and, with t (s), at least min_gap_s from t[i]: up to `tries` draws); -1
+    where none is found or target[i] < 0. key, target (N,) int; fraction (N,) in [0, 1]."""
+    drawn = np.full(len(key), -1, dtype=np.int64)
+    for k in np.unique(target[target >= 0]):
+        mine, theirs = np.flatnonzero(target == k), np.flatnonzero(key == k)
+        if len(theirs) == 0:
+            continue
+        order = theirs[np.argsort(fraction[theirs], kind="stable")]
+        f = fraction[order]
+        lo = np.searchsorted(f, fraction[mine] - tolerance, side="left")
+        hi = np.searchsorted(f, fraction[mine] + tolerance, side="right")
+        open_ = hi > lo
+        for _ in range(tries if t is not None else 1):
+            todo = np.flatnonzero(open_)
+            if not len(todo):
+                break
+            pick = order[lo[todo] + (rng.random(len(todo)) * (hi[todo] - lo[todo])).astype(np.int64)]
+            ok = np.ones(len(todo), bool) if t is None else np.abs(t[pick] - t[mine[todo]]) >= min_gap_s
+            drawn[mine[todo[ok]]] = pick[ok]
+            open_[todo[ok]] = False
+    return drawn
+
+
+def alias_places(vectors: np.ndarray, edge: np.ndarray, fraction: np.ndarray, mix: float, rng: np.random.Generator,
+                 lane: np.ndarray | None = None, tolerance: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Make paired places look alike: each window's unit vector becomes (1 - mix) u_i + mix u_j, u_j the unit
+    vector of a window drawn (`draw_places`) among those on the partner edge (`partner_edges`) at the same
+    fraction of the edge's length (within `tolerance`) and in the same lane (e.g. the direction of travel along
+    the edge, so that whole stretches of track alias, not single places). vectors (N, D); edge (N,) edge index
+    (-1: unknown); fraction (N,) position along the edge in [0, 1]; lane (N,) 0 or 1, or None (one lane); mix
+    in [0, 0.5] (0: unchanged, 0.5: a place and its partner share one template). Windows without a partner
+    (unknown place, unpaired edge, no window near the same fraction) keep their own vector. Returns the (N, D)
+    float32 vectors and, for each window, the index of the partner window drawn (-1: none)."""
+    if not 0.0 <= mix <= 0.5:
+        raise ValueError(f"mix must be in [0, 0.5], got {mix}")
+    norm = np.linalg.norm(vectors, axis=1, keepdims=True)
+    unit = vectors / np.where(norm > 0, norm, 1.0)
+    lane = np.zeros(len(edge), dtype=np.int64) if lane is None else np.asarray(lane, dtype=np.int64)
+    partner = partner_edges(max(int(edge.max()) + 1 if len(edge) else 1, 1))
+    known = edge >= 0
+    pe = np.where(known, partner[np.maximum(edge, 0)], -1)
+    key = np.where(known, 2 * edge + lane, -1)
+    target = np.where(known & (pe != edge), 2 * pe + lane, -1)
+    drawn = draw_places(key, fraction, target, rng, tolerance)
+    out = unit.copy()
+    ok = drawn >= 0
+    out[ok] = (1.0 - mix) * unit[ok] + mix * unit[drawn[ok]]
+    return out.astype(np.float32), drawn
+
+
+def mean_cosine(vectors: np.ndarray, i: np.ndarray, j: np.ndarray) -> float:
+    """Mean cosine similarity of rows i and j of vectors (N, D)."""
+    a, b = vectors[i], vectors[j]
+    den = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+    return float(np.mean(np.sum(a * b, axis=1) / np.where(den > 0, den, 1.0)))

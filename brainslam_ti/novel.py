@@ -24,7 +24,8 @@ import numpy as np
 from .atomic import atomic_path
 from .decodes import Decodes
 from .evaluate import EvalConfig, align, evaluate_run, map_topology, trajectory_scores
-from .familiarity import FamiliarityConfig, cnn_vectors, embedding, sequence_templates, travelled
+from .familiarity import (FamiliarityConfig, alias_places, cnn_vectors, draw_places, embedding, mean_cosine, sequence_templates,
+                          travelled)
 from .features import Features
 from .maze import Maze
 from .odometry import OdometryModel
@@ -40,6 +41,8 @@ NOVEL_SLAM = RatSLAMConfig(position_prior=0.0, decode_offsets=False, position_fu
 USED = ["Data/LFP", "the model trained on session A"]
 WITHHELD = ["Tracking/", "Data/Pos", "Data/Speed", "Data/Direction", "Data/DirectionDelta", "Data/Theta"]
 SCORING_ONLY = ["Truth/", "maze"]
+#: The least time (s) between two windows that count as a true revisit of a place in the aliasing stress.
+REVISIT_GAP_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -49,7 +52,10 @@ class NovelConfig:
     RatSLAM configuration (default NOVEL_SLAM); control_shift_s: the position-decoder control's time shift
     (s; default 300: the decodes of five minutes earlier, circularly); junction_radius_m, turn_window_s: a
     junction passage is a visit within this radius (m) of a maze node of degree >= 3, its turn the change of
-    the mean travel direction between the turn_window_s (s) before and after it."""
+    the mean travel direction between the turn_window_s (s) before and after it; alias_mix, alias_seed: the
+    template-aliasing stress (`familiarity.alias_places`: a mix in [0, 0.5]; 0 measures the pairing without
+    changing anything; default None, off: it reads B's true positions, so it is for the stress bench only) and
+    the seed of its draws."""
 
     familiarity: FamiliarityConfig = FamiliarityConfig()
     match: VectorMatch = VectorMatch(threshold=0.6)
@@ -58,6 +64,8 @@ class NovelConfig:
     junction_radius_m: float = 0.08
     turn_window_s: float = 1.0
     evaluation: EvalConfig = field(default_factory=EvalConfig)
+    alias_mix: float | None = None
+    alias_seed: int = 0
 
 
 def odometry_decodes(features: Features, pred: dict[str, np.ndarray]) -> Decodes:
@@ -125,39 +133,87 @@ def position_decoder_scores(t: np.ndarray, decoded_xy: np.ndarray, ref: np.ndarr
             "time_shifted_control": trajectory_scores(t, shifted, ref, cfg)}
 
 
-def map_novel(session: Session | str | Path, model_path: str | Path, cfg: NovelConfig = NovelConfig(),
-              progress: bool = True, odometry_path: str | Path | None = None) -> tuple[dict, dict[str, SlamResult], Decodes]:
-    """Decode B's odometry with the A-trained model, build B's familiarity templates, run RatSLAM with LFP
-    view cells ('lfp') and without loop closure ('odometry_only'), and score both with the baselines. The
-    odometry (speed, direction) comes from the cortical `OdometryModel` at odometry_path when given, else from
-    the CNN's heads (whose direction, learned from the place in A, does not transfer). The
-    topology is counted on the map after its similarity fit to the truth, so the 10 cm merge is 10 cm of maze.
+@dataclass
+class NovelInputs:
+    """What a novel-maze mapping starts from, computed once per session and model: decodes (the odometry stream,
+    with B's truth as reference when it has one), vectors (N, D) the standardised per-window familiarity vectors,
+    decoded_xy (N, 2) the A-trained CNN's positions (a baseline only, m), maze (scoring only), and provenance."""
 
-    Returns the metrics, the runs by name and the odometry stream."""
+    decodes: Decodes
+    vectors: np.ndarray
+    decoded_xy: np.ndarray
+    maze: Maze | None
+    info: dict
+
+
+def novel_inputs(session: Session | str | Path, model_path: str | Path, cfg: NovelConfig = NovelConfig(),
+                 progress: bool = True, odometry_path: str | Path | None = None) -> NovelInputs:
+    """Decode B's odometry with the A-trained model and build its familiarity vectors. The odometry (speed,
+    direction) comes from the cortical `OdometryModel` at odometry_path when given, else from the CNN's heads
+    (whose direction, learned from the place in A, does not transfer)."""
     from .decoder.infer import load_for_decoding, predict
 
     t0 = time.perf_counter()
     model, ckpt, features = load_for_decoding(session, model_path, progress)
-    idx = np.arange(len(features))
-    pred = predict(model, features, idx, progress=progress)
+    pred = predict(model, features, np.arange(len(features)), progress=progress)
     odometry = pred if odometry_path is None else OdometryModel.load(odometry_path).predict(features)
-    decodes = odometry_decodes(features, odometry)
     fam = cfg.familiarity
     vectors = embedding(features, fam, cnn=cnn_vectors(model, features) if fam.embedding == "cnn" else None)
+    maze = session.maze if isinstance(session, Session) else _maze_of(session)
+    info = {"session": str(session.path if isinstance(session, Session) else session), "model": str(model_path),
+            "embedding": fam.embedding, "model_trained_steps": ckpt["step"],
+            "odometry_source": "cnn heads" if odometry_path is None else f"cortical odometry model {odometry_path}",
+            "decode_and_templates_s": time.perf_counter() - t0}
+    return NovelInputs(odometry_decodes(features, odometry), vectors, np.c_[pred["x"], pred["y"]], maze, info)
+
+
+def aliased(inputs: NovelInputs, mix: float, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """The familiarity vectors with paired places mixed by `mix` (`familiarity.alias_places`, places from B's
+    true positions on the maze, lanes from the true direction of travel along the edge), the partner window drawn
+    for each (-1: none), a true revisit drawn for each (the same place and lane at least REVISIT_GAP_S away), and
+    what it did: the mean cosine of the unit vectors of paired windows before and after, and of true revisits (the
+    similarity a correct loop closure sees)."""
+    d, maze = inputs.decodes, inputs.maze
+    if maze is None or not d.has_reference:
+        raise ValueError("template aliasing needs the session's true positions and maze")
+    ref = np.c_[d.ref_x, d.ref_y]
+    proj = maze.project(np.where(np.isfinite(ref), ref, 0.0))
+    edge = np.where(np.all(np.isfinite(ref), axis=1), proj.edge, -1)
+    fraction = proj.offset / maze.edge_lengths[np.maximum(edge, 0)]
+    heading = maze.edge_headings[np.maximum(edge, 0)]
+    outward = (np.cos(np.nan_to_num(d.ref_direction) - heading) >= 0).astype(np.int64)  # along the edge or back
+    rng = np.random.default_rng(seed)
+    vectors, drawn = alias_places(inputs.vectors, edge, fraction, mix, rng, lane=outward)
+    key = np.where(edge >= 0, 2 * edge + outward, -1)
+    revisit = draw_places(key, fraction, key, rng, t=d.t, min_gap_s=REVISIT_GAP_S)
+    i, r = np.flatnonzero(drawn >= 0), np.flatnonzero(revisit >= 0)
+    stats = {"mix": mix, "seed": seed, "aliased_windows": int(len(i)),
+             "paired_cosine_before": mean_cosine(inputs.vectors, i, drawn[i]) if len(i) else float("nan"),
+             "paired_cosine_after": mean_cosine(vectors, i, drawn[i]) if len(i) else float("nan"),
+             "revisit_cosine": mean_cosine(inputs.vectors, r, revisit[r]) if len(r) else float("nan")}
+    return vectors, drawn, revisit, stats
+
+
+def map_inputs(inputs: NovelInputs, cfg: NovelConfig = NovelConfig(), progress: bool = True) -> tuple[dict, dict[str, SlamResult]]:
+    """Run RatSLAM with LFP view cells ('lfp') and without loop closure ('odometry_only') on the inputs, and
+    score both with the baselines. The topology is counted on the map after its similarity fit to the truth, so
+    the 10 cm merge is 10 cm of maze. With cfg.alias_mix set the view cells see aliased templates (`aliased`)."""
+    t0 = time.perf_counter()
+    decodes, maze, fam = inputs.decodes, inputs.maze, cfg.familiarity
+    vectors, drawn, revisit, alias = ((inputs.vectors, None, None, None) if cfg.alias_mix is None
+                                      else aliased(inputs, cfg.alias_mix, cfg.alias_seed))
     moving_speed = np.where(decodes.speed >= cfg.slam.still_speed_mps, decodes.speed, 0.0)
     templates = sequence_templates(vectors, travelled(decodes.t, moving_speed), fam.sequence_length, fam.sequence_spacing_m)
-    decode_s = time.perf_counter() - t0
     results = {"lfp": RatSLAM(cfg.slam).run(decodes, progress=progress, templates=templates, vector_match=cfg.match),
                "odometry_only": RatSLAM(replace(cfg.slam, loop_closure=False)).run(decodes, progress=progress)}
-    maze = session.maze if isinstance(session, Session) else _maze_of(session)
-    metrics: dict = {
-        "session": str(session.path if isinstance(session, Session) else session), "model": str(model_path),
-        "view_cells": "lfp", "embedding": fam.embedding,
-        "odometry_source": "cnn heads" if odometry_path is None else f"cortical odometry model {odometry_path}",
-        "inputs": {"used": USED, "withheld": WITHHELD, "scoring_only": SCORING_ONLY},
-        "model_trained_steps": ckpt["step"], "steps": len(decodes), "duration_s": float(decodes.t[-1] - decodes.t[0]),
-        "decode_and_templates_s": decode_s, "config": asdict(cfg),
-    }
+    metrics: dict = {**inputs.info, "view_cells": "lfp",
+                     "inputs": {"used": USED, "withheld": WITHHELD, "scoring_only": SCORING_ONLY},
+                     "steps": len(decodes), "duration_s": float(decodes.t[-1] - decodes.t[0]), "config": asdict(cfg)}
+    if alias is not None:
+        i, r = np.flatnonzero(drawn >= 0), np.flatnonzero(revisit >= 0)
+        alias["paired_sequence_cosine"] = mean_cosine(templates, i, drawn[i]) if len(i) else float("nan")
+        alias["revisit_sequence_cosine"] = mean_cosine(templates, r, revisit[r]) if len(r) else float("nan")
+        metrics["aliasing"] = alias
     if decodes.has_reference:
         ref = np.c_[decodes.ref_x, decodes.ref_y]
         metrics["odometry"] = odometry_scores(decodes, maze, cfg)
@@ -169,12 +225,19 @@ def map_novel(session: Session | str | Path, model_path: str | Path, cfg: NovelC
                 fit = align(result.map_xy[valid], ref[valid], with_scale=True)
                 scores["topology"] = map_topology(fit.apply(result.node_xy), result.link_source, result.link_target, maze)
             metrics["modes"][name] = scores
-        metrics["baselines"] = position_decoder_scores(decodes.t, np.c_[pred["x"], pred["y"]], ref, cfg.control_shift_s,
-                                                       cfg.evaluation)
+        metrics["baselines"] = position_decoder_scores(decodes.t, inputs.decoded_xy, ref, cfg.control_shift_s, cfg.evaluation)
         lfp, odo = (metrics["modes"][k]["final"]["similarity_rmse_cm"] for k in ("lfp", "odometry_only"))
         metrics["odometry_only_over_lfp"] = odo / lfp if lfp > 0 else float("nan")
-    metrics["total_s"] = time.perf_counter() - t0
-    return metrics, results, decodes
+    metrics["total_s"] = inputs.info["decode_and_templates_s"] + time.perf_counter() - t0
+    return metrics, results
+
+
+def map_novel(session: Session | str | Path, model_path: str | Path, cfg: NovelConfig = NovelConfig(),
+              progress: bool = True, odometry_path: str | Path | None = None) -> tuple[dict, dict[str, SlamResult], Decodes]:
+    """`novel_inputs` then `map_inputs`: returns the metrics, the runs by name and the odometry stream."""
+    inputs = novel_inputs(session, model_path, cfg, progress, odometry_path)
+    metrics, results = map_inputs(inputs, cfg, progress)
+    return metrics, results, inputs.decodes
 
 
 def _maze_of(path) -> Maze | None:

@@ -11,7 +11,8 @@ import pytest
 
 from brainslam_ti.decodes import Decodes
 from brainslam_ti.evaluate import map_topology
-from brainslam_ti.familiarity import sequence_templates, standardise, travelled
+from brainslam_ti.familiarity import (alias_places, draw_places, mean_cosine, partner_edges, sequence_templates, standardise,
+                                      travelled)
 from brainslam_ti.maze import Maze
 from brainslam_ti.novel import odometry_scores
 
@@ -43,6 +44,68 @@ def test_travelled_and_standardise():
     np.testing.assert_allclose(z[:, 0].mean(), 0, atol=1e-7)
     np.testing.assert_allclose(z[:, 0].std(), 1, rtol=1e-6)
     np.testing.assert_array_equal(z[:, 1], 0)
+
+
+def test_partner_edges_pair_neighbours_and_leave_an_odd_one_alone():
+    np.testing.assert_array_equal(partner_edges(4), [1, 0, 3, 2])
+    np.testing.assert_array_equal(partner_edges(5), [1, 0, 3, 2, 4])
+    np.testing.assert_array_equal(partner_edges(1), [0])
+
+
+def test_alias_places_mixes_each_window_with_the_same_place_on_the_partner_edge():
+    rng = np.random.default_rng(1)
+    # edges 0 and 1 (partners) hold one window at each of fractions 0.1, 0.5, 0.9; edge 2 (unpaired of 3) and an
+    # unknown place (-1) one window each
+    edge = np.array([0, 0, 0, 1, 1, 1, 2, -1])
+    fraction = np.array([0.1, 0.5, 0.9, 0.9, 0.1, 0.5, 0.5, 0.0])
+    vectors = rng.normal(size=(8, 6)) * rng.uniform(0.5, 3.0, size=(8, 1))
+    unit = vectors / np.linalg.norm(vectors, axis=1, keepdims=True)
+    out, drawn = alias_places(vectors, edge, fraction, 0.0, rng)
+    np.testing.assert_array_equal(drawn, [4, 5, 3, 2, 0, 1, -1, -1])  # the one window at the same fraction
+    np.testing.assert_allclose(out, unit, rtol=1e-6)
+    out, drawn = alias_places(vectors, edge, fraction, 0.5, rng)
+    for i in range(6):  # a place and its partner share one template
+        np.testing.assert_allclose(out[i], out[drawn[i]], rtol=1e-6)
+        np.testing.assert_allclose(out[i], 0.5 * (unit[i] + unit[drawn[i]]), rtol=1e-6)
+    np.testing.assert_allclose(out[6:], unit[6:], rtol=1e-6)
+    i = np.arange(6)
+    assert mean_cosine(out, i, drawn[i]) == pytest.approx(1.0)
+    cos = [mean_cosine(alias_places(vectors, edge, fraction, m, rng)[0], i, drawn[i]) for m in (0.0, 0.2, 0.4)]
+    assert cos[0] == pytest.approx(mean_cosine(unit, i, drawn[i])) and cos[0] < cos[1] < cos[2] < 1.0
+    with pytest.raises(ValueError):
+        alias_places(vectors, edge, fraction, 0.6, rng)
+
+
+def test_alias_places_pairs_within_a_lane_only():
+    rng = np.random.default_rng(3)
+    # both edges hold an outbound (lane 1) and an inbound (lane 0) pass at every fraction
+    edge = np.repeat([0, 1], 20)
+    fraction = np.tile(np.repeat(np.linspace(0, 1, 10), 2), 2)
+    lane = np.tile([0, 1], 20)
+    _, drawn = alias_places(rng.normal(size=(40, 4)), edge, fraction, 0.5, rng, lane=lane)
+    assert np.all(drawn >= 0)
+    np.testing.assert_array_equal(lane[drawn], lane)
+    np.testing.assert_array_equal(edge[drawn], 1 - edge)
+    np.testing.assert_allclose(fraction[drawn], fraction)
+
+
+def test_draw_places_keeps_revisits_apart_in_time():
+    rng = np.random.default_rng(4)
+    # one place visited every 3 s for 60 s: a revisit is another visit at least 10 s away
+    t = np.arange(0.0, 60.0, 3.0)
+    key, fraction = np.zeros(len(t), int), np.full(len(t), 0.5)
+    drawn = draw_places(key, fraction, key, rng, t=t, min_gap_s=10.0)
+    assert np.all(drawn >= 0) and np.all(np.abs(t[drawn] - t) >= 10.0)
+    assert np.all(draw_places(key, fraction, np.full(len(t), -1), rng) == -1)  # no target: nothing drawn
+    assert np.all(draw_places(key, fraction, key, rng, t=t, min_gap_s=100.0) == -1)  # no visit far enough
+
+
+def test_alias_places_draws_among_visits_within_the_tolerance():
+    rng = np.random.default_rng(2)
+    edge = np.r_[np.zeros(1, int), np.ones(50, int)]
+    fraction = np.r_[0.5, np.linspace(0.0, 1.0, 50)]
+    draws = {int(alias_places(rng.normal(size=(51, 3)), edge, fraction, 0.3, rng, tolerance=0.05)[1][0]) for _ in range(60)}
+    assert draws == {i + 1 for i in range(50) if abs(fraction[i + 1] - 0.5) <= 0.05}
 
 
 def test_topology_of_a_plus_map_and_a_ring():
@@ -162,3 +225,28 @@ def test_novel_maze_maps_from_lfp_alone_and_closes_loops(novel_pair):
     assert base["decoded_positions"]["similarity_rmse_cm"] > 0.8 * base["time_shifted_control"]["similarity_rmse_cm"]
     for name in ("map.png", "experience_map.json", "decodes.csv"):
         assert (out_full / name).stat().st_size > 0
+
+
+def test_aliased_templates_break_the_novel_map(novel_pair):
+    """The template-aliasing stress axis end to end: paired places made alike (mix 0.5: each window's template
+    the mean of its own and a partner's at the same place of the paired arm) make the LFP view cells link places
+    that are apart; mix 0 measures the pairing and changes nothing."""
+    from dataclasses import replace
+
+    from brainslam_ti.novel import NovelConfig, map_inputs, novel_inputs
+
+    root, _, b, model = novel_pair
+    cfg = NovelConfig()
+    inputs = novel_inputs(b, model, cfg, progress=False, odometry_path=root / "A.odometry.npz")
+    plain, _ = map_inputs(inputs, cfg, progress=False)
+    zero, _ = map_inputs(inputs, replace(cfg, alias_mix=0.0), progress=False)
+    half, _ = map_inputs(inputs, replace(cfg, alias_mix=0.5), progress=False)
+    assert "aliasing" not in plain and zero["aliasing"]["mix"] == 0.0
+    assert zero["modes"]["lfp"]["links"] == plain["modes"]["lfp"]["links"]
+    a0, a5 = zero["aliasing"], half["aliasing"]
+    assert a0["aliased_windows"] > 0.5 * plain["steps"]  # most windows lie on a paired arm of the plus maze
+    assert a0["paired_cosine_before"] == pytest.approx(a0["paired_cosine_after"], abs=1e-6)
+    assert a5["paired_cosine_after"] > a0["paired_cosine_after"] + 0.2
+    assert a5["paired_sequence_cosine"] > a0["paired_sequence_cosine"]
+    lfp0, lfp5 = zero["modes"]["lfp"], half["modes"]["lfp"]
+    assert lfp5["links"]["erroneous"] > 1.5 * lfp0["links"]["erroneous"] + 1
