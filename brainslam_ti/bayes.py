@@ -49,7 +49,7 @@ from tqdm import tqdm
 from .atomic import atomic_path
 from .decodes import Decodes
 from .features import FeatureConfig, Labels, session_labels, tracking_labels
-from .maze import Maze
+from .maze import Maze, hold_last
 from .perturb import CNN_STEP_S
 from .ratemaps import occupancy_and_counts
 from .session import Session, Units
@@ -293,8 +293,7 @@ def causal_kinematics(t: np.ndarray, xy: np.ndarray, along: np.ndarray, window_s
     heading = np.where(component >= 0, 1.0, -1.0)[:, None] * along
     direction = np.mod(np.arctan2(heading[:, 1], heading[:, 0]), 2 * np.pi)
     moving = np.abs(component) >= min_speed
-    last = np.maximum.accumulate(np.where(moving, np.arange(len(t)), -1))
-    return np.abs(component), np.where(last >= 0, direction[np.maximum(last, 0)], 0.0)
+    return np.abs(component), np.where(np.maximum.accumulate(moving), hold_last(direction, moving), 0.0)
 
 
 # ---- session inputs -------------------------------------------------------------------------------------------

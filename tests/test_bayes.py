@@ -133,6 +133,18 @@ def test_kinematics_follow_a_steady_run_and_ignore_a_jump():
     assert speed[0] == 0.0
 
 
+def test_kinematics_carry_the_direction_through_a_stop():
+    t = np.arange(0, 6, 0.125)
+    x = np.select([t < 1, t < 3], [0.0, 0.3 * (t - 1)], 0.6)  # still, 0.3 m/s towards +y, still again
+    xy = np.c_[np.zeros_like(t), x]
+    along = np.tile([0.0, 1.0], (len(t), 1))
+    speed, direction = causal_kinematics(t, xy, along, 0.5, 1.5, 0.05)
+    assert np.all(direction[t < 1] == 0.0) and np.all(speed[t < 1] == 0.0)  # nothing to carry before the run
+    assert np.allclose(direction[(t > 1.6) & (t < 3)], np.pi / 2)
+    late = t > 3.6  # stopped for longer than the window: speed 0, the run's direction held
+    assert np.all(speed[late] < 0.05) and np.allclose(direction[late], np.pi / 2)
+
+
 def test_recovers_the_true_position_far_below_chance(session, table):
     truth = truth_reference(session, np.arange(0, session.duration_s, 0.125))
     rng = np.random.default_rng(0)
