@@ -9,27 +9,62 @@ import time
 
 import pytest
 
-from brainslam_ti.cpus import cgroup_quota, usable_cpus
+from brainslam_ti.cpus import cgroup_quota, own_cgroups, usable_cpus
 from brainslam_ti.scheduler import SchedulerError, check_spec, open_scheduler
 from brainslam_ti.oracle import oracle_decodes
 from brainslam_ti.stress import parse_grid, run_cell, run_stress
 from lap_session import lap_session
 
 
-def test_cgroup_quota_v2_v1_and_unlimited(tmp_path):
-    (tmp_path / "cpu.max").write_text("150000 100000\n")
-    assert cgroup_quota(tmp_path) == 1.5
-    assert usable_cpus(tmp_path) == min(len(os.sched_getaffinity(0)), 2)  # 1.5 CPUs round up to 2
-    (tmp_path / "cpu.max").write_text("max 100000\n")
-    assert cgroup_quota(tmp_path) is None and usable_cpus(tmp_path) == len(os.sched_getaffinity(0))
-    v1 = tmp_path / "v1"
-    (v1 / "cpu").mkdir(parents=True)
-    (v1 / "cpu" / "cpu.cfs_quota_us").write_text("50000\n")
-    (v1 / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
-    assert cgroup_quota(v1) == 0.5 and usable_cpus(v1) == 1  # at least one
-    (v1 / "cpu" / "cpu.cfs_quota_us").write_text("-1\n")
-    assert cgroup_quota(v1) is None
+def _fake_fs(root, proc_cgroup, files):
+    """A filesystem root holding proc/self/cgroup and the given files under sys/fs/cgroup."""
+    (root / "proc" / "self").mkdir(parents=True)
+    (root / "proc" / "self" / "cgroup").write_text(proc_cgroup)
+    for name, text in files.items():
+        path = root / "sys" / "fs" / "cgroup" / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    return root
+
+
+def test_cgroup_v2_quota_is_the_smallest_from_the_own_cgroup_up_to_the_root(tmp_path):
+    own = "0::/slurm/job7/step0\n"
+    root = _fake_fs(tmp_path / "a", own, {"cpu.max": "max 100000\n", "slurm/job7/cpu.max": "150000 100000\n",
+                                         "slurm/job7/step0/cpu.max": "400000 100000\n"})
+    assert own_cgroups(root) == ("/slurm/job7/step0", "/")
+    assert cgroup_quota(root) == 1.5  # the job's limit caps its step's larger one
+    assert usable_cpus(root) == min(len(os.sched_getaffinity(0)), 2)  # 1.5 CPUs round up to 2
+    root = _fake_fs(tmp_path / "b", own, {"slurm/job7/step0/cpu.max": "50000 100000\n"})  # no file above
+    assert cgroup_quota(root) == 0.5 and usable_cpus(root) == 1  # at least one
+    root = _fake_fs(tmp_path / "c", own, {"cpu.max": "max 100000\n", "slurm/job7/cpu.max": "max 100000\n",
+                                         "slurm/cpu.max": "not a quota\n"})
+    assert cgroup_quota(root) is None and usable_cpus(root) == len(os.sched_getaffinity(0))
+    root = _fake_fs(tmp_path / "d", "0::/\n", {"slurm/job7/cpu.max": "100000 100000\n"})  # another cgroup's
+    assert cgroup_quota(root) is None
+
+
+@pytest.mark.parametrize("mount", ["cpu,cpuacct", "cpu"])
+def test_cgroup_v1_quota_of_the_cpu_controllers_cgroup(tmp_path, mount):
+    own = "12:memory:/elsewhere\n4:cpu,cpuacct:/docker/abc\n0::/\n"
+    files = {f"{mount}/docker/abc/cpu.cfs_quota_us": "-1\n", f"{mount}/docker/abc/cpu.cfs_period_us": "100000\n",
+             f"{mount}/docker/cpu.cfs_quota_us": "250000\n", f"{mount}/docker/cpu.cfs_period_us": "100000\n",
+             f"{mount}/elsewhere/cpu.cfs_quota_us": "10000\n", f"{mount}/elsewhere/cpu.cfs_period_us": "100000\n"}
+    root = _fake_fs(tmp_path, own, files)
+    assert own_cgroups(root) == ("/", "/docker/abc")
+    assert cgroup_quota(root) == 2.5  # the parent's quota; -1 is no limit; the memory controller's path is not read
+    (root / "sys/fs/cgroup" / mount / "docker/cpu.cfs_period_us").unlink()  # a quota without its period
+    assert cgroup_quota(root) is None
+
+
+def test_cgroup_quota_without_proc_or_cgroup_files(tmp_path):
     assert cgroup_quota(tmp_path / "absent") is None
+    (tmp_path / "sys/fs/cgroup").mkdir(parents=True)
+    (tmp_path / "sys/fs/cgroup/cpu.max").write_text("300000 100000\n")
+    assert own_cgroups(tmp_path) == ("/", "/") and cgroup_quota(tmp_path) == 3.0  # no /proc: the root's quota
+    (tmp_path / "proc/self").mkdir(parents=True)
+    (tmp_path / "proc/self/cgroup").write_bytes(b"\xff\xfe garbage")
+    assert cgroup_quota(tmp_path) == 3.0
+    assert usable_cpus() >= 1  # the real machine's files
 
 
 def test_usable_cpus_without_sched_getaffinity(tmp_path, monkeypatch):
