@@ -382,7 +382,11 @@ def cmd_import_nwb(args: argparse.Namespace) -> int:
 def cmd_import_neuralynx(args: argparse.Namespace) -> int:
     from .neuralynx import import_neuralynx
 
-    path, seconds = import_neuralynx(args.folder, args.out, maze=args.maze, epoch=args.epoch, quality=args.quality)
+    if not args.folder.exists():
+        raise FileNotFoundError(f"recording folder {args.folder} does not exist")
+    if not args.folder.is_dir():
+        raise NotADirectoryError(f"recording folder {args.folder} is a file, not a folder")
+    path, seconds = import_neuralynx(args.folder, args.out, maze=_maze(args), epoch=args.epoch, quality=args.quality)
     print(f"session written to {path} (read {seconds['read_s']:.1f} s, written {seconds['write_s']:.1f} s)")
     return 0
 

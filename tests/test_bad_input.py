@@ -151,6 +151,21 @@ def test_outputs_of_the_wrong_kind_are_usage_errors(tmp_path, capsys):
     assert code == 2 and "missing.h5 does not exist" in err
 
 
+def test_import_neuralynx_names_a_missing_or_misplaced_input(tmp_path, capsys):
+    out = tmp_path / "out.h5"
+    code, err = run(capsys, "import-neuralynx", str(tmp_path / "R999"), "--out", str(out))
+    assert code == 2 and "recording folder" in err and "R999 does not exist" in err
+    (tmp_path / "file.nvt").write_bytes(b"")
+    code, err = run(capsys, "import-neuralynx", str(tmp_path / "file.nvt"), "--out", str(out))
+    assert code == 2 and "file.nvt is a file, not a folder" in err
+    (tmp_path / "empty").mkdir()
+    code, err = run(capsys, "import-neuralynx", str(tmp_path / "empty"), "--out", str(out), "--maze", str(tmp_path / "none.json"))
+    assert code == 2 and "--maze" in err and "none.json does not exist" in err
+    code, err = run(capsys, "import-neuralynx", str(tmp_path / "empty"), "--out", str(out))
+    assert code == 3 and "empty: no zipped video file" in err  # a folder that holds no recording: bad data
+    assert not out.exists()
+
+
 def test_interrupt_terminate_and_bugs_have_their_own_codes(tmp_path, capsys, monkeypatch):
     import os
     import signal
