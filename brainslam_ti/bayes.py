@@ -502,15 +502,17 @@ def truth_reference(session: Session, t: np.ndarray) -> Labels | None:
 
 #: Rows of the decoder table: key -> label.
 TABLE_ROWS = {"bayes": "Bayes (as configured)", "flat_prior": "flat prior", "continuity": "continuity prior",
-              "time_shifted": "time-shifted labels", "bayes_vs_truth": "Bayes vs ground truth"}
+              "time_shifted": "time-shifted labels", "flat_prior_time_shifted": "flat, time-shifted",
+              "continuity_time_shifted": "continuity, time-shifted", "bayes_vs_truth": "Bayes vs ground truth"}
 
 
 def decoder_table(session: Session, cfg: BayesConfig = BayesConfig(), segment: str = "test", controls: bool = True,
-                  shift_s: float | None = None, progress: bool = False) -> tuple[Decodes, dict]:
+                  shift_s: float | None = None, progress: bool = False, shifted_priors: bool = False) -> tuple[Decodes, dict]:
     """The configured decoder's decodes of `segment` (inside the running epochs only with cfg.running_only) and
-    the decoder table (JSON-able), scored on every test window: the configured decoder, both priors, with `controls` the time-shifted-label control of the
-    configured decoder (skipped, with the reason in 'control', when the training part is too short to shift),
-    and the configured decoder against the ground truth on synthetic sessions."""
+    the decoder table (JSON-able), scored on every test window (test_from_s to test_to_s, s): the configured
+    decoder, both priors, with `controls` the time-shifted-label control of the configured decoder (skipped, with
+    the reason in 'control', when the training part is too short to shift) and with `shifted_priors` that control
+    of both priors too, and the configured decoder against the ground truth on synthetic sessions."""
     run = prepare(session, cfg)
     t_all = run.decode_times(segment)
     labels = position_labels(session, t_all)
@@ -538,20 +540,31 @@ def decoder_table(session: Session, cfg: BayesConfig = BayesConfig(), segment: s
     epochs = running_epochs(session, t, cfg.epochs_attr)
     test = decodes.slice(int(np.searchsorted(t_all, t[0] - 1e-9)), len(t_all))  # the test part, on t_all's own grid
     test_epochs = running_epochs(session, test.t, cfg.epochs_attr)
-    table = {**info, "n_windows": len(t), "min_speed_mps": cfg.min_speed_mps, "running_epochs": cfg.epochs_attr
-             if cfg.epochs_attr in session.attrs else None, "bayes": scores(test, cfg.min_speed_mps, test_epochs)}
-    for key, continuity in (("flat_prior", False), ("continuity", True)):
+    table = {**info, "n_windows": len(t), "test_from_s": float(t[0] - cfg.window_s), "test_to_s": float(t[-1]),
+             "min_speed_mps": cfg.min_speed_mps, "running_epochs": cfg.epochs_attr if cfg.epochs_attr in session.attrs
+             else None, "bayes": scores(test, cfg.min_speed_mps, test_epochs)}
+
+    def row(continuity: bool, rate_maps: RateMaps) -> dict:
+        """Scores on the test windows of one prior with the given rate maps (the configured decoder's posterior
+        is reused when it was computed on these very windows)."""
         other = dataclasses.replace(run, config=dataclasses.replace(cfg, continuity=continuity))
-        table[key] = scores(decodes_from_posterior(other, t, posterior(other, maps, t, progress), test_labels),
-                            cfg.min_speed_mps, epochs)
+        reuse = segment == "test" and continuity == cfg.continuity and rate_maps is maps
+        p = post if reuse else posterior(other, rate_maps, t, progress)
+        return scores(decodes_from_posterior(other, t, p, test_labels), cfg.min_speed_mps, epochs)
+
+    for key, continuity in (("flat_prior", False), ("continuity", True)):
+        table[key] = row(continuity, maps)
     if controls:
         try:
             shift = shift_samples(run, shift_s)
         except BayesError as exc:
             table["control"] = {"kind": "time-shifted labels", "skipped": str(exc)}
         else:
-            control = decodes_from_posterior(run, t, posterior(run, fit(run, shift), t, progress), test_labels)
-            table["time_shifted"] = scores(control, cfg.min_speed_mps, epochs)
+            shifted = fit(run, shift)
+            table["time_shifted"] = row(cfg.continuity, shifted)
+            if shifted_priors:
+                for key, continuity in (("flat_prior_time_shifted", False), ("continuity_time_shifted", True)):
+                    table[key] = dict(table["time_shifted"]) if continuity == cfg.continuity else row(continuity, shifted)
             table["control"] = {"kind": "time-shifted labels", "label_shift_s": shift * cfg.position_dt_s}
     truth = truth_reference(session, test.t)
     if truth is not None:

@@ -22,11 +22,16 @@ from brainslam_ti.bayes import (
     decodes_from_posterior,
     fit,
     flat_posterior,
+    format_table,
     forward_filter,
     graph_bins,
     log_likelihood,
+    position_labels,
     posterior,
     prepare,
+    running_epochs,
+    scores,
+    shift_samples,
     transition_matrix,
     truth_reference,
     window_counts,
@@ -47,7 +52,7 @@ def session():
 
 @pytest.fixture(scope="module")
 def table(session):
-    return decoder_table(session, BayesConfig())[1]
+    return decoder_table(session, BayesConfig(), shifted_priors=True)[1]
 
 
 def t_maze() -> Maze:
@@ -168,6 +173,22 @@ def test_time_shifted_control_is_much_worse(table):
     assert table["control"]["label_shift_s"] >= 60.0
     assert table["time_shifted"]["location_median_running_cm"] > 4 * table["bayes"]["location_median_running_cm"]
     assert table["time_shifted"]["location_median_running_cm"] > 40.0
+
+
+def test_shifted_priors_rows_equal_the_steps_run_by_hand(session, table):
+    cfg = BayesConfig()
+    run = prepare(session, cfg)
+    t = run.decode_times("test")
+    assert table["n_windows"] == len(t) and (table["test_from_s"], table["test_to_s"]) == (t[0] - cfg.window_s, t[-1])
+    labels, epochs = position_labels(session, t), running_epochs(session, t, cfg.epochs_attr)
+    maps = {False: fit(run), True: fit(run, shift_samples(run))}
+    for key, continuity, shifted in (("flat_prior", False, False), ("continuity", True, False),
+                                     ("flat_prior_time_shifted", False, True), ("continuity_time_shifted", True, True)):
+        r = dataclasses.replace(run, config=dataclasses.replace(cfg, continuity=continuity))
+        assert table[key] == scores(decodes_from_posterior(r, t, posterior(r, maps[shifted], t), labels), cfg.min_speed_mps, epochs), key
+    assert table["continuity_time_shifted"] == table["time_shifted"] and table["continuity"] == table["bayes"]
+    assert table["flat_prior_time_shifted"]["location_median_running_cm"] > 4 * table["flat_prior"]["location_median_running_cm"]
+    assert "flat, time-shifted" in format_table(table)
 
 
 @pytest.mark.parametrize("continuity", [False, True])

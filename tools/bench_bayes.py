@@ -27,50 +27,44 @@ from pathlib import Path
 
 import numpy as np
 
-from brainslam_ti.bayes import (
-    BayesConfig,
-    decodes_from_posterior,
-    fit,
-    position_labels,
-    posterior,
-    prepare,
-    running_epochs,
-    scores,
-    shift_samples,
-)
+from brainslam_ti.bayes import TABLE_ROWS, BayesConfig, decoder_table
 from brainslam_ti.evaluate import format_metrics
 from brainslam_ti.mapping import MapConfig, strict_json, run_map
 from brainslam_ti.neuralynx import import_neuralynx
 from brainslam_ti.session import Session
 
-#: Decoder rows: label -> (continuity prior, time-shifted labels).
-ROWS = {"flat prior": (False, False), "flat prior, time-shifted labels": (False, True),
-        "continuity prior": (True, False), "continuity prior, time-shifted labels": (True, True)}
+#: Decoder rows of the report: decoder table key -> label (the last only on a synthetic session).
+ROWS = {"flat_prior": "flat prior", "flat_prior_time_shifted": "flat prior, time-shifted labels",
+        "continuity": "continuity prior", "continuity_time_shifted": "continuity prior, time-shifted labels",
+        "bayes_vs_truth": TABLE_ROWS["bayes_vs_truth"]}
 
 
 def decoder_rows(session: Session, cfg: BayesConfig) -> tuple[dict, dict]:
-    """Scores of every ROWS decoder on the held-out steps, and what was held out."""
-    run = prepare(session, cfg)
-    t = run.decode_times("test")
-    labels = position_labels(session, t)
-    epochs = running_epochs(session, t, cfg.epochs_attr)
-    shift = shift_samples(run)
-    maps = {False: fit(run), True: fit(run, shift)}
-    out = {}
-    for label, (continuity, shifted) in ROWS.items():
-        r = dataclasses.replace(run, config=dataclasses.replace(cfg, continuity=continuity))
-        out[label] = scores(decodes_from_posterior(r, t, posterior(r, maps[shifted], t), labels), cfg.min_speed_mps, epochs)
+    """Scores of every ROWS decoder on the held-out steps (`bayes.decoder_table` with the time-shifted control
+    of both priors), and what was held out."""
+    _, table = decoder_table(session, cfg, shifted_priors=True)
+    if "bayes" not in table:
+        raise SystemExit("the session has no positions at the held-out steps: nothing to score the decoder against")
+    rows = {label: table[key] for key, label in ROWS.items() if key in table}
     runs = np.asarray(session.attrs.get(cfg.epochs_attr, []), dtype=float).reshape(-1, 2)
-    held = {"split_s": run.split_s, "test_from_s": float(t[0] - cfg.window_s), "test_to_s": float(t[-1]),
-            "held_out_runs": [i for i, (a, _) in enumerate(runs) if a >= run.split_s],
-            "training_runs": [i for i, (_, b) in enumerate(runs) if b < run.split_s],
-            "label_shift_s": shift * cfg.position_dt_s, "n_units": run.spikes.n_units,
-            "decodable_bins": int(maps[False].decodable.sum()), "n_bins": len(run.bins)}
-    return out, held
+    split = table["split_s"]
+    held = {"split_s": split, "test_from_s": table["test_from_s"], "test_to_s": table["test_to_s"],
+            "held_out_runs": [i for i, (a, _) in enumerate(runs) if a >= split],
+            "training_runs": [i for i, (_, b) in enumerate(runs) if b < split],
+            "label_shift_s": table["control"].get("label_shift_s"), "control": table["control"],
+            "n_units": table["n_units"], "decodable_bins": table["decodable_bins"], "n_bins": table["n_bins"]}
+    return rows, held
 
 
 def _cell(v) -> str:
     return "-" if v is None else f"{v:.1f}"
+
+
+def control_text(control: dict) -> str:
+    """The time-shifted-label control's shift, or why it was skipped."""
+    if "label_shift_s" in control:
+        return f"control shift {control['label_shift_s']:.1f} s"
+    return f"no time-shifted control ({control['skipped']})"
 
 
 def decoder_markdown(rows: dict) -> str:
@@ -138,8 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     text = [f"# Spike decoder on {source}", "",
             f"{held['n_units']} units; rate maps from the task before {held['split_s']:.1f} s (runs {held['training_runs']}); "
             f"held out: {held['test_from_s']:.1f}-{held['test_to_s']:.1f} s (runs {held['held_out_runs']}, numbered from 0); "
-            f"{held['decodable_bins']} of {held['n_bins']} {cfg.bin_m * 100:g} cm bins decodable; control shift "
-            f"{held['label_shift_s']:.1f} s; flat-prior window {cfg.window_s} s, step {cfg.step_s} s; running = inside "
+            f"{held['decodable_bins']} of {held['n_bins']} {cfg.bin_m * 100:g} cm bins decodable; "
+            f"{control_text(held['control'])}; flat-prior window {cfg.window_s} s, step {cfg.step_s} s; running = inside "
             f"'{cfg.epochs_attr}' and tracked speed >= {cfg.min_speed_mps * 100:g} cm/s. Import {import_s:.1f} s, "
             f"decoder table {decode_s:.1f} s.", "", decoder_markdown(rows)]
     if not args.no_map:
