@@ -169,10 +169,10 @@ def novel_inputs(session: Session | str | Path, model_path: str | Path, cfg: Nov
 
 def aliased(inputs: NovelInputs, mix: float, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """The familiarity vectors with paired places mixed by `mix` (`familiarity.alias_places`, places from B's
-    true positions on the maze, lanes from the true direction of travel along the edge), the partner window drawn
-    for each (-1: none), a true revisit drawn for each (the same place and lane at least REVISIT_GAP_S away), and
-    what it did: the mean cosine of the unit vectors of paired windows before and after, and of true revisits (the
-    similarity a correct loop closure sees)."""
+    true positions on the maze, lanes from the true direction of travel along the edge), and two draws to measure
+    them: for each window another window at its partner place (not the one mixed in; -1: none) and a true revisit
+    (the same place and lane at least REVISIT_GAP_S away). stats: the mean cosine of paired places and of true
+    revisits (the similarity a correct loop closure sees), before and after the mix."""
     d, maze = inputs.decodes, inputs.maze
     if maze is None or not d.has_reference:
         raise ValueError("template aliasing needs the session's true positions and maze")
@@ -183,15 +183,16 @@ def aliased(inputs: NovelInputs, mix: float, seed: int) -> tuple[np.ndarray, np.
     heading = maze.edge_headings[np.maximum(edge, 0)]
     outward = (np.cos(np.nan_to_num(d.ref_direction) - heading) >= 0).astype(np.int64)  # along the edge or back
     rng = np.random.default_rng(seed)
-    vectors, drawn = alias_places(inputs.vectors, edge, fraction, mix, rng, lane=outward)
+    vectors, _ = alias_places(inputs.vectors, edge, fraction, mix, rng, lane=outward)
+    _, paired = alias_places(inputs.vectors, edge, fraction, 0.0, rng, lane=outward)
     key = np.where(edge >= 0, 2 * edge + outward, -1)
     revisit = draw_places(key, fraction, key, rng, t=d.t, min_gap_s=REVISIT_GAP_S)
-    i, r = np.flatnonzero(drawn >= 0), np.flatnonzero(revisit >= 0)
-    stats = {"mix": mix, "seed": seed, "aliased_windows": int(len(i)),
-             "paired_cosine_before": mean_cosine(inputs.vectors, i, drawn[i]) if len(i) else float("nan"),
-             "paired_cosine_after": mean_cosine(vectors, i, drawn[i]) if len(i) else float("nan"),
-             "revisit_cosine": mean_cosine(inputs.vectors, r, revisit[r]) if len(r) else float("nan")}
-    return vectors, drawn, revisit, stats
+    stats = {"mix": mix, "seed": seed, "aliased_windows": int(np.sum(paired >= 0))}
+    for name, drawn in (("paired", paired), ("revisit", revisit)):
+        i = np.flatnonzero(drawn >= 0)
+        for when, v in (("before", inputs.vectors), ("after", vectors)):
+            stats[f"{name}_cosine_{when}"] = mean_cosine(v, i, drawn[i]) if len(i) else float("nan")
+    return vectors, paired, revisit, stats
 
 
 def map_inputs(inputs: NovelInputs, cfg: NovelConfig = NovelConfig(), progress: bool = True) -> tuple[dict, dict[str, SlamResult]]:

@@ -245,8 +245,10 @@ def test_aliased_templates_break_the_novel_map(novel_pair):
     assert zero["modes"]["lfp"]["links"] == plain["modes"]["lfp"]["links"]
     a0, a5 = zero["aliasing"], half["aliasing"]
     assert a0["aliased_windows"] > 0.5 * plain["steps"]  # most windows lie on a paired arm of the plus maze
-    assert a0["paired_cosine_before"] == pytest.approx(a0["paired_cosine_after"], abs=1e-6)
-    assert a5["paired_cosine_after"] > a0["paired_cosine_after"] + 0.2
+    for name in ("paired", "revisit"):
+        assert a0[f"{name}_cosine_before"] == pytest.approx(a0[f"{name}_cosine_after"], abs=1e-6)
+    # paired places (measured with another window than the one mixed in) come closer to true revisits
+    assert a5["paired_cosine_after"] > a0["paired_cosine_after"] + 0.1
     assert a5["paired_sequence_cosine"] > a0["paired_sequence_cosine"]
     lfp0, lfp5 = zero["modes"]["lfp"], half["modes"]["lfp"]
     assert lfp5["links"]["erroneous"] > 1.5 * lfp0["links"]["erroneous"] + 1

@@ -31,7 +31,7 @@ from brainslam_ti.stress_report import breaks
 
 COLUMNS = {"paired_cosine": ("aliasing", "paired_cosine_after"),
            "paired_sequence_cosine": ("aliasing", "paired_sequence_cosine"),
-           "revisit_cosine": ("aliasing", "revisit_cosine"),
+           "revisit_cosine": ("aliasing", "revisit_cosine_after"),
            "revisit_sequence_cosine": ("aliasing", "revisit_sequence_cosine"),
            "final_world_mae_cm": ("modes", "lfp", "final", "similarity_rmse_cm"),
            "erroneous_links": ("modes", "lfp", "links", "erroneous"),

@@ -67,7 +67,8 @@ def interval(values: list[float]) -> tuple[float, float]:
     return float(v.mean()), float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
 
 
-def run_seed(seed: int, out: Path, minutes: float, epochs: int, embeddings: list[str], base: NovelConfig) -> dict:
+def run_seed(seed: int, out: Path, minutes: float, epochs: int, embeddings: list[str], base: NovelConfig,
+             realism: float | None = None) -> dict:
     """Generate A and B of one seed, train on A, map B with each embedding; metrics by embedding plus times."""
     out.mkdir(parents=True, exist_ok=True)
     maze = out / "plus.json"
@@ -76,8 +77,9 @@ def run_seed(seed: int, out: Path, minutes: float, epochs: int, embeddings: list
     t0 = time.perf_counter()
     for path, extra in ((a, []), (b, ["--environment", "1", "--maze", str(maze)])):
         if not path.exists():
+            level = [] if realism is None else ["--realism", str(realism)]
             generate(["--out", str(path), "--minutes", str(minutes), "--seed", str(seed), "--cells-seed", str(seed),
-                      "--quiet", *extra])
+                      "--quiet", *level, *extra])
     t1 = time.perf_counter()
     ckpt = train_decoder(a, model, preset="cpu", epochs=epochs, progress=False)
     t2 = time.perf_counter()
@@ -97,11 +99,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--minutes", type=float, default=25.0, help="length of A and B (default %(default)s)")
     p.add_argument("--epochs", type=int, default=8, help="training epochs of 500 steps on A (default %(default)s: 4000 steps)")
     p.add_argument("--embedding", nargs="+", default=["cnn"], choices=("tc", "cnn", "bandpower"))
-    p.add_argument("--out", type=Path, default=Path("runs/bench_novel"))
+    p.add_argument("--realism", type=float, default=None,
+                   help="the generator's realism factor (default: the default difficulty's, realistic; 0: stationary)")
+    p.add_argument("--out", type=Path, default=Path("runs/bench_novel"), help="sessions and models per seed (reused when there)")
     args = p.parse_args(argv)
     results = {}
     for seed in args.seeds:
-        results[seed] = run_seed(seed, args.out / f"seed{seed}", args.minutes, args.epochs, args.embedding, NovelConfig())
+        results[seed] = run_seed(seed, args.out / f"seed{seed}", args.minutes, args.epochs, args.embedding, NovelConfig(),
+                                 args.realism)
         (args.out / "results.json").write_text(json.dumps(strict_json({str(k): v for k, v in results.items()}), indent=1))
         print(f"seed {seed}: generate {results[seed]['generate_s']:.0f} s, train {results[seed]['train_s']:.0f} s, "
               + ", ".join(f"{n} map {r['total_s']:.0f} s" for n, r in results[seed]["runs"].items()), flush=True)
