@@ -172,7 +172,9 @@ def alias_places(vectors: np.ndarray, edge: np.ndarray, fraction: np.ndarray, mi
 
 
 def mean_cosine(vectors: np.ndarray, i: np.ndarray, j: np.ndarray) -> float:
-    """Mean cosine similarity of rows i and j of vectors (N, D)."""
+    """Mean cosine similarity of rows i and j of vectors (N, D) (NaN for no rows)."""
+    if len(i) == 0:
+        return float("nan")
     a, b = vectors[i], vectors[j]
     den = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
     return float(np.mean(np.sum(a * b, axis=1) / np.where(den > 0, den, 1.0)))

@@ -191,7 +191,7 @@ def aliased(inputs: NovelInputs, mix: float, seed: int) -> tuple[np.ndarray, np.
     for name, drawn in (("paired", paired), ("revisit", revisit)):
         i = np.flatnonzero(drawn >= 0)
         for when, v in (("before", inputs.vectors), ("after", vectors)):
-            stats[f"{name}_cosine_{when}"] = mean_cosine(v, i, drawn[i]) if len(i) else float("nan")
+            stats[f"{name}_cosine_{when}"] = mean_cosine(v, i, drawn[i])
     return vectors, paired, revisit, stats
 
 
@@ -199,6 +199,9 @@ def map_inputs(inputs: NovelInputs, cfg: NovelConfig = NovelConfig(), progress: 
     """Run RatSLAM with LFP view cells ('lfp') and without loop closure ('odometry_only') on the inputs, and
     score both with the baselines. The topology is counted on the map after its similarity fit to the truth, so
     the 10 cm merge is 10 cm of maze. With cfg.alias_mix set the view cells see aliased templates (`aliased`)."""
+    if cfg.familiarity.embedding != inputs.info["embedding"]:
+        raise ValueError(f"the inputs hold {inputs.info['embedding']} templates, the configuration asks for "
+                         f"{cfg.familiarity.embedding}: build the inputs with this configuration")
     t0 = time.perf_counter()
     decodes, maze, fam = inputs.decodes, inputs.maze, cfg.familiarity
     vectors, drawn, revisit, alias = ((inputs.vectors, None, None, None) if cfg.alias_mix is None
@@ -212,8 +215,8 @@ def map_inputs(inputs: NovelInputs, cfg: NovelConfig = NovelConfig(), progress: 
                      "steps": len(decodes), "duration_s": float(decodes.t[-1] - decodes.t[0]), "config": asdict(cfg)}
     if alias is not None:
         i, r = np.flatnonzero(drawn >= 0), np.flatnonzero(revisit >= 0)
-        alias["paired_sequence_cosine"] = mean_cosine(templates, i, drawn[i]) if len(i) else float("nan")
-        alias["revisit_sequence_cosine"] = mean_cosine(templates, r, revisit[r]) if len(r) else float("nan")
+        alias["paired_sequence_cosine"] = mean_cosine(templates, i, drawn[i])
+        alias["revisit_sequence_cosine"] = mean_cosine(templates, r, revisit[r])
         metrics["aliasing"] = alias
     if decodes.has_reference:
         ref = np.c_[decodes.ref_x, decodes.ref_y]

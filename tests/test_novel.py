@@ -252,3 +252,11 @@ def test_aliased_templates_break_the_novel_map(novel_pair):
     assert a5["paired_sequence_cosine"] > a0["paired_sequence_cosine"]
     lfp0, lfp5 = zero["modes"]["lfp"], half["modes"]["lfp"]
     assert lfp5["links"]["erroneous"] > 1.5 * lfp0["links"]["erroneous"] + 1
+
+
+def test_map_inputs_refuses_templates_of_another_kind():
+    from brainslam_ti.novel import NovelConfig, NovelInputs, map_inputs
+
+    inputs = NovelInputs(decodes=None, vectors=np.zeros((1, 1)), decoded_xy=np.zeros((1, 2)), maze=None, info={"embedding": "bandpower"})
+    with pytest.raises(ValueError, match="bandpower templates"):
+        map_inputs(inputs, NovelConfig())
