@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from brainslam_ti.atomic import atomic_path
-from brainslam_ti.familiarity import FamiliarityConfig
+from brainslam_ti.familiarity import EMBEDDINGS, FamiliarityConfig
 from brainslam_ti.mapping import strict_json
 from brainslam_ti.novel import NovelConfig, map_inputs, novel_inputs
 from brainslam_ti.stress_report import breaks
@@ -69,11 +69,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mix", type=float, nargs="+", default=[0.0, 0.1, 0.2, 0.3, 0.4, 0.5],
                    help="aliasing mixes, in [0, 0.5] (default %(default)s); 0 is the baseline and is always run")
     p.add_argument("--repeats", type=int, default=3, help="draws per mix > 0 (default %(default)s)")
-    p.add_argument("--embedding", default="cnn", help="familiarity template kind (default %(default)s)")
+    p.add_argument("--embedding", default="cnn", choices=EMBEDDINGS, help="familiarity template kind (default %(default)s)")
     p.add_argument("--out", type=Path, help="write the entries and break point as JSON here")
     args = p.parse_args(argv)
     if any(not 0 <= m <= 0.5 for m in args.mix) or args.repeats < 1:
         p.error("every --mix must be in [0, 0.5] and --repeats >= 1")
+    missing = [str(f) for f in (args.session, args.model, args.odometry) if f is not None and not f.is_file()]
+    if missing:
+        p.error(f"no such file: {', '.join(missing)}")
     cfg = NovelConfig(familiarity=FamiliarityConfig(embedding=args.embedding))
     mixes = sorted(set([0.0, *args.mix]))
     entries = run(args.session, args.model, args.odometry, mixes, args.repeats, cfg)

@@ -49,6 +49,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--thresholds", type=float, nargs="+", default=[0.6, 0.7, 0.8])
     p.add_argument("--lengths", type=int, nargs="+", default=[8, 16], help="sequence lengths (templates)")
     args = p.parse_args(argv)
+    missing = [str(f) for f in (args.dir / f"A{args.seed}.pt", args.dir / f"A{args.seed}.odometry.npz", args.dir / f"B{args.seed}.h5")
+               if not f.is_file()]
+    if missing:
+        p.error(f"no such file: {', '.join(missing)} (run tools/bench_novel.py --seeds {args.seed} first)")
     if args.seed >= 1000:
         print("note: seeds >= 1000 are held out for reports; diagnose on a tuning seed", file=sys.stderr)
     base = NovelConfig()
