@@ -98,12 +98,17 @@ def travelled(t: np.ndarray, speed: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.diff(t) * speed[1:])])
 
 
+def unit_rows(vectors: np.ndarray) -> np.ndarray:
+    """(N, D) the rows of vectors (N, D) scaled to unit length; all-zero rows stay zero."""
+    norm = np.linalg.norm(vectors, axis=1, keepdims=True)
+    return vectors / np.where(norm > 0, norm, 1.0)
+
+
 def sequence_templates(vectors: np.ndarray, distance_m: np.ndarray, length: int, spacing_m: float) -> np.ndarray:
     """(N, length * D) float32 sequence template of each step: the unit vectors (N, D) at the latest steps
     whose travelled distance distance_m (N,) m is at most distance_m[i] - k * spacing_m, k = 0..length-1
     (the first step where the path is shorter), concatenated and divided by sqrt(length)."""
-    norm = np.linalg.norm(vectors, axis=1, keepdims=True)
-    unit = vectors / np.where(norm > 0, norm, 1.0)
+    unit = unit_rows(vectors)
     back = distance_m[:, None] - spacing_m * np.arange(length)[None, :]
     idx = np.clip(np.searchsorted(distance_m, back + 1e-12, side="right") - 1, 0, len(distance_m) - 1)
     idx[:, 0] = np.arange(len(distance_m))
@@ -156,8 +161,7 @@ def alias_places(vectors: np.ndarray, edge: np.ndarray, fraction: np.ndarray, mi
     float32 vectors and, for each window, the index of the partner window drawn (-1: none)."""
     if not 0.0 <= mix <= 0.5:
         raise ValueError(f"mix must be in [0, 0.5], got {mix}")
-    norm = np.linalg.norm(vectors, axis=1, keepdims=True)
-    unit = vectors / np.where(norm > 0, norm, 1.0)
+    unit = unit_rows(vectors)
     lane = np.zeros(len(edge), dtype=np.int64) if lane is None else np.asarray(lane, dtype=np.int64)
     partner = partner_edges(max(int(edge.max()) + 1 if len(edge) else 1, 1))
     known = edge >= 0

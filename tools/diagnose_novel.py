@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from brainslam_ti.familiarity import unit_rows
 from brainslam_ti.novel import NovelConfig, NovelInputs, map_inputs, novel_inputs
 from brainslam_ti.slam.viewcells import VectorMatch
 
@@ -68,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
                                    ("true speed and direction", True, True)):
         show(name, map_inputs(with_odometry(inputs, speed, direction), base, progress=False)[0])
     print("control: templates mixed 0.5 with a random window")
-    unit = inputs.vectors / np.maximum(np.linalg.norm(inputs.vectors, axis=1, keepdims=True), 1e-12)
+    unit = unit_rows(inputs.vectors)
     other = np.random.default_rng(0).permutation(len(unit))
     show("random-window mix 0.5", map_inputs(replace(inputs, vectors=(0.5 * unit + 0.5 * unit[other]).astype(np.float32)),
                                              base, progress=False)[0])
