@@ -1,6 +1,9 @@
 """Bad inputs through the command line: each is refused with a message that names the problem and the exit
 code of its kind (2 usage, 3 bad data, 130 interrupted, 143 terminated; 1 only for bugs), writing nothing."""
 
+import sys
+from pathlib import Path
+
 import h5py
 import numpy as np
 import pytest
@@ -434,3 +437,24 @@ def test_generator_ctrl_c_writes_nothing(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(generate, "simulate_behaviour", interrupted)
     assert generate.main(["--out", str(tmp_path / "s.h5"), "--quiet", "--minutes", "0.05"]) == 130
     assert "interrupted; no session written" in capsys.readouterr().err and list(tmp_path.iterdir()) == []
+
+
+def test_fit_error_model_names_missing_files_bad_data_and_bad_counts(tmp_path, capsys):
+    """tools/fit_error_model.py: a missing input or a bad count is a usage error (2), an unreadable session or
+    decodes file bad data (3), each named; no JSON is written."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import fit_error_model
+
+    out = tmp_path / "fit.json"
+    with pytest.raises(SystemExit) as exc:
+        fit_error_model.main([str(tmp_path / "none.h5"), "--decodes", str(tmp_path / "none.csv"), "--json", str(out)])
+    assert exc.value.code == 2 and "none.h5" in capsys.readouterr().err
+    garbage = tmp_path / "garbage.h5"
+    garbage.write_text("not hdf5")
+    (tmp_path / "d.csv").write_text("t,x\n0,0\n")
+    assert fit_error_model.main([str(garbage), "--decodes", str(tmp_path / "d.csv"), "--json", str(out)]) == 3
+    assert "garbage.h5" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        fit_error_model.main([str(garbage), "--decodes", str(tmp_path / "d.csv"), "--check-seeds", "0"])
+    assert exc.value.code == 2 and "--check-seeds" in capsys.readouterr().err
+    assert not out.exists()

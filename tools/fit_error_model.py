@@ -34,6 +34,7 @@ from pathlib import Path
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
+from brainslam_ti.atomic import atomic_path  # noqa: E402
 from brainslam_ti.decodes import Decodes  # noqa: E402
 from brainslam_ti.perturb import (  # noqa: E402
     CNN_LIKE, FIELDS, NOISE_KEYS, STATISTICS, FitConfig, fit_cnn_like, format_noise, reference_stream,
@@ -117,15 +118,28 @@ def main(argv: list[str] | None = None) -> int:
                    help="simulated streams (seeds 0..N-1) the fit and the defaults are checked on (default %(default)s)")
     p.add_argument("--json", type=Path, default=None, help="write the fit, both statistics and the tables here")
     args = p.parse_args(argv)
-    with Session.load(args.session) as session:
-        seed = session.summary().get("seed")
-        maze = session.maze
+    if args.iterations < 0 or args.check_seeds < 1:
+        p.error(f"--iterations must be >= 0 and --check-seeds >= 1, got {args.iterations} and {args.check_seeds}")
+    missing = [str(f) for f in (args.session, args.decodes, args.model) if f is not None and not f.is_file()]
+    if missing:
+        p.error(f"no such file: {', '.join(missing)}")
+    try:
+        with Session.load(args.session) as session:
+            seed = session.summary().get("seed")
+            maze = session.maze
+    except ValueError as exc:  # every data error of the package is one (SessionError, MazeError, ...)
+        print(f"{p.prog}: bad data: {exc}", file=sys.stderr)
+        return 3
     if seed is not None and int(seed) >= 100:
         p.error(f"{args.session} is a generated session of seed {seed}: fit only on tuning seeds (< 100); "
                 "seeds >= 1000 are held out for reporting")
     if maze is None:
         p.error(f"{args.session} has no maze skeleton")
-    decodes = load_decodes(args)
+    try:
+        decodes = load_decodes(args)
+    except ValueError as exc:
+        print(f"{p.prog}: bad data: {exc}", file=sys.stderr)
+        return 3
     cfg = FitConfig(iterations=args.iterations)
     fit, measured, _ = fit_cnn_like(decodes, maze, cfg)
     check = range(args.check_seeds)
@@ -146,9 +160,10 @@ def main(argv: list[str] | None = None) -> int:
     ])
     print(text)
     if args.json is not None:
-        args.json.write_text(json.dumps({"session": str(args.session), "seed": seed, "fit": asdict(fit),
-                                         "measured": measured, "simulated": simulated, "defaults": defaults,
-                                         "fit_within_tolerance": bool(fit_ok), "report": text}, indent=1))
+        with atomic_path(args.json) as tmp:
+            tmp.write_text(json.dumps({"session": str(args.session), "seed": seed, "fit": asdict(fit),
+                                            "measured": measured, "simulated": simulated, "defaults": defaults,
+                                            "fit_within_tolerance": bool(fit_ok), "report": text}, indent=1))
     return 0
 
 
