@@ -458,3 +458,23 @@ def test_fit_error_model_names_missing_files_bad_data_and_bad_counts(tmp_path, c
         fit_error_model.main([str(garbage), "--decodes", str(tmp_path / "d.csv"), "--check-seeds", "0"])
     assert exc.value.code == 2 and "--check-seeds" in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("tool, argv, fragment", [
+    ("readme_figure", ["--bench", "{tmp}/none"], "no such folder"),
+    ("readme_figure", ["--bench", "{tmp}"], "no bench_slam run of seed 1000"),
+    ("bench_bayes", ["--folder", "{tmp}/none", "--out", "{tmp}/out"], "no such folder"),
+    ("bench_bayes", ["--window", "0", "--out", "{tmp}/out"], "--window"),
+    ("bench_slam", ["--seeds", "0", "--out", "{tmp}/out"], "--seeds"),
+    ("bench_bisect", ["--minutes", "0"], "--minutes"),
+    ("bench_bisect", ["--jobs", "0"], "--jobs"),
+])
+def test_benchmark_tools_refuse_bad_arguments_by_name(tmp_path, capsys, tool, argv, fragment):
+    """The benchmark and figure tools refuse a missing input or a count out of range as a usage error (exit 2)
+    naming it, before they write or compute anything."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    module = __import__(tool)
+    with pytest.raises(SystemExit) as exc:
+        module.main([a.replace("{tmp}", str(tmp_path)) for a in argv])
+    assert exc.value.code == 2 and fragment in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

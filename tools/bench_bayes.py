@@ -108,6 +108,12 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.synthetic is not None and args.synthetic < 100:
         p.error("--synthetic takes a held-out seed >= 100: seeds below 100 are the tuning seeds")
+    if args.synthetic is None and not args.folder.is_dir():
+        p.error(f"no such folder: {args.folder} (a Neuralynx / MClust recording folder)")
+    if args.synthetic is None and not args.maze.is_file():
+        p.error(f"no such file: {args.maze} (the maze skeleton JSON)")
+    if not (args.window > 0 and args.minutes > 0):
+        p.error(f"--window and --minutes must be > 0, got {args.window} and {args.minutes}")
     args.out.mkdir(parents=True, exist_ok=True)
     session_path = args.out / "session.h5"
     t0 = time.perf_counter()

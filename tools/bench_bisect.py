@@ -53,6 +53,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="keep the runs here (DIR/grid, DIR/bisect; a rerun resumes; "
                     "default: a temporary folder)")
     args = ap.parse_args(argv)
+    if not args.minutes > 0 or (args.repeats is not None and args.repeats < 1) or (args.jobs is not None and args.jobs < 1):
+        ap.error(f"--minutes must be > 0, --repeats and --jobs >= 1; got {args.minutes}, {args.repeats}, {args.jobs}")
     decodes, maze = clean_stream(args.minutes)
     print(f"bench_bisect: {len(decodes)} steps, default grid, {args.repeats or read_grid(DEFAULT_GRID).repeats} repeats, load average {os.getloadavg()[0]:.1f}")
     with tempfile.TemporaryDirectory() as tmp:

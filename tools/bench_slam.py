@@ -146,6 +146,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.first_seed < 100:
         p.error("--first-seed must be >= 100: seeds below 100 are the tuning seeds")
+    if args.seeds < 1 or args.train_epochs < 1 or not args.minutes > 0:
+        p.error(f"--seeds and --train-epochs must be >= 1 and --minutes > 0, got {args.seeds}, {args.train_epochs}, "
+                f"{args.minutes}")
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     decoders = [d.strip() for d in args.decoders.split(",") if d.strip()]
     if not decoders or set(decoders) - {"oracle", "cnn"}:

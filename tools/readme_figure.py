@@ -22,6 +22,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=1000, help="which held-out seed's maps to show (default 1000)")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "figures", help="folder for the PNGs and metrics")
     args = parser.parse_args(argv)
+    if not args.bench.is_dir():
+        parser.error(f"no such folder: {args.bench} (the --out folder of tools/bench_slam.py)")
     found = 0
     for decoder in ("oracle", "cnn"):
         run = args.bench / decoder / f"seed{args.seed}"
@@ -34,8 +36,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {args.out / f'map_{decoder}.png'} and report_{decoder}.png from {run}")
         found += 1
     if not found:
-        print(f"no bench_slam run of seed {args.seed} under {args.bench}: run tools/bench_slam.py first", file=sys.stderr)
-        return 1
+        parser.error(f"no bench_slam run of seed {args.seed} under {args.bench}: run tools/bench_slam.py first")
     if (args.bench / "report.md").exists():
         shutil.copy(args.bench / "report.md", args.out / "bench_slam_report.md")
         print(f"wrote {args.out / 'bench_slam_report.md'}")
