@@ -468,6 +468,8 @@ def test_fit_error_model_names_missing_files_bad_data_and_bad_counts(tmp_path, c
     ("bench_slam", ["--seeds", "0", "--out", "{tmp}/out"], "--seeds"),
     ("bench_bisect", ["--minutes", "0"], "--minutes"),
     ("bench_bisect", ["--jobs", "0"], "--jobs"),
+    ("bench_novel", ["--epochs", "0", "--out", "{tmp}/out"], "--epochs"),
+    ("bench_novel", ["--realism", "-1", "--out", "{tmp}/out"], "--realism"),
 ])
 def test_benchmark_tools_refuse_bad_arguments_by_name(tmp_path, capsys, tool, argv, fragment):
     """The benchmark and figure tools refuse a missing input or a count out of range as a usage error (exit 2)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from dataclasses import replace
@@ -103,6 +104,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="the generator's realism factor (default: the default difficulty's, realistic; 0: stationary)")
     p.add_argument("--out", type=Path, default=Path("runs/bench_novel"), help="sessions and models per seed (reused when there)")
     args = p.parse_args(argv)
+    if args.epochs < 1 or not args.minutes > 0 or (args.realism is not None and not (math.isfinite(args.realism)
+                                                                                     and args.realism >= 0)):
+        p.error(f"--epochs must be >= 1, --minutes > 0 and --realism a finite number >= 0; got {args.epochs}, "
+                f"{args.minutes}, {args.realism}")
     results = {}
     for seed in args.seeds:
         results[seed] = run_seed(seed, args.out / f"seed{seed}", args.minutes, args.epochs, args.embedding, NovelConfig(),
