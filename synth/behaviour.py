@@ -26,7 +26,7 @@ real rat R042 (synth.calibration: its lap times, running-speed percentiles and t
 `with_realism` keeps the values before that calibration at realism 0.
 
 Realism effects (each scales with the generator's realism factor through `BehaviourConfig.with_realism`; all
-off at 0, which gives the path above bit for bit; their draws come from a separate generator):
+off at 0, which gives the path above unchanged; their draws come from a separate generator):
 
 * Head off the skeleton: the head moves laterally within the track (a slow bounded process; tracks are taken
   as 10 cm wide, the usual width of rat linear and figure-8 tracks), so the true head position is off the

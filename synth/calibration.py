@@ -5,7 +5,7 @@ epoch of a T-maze) and on a synthetic session; the knobs below moved the rows th
 own spread (lap time, share of cells with a field, out-of-field rate) and, with the speeds, the time at the choice
 point and the fast end of the running speeds. Each config field holds the calibrated value; the generator before the
 calibration used the value in `BEFORE`. `calibrated(config, k)` blends the two with the realism factor k,
-linearly from the old value at k = 0 (so realism 0 reproduces the old generator bit for bit) to the config's at
+linearly from the old value at k = 0 (so realism 0 reproduces the old generator) to the config's at
 k >= 1; beyond 1 the value stays (a measured value is not an effect size that `hard` doubles).
 
 | knob | before -> calibrated | R042 (synthetic before, seed 0, 25 min realistic) |

@@ -5,8 +5,9 @@
 writer that accepts row ranges can stream a session of any length at constant memory.
 
 Random streams: every component draws from its own generator seeded by (seed, stream id[, chunk index]), so
-the same seed, version and config give the same session bit for bit. The cells (who they are, their tuning and
-their fields in environment 0 on day 0) come from (cells seed, cells stream), so sessions with different seeds
+the same seed, version and config give the same session: byte for byte on one machine with the same library
+versions, within `synth.fingerprint`'s tolerance across machines (NumPy's SIMD paths differ in the last bit).
+The cells (who they are, their tuning and their fields in environment 0 on day 0) come from (cells seed, cells stream), so sessions with different seeds
 and one cells seed record the same cells, with the same fields once both have run every route of the task (fields
 lie on the directed edges a session runs; a few trials suffice). Environment and day (cells.Setting) draw from
 separate streams of the cells seed, which leaves environment 0, day 0 exactly as it was before they existed.
@@ -106,7 +107,7 @@ class GeneratorConfig:
     so that 475 Hz is below Nyquist); tetrodes: region -> tetrode count (regions 'hpc', 'pfc', 'pc'; one LFP
     channel each); difficulty: a key of DIFFICULTIES; maze: skeleton (None = Maze.default()); mains_hz: mains
     frequency (0 = none); chunk_s: generation chunk length (s); realism: multiplier of the non-stationary effects
-    (None = the difficulty's; 0 reproduces sessions generated before those effects existed, bit for bit) and of
+    (None = the difficulty's; 0 reproduces sessions generated before those effects existed) and of
     the R042 calibration (synth.calibration: blended in up to 1);
     behaviour / tracking / cells / lfp / electrode: stage configs (lfp's theta scatter and electrode are given at
     realism 1 and scaled by `realism_value`); trajectory: a t, x, y CSV file (s, m) whose recorded path replaces
@@ -476,7 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output session file (.h5); written atomically")
     p.add_argument("--minutes", type=float, default=None,
                    help=f"session length in minutes (default {d.minutes:g}, or the --trajectory file's length)")
-    p.add_argument("--seed", type=int, default=d.seed, help="random seed; same seed and version give an identical file (default %(default)s)")
+    p.add_argument("--seed", type=int, default=d.seed, help="random seed; same seed and version give an identical file on one machine (default %(default)s)")
     p.add_argument("--cells-seed", type=int, default=None,
                    help="seed of the cells (who they are, their tuning and reference fields): sessions with "
                    "different --seed and one --cells-seed record the same cells, with the same fields once both "

@@ -227,17 +227,46 @@ def test_novel_maze_maps_from_lfp_alone_and_closes_loops(novel_pair):
         assert (out_full / name).stat().st_size > 0
 
 
+#: odometry noise of the built inputs: s.d. of the speed gain and of the direction error (rad), AR(1) over 3 s
+SPEED_SD, DIRECTION_SD = 0.3, 0.6
+
+
+def _built_inputs(session_path) -> "NovelInputs":
+    """Novel-maze inputs built without a trained model, so the test does not rest on a short training run (whose
+    result differs between CPUs): odometry = B's true speed and direction with seeded, time-correlated errors, and
+    familiarity vectors = a place code of B's true position (48 Gaussian fields of 8 cm on the skeleton, plus
+    noise). True revisits then look alike and the two arms of a pair do not, which the aliasing mix changes."""
+    from brainslam_ti.familiarity import standardise
+    from brainslam_ti.novel import NovelConfig, NovelInputs
+    from brainslam_ti.oracle import oracle_decodes
+    from brainslam_ti.perturb import ar1, random_skeleton_points
+    from brainslam_ti.session import Session
+
+    with Session.load(session_path) as s:
+        clean, maze = oracle_decodes(s), s.maze
+    rng = np.random.default_rng(7)
+    ref = np.c_[clean.ref_x, clean.ref_y]
+    centres = random_skeleton_points(maze, 48, rng)
+    code = np.exp(-np.sum((ref[:, None, :] - centres[None]) ** 2, axis=2) / (2 * 0.08**2))
+    vectors = standardise(code + 0.05 * rng.normal(size=code.shape))
+    speed_gain, direction_error = (1 + ar1(clean.t, SPEED_SD, 3.0, rng)[:, 0]).clip(0), ar1(clean.t, DIRECTION_SD, 3.0, rng)[:, 0]
+    odometry = Decodes(t=clean.t, x=clean.x, y=clean.y, speed=clean.speed * speed_gain,
+                       direction=np.mod(clean.direction + direction_error, 2 * np.pi), ref_x=clean.ref_x,
+                       ref_y=clean.ref_y, ref_speed=clean.ref_speed, ref_direction=clean.ref_direction)
+    info = {"embedding": NovelConfig().familiarity.embedding, "decode_and_templates_s": 0.0}
+    return NovelInputs(odometry, vectors, ref + 0.1 * rng.normal(size=ref.shape), maze, info)
+
+
 def test_aliased_templates_break_the_novel_map(novel_pair):
-    """The template-aliasing stress axis end to end: paired places made alike (mix 0.5: each window's template
-    the mean of its own and a partner's at the same place of the paired arm) make the LFP view cells link places
-    that are apart; mix 0 measures the pairing and changes nothing."""
+    """The template-aliasing stress axis end to end on templates built with a known place code: paired places made
+    alike (mix 0.5: each window's template the mean of its own and a partner's at the same place of the paired
+    arm) make the LFP view cells link places that are apart; mix 0 measures the pairing and changes nothing."""
     from dataclasses import replace
 
-    from brainslam_ti.novel import NovelConfig, map_inputs, novel_inputs
+    from brainslam_ti.novel import NovelConfig, map_inputs
 
-    root, _, b, model = novel_pair
+    inputs = _built_inputs(novel_pair[2])
     cfg = NovelConfig()
-    inputs = novel_inputs(b, model, cfg, progress=False, odometry_path=root / "A.odometry.npz")
     plain, _ = map_inputs(inputs, cfg, progress=False)
     zero, _ = map_inputs(inputs, replace(cfg, alias_mix=0.0), progress=False)
     half, _ = map_inputs(inputs, replace(cfg, alias_mix=0.5), progress=False)
@@ -247,11 +276,15 @@ def test_aliased_templates_break_the_novel_map(novel_pair):
     assert a0["aliased_windows"] > 0.5 * plain["steps"]  # most windows lie on a paired arm of the plus maze
     for name in ("paired", "revisit"):
         assert a0[f"{name}_cosine_before"] == pytest.approx(a0[f"{name}_cosine_after"], abs=1e-6)
+    # the place code: true revisits alike, the two arms of a pair not
+    assert a0["revisit_cosine_before"] > 0.5 > a0["paired_cosine_before"]
     # paired places (measured with another window than the one mixed in) come closer to true revisits
     assert a5["paired_cosine_after"] > a0["paired_cosine_after"] + 0.1
     assert a5["paired_sequence_cosine"] > a0["paired_sequence_cosine"]
     lfp0, lfp5 = zero["modes"]["lfp"], half["modes"]["lfp"]
-    assert lfp5["links"]["erroneous"] > 1.5 * lfp0["links"]["erroneous"] + 1
+    # measured when written: 12 -> 48 erroneous links, final similarity RMSE 16.4 -> 23.5 cm
+    assert lfp5["links"]["erroneous"] > 2 * lfp0["links"]["erroneous"] + 5
+    assert lfp5["final"]["similarity_rmse_cm"] > lfp0["final"]["similarity_rmse_cm"]
 
 
 def test_map_inputs_refuses_templates_of_another_kind():

@@ -1,5 +1,5 @@
-"""The R042 calibration (synth/calibration.py): realism 0 keeps the values before it (the pinned hashes of
-test_synth_generate check realism 0 bit for bit), realism >= 1 the calibrated ones; and generated sessions measured
+"""The R042 calibration (synth/calibration.py): realism 0 keeps the values before it (the pinned fingerprints
+of test_synth_generate check the realism-0 path), realism >= 1 the calibrated ones; and generated sessions measured
 by tools/compare_real.py's statistics, the ones R042 was measured with, land on R042's values where the old
 generator did not."""
 

@@ -1,8 +1,11 @@
 """The session generator end to end: files, determinism, CLI, plots, presets and chunk seams."""
 
-import hashlib
 import json
+import os
+import subprocess
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,35 +14,21 @@ import synth
 from brainslam_ti.maze import Maze
 from brainslam_ti.session import TRUTH_PER_SAMPLE, Session
 from synth.behaviour import BehaviourConfig
+from synth.fingerprint import compare, fingerprint
 from synth.generate import DIFFICULTIES, GeneratorConfig, build_parser, generate_session, main
 
 TINY = GeneratorConfig(minutes=0.4, seed=3, tetrodes={"hpc": 2, "pfc": 1, "pc": 1}, chunk_s=10.0)
-PLUS = {"name": "plus", "nodes": [[0.6, 0.6], [0.6, 0], [1.2, 0.6], [0.6, 1.2], [0, 0.6]],
-        "edges": [[0, 1], [0, 2], [0, 3], [0, 4]]}
-#: SHA-256 (`_digest`) of three 1-min sessions written by the CLI with --tetrodes hpc=2,pfc=1,pc=1 and the extra
-#: arguments in the key ("PLUS" = the plus maze above), computed with the generator of commit ba41801, before
-#: environments, days and the non-stationary effects existed, all run with --realism 0 (the effects off): that
-#: path must never change (old benchmarks depend on it).
-PINNED = {
-    "--seed 5 --chunk-s 20": "653e6979e572141d26e96ee35206b13fb4aed74b1b4fe8bf6d8230203075d645",
-    "--seed 2 --maze PLUS --difficulty hard": "a3e94c78b2dc6a3d7c217c69e04508f6c0195096ac786d05a1d163db19e60519",
-    "--seed 11": "840fdf08d5b3bd1950d322e19875a79d4f5fd3beb9b1efbfcf94e0493ac3f978",
-}
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+from pin_sessions import PINNED_FILE, pinned_fingerprint  # noqa: E402
+
+#: fingerprints (synth.fingerprint) of three 1-min sessions on the generator's default path at --realism 0, the
+#: path that must never change (old benchmarks depend on it), written by tools/pin_sessions.py; on the host that
+#: wrote them, the generator of commit ba41801 (before environments, days and the non-stationary effects existed)
+#: gave these sessions' arrays byte for byte.
+PINS = json.loads(PINNED_FILE.read_text())
+PINNED = dict(PINS["sessions"])
 PINNED["--seed 11 --cells-seed 11 --environment 0 --day 0"] = PINNED["--seed 11"]  # the defaults, spelt out
-
-
-def _digest(session: Session) -> str:
-    """SHA-256 over the key, dtype, shape and bytes of every array (LFP, Data, Tracking, Truth), keys sorted."""
-    arrays = {"lfp": session.lfp, "tracking/t": session.tracking.t, "tracking/xy": session.tracking.xy}
-    for key in ("timestamps", "pos", "speed", "direction", "direction_delta", "head_direction"):
-        arrays[f"data/{key}"] = getattr(session, key)
-    arrays.update({f"truth/{key}": value for key, value in session.truth.items()})
-    h = hashlib.sha256()
-    for key in sorted(arrays):
-        a = np.ascontiguousarray(np.asarray(arrays[key]))
-        h.update(f"{key}|{a.dtype.str}|{a.shape}|".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
 
 
 @pytest.fixture(scope="module")
@@ -61,14 +50,47 @@ def test_same_seed_same_file_different_seed_different_file(saved):
 
 @pytest.mark.parametrize("args", sorted(PINNED))
 def test_default_path_reproduces_the_pinned_sessions(tmp_path, args):
-    maze = tmp_path / "plus.json"
-    maze.write_text(json.dumps(PLUS))
-    out = tmp_path / "s.h5"
-    argv = args.replace("PLUS", str(maze)).split()
-    assert main(["--out", str(out), "--minutes", "1", "--tetrodes", "hpc=2,pfc=1,pc=1", "--quiet", "--realism", "0",
-                 *argv]) == 0
-    with Session.load(out) as s:
-        assert _digest(s) == PINNED[args]
+    """Across hosts the pinned path agrees within the fingerprint's tolerance (not bit for bit: NumPy's SIMD code
+    paths differ between CPUs in the last bit of transcendental functions)."""
+    assert compare(PINNED[args], pinned_fingerprint(args, PINS["mazes"], tmp_path)) == []
+
+
+def test_pinned_path_agrees_at_numpys_baseline_simd_level(tmp_path):
+    """The host dependence shows on one machine: the generator run with NumPy's run-time dispatched SIMD
+    extensions switched off (NPY_DISABLE_CPU_FEATURES) still matches the pins within tolerance."""
+    from numpy._core import _multiarray_umath as npy
+
+    disabled = " ".join(npy.__cpu_dispatch__)
+    code = ("import json, sys, tempfile; from pathlib import Path; sys.path.insert(0, sys.argv[1]); "
+            "from pin_sessions import PINNED_FILE, pinned_fingerprint; "
+            "m = json.loads(PINNED_FILE.read_text())['mazes']; "
+            "print(json.dumps(pinned_fingerprint(sys.argv[2], m, Path(sys.argv[3]))))")
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": disabled}
+    run = subprocess.run([sys.executable, "-c", code, str(ROOT / "tools"), "--seed 11", str(tmp_path)], env=env,
+                         capture_output=True, text=True, check=True, cwd=ROOT)
+    assert compare(PINNED["--seed 11"], json.loads(run.stdout.strip().splitlines()[-1])) == []
+
+
+def test_fingerprint_comparison_catches_a_changed_session(saved):
+    """The tolerance is not so wide that a real change passes: one LFP sample moved by 1 uV, one spike dropped
+    from a cell twice, a shifted trajectory - each is reported."""
+    with Session.load(saved[0]) as s:
+        reference = fingerprint(s)
+        lfp = np.array(s.lfp)
+        n = lfp.shape[0] * lfp.shape[1]
+        lfp[np.unravel_index(np.linspace(0, n - 1, 32).round().astype(np.int64)[5], lfp.shape)] += 1.0
+        cell = np.asarray(s.truth["spike_cell"])
+        keep = np.ones(len(cell), bool)
+        keep[np.flatnonzero(cell == 0)[:2]] = False
+        fewer = {**s.truth, "spike_cell": cell[keep], "spike_sample": np.asarray(s.truth["spike_sample"])[keep]}
+        moved = replace(s.tracking, t=np.asarray(s.tracking.t), xy=np.asarray(s.tracking.xy) + 0.001)
+        assert compare(reference, reference) == []
+        problems = {"lfp": compare(reference, fingerprint(replace(s, lfp=lfp))),
+                    "spikes": compare(reference, fingerprint(replace(s, truth=fewer))),
+                    "tracking": compare(reference, fingerprint(replace(s, tracking=moved)))}
+    assert any(p.startswith("lfp: sample 5") for p in problems["lfp"])
+    assert any(p.startswith("spike counts per cell") for p in problems["spikes"])
+    assert any(p.startswith("tracking/xy") for p in problems["tracking"])
 
 
 def test_saved_session_holds_labels_tracking_truth_and_provenance(saved):
