@@ -22,6 +22,10 @@ FS = 500.0
 SMALL_MINDMAP = FeatureConfig.mindmap(average_samples=25, hop_samples=25, window_frames=8)
 
 
+#: frames are stored as float16: a power that differs in its last float32 bits (other FFT rounding, another CPU's SIMD
+#: path) may round to a neighbouring float16, so equality of stored frames holds to two float16 steps.
+F16_RTOL = 2 * float(np.finfo(np.float16).eps)
+
 def _stem_track(rng, duration=20.0, fps=25.0, speed=0.08):
     """LED track up the figure-8's central stem (x = 0.65 m) at constant speed, with sideways head sway."""
     t = np.arange(0.0, duration, 1.0 / fps)
@@ -111,7 +115,8 @@ def test_no_test_window_shares_lfp_with_a_training_window(cfg):
     b = _session(np.random.default_rng(9), seconds=seconds)
     b.lfp[:split] = np.random.default_rng(10).standard_normal((split, b.n_channels)).astype(np.float32)
     other = build_features(b, cfg, progress=False)
-    np.testing.assert_allclose(other.windows(other.test_idx, normalise=False), feats.windows(feats.test_idx, normalise=False), atol=1e-2)
+    np.testing.assert_allclose(other.windows(other.test_idx, normalise=False), feats.windows(feats.test_idx, normalise=False),
+                               rtol=F16_RTOL, atol=1e-2)
 
 
 def test_statistics_come_from_training_windows_only():
@@ -121,7 +126,7 @@ def test_statistics_come_from_training_windows_only():
     b = build_features(_session(np.random.default_rng(3), test_gain=50.0), SMALL_MINDMAP, progress=False)
     np.testing.assert_allclose(a.median, b.median, atol=1e-3)
     np.testing.assert_allclose(a.mad, b.mad, atol=1e-3)
-    np.testing.assert_allclose(a.windows(a.train_idx), b.windows(b.train_idx), atol=1e-2)
+    np.testing.assert_allclose(a.windows(a.train_idx), b.windows(b.train_idx), rtol=F16_RTOL, atol=1e-2)
     assert np.mean(b.windows(b.test_idx[-5:])) > np.mean(a.windows(a.test_idx[-5:])) + 2.0
     rows = np.unique(a.window_start[a.train_idx][:, None] + np.arange(SMALL_MINDMAP.window_frames))
     x = a.frames[rows].astype(np.float32)
