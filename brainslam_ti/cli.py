@@ -16,10 +16,10 @@ import traceback
 from pathlib import Path
 
 from . import __version__
-from . import log
-from .atomic import Terminated, signals_as_exceptions
-from .maze import Maze, MazeError
-from .session import Session, SessionError
+from .runtime import log
+from .runtime.atomic import Terminated, signals_as_exceptions
+from .recording.maze import Maze, MazeError
+from .recording.session import Session, SessionError
 from .slam.config import PRESETS as SLAM_MODES
 
 
@@ -60,7 +60,7 @@ def _output_folder(path: Path, flag: str = "--out") -> Path:
 
 
 def _add_device_arg(p: argparse.ArgumentParser, what: str) -> None:
-    from .decoder.device import DEVICES
+    from .decoders.cnn.device import DEVICES
 
     p.add_argument("--device", choices=DEVICES, default="cpu",
                    help=f"torch device {what}: auto picks cuda, then mps, then cpu (default cpu, the tested one)")
@@ -128,13 +128,13 @@ def _training_minutes(args: argparse.Namespace, given: float | None) -> float | 
 
 def _add_noise_arg(p: argparse.ArgumentParser, default: str | None, default_help: str) -> None:
     """--oracle-noise: the error model of an oracle stream, in the syntax of `perturb.parse_noise`."""
-    from .perturb import NOISE_KEYS, NOISE_MODELS
+    from .decoders.perturb import NOISE_KEYS, NOISE_MODELS
 
     degrees = [k for k, (_, factor) in NOISE_KEYS.items() if factor != 1.0]
     p.add_argument("--oracle-noise", default=default, metavar="MODEL[:KEY=VALUE,...]",
                    help=f"error model of the oracle decodes, one of {', '.join(NOISE_MODELS)} (cnn-like: fitted to a "
                    "CNN's errors; white: 3 cm, 2 cm/s, 10 deg), with overrides, e.g. cnn-like:tau=8 or "
-                   f"white:pos=0.03,speed=0.02,dir=10; keys {', '.join(NOISE_KEYS)} (brainslam_ti.perturb.NOISE_KEYS); "
+                   f"white:pos=0.03,speed=0.02,dir=10; keys {', '.join(NOISE_KEYS)} (brainslam_ti.decoders.perturb.NOISE_KEYS); "
                    f"{' and '.join(degrees)} in degrees, the rest in m, s, m/s, 1/s or fractions ({default_help})")
 
 
@@ -191,7 +191,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .decoder.train import train_decoder
+    from .decoders.cnn.train import train_decoder
 
     _output_file(args.out)
     with _open(args) as session:
@@ -203,7 +203,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_train_odometry(args: argparse.Namespace) -> int:
-    from .odometry import train_odometry
+    from .decoders.odometry import train_odometry
 
     model = train_odometry(args.session, args.out, model_path=args.model, progress=not args.quiet)
     print(f"odometry model written to {args.out} (channels {', '.join(model.channels)})")
@@ -211,8 +211,8 @@ def cmd_train_odometry(args: argparse.Namespace) -> int:
 
 
 def cmd_decode(args: argparse.Namespace) -> int:
-    from .decoder.infer import decode_and_score
-    from .decoder.metrics import format_table
+    from .decoders.cnn.infer import decode_and_score
+    from .decoders.table import format_table
 
     if not args.model.exists():
         raise FileNotFoundError(f"model {args.model} does not exist")
@@ -237,10 +237,10 @@ def _report_decodes(out, table_text: str | None, reference: str) -> int:
 
 
 def cmd_map(args: argparse.Namespace) -> int:
-    from .evaluate import format_metrics
-    from .mapping import MapConfig, run_map
-    from .oracle import OracleConfig
-    from .perturb import parse_noise
+    from .evaluation.trajectory import format_metrics
+    from .pipelines.map import MapConfig, run_map
+    from .decoders.oracle import OracleConfig
+    from .decoders.perturb import parse_noise
 
     _output_folder(args.out)
     if args.view_cells == "lfp":
@@ -267,8 +267,8 @@ def cmd_map(args: argparse.Namespace) -> int:
 
 
 def _add_bayes_args(p: argparse.ArgumentParser) -> None:
-    """--bayes-window and --continuity/--no-continuity of the spike decoder (brainslam_ti.bayes.BayesConfig)."""
-    from .bayes import BayesConfig
+    """--bayes-window and --continuity/--no-continuity of the spike decoder (brainslam_ti.decoders.spikes.bayes.BayesConfig)."""
+    from .decoders.spikes.bayes import BayesConfig
 
     p.add_argument("--bayes-window", type=_positive, default=BayesConfig.window_s, metavar="S",
                    help="spike decoder: causal window of the flat-prior decoder in s (default %(default)s; with the "
@@ -283,13 +283,13 @@ def _add_bayes_args(p: argparse.ArgumentParser) -> None:
 
 
 def _bayes_config(args: argparse.Namespace):
-    from .bayes import BayesConfig
+    from .decoders.spikes.bayes import BayesConfig
 
     return BayesConfig(window_s=args.bayes_window, continuity=args.continuity, running_only=args.runs_only)
 
 
 def cmd_decode_bayes(args: argparse.Namespace) -> int:
-    from .bayes import decode_and_score, format_table
+    from .decoders.spikes.bayes import decode_and_score, format_table
 
     _output_file(args.out)
     with _open(args) as session:
@@ -299,8 +299,8 @@ def cmd_decode_bayes(args: argparse.Namespace) -> int:
 
 
 def _map_novel(args: argparse.Namespace) -> int:
-    from .familiarity import FamiliarityConfig
-    from .novel import NovelConfig, format_novel, run_novel_map
+    from .decoders.familiarity import FamiliarityConfig
+    from .pipelines.novel import NovelConfig, format_novel, run_novel_map
     from .slam.viewcells import VectorMatch
 
     if args.model is None or not args.model.exists():
@@ -314,11 +314,11 @@ def _map_novel(args: argparse.Namespace) -> int:
 
 
 def cmd_stress(args: argparse.Namespace) -> int:
-    from .decodes import Decodes
-    from .oracle import OracleConfig, oracle_decodes
-    from .perturb import Perturbation, parse_noise
-    from .scheduler import check_spec
-    from .stress import DEFAULT_GRID, read_grid, run_stress
+    from .decoders.decodes import Decodes
+    from .decoders.oracle import OracleConfig, oracle_decodes
+    from .decoders.perturb import Perturbation, parse_noise
+    from .runtime.scheduler import check_spec
+    from .benches.stress import DEFAULT_GRID, read_grid, run_stress
 
     if args.decodes is not None and args.oracle_noise is not None:
         raise ValueError("--oracle-noise is the error model of the oracle stream; --decodes are used as they are")
@@ -339,7 +339,7 @@ def cmd_stress(args: argparse.Namespace) -> int:
             decodes = oracle_decodes(session, OracleConfig().step_s)
     run = dict(jobs=args.jobs, repeats=args.repeats, noise=noise, progress=not args.quiet, scheduler=args.scheduler)
     if args.search == "bisect":
-        from .stress_search import run_search
+        from .benches.stress_search import run_search
 
         found = run_search(decodes, maze, args.out, grid, **run, verdicts=args.verdicts)
         print(f"bisection: {found['runs']} runs (the full grid takes {found['grid_runs']}); results in "
@@ -351,11 +351,11 @@ def cmd_stress(args: argparse.Namespace) -> int:
 
 
 def cmd_batch(args: argparse.Namespace) -> int:
-    from .batch import run_batch
-    from .mapping import MapConfig
-    from .oracle import OracleConfig
-    from .perturb import parse_noise
-    from .scheduler import check_spec
+    from .benches.batch import run_batch
+    from .pipelines.map import MapConfig
+    from .decoders.oracle import OracleConfig
+    from .decoders.perturb import parse_noise
+    from .runtime.scheduler import check_spec
 
     check_spec(args.scheduler)
     _output_folder(args.out)
@@ -372,7 +372,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
 
 
 def cmd_import_nwb(args: argparse.Namespace) -> int:
-    from .nwb import import_nwb
+    from .recording.nwb import import_nwb
 
     path = import_nwb(args.nwb, args.out, lfp=args.lfp, position=args.position, electrodes=args.electrodes, maze=_maze(args))
     print(f"session written to {path}")
@@ -380,7 +380,7 @@ def cmd_import_nwb(args: argparse.Namespace) -> int:
 
 
 def cmd_import_neuralynx(args: argparse.Namespace) -> int:
-    from .neuralynx import import_neuralynx
+    from .recording.neuralynx import import_neuralynx
 
     if not args.folder.exists():
         raise FileNotFoundError(f"recording folder {args.folder} does not exist")
@@ -392,7 +392,7 @@ def cmd_import_neuralynx(args: argparse.Namespace) -> int:
 
 
 def cmd_export_nwb(args: argparse.Namespace) -> int:
-    from .nwb import export_nwb
+    from .recording.nwb import export_nwb
 
     with _open(args) as session:
         path = export_nwb(session, args.map, args.out, lfp=not args.no_lfp, into=args.into)
@@ -401,7 +401,7 @@ def cmd_export_nwb(args: argparse.Namespace) -> int:
 
 
 def cmd_export_trajectory(args: argparse.Namespace) -> int:
-    from .trajectory_csv import export_trajectory
+    from .recording.trajectory_csv import export_trajectory
 
     duration = None if args.minutes is None else 60.0 * args.minutes
     with _open(args) as session:
@@ -553,7 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_session_args(p)
     p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.add_argument("--grid", type=Path, default=None, help="grid TOML (default: brainslam_ti.stress.DEFAULT_GRID)")
+    p.add_argument("--grid", type=Path, default=None, help="grid TOML (default: brainslam_ti.benches.stress.DEFAULT_GRID)")
     p.add_argument("--decodes", type=Path, default=None, help="decodes.csv from a map run instead of the ground truth")
     _add_scheduler_args(p)
     p.add_argument("--repeats", type=_count, default=None, help="seeds per configuration (default: the grid's, 3)")
@@ -666,11 +666,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _bad_data_errors() -> tuple[type[BaseException], ...]:
-    from .bayes import BayesError
-    from .decoder.checkpoint import DecoderError
-    from .features import FeatureError
-    from .neuralynx import NeuralynxError
-    from .stress import GridError
+    from .decoders.spikes.bayes import BayesError
+    from .decoders.cnn.checkpoint import DecoderError
+    from .features.compute import FeatureError
+    from .recording.neuralynx import NeuralynxError
+    from .benches.stress import GridError
 
     return SessionError, FeatureError, DecoderError, MazeError, GridError, NeuralynxError, BayesError
 
@@ -697,7 +697,7 @@ def exit_code(exc: BaseException) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from .features import CACHE_DIR_ENV
+    from .features.compute import CACHE_DIR_ENV
 
     handlers = log.configure(args.verbose, args.log_file)
     cache_dir = getattr(args, "cache_dir", None)

@@ -50,7 +50,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.signal import lfilter
 
-from brainslam_ti.maze import Maze, direction_class
+from brainslam_ti.recording.maze import Maze, direction_class
 
 from .calibration import calibrated
 

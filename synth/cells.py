@@ -72,7 +72,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from brainslam_ti.maze import Maze
+from brainslam_ti.recording.maze import Maze
 
 from .behaviour import Behaviour
 from .calibration import calibrated

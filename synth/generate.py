@@ -40,11 +40,11 @@ from typing import Iterator
 import numpy as np
 from tqdm import tqdm
 
-from brainslam_ti.atomic import Terminated, signals_as_exceptions
-from brainslam_ti.maze import Maze, MazeError
-from brainslam_ti.ratemaps import window_pv_correlation
-from brainslam_ti.session import Session, SessionError, SessionWriter
-from brainslam_ti.trajectory_csv import read_trajectory_csv
+from brainslam_ti.runtime.atomic import Terminated, signals_as_exceptions
+from brainslam_ti.recording.maze import Maze, MazeError
+from brainslam_ti.decoders.spikes.ratemaps import window_pv_correlation
+from brainslam_ti.recording.session import Session, SessionError, SessionWriter
+from brainslam_ti.recording.trajectory_csv import read_trajectory_csv
 
 from . import __version__
 from .behaviour import BehaviourConfig, simulate_behaviour

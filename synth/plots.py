@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from brainslam_ti.session import Session
+from brainslam_ti.recording.session import Session
 
 from .recorded import GAP, RUN
 

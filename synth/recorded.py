@@ -1,6 +1,6 @@
 """A recorded path as the generator's behaviour: `python -m synth.generate --trajectory FILE.csv`.
 
-The path is a brainslam_ti.trajectory_csv file (t, x, y in s and m; `brainslam-ti export-trajectory SESSION --out
+The path is a brainslam_ti.recording.trajectory_csv file (t, x, y in s and m; `brainslam-ti export-trajectory SESSION --out
 FILE.csv` writes one from a session's tracking). Session time 0 is the first row.
 
 How the path becomes the truth (`RecordedBehaviour.state_at`):
@@ -38,8 +38,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from brainslam_ti.maze import Maze, direction_class, hold_last
-from brainslam_ti.trajectory_csv import Trajectory, TrajectoryError
+from brainslam_ti.recording.maze import Maze, direction_class, hold_last
+from brainslam_ti.recording.trajectory_csv import Trajectory, TrajectoryError
 
 from .behaviour import PAUSE, BehaviourConfig, TaskLayout, task_layout
 

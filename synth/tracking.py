@@ -17,8 +17,8 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.signal import lfilter
 
-from brainslam_ti.maze import Maze, travel_direction_speed
-from brainslam_ti.session import Tracking
+from brainslam_ti.recording.maze import Maze, travel_direction_speed
+from brainslam_ti.recording.session import Tracking
 
 from .behaviour import Behaviour
 

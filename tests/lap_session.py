@@ -1,8 +1,8 @@
 """A hand-made session: constant-speed figure-8 laps with ground truth only (no LFP content)."""
 
 import numpy as np
-from brainslam_ti.maze import Maze, travel_direction_speed
-from brainslam_ti.session import Session
+from brainslam_ti.recording.maze import Maze, travel_direction_speed
+from brainslam_ti.recording.session import Session
 
 def lap_session(minutes=3.0, fs=500.0, speed=0.3):
     """Figure-8 laps (left loop, right loop, ...) at constant speed; Truth only."""

@@ -3,7 +3,7 @@
 import numpy as np
 import pywt
 
-from brainslam_ti.wavelets import MORLET_NAME
+from brainslam_ti.features.wavelets import MORLET_NAME
 
 
 def wavelet_reach(freqs, fs):

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from brainslam_ti.cli import main
-from brainslam_ti.maze import Maze
-from brainslam_ti.session import Session, Tracking
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.recording.session import Session, Tracking
 
 
 def raw_session(path, timestamps=None, fs=None):
@@ -76,7 +76,7 @@ def test_non_positive_scales_are_refused(tmp_path, capsys, flag, value):
 
 @pytest.mark.parametrize("value", [0.0, -1.0, float("nan")])
 def test_library_refuses_non_positive_metres_per_unit(tmp_path, value):
-    from brainslam_ti.session import SessionError
+    from brainslam_ti.recording.session import SessionError
 
     with pytest.raises(SessionError, match="metres_per_unit"):
         Session.load(raw_session(tmp_path / "s.h5", fs=1000.0), metres_per_unit=value)
@@ -190,7 +190,7 @@ def test_sigterm_inside_an_atomic_write_removes_the_temporary_file(tmp_path):
     import os
     import signal
 
-    from brainslam_ti.atomic import Terminated, atomic_path, signals_as_exceptions
+    from brainslam_ti.runtime.atomic import Terminated, atomic_path, signals_as_exceptions
 
     target = tmp_path / "out.bin"
     with pytest.raises(Terminated, match="SIGTERM"):
@@ -239,7 +239,7 @@ def test_log_file_and_verbosity(tmp_path, capsys):
     logging.getLogger("brainslam_ti.test").info("an info line")  # after main: its handlers are gone
     assert main(["info", path, "--log-file", str(log_file)]) == 0
     assert log_file.exists() and "an info line" not in log_file.read_text()
-    from brainslam_ti import log
+    from brainslam_ti.runtime import log
 
     handlers = log.configure(1, log_file)
     try:
@@ -258,7 +258,7 @@ def test_log_file_and_verbosity(tmp_path, capsys):
 def test_auto_device_prefers_cuda_then_mps_then_cpu(monkeypatch, cuda, mps, expected):
     import torch
 
-    from brainslam_ti.decoder.device import resolve_device
+    from brainslam_ti.decoders.cnn.device import resolve_device
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
     monkeypatch.setattr(torch.backends.mps, "is_available", lambda: mps)
@@ -296,7 +296,7 @@ def cli_session(tmp_path_factory):
 
 def interrupt_training(monkeypatch):
     """Make training raise KeyboardInterrupt at its first step (after the features are computed and cached)."""
-    from brainslam_ti.decoder import train
+    from brainslam_ti.decoders.cnn import train
 
     def stop(*args, **kwargs):
         raise KeyboardInterrupt
@@ -305,8 +305,8 @@ def interrupt_training(monkeypatch):
 
 
 def test_feature_cache_falls_back_to_the_user_cache_folder(cli_session, tmp_path, monkeypatch):
-    from brainslam_ti import features
-    from brainslam_ti.features import CACHE_DIR_ENV, compute_features
+    from brainslam_ti.features.compute import compute as features
+    from brainslam_ti.features.compute import CACHE_DIR_ENV, compute_features
 
     monkeypatch.delenv(CACHE_DIR_ENV, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
@@ -329,7 +329,7 @@ def test_feature_cache_falls_back_to_the_user_cache_folder(cli_session, tmp_path
 def test_ctrl_c_before_the_first_epoch_claims_no_model_and_cache_dir_is_for_the_command_only(cli_session, tmp_path, capsys, monkeypatch):
     import os
 
-    from brainslam_ti.features import CACHE_DIR_ENV
+    from brainslam_ti.features.compute import CACHE_DIR_ENV
 
     monkeypatch.delenv(CACHE_DIR_ENV, raising=False)
     interrupt_training(monkeypatch)
@@ -350,12 +350,12 @@ def test_ctrl_c_before_the_first_epoch_claims_no_model_and_cache_dir_is_for_the_
 def test_map_uses_the_decoders_stream_and_still_writes_decodes_csv(cli_session, tmp_path, capsys, monkeypatch):
     import csv
 
-    from brainslam_ti.decodes import Decodes
+    from brainslam_ti.decoders.decodes import Decodes
 
     from test_decoder import FAST, ONE, TINY
 
-    from brainslam_ti.decoder.train import fit
-    from brainslam_ti.features import FeatureConfig, compute_features
+    from brainslam_ti.decoders.cnn.train import fit
+    from brainslam_ti.features.compute import FeatureConfig, compute_features
 
     feats = compute_features(cli_session, FeatureConfig.mindmap(average_samples=250, hop_samples=250, window_frames=8), progress=False)
     fit(feats, tmp_path / "m.pt", TINY, FAST, epochs=1, progress=False, threads=ONE)
@@ -373,8 +373,8 @@ def test_huge_decode_errors_do_not_grow_memory_and_stale_staging_goes(tmp_path, 
     import sys
     import time
 
-    from brainslam_ti.evaluate import EvalConfig, map_shape
-    from brainslam_ti.mapping import STAGING_PREFIX, remove_stale_staging
+    from brainslam_ti.evaluation.trajectory import EvalConfig, map_shape
+    from brainslam_ti.pipelines.map import STAGING_PREFIX, remove_stale_staging
 
     maze = Maze.default()
     rng = np.random.default_rng(0)

@@ -4,8 +4,8 @@ causality and the outlier gate."""
 import numpy as np
 import pytest
 
-from brainslam_ti.baselines import KalmanConfig, baseline_trajectories, fit_noise, kalman_tracks
-from brainslam_ti.decodes import Decodes
+from brainslam_ti.evaluation.baselines import KalmanConfig, baseline_trajectories, fit_noise, kalman_tracks
+from brainslam_ti.decoders.decodes import Decodes
 
 DT = 0.125
 

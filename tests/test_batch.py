@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from brainslam_ti.batch import session_folders
+from brainslam_ti.benches.batch import session_folders
 from brainslam_ti.cli import main
 from brainslam_ti.slam.config import PRESETS
 from lap_session import lap_session

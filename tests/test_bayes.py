@@ -1,4 +1,4 @@
-"""The Bayesian spike decoder (brainslam_ti/bayes.py): NumPy brute-force references on tiny cases, and on a
+"""The Bayesian spike decoder (brainslam_ti/decoders/spikes/bayes.py): NumPy brute-force references on tiny cases, and on a
 synthetic session with place cells the recovered true position, the effect of the continuity prior, the
 time-shifted control and causality."""
 
@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from brainslam_ti.bayes import (
+from brainslam_ti.decoders.spikes.bayes import (
     BayesConfig,
     BayesError,
     RateMaps,
@@ -37,9 +37,9 @@ from brainslam_ti.bayes import (
     window_counts,
 )
 from brainslam_ti.cli import main
-from brainslam_ti.decodes import Decodes
-from brainslam_ti.maze import Maze
-from brainslam_ti.session import Session, Units
+from brainslam_ti.decoders.decodes import Decodes
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.recording.session import Session, Units
 from synth.generate import GeneratorConfig, generate_session
 
 
@@ -258,7 +258,7 @@ def test_cli_decodes_and_maps_a_session_without_lfp(session, tmp_path, capsys):
 def test_r042_held_out_laps_are_decoded_within_10_cm(tmp_path):
     """The real rat (data/R042): rate maps from its first 14 runs, the last 4 runs decoded; Brown et al. 1998 report
     about 8 cm from 34 cells in an open arena."""
-    from brainslam_ti.neuralynx import import_neuralynx
+    from brainslam_ti.recording.neuralynx import import_neuralynx
 
     folder = Path(__file__).resolve().parents[1] / "data" / "R042"
     path, _ = import_neuralynx(folder, tmp_path / "r042.h5", maze=folder / "maze.json")

@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from brainslam_ti.cli import main as cli
-from brainslam_ti.decoder.checkpoint import CHECKPOINT_FORMAT, DecoderError, build_model, load_checkpoint, plain, save_checkpoint
-from brainslam_ti.decoder.infer import decode
-from brainslam_ti.decoder.train import fit, train_decoder
+from brainslam_ti.decoders.cnn.checkpoint import CHECKPOINT_FORMAT, DecoderError, build_model, load_checkpoint, plain, save_checkpoint
+from brainslam_ti.decoders.cnn.infer import decode
+from brainslam_ti.decoders.cnn.train import fit, train_decoder
 from test_decoder import FAST, ONE, TINY, tiny_run
 
 

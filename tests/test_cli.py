@@ -7,8 +7,8 @@ import sys
 import numpy as np
 
 from brainslam_ti.cli import main
-from brainslam_ti.maze import Maze
-from brainslam_ti.session import Session, Tracking
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.recording.session import Session, Tracking
 
 
 def test_help_lists_subcommands():

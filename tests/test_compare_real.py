@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from brainslam_ti.bayes import graph_bins
-from brainslam_ti.maze import Maze
-from brainslam_ti.ratemaps import place_fields
-from brainslam_ti.session import Units
+from brainslam_ti.decoders.spikes.bayes import graph_bins
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.decoders.spikes.ratemaps import place_fields
+from brainslam_ti.recording.session import Units
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tools"))

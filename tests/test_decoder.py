@@ -10,16 +10,16 @@ import spans
 import torch
 
 from brainslam_ti.cli import main as cli
-from brainslam_ti.decodes import Decodes
-from brainslam_ti.decoder.control import MIN_SHIFT_S, control_decodes, label_shift_windows, shift_training_labels, train_shifted_control
-from brainslam_ti.decoder.infer import as_decodes, decode, decode_and_score, predict
-from brainslam_ti.decoder.metrics import decoder_table, errors, format_table, ridge_decoder
-from brainslam_ti.decoder.model import Decoder, ModelConfig, TargetScale
-from brainslam_ti.decoder.checkpoint import DecoderError, build_model, load_checkpoint
-from brainslam_ti.decoder.train import TrainConfig, TrainingData, augment, cosine_lr, evaluate_loss, fit, split_validation, train_decoder
-from brainslam_ti.features import FeatureConfig, Features, Labels, build_features, compute_features
-from brainslam_ti.maze import Maze
-from brainslam_ti.session import Session, Tracking
+from brainslam_ti.decoders.decodes import Decodes
+from brainslam_ti.decoders.control import MIN_SHIFT_S, control_decodes, label_shift_windows, shift_training_labels, train_shifted_control
+from brainslam_ti.decoders.cnn.infer import as_decodes, decode, decode_and_score, predict
+from brainslam_ti.decoders.table import decoder_table, errors, format_table, ridge_decoder
+from brainslam_ti.decoders.cnn.model import Decoder, ModelConfig, TargetScale
+from brainslam_ti.decoders.cnn.checkpoint import DecoderError, build_model, load_checkpoint
+from brainslam_ti.decoders.cnn.train import TrainConfig, TrainingData, augment, cosine_lr, evaluate_loss, fit, split_validation, train_decoder
+from brainslam_ti.features.compute import FeatureConfig, Features, Labels, build_features, compute_features
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.recording.session import Session, Tracking
 
 SCALE = TargetScale(pos_mean=(0.65, 0.85), pos_scale=0.4, speed_mean=0.1, speed_scale=0.1)
 TINY = ModelConfig(name="tiny", conv_filters=4, conv_layers=10, mix_filters=8, mix_layers=3, head_units=16)

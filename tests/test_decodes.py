@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from brainslam_ti.decodes import Decodes
+from brainslam_ti.decoders.decodes import Decodes
 
 
 def test_csv_round_trip(tmp_path):
@@ -30,7 +30,7 @@ def test_atomic_files_get_normal_permissions(tmp_path):
     import os
     import stat
 
-    from brainslam_ti.atomic import atomic_path, default_mode
+    from brainslam_ti.runtime.atomic import atomic_path, default_mode
 
     with atomic_path(tmp_path / "f.txt") as tmp:
         tmp.write_text("x")

@@ -6,11 +6,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from brainslam_ti.evaluate import (EvalConfig, align, closure_events, erroneous_links, evaluate_run, flat_columns, flat_row,
-                                   map_shape, place_recognition, relative_error, revisit_events, score_trajectories,
-                                   trajectory_scores)
-from brainslam_ti.decodes import Decodes
-from brainslam_ti.maze import Maze
+from brainslam_ti.evaluation.trajectory import (EvalConfig, align, closure_events, erroneous_links, evaluate_run, flat_columns, flat_row,
+                                                map_shape, place_recognition, relative_error, revisit_events, score_trajectories,
+                                                trajectory_scores)
+from brainslam_ti.decoders.decodes import Decodes
+from brainslam_ti.recording.maze import Maze
 
 
 def rot(deg):

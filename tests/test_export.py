@@ -8,9 +8,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from brainslam_ti.cli import main
-from brainslam_ti.decodes import Decodes
-from brainslam_ti.evaluate import trajectory_scores
-from brainslam_ti.export import held_heading, tum_text, write_map_exports, yaw_quaternions
+from brainslam_ti.decoders.decodes import Decodes
+from brainslam_ti.evaluation.trajectory import trajectory_scores
+from brainslam_ti.outputs.export import held_heading, tum_text, write_map_exports, yaw_quaternions
 from brainslam_ti.slam.config import PRESETS
 from brainslam_ti.slam.ratslam import RatSLAM
 from lap_session import lap_session

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import spans
 
-from brainslam_ti.features import (
+from brainslam_ti.features.compute import (
     FeatureConfig,
     FeatureError,
     build_features,
@@ -14,9 +14,9 @@ from brainslam_ti.features import (
     tracking_labels,
     window_ends,
 )
-from brainslam_ti.maze import Maze
-from brainslam_ti.session import Session, Tracking
-from brainslam_ti.wavelets import band_frequencies, morlet_power
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.recording.session import Session, Tracking
+from brainslam_ti.features.wavelets import band_frequencies, morlet_power
 
 FS = 500.0
 SMALL_MINDMAP = FeatureConfig.mindmap(average_samples=25, hop_samples=25, window_frames=8)

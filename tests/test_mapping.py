@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from brainslam_ti.cli import main
-from brainslam_ti.session import Session
+from brainslam_ti.recording.session import Session
 from lap_session import lap_session
 
 

@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from brainslam_ti.maze import Maze, MazeError, direction_class, travel_direction_speed
+from brainslam_ti.recording.maze import Maze, MazeError, direction_class, travel_direction_speed
 
 
 @pytest.fixture(scope="module")
@@ -162,7 +162,7 @@ def test_json_maze_round_trip_and_bad_json(tmp_path):
 
 
 def test_hold_last_carries_the_last_defined_value_and_the_first_one_backwards():
-    from brainslam_ti.maze import hold_last
+    from brainslam_ti.recording.maze import hold_last
 
     value = np.array([9.0, 1.0, 7.0, 2.0, 8.0, 3.0])
     defined = np.array([False, True, False, True, False, False])

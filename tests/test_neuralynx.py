@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from brainslam_ti.maze import Maze
-from brainslam_ti.neuralynx import (NLX_HEADER_BYTES, NVT_RECORD, NeuralynxError, read_folder, read_keys, read_mclust_t,
-                                    read_nvt, read_trials, to_session)
-from brainslam_ti.session import Session, SessionError, Tracking, Units
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.recording.neuralynx import (NLX_HEADER_BYTES, NVT_RECORD, NeuralynxError, read_folder, read_keys, read_mclust_t,
+                                              read_nvt, read_trials, to_session)
+from brainslam_ti.recording.session import Session, SessionError, Tracking, Units
 
 
 def _units() -> Units:
@@ -81,7 +81,7 @@ def test_lfp_session_keeps_its_units(tmp_path):
 
 
 def test_features_name_the_missing_lfp(tmp_path):
-    from brainslam_ti.features import compute_features
+    from brainslam_ti.features.compute import compute_features
 
     path = Session(lfp=None, fs=None, units=_units()).save(tmp_path / "spikes.h5")
     with pytest.raises(SessionError, match="LFP features.*no Data/LFP"):
@@ -279,7 +279,7 @@ def _write_nwb_units(path, units: Units, tracking: Tracking | None, quality: boo
 
 
 def test_nwb_units_of_r042_round_trip(r042, tmp_path):
-    from brainslam_ti.nwb import import_nwb
+    from brainslam_ti.recording.nwb import import_nwb
 
     session = to_session(r042, epoch="task", quality="all")
     _write_nwb_units(tmp_path / "r042.nwb", session.units, session.tracking)
@@ -293,7 +293,7 @@ def test_nwb_units_of_r042_round_trip(r042, tmp_path):
 
 
 def test_nwb_units_beside_an_lfp_share_its_clock(tmp_path):
-    from brainslam_ti.nwb import UNKNOWN_QUALITY, import_nwb
+    from brainslam_ti.recording.nwb import UNKNOWN_QUALITY, import_nwb
 
     units = _units()
     _write_nwb_units(tmp_path / "lfp.nwb", units, None, quality=False, lfp_start_s=0.1)
@@ -305,8 +305,8 @@ def test_nwb_units_beside_an_lfp_share_its_clock(tmp_path):
 
 def test_spikes_only_session_exports_its_units_to_nwb(tmp_path):
     pytest.importorskip("pynwb")
-    from brainslam_ti.decodes import Decodes
-    from brainslam_ti.nwb import export_nwb, import_nwb
+    from brainslam_ti.decoders.decodes import Decodes
+    from brainslam_ti.recording.nwb import export_nwb, import_nwb
 
     tracking = Tracking(t=np.arange(8) * 0.5, xy=np.c_[np.arange(8) * 0.1, np.zeros(8)])
     session = Session(lfp=None, fs=None, units=_units(), tracking=tracking)

@@ -9,12 +9,12 @@ import h5py
 import numpy as np
 import pytest
 
-from brainslam_ti.decodes import Decodes
-from brainslam_ti.evaluate import map_topology
-from brainslam_ti.familiarity import (alias_places, draw_places, mean_cosine, partner_edges, sequence_templates, standardise,
-                                      travelled)
-from brainslam_ti.maze import Maze
-from brainslam_ti.novel import odometry_scores
+from brainslam_ti.decoders.decodes import Decodes
+from brainslam_ti.evaluation.trajectory import map_topology
+from brainslam_ti.decoders.familiarity import (alias_places, draw_places, mean_cosine, partner_edges, sequence_templates, standardise,
+                                               travelled)
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.pipelines.novel import odometry_scores
 
 PLUS = {"name": "plus", "nodes": [[0.6, 0.6], [0.6, 0], [1.2, 0.6], [0.6, 1.2], [0, 0.6]],
         "edges": [[0, 1], [0, 2], [0, 3], [0, 4]]}
@@ -172,8 +172,8 @@ def novel_pair(tmp_path_factory):
     setting tests the mechanism; with the realistic effects on, its LFP map is no better than odometry alone
     (measured when written: similarity ATE 42.7 vs 41.4 cm, closure recall 0.12, direction error 71 deg after the
     offset), which the README reports."""
-    from brainslam_ti.decoder.train import train_decoder
-    from brainslam_ti.odometry import train_odometry
+    from brainslam_ti.decoders.cnn.train import train_decoder
+    from brainslam_ti.decoders.odometry import train_odometry
     from synth.generate import main as generate
 
     root = tmp_path_factory.mktemp("novel")
@@ -233,7 +233,7 @@ def test_aliased_templates_break_the_novel_map(novel_pair):
     that are apart; mix 0 measures the pairing and changes nothing."""
     from dataclasses import replace
 
-    from brainslam_ti.novel import NovelConfig, map_inputs, novel_inputs
+    from brainslam_ti.pipelines.novel import NovelConfig, map_inputs, novel_inputs
 
     root, _, b, model = novel_pair
     cfg = NovelConfig()
@@ -255,7 +255,7 @@ def test_aliased_templates_break_the_novel_map(novel_pair):
 
 
 def test_map_inputs_refuses_templates_of_another_kind():
-    from brainslam_ti.novel import NovelConfig, NovelInputs, map_inputs
+    from brainslam_ti.pipelines.novel import NovelConfig, NovelInputs, map_inputs
 
     inputs = NovelInputs(decodes=None, vectors=np.zeros((1, 1)), decoded_xy=np.zeros((1, 2)), maze=None, info={"embedding": "bandpower"})
     with pytest.raises(ValueError, match="bandpower templates"):

@@ -10,11 +10,11 @@ pynwb = pytest.importorskip("pynwb")
 from pynwb.behavior import CompassDirection, Position, SpatialSeries  # noqa: E402
 from pynwb.ecephys import LFP, ElectricalSeries  # noqa: E402
 
-from brainslam_ti import nwb  # noqa: E402
+from brainslam_ti.recording import nwb  # noqa: E402
 from brainslam_ti.cli import main  # noqa: E402
-from brainslam_ti.decodes import Decodes  # noqa: E402
-from brainslam_ti.maze import Maze  # noqa: E402
-from brainslam_ti.session import Session, SessionWriter, Tracking  # noqa: E402
+from brainslam_ti.decoders.decodes import Decodes  # noqa: E402
+from brainslam_ti.recording.maze import Maze  # noqa: E402
+from brainslam_ti.recording.session import Session, SessionWriter, Tracking  # noqa: E402
 
 FS = 1000.0
 VOLTS_PER_BIT = 0.195e-6  # an Intan amplifier's step

@@ -4,11 +4,11 @@ import cv2
 import numpy as np
 import pytest
 
-from brainslam_ti.maze import Maze
-from brainslam_ti.oracle import OracleConfig, oracle_decodes, oracle_stream
-from brainslam_ti.perturb import CNN_LIKE, CNN_STEP_S, parse_noise, perturb
-from brainslam_ti.render import RenderConfig, render_map, render_report, running_mean
-from brainslam_ti.session import Session
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.decoders.oracle import OracleConfig, oracle_decodes, oracle_stream
+from brainslam_ti.decoders.perturb import CNN_LIKE, CNN_STEP_S, parse_noise, perturb
+from brainslam_ti.outputs.render import RenderConfig, render_map, render_report, running_mean
+from brainslam_ti.recording.session import Session
 
 
 def truth_session(seconds=60.0, fs=1000.0):

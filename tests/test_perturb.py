@@ -6,9 +6,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from brainslam_ti.decodes import Decodes
-from brainslam_ti.maze import Maze
-from brainslam_ti.perturb import (
+from brainslam_ti.decoders.decodes import Decodes
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.decoders.perturb import (
     CNN_LIKE, NOISE_MODELS, WHITE, FitConfig, Perturbation, alias_places, aliasing, bias_field, drop_steps,
     error_statistics, fit_cnn_like, format_noise, near_turn, outliers, parse_noise, perturb, slow_bias,
 )

@@ -6,11 +6,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from brainslam_ti.baselines import kalman_tracks
-from brainslam_ti.decodes import Decodes
+from brainslam_ti.evaluation.baselines import kalman_tracks
+from brainslam_ti.decoders.decodes import Decodes
 from brainslam_ti.slam import PRESETS, RatSLAM, RatSLAMConfig, SlamResult
 from brainslam_ti.slam.front_end import front_end
-from brainslam_ti.evaluate import align
+from brainslam_ti.evaluation.trajectory import align
 from brainslam_ti.slam.synthetic import figure8_walk, noisy_decodes
 
 

@@ -9,10 +9,10 @@ import time
 
 import pytest
 
-from brainslam_ti.cpus import cgroup_quota, own_cgroups, usable_cpus
-from brainslam_ti.scheduler import SchedulerError, check_spec, open_scheduler
-from brainslam_ti.oracle import oracle_decodes
-from brainslam_ti.stress import parse_grid, run_cell, run_stress
+from brainslam_ti.runtime.cpus import cgroup_quota, own_cgroups, usable_cpus
+from brainslam_ti.runtime.scheduler import SchedulerError, check_spec, open_scheduler
+from brainslam_ti.decoders.oracle import oracle_decodes
+from brainslam_ti.benches.stress import parse_grid, run_cell, run_stress
 from lap_session import lap_session
 
 
@@ -178,7 +178,7 @@ def test_the_process_pool_path_never_imports_dask():
     import sys
 
     code = ("import sys\nfrom brainslam_ti import batch, cli, stress, stress_search\n"
-            "from brainslam_ti.scheduler import open_scheduler\n"
+            "from brainslam_ti.runtime.scheduler import open_scheduler\n"
             "with open_scheduler('processes', workers=1) as s:\n    pass\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,

@@ -6,8 +6,8 @@ import h5py
 import numpy as np
 import pytest
 
-from brainslam_ti.maze import Maze
-from brainslam_ti.session import Session, SessionError, Tracking
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.recording.session import Session, SessionError, Tracking
 
 
 def make_session(n=4000, c=4, fs=2000.0, seed=0):
@@ -173,7 +173,7 @@ def test_mismatched_channel_metadata():
 def test_streamed_writer_equals_save(tmp_path):
     s = make_session(n=10_000)
     s.save(tmp_path / "saved.h5")
-    from brainslam_ti.session import SessionWriter
+    from brainslam_ti.recording.session import SessionWriter
 
     with SessionWriter(tmp_path / "streamed.h5", s.n_samples, s.fs, s.channel_names, s.regions, s.maze, s.attrs, s.tracking) as w:
         for start in range(0, s.n_samples, 3000):  # blocks in a scrambled order are fine
@@ -191,7 +191,7 @@ def test_streamed_writer_equals_save(tmp_path):
 
 
 def test_streamed_writer_refuses_incomplete_or_bad_blocks(tmp_path):
-    from brainslam_ti.session import SessionWriter
+    from brainslam_ti.recording.session import SessionWriter
 
     target = tmp_path / "s.h5"
     with pytest.raises(SessionError, match="only 100 of 200 LFP rows"):

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from brainslam_ti.oracle import OracleConfig, oracle_decodes, oracle_stream
-from brainslam_ti.perturb import CNN_LIKE, Perturbation, parse_noise
-from brainslam_ti.stress import DEFAULT_GRID, METRIC_COLUMNS, parse_grid, run_stress
+from brainslam_ti.decoders.oracle import OracleConfig, oracle_decodes, oracle_stream
+from brainslam_ti.decoders.perturb import CNN_LIKE, Perturbation, parse_noise
+from brainslam_ti.benches.stress import DEFAULT_GRID, METRIC_COLUMNS, parse_grid, run_stress
 from lap_session import lap_session
 
 GRID = """
@@ -107,7 +107,7 @@ def test_slam_axes_change_only_what_they_name():
     from dataclasses import replace
 
     from brainslam_ti.slam.config import PRESETS, RatSLAMConfig
-    from brainslam_ti.stress import slam_config
+    from brainslam_ti.benches.stress import slam_config
 
     default = RatSLAMConfig()
     assert slam_config({}) == default
@@ -117,8 +117,8 @@ def test_slam_axes_change_only_what_they_name():
 
 
 def test_bisection_finds_the_grid_break_with_a_third_of_the_runs(tmp_path):
-    from brainslam_ti.stress_report import aggregate, breaks
-    from brainslam_ti.stress_search import run_search
+    from brainslam_ti.benches.stress_report import aggregate, breaks
+    from brainslam_ti.benches.stress_search import run_search
 
     gains = [round(0.02 * i, 2) for i in range(24)]  # one grid step: 2 % speed gain
     grid = f'repeats = 2\n[baseline]\nnoise = "pos=0.03"\n[[sweep]]\nname = "gain"\nspeed_gain = {gains}\nrelax = [false]\n'
@@ -155,8 +155,8 @@ def test_bisection_finds_the_grid_break_with_a_third_of_the_runs(tmp_path):
 
 
 def test_early_stopped_verdict_equals_the_full_repeats_verdict():
-    from brainslam_ti.stress_report import breaks
-    from brainslam_ti.stress_search import verdict
+    from brainslam_ti.benches.stress_report import breaks
+    from brainslam_ti.benches.stress_search import verdict
 
     nan = math.nan
     base = {"final_world_mae_cm": 10.0, "erroneous_links": 2.0, "precision": 0.9}  # limits: 20 cm, 4 links, 0.8
@@ -202,7 +202,7 @@ def test_early_stopped_verdict_equals_the_full_repeats_verdict():
 
 
 def test_pooled_spread_and_its_floors():
-    from brainslam_ti.stress_search import SPREAD_FLOOR, Spread
+    from brainslam_ti.benches.stress_search import SPREAD_FLOOR, Spread
 
     cells = [{"final_world_mae_cm": [10.0, 14.0], "erroneous_links": [0.0, 0.0], "precision": [0.5, 0.9]},
              {"final_world_mae_cm": [20.0, 20.0, math.nan], "erroneous_links": [2.0], "precision": [0.7, 0.7, 0.7]}]
@@ -216,8 +216,8 @@ def test_pooled_spread_and_its_floors():
 
 
 def test_confident_verdicts_stop_early_and_agree_with_the_full_repeats():
-    from brainslam_ti.stress_report import breaks
-    from brainslam_ti.stress_search import Spread, verdict
+    from brainslam_ti.benches.stress_report import breaks
+    from brainslam_ti.benches.stress_search import Spread, verdict
 
     base = {"final_world_mae_cm": 10.0, "erroneous_links": 2.0, "precision": 0.9}  # limits: 20 cm, 4 links, 0.8
     spread = Spread({"final_world_mae_cm": 0.1, "erroneous_links": 0.1, "precision": 0.03})
@@ -246,8 +246,8 @@ def test_confident_verdicts_stop_early_and_agree_with_the_full_repeats():
 
 
 def test_search_lines_cover_both_sides_and_booleans():
-    from brainslam_ti.stress import read_grid
-    from brainslam_ti.stress_search import search_lines
+    from brainslam_ti.benches.stress import read_grid
+    from brainslam_ti.benches.stress_search import search_lines
 
     grid = read_grid('[baseline]\nmatch_distance_m = 0.06\n[[sweep]]\nname = "g"\nspeed_gain = [-0.2, -0.1, 0.1, 0.3]\n'
                      'relax = [true, false]\n[[sweep]]\nname = "m"\nmatch_distance_m = [0.02, 0.1]\n'
@@ -269,7 +269,7 @@ def test_search_lines_cover_both_sides_and_booleans():
     ('[[sweep]\n', "the grid is not valid TOML"),
 ])
 def test_bad_grids_are_refused_by_name(text, message):
-    from brainslam_ti.stress import GridError
+    from brainslam_ti.benches.stress import GridError
 
     with pytest.raises(GridError) as exc:
         parse_grid(text)

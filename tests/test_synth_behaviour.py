@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from brainslam_ti.maze import Maze
+from brainslam_ti.recording.maze import Maze
 from synth.behaviour import CHOICE, FORCED, PAUSE, BehaviourConfig, simulate_behaviour, task_layout
 from synth.tracking import LabLabels, TrackingConfig, dropout_mask, track
 

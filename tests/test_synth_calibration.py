@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from brainslam_ti.session import Session
+from brainslam_ti.recording.session import Session
 from synth.behaviour import BehaviourConfig
 from synth.calibration import BEFORE, calibrated
 from synth.cells import PLACE, CellConfig

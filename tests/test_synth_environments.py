@@ -11,9 +11,9 @@ import json
 import numpy as np
 import pytest
 
-from brainslam_ti.maze import Maze
-from brainslam_ti.ratemaps import population_vector_correlation as pv_correlation
-from brainslam_ti.session import Session
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.decoders.spikes.ratemaps import population_vector_correlation as pv_correlation
+from brainslam_ti.recording.session import Session
 from synth.cells import DIRECTION, PLACE, SPEED, TRAJECTORY, CellConfig
 from synth.generate import main
 

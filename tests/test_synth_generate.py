@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import synth
-from brainslam_ti.maze import Maze
-from brainslam_ti.session import TRUTH_PER_SAMPLE, Session
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.recording.session import TRUTH_PER_SAMPLE, Session
 from synth.behaviour import BehaviourConfig
 from synth.generate import DIFFICULTIES, GeneratorConfig, build_parser, generate_session, main
 

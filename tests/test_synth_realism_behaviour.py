@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from scipy.special import polygamma
 
-from brainslam_ti.maze import Maze
-from brainslam_ti.session import Session
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.recording.session import Session
 from synth.behaviour import CHOICE, PAUSE, BehaviourConfig, simulate_behaviour, task_layout
 from synth.generate import GeneratorConfig, generate_session
 from synth.tracking import TrackingConfig, track

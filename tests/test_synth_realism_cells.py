@@ -1,14 +1,14 @@
 """Non-stationary place-cell physiology (synth/cells.py) measured from the saved session alone, and the rate-map
-tools (brainslam_ti/ratemaps.py) against analytic cases."""
+tools (brainslam_ti/decoders/spikes/ratemaps.py) against analytic cases."""
 
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from brainslam_ti.ratemaps import (bin_edges, pass_counts, pass_fano_factor, population_vector_correlation, rate_maps,
-                                   window_pv_correlation)
-from brainslam_ti.session import Session
+from brainslam_ti.decoders.spikes.ratemaps import (bin_edges, pass_counts, pass_fano_factor, population_vector_correlation, rate_maps,
+                                                   window_pv_correlation)
+from brainslam_ti.recording.session import Session
 from synth.cells import CellConfig, place_cell_spikes
 from synth.generate import GeneratorConfig, SessionPlan, write_session
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.signal import butter, hilbert, sosfiltfilt
 
-from brainslam_ti.session import Session
+from brainslam_ti.recording.session import Session
 from synth.electrode import CHEWING, CLIPPED, DROPOUT, MOVEMENT, ElectrodeConfig
 from synth.generate import GeneratorConfig, write_session
 from synth.lfp import LfpConfig

@@ -1,4 +1,4 @@
-"""A recorded path as the generator's behaviour (synth.recorded, brainslam_ti.trajectory_csv, --trajectory)."""
+"""A recorded path as the generator's behaviour (synth.recorded, brainslam_ti.recording.trajectory_csv, --trajectory)."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import pytest
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 from brainslam_ti.cli import main as cli_main
-from brainslam_ti.maze import Maze
-from brainslam_ti.session import Session
-from brainslam_ti.trajectory_csv import Trajectory, TrajectoryError, read_trajectory_csv, write_trajectory_csv
+from brainslam_ti.recording.maze import Maze
+from brainslam_ti.recording.session import Session
+from brainslam_ti.recording.trajectory_csv import Trajectory, TrajectoryError, read_trajectory_csv, write_trajectory_csv
 from synth.behaviour import PAUSE
 from synth.generate import GeneratorConfig, generate_session
 from synth.generate import main as generate_main

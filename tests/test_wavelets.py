@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from brainslam_ti.wavelets import (
+from brainslam_ti.features.wavelets import (
     band_frequencies,
     chunk_bounds,
     log_power_frames,

@@ -23,11 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from brainslam_ti.atomic import atomic_path
-from brainslam_ti.familiarity import EMBEDDINGS, FamiliarityConfig
-from brainslam_ti.mapping import strict_json
-from brainslam_ti.novel import NovelConfig, map_inputs, novel_inputs
-from brainslam_ti.stress_report import breaks
+from brainslam_ti.runtime.atomic import atomic_path
+from brainslam_ti.decoders.familiarity import EMBEDDINGS, FamiliarityConfig
+from brainslam_ti.pipelines.map import strict_json
+from brainslam_ti.pipelines.novel import NovelConfig, map_inputs, novel_inputs
+from brainslam_ti.benches.stress_report import breaks
 
 COLUMNS = {"paired_cosine": ("aliasing", "paired_cosine_after"),
            "paired_sequence_cosine": ("aliasing", "paired_sequence_cosine"),

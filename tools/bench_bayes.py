@@ -27,11 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from brainslam_ti.bayes import TABLE_ROWS, BayesConfig, decoder_table
-from brainslam_ti.evaluate import format_metrics
-from brainslam_ti.mapping import MapConfig, strict_json, run_map
-from brainslam_ti.neuralynx import import_neuralynx
-from brainslam_ti.session import Session
+from brainslam_ti.decoders.spikes.bayes import TABLE_ROWS, BayesConfig, decoder_table
+from brainslam_ti.evaluation.trajectory import format_metrics
+from brainslam_ti.pipelines.map import MapConfig, strict_json, run_map
+from brainslam_ti.recording.neuralynx import import_neuralynx
+from brainslam_ti.recording.session import Session
 
 #: Decoder rows of the report: decoder table key -> label (the last only on a synthetic session).
 ROWS = {"flat_prior": "flat prior", "flat_prior_time_shifted": "flat prior, time-shifted labels",

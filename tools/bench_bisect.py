@@ -24,8 +24,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 def grid_break(entries, line, found):
     """The full grid's break point along a bisection line: the first of its values (nearest the baseline first)
     whose grid cell, the sweep's other axes at the baseline, breaks; None: it holds over the line."""
-    from brainslam_ti.stress_report import base_for, breaks
-    from brainslam_ti.stress_search import _reference
+    from brainslam_ti.benches.stress_report import base_for, breaks
+    from brainslam_ti.benches.stress_search import _reference
 
     for v in line.values:
         for e in entries:
@@ -42,9 +42,9 @@ def grid_break(entries, line, found):
 def main(argv=None) -> int:
     from bench_scheduler import clean_stream
 
-    from brainslam_ti.stress import DEFAULT_GRID, parse_grid, read_grid, run_stress
-    from brainslam_ti.stress_report import aggregate, baselines
-    from brainslam_ti.stress_search import run_search, search_lines
+    from brainslam_ti.benches.stress import DEFAULT_GRID, parse_grid, read_grid, run_stress
+    from brainslam_ti.benches.stress_report import aggregate, baselines
+    from brainslam_ti.benches.stress_search import run_search, search_lines
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--minutes", type=float, default=2.0, help="stream length (min; 480 steps per minute)")
@@ -79,7 +79,7 @@ def main(argv=None) -> int:
 
 def compare(found, lines, entries, bases, grid_runs, grid_s, bisect_s) -> None:
     """Print each search line's grid and bisection break points and the runs used."""
-    from brainslam_ti.stress_report import format_value
+    from brainslam_ti.benches.stress_report import format_value
 
     agree = total = 0
     for a in found["axes"]:

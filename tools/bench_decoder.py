@@ -20,8 +20,8 @@ import time
 
 import torch
 
-from brainslam_ti.decoder.model import Decoder, ModelConfig, TargetScale
-from brainslam_ti.decoder.train import TrainConfig, losses, make_optimiser, set_threads, total_loss
+from brainslam_ti.decoders.cnn.model import Decoder, ModelConfig, TargetScale
+from brainslam_ti.decoders.cnn.train import TrainConfig, losses, make_optimiser, set_threads, total_loss
 
 SHAPE = (64, 18, 16)
 

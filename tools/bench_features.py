@@ -26,9 +26,9 @@ TARGET_GB = 4.0
 def child(session: str, preset: str) -> None:
     import numpy as np
 
-    from brainslam_ti.features import FeatureConfig, compute_features
-    from brainslam_ti.session import Session
-    from brainslam_ti.wavelets import band_frequencies, morlet_power
+    from brainslam_ti.features.compute import FeatureConfig, compute_features
+    from brainslam_ti.recording.session import Session
+    from brainslam_ti.features.wavelets import band_frequencies, morlet_power
 
     cfg = FeatureConfig.preset(preset)
     t0 = time.perf_counter()

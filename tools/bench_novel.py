@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from brainslam_ti.decoder.train import train_decoder
-from brainslam_ti.familiarity import FamiliarityConfig
-from brainslam_ti.mapping import strict_json
-from brainslam_ti.novel import NovelConfig, map_novel
-from brainslam_ti.odometry import train_odometry
+from brainslam_ti.decoders.cnn.train import train_decoder
+from brainslam_ti.decoders.familiarity import FamiliarityConfig
+from brainslam_ti.pipelines.map import strict_json
+from brainslam_ti.pipelines.novel import NovelConfig, map_novel
+from brainslam_ti.decoders.odometry import train_odometry
 from synth.generate import main as generate
 
 PLUS = {"name": "plus", "nodes": [[0.6, 0.6], [0.6, 0.0], [1.2, 0.6], [0.6, 1.2], [0.0, 0.6]],

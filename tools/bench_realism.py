@@ -10,7 +10,7 @@ at their realism-1 values (with all four pre-scaled to 0 a session equals the re
 Every effect has its own random stream, so the configurations share the cells, the path and the noise.
 
 Per configuration it computes the default (mindmap) features, cached beside the session, and scores the ridge
-baseline on log band power (`brainslam_ti.decoder.metrics.ridge_decoder`) on the test segment (last 20 %):
+baseline on log band power (`brainslam_ti.decoders.table.ridge_decoder`) on the test segment (last 20 %):
 location / direction / speed MAE, with the session's place-map PV correlation (first vs last 5 min) and the
 share of time under chewing or movement artefacts. With --cnn-steps N it also trains the cpu-preset CNN for N
 steps (N / 500 epochs, `brainslam-ti train --epochs`) and decodes the test segment; at 16,000 steps that is about
@@ -37,13 +37,13 @@ os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 from tqdm import tqdm  # noqa: E402
 
-from brainslam_ti.atomic import atomic_path  # noqa: E402
+from brainslam_ti.runtime.atomic import atomic_path  # noqa: E402
 from brainslam_ti.cli import main as cli  # noqa: E402
-from brainslam_ti.decoder.infer import write_json  # noqa: E402
-from brainslam_ti.decoder.metrics import errors, ridge_decoder  # noqa: E402
-from brainslam_ti.features import FeatureConfig, compute_features  # noqa: E402
-from brainslam_ti.ratemaps import window_pv_correlation  # noqa: E402
-from brainslam_ti.session import Session  # noqa: E402
+from brainslam_ti.decoders.cnn.infer import write_json  # noqa: E402
+from brainslam_ti.decoders.table import errors, ridge_decoder  # noqa: E402
+from brainslam_ti.features.compute import FeatureConfig, compute_features  # noqa: E402
+from brainslam_ti.decoders.spikes.ratemaps import window_pv_correlation  # noqa: E402
+from brainslam_ti.recording.session import Session  # noqa: E402
 from synth.cells import place_cell_spikes  # noqa: E402
 from synth.electrode import CHEWING, MOVEMENT  # noqa: E402
 from synth.generate import GeneratorConfig, write_session  # noqa: E402

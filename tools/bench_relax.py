@@ -60,9 +60,9 @@ def bench_relax(nodes, repeats=20):
 def generated_stream(minutes, seed=0, step_s=0.032):
     """Decodes from the generator's behaviour model plus the white error model (3 cm, 2 cm/s, 10 deg) every
     step_s (s): the stream whose per-step cost this benchmark has always measured."""
-    from brainslam_ti.decodes import Decodes
-    from brainslam_ti.maze import Maze
-    from brainslam_ti.perturb import WHITE, perturb
+    from brainslam_ti.decoders.decodes import Decodes
+    from brainslam_ti.recording.maze import Maze
+    from brainslam_ti.decoders.perturb import WHITE, perturb
     from synth.behaviour import BehaviourConfig, simulate_behaviour
 
     maze = Maze.default()
@@ -77,7 +77,7 @@ def generated_stream(minutes, seed=0, step_s=0.032):
 
 def bench_run(cycles, minutes):
     from brainslam_ti.slam import RatSLAM, RatSLAMConfig
-    from brainslam_ti.evaluate import trajectory_scores
+    from brainslam_ti.evaluation.trajectory import trajectory_scores
     from brainslam_ti.slam.synthetic import figure8_walk, noisy_decodes
 
     t, xy, direction, speed = figure8_walk(cycles)

@@ -20,8 +20,8 @@ import numpy as np
 
 
 def clean_stream(minutes: float, seed: int = 0, step_s: float = 0.125):
-    from brainslam_ti.decodes import Decodes
-    from brainslam_ti.maze import Maze
+    from brainslam_ti.decoders.decodes import Decodes
+    from brainslam_ti.recording.maze import Maze
     from synth.behaviour import BehaviourConfig, simulate_behaviour
 
     maze = Maze.default()
@@ -34,8 +34,8 @@ def clean_stream(minutes: float, seed: int = 0, step_s: float = 0.125):
 
 
 def main(argv=None) -> int:
-    from brainslam_ti.cpus import usable_cpus
-    from brainslam_ti.stress import DEFAULT_GRID, parse_grid, run_stress
+    from brainslam_ti.runtime.cpus import usable_cpus
+    from brainslam_ti.benches.stress import DEFAULT_GRID, parse_grid, run_stress
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--minutes", type=float, default=2.0, help="stream length (min; 480 steps per minute)")

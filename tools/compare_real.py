@@ -26,12 +26,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from brainslam_ti.atomic import atomic_path  # noqa: E402
-from brainslam_ti.bayes import BayesConfig, GraphBins, fit_rate_maps, graph_bins, position_labels, session_spikes  # noqa: E402
-from brainslam_ti.maze import Maze  # noqa: E402
-from brainslam_ti.neuralynx import read_folder, to_session  # noqa: E402
-from brainslam_ti.ratemaps import pass_fano_factor, place_fields, population_vector_correlation  # noqa: E402
-from brainslam_ti.session import Session, Units  # noqa: E402
+from brainslam_ti.runtime.atomic import atomic_path  # noqa: E402
+from brainslam_ti.decoders.spikes.bayes import BayesConfig, GraphBins, fit_rate_maps, graph_bins, position_labels, session_spikes  # noqa: E402
+from brainslam_ti.recording.maze import Maze  # noqa: E402
+from brainslam_ti.recording.neuralynx import read_folder, to_session  # noqa: E402
+from brainslam_ti.decoders.spikes.ratemaps import pass_fano_factor, place_fields, population_vector_correlation  # noqa: E402
+from brainslam_ti.recording.session import Session, Units  # noqa: E402
 from synth.behaviour import CHOICE, FORCED, task_layout  # noqa: E402
 from synth.cells import KIND_NAMES, CellConfig  # noqa: E402
 from synth.generate import GeneratorConfig, _parse_tetrodes, write_session  # noqa: E402

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from brainslam_ti.familiarity import unit_rows
-from brainslam_ti.novel import NovelConfig, NovelInputs, map_inputs, novel_inputs
+from brainslam_ti.decoders.familiarity import unit_rows
+from brainslam_ti.pipelines.novel import NovelConfig, NovelInputs, map_inputs, novel_inputs
 from brainslam_ti.slam.viewcells import VectorMatch
 
 #: Direction offset (rad) added to the true direction in the oracle rows: any constant works.

@@ -34,9 +34,9 @@ from scipy.ndimage import gaussian_filter1d
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from brainslam_ti.atomic import atomic_path  # noqa: E402
-from brainslam_ti.maze import Maze, travel_direction_speed  # noqa: E402
-from brainslam_ti.neuralynx import read_folder, to_session  # noqa: E402
+from brainslam_ti.runtime.atomic import atomic_path  # noqa: E402
+from brainslam_ti.recording.maze import Maze, travel_direction_speed  # noqa: E402
+from brainslam_ti.recording.neuralynx import read_folder, to_session  # noqa: E402
 
 RDP_TOLERANCE_M = 0.02
 RUN_SPEED_M_S = 0.05

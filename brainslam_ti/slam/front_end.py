@@ -21,7 +21,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from scipy.signal import lfilter
 
-from ..decodes import Decodes
+from ..decoders.decodes import Decodes
 from .config import RatSLAMConfig
 
 

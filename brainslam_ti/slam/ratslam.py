@@ -23,8 +23,8 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 from tqdm import tqdm
 
-from ..atomic import atomic_path
-from ..decodes import Decodes
+from ..runtime.atomic import atomic_path
+from ..decoders.decodes import Decodes
 from .config import RatSLAMConfig
 from .experience_map import ExperienceMap, wrap_angle
 from .front_end import front_end

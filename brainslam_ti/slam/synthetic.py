@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..decodes import Decodes
+from ..decoders.decodes import Decodes
 
 FIGURE8_NODES = np.array([(0, 0), (0.65, 0), (1.3, 0), (0, 1.7), (0.65, 1.7), (1.3, 1.7)])
 FIGURE8_ROUTE = (1, 4, 3, 0, 1, 4, 5, 2)  # up the stem, left loop, up the stem, right loop

@@ -1,0 +1,93 @@
+"""The decode stream handed from a decoder (CNN, oracle, perturbation) to the SLAM back end."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..runtime.atomic import atomic_path
+
+#: CSV columns (units: s, m, m, m/s, rad; ref_* empty when absent).
+CSV_COLUMNS = ("t", "x", "y", "speed", "direction", "ref_x", "ref_y", "ref_speed", "ref_direction")
+
+
+@dataclass
+class Decodes:
+    """One decode per SLAM step, all arrays of shape (N,).
+
+    t: window-end time (s); x, y: decoded position (m); speed: decoded speed (m/s);
+    direction: decoded travel direction (rad, 0 = +x, counter-clockwise).
+    ref_*: the reference (ground truth or projected tracking) at the same times, or None.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    speed: np.ndarray
+    direction: np.ndarray
+    ref_x: np.ndarray | None = None
+    ref_y: np.ndarray | None = None
+    ref_speed: np.ndarray | None = None
+    ref_direction: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        n = len(self.t)
+        for name in ("x", "y", "speed", "direction", "ref_x", "ref_y", "ref_speed", "ref_direction"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            value = np.asarray(value, dtype=np.float64)
+            if value.shape != (n,):
+                raise ValueError(f"Decodes.{name} has shape {value.shape}, expected ({n},) like Decodes.t")
+            setattr(self, name, value)
+        self.t = np.asarray(self.t, dtype=np.float64)
+        for name in ("t", "x", "y", "speed", "direction"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise ValueError(f"Decodes.{name} contains NaN or inf")
+        if n > 1 and np.any(np.diff(self.t) <= 0):
+            raise ValueError("Decodes.t must be strictly increasing")
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    @property
+    def has_reference(self) -> bool:
+        return self.ref_x is not None and self.ref_y is not None
+
+    def slice(self, start: int, stop: int) -> "Decodes":
+        """The steps [start, stop) as a new Decodes."""
+        sl = slice(start, stop)
+        return Decodes(**{k: (None if v is None else v[sl]) for k, v in self.__dict__.items()})
+
+    def to_csv(self, path: str | Path) -> Path:
+        """Write one row per step (columns CSV_COLUMNS; SI units) atomically."""
+        path = Path(path)
+        cols = [getattr(self, c) for c in CSV_COLUMNS]
+        present = [c is not None for c in cols]
+        table = np.column_stack([c if c is not None else np.full(len(self), np.nan) for c in cols])
+        with atomic_path(path) as tmp, open(tmp, "w") as f:
+            f.write(",".join(CSV_COLUMNS) + "\n")
+            for row in table:
+                f.write(",".join(f"{v:.6f}" if p else "" for v, p in zip(row, present)) + "\n")
+        return path
+
+    @classmethod
+    def from_csv(cls, path: str | Path) -> "Decodes":
+        """Read a file written by `to_csv` (or any CSV with at least t, x, y, speed, direction columns)."""
+        path = Path(path)
+        with open(path) as f:
+            header = f.readline().strip().split(",")
+        missing = [c for c in CSV_COLUMNS[:5] if c not in header]
+        if missing:
+            raise ValueError(f"{path}: decodes CSV lacks column(s) {missing}")
+        table = np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2)
+        if table.shape[1] != len(header):
+            raise ValueError(f"{path}: rows have {table.shape[1]} fields, header has {len(header)}")
+        cols = {}
+        for name in CSV_COLUMNS:
+            if name in header:
+                col = table[:, header.index(name)]
+                cols[name] = None if name.startswith("ref_") and np.isnan(col).all() else col
+        return cls(**cols)

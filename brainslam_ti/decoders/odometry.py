@@ -1,0 +1,143 @@
+"""Odometry that transfers to another environment: speed and travel direction decoded from the cortical
+channels only.
+
+Place cells (HPC) remap between environments, and a decoder free to use them learns the direction from the
+place (in a maze the direction of travel follows from where the rat is), which means nothing in a new maze.
+Speed and direction cells (PFC, PC) keep their tuning (the direction cells rotate together by one angle), so
+a model that sees only their channels decodes B's speed, and B's direction up to one constant offset, which
+RatSLAM's relative rotation ignores. The model: ridge regression from the normalised log band power of those
+channels, averaged over `blocks` consecutive blocks of `block_frames` frames at each window's end, to speed
+(m/s) and the direction's (cos, sin); the regularisation is chosen on the trailing 10 % of A's training windows.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..runtime.atomic import atomic_path
+from ..features.compute import Features, split_tail
+
+#: Ridge penalties tried (times the number of rows).
+ALPHAS = np.logspace(-4, 2, 13)
+
+
+@dataclass(frozen=True)
+class OdometryConfig:
+    """regions: the channel regions used (default pfc and pc: the speed and direction cells); block_frames,
+    blocks: the band power averaged over `blocks` blocks of block_frames frames back from the window's end
+    (default 2 blocks of 4 frames: the last 1 s at 0.125 s frames)."""
+
+    regions: tuple[str, ...] = ("pfc", "pc")
+    block_frames: int = 4
+    blocks: int = 2
+
+
+@dataclass
+class OdometryModel:
+    """channels: (C',) names of the channels used; mean, sd: (P,) input standardisation; weights (P, 3) and
+    offset (3,): speed (m/s), cos and sin of the direction; config: how the inputs were made."""
+
+    channels: list[str]
+    mean: np.ndarray
+    sd: np.ndarray
+    weights: np.ndarray
+    offset: np.ndarray
+    config: OdometryConfig
+
+    def save(self, path: str | Path) -> Path:
+        """Write to an .npz file (atomically); plain arrays and JSON, no pickle."""
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, mean=self.mean, sd=self.sd, weights=self.weights, offset=self.offset,
+                     meta=np.array(json.dumps({"channels": self.channels, "config": asdict(self.config)})))
+        return Path(path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "OdometryModel":
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            cfg = meta["config"]
+            return cls(meta["channels"], z["mean"], z["sd"], z["weights"], z["offset"],
+                       OdometryConfig(tuple(cfg["regions"]), cfg["block_frames"], cfg["blocks"]))
+
+    def predict(self, features: Features) -> dict[str, np.ndarray]:
+        """speed (m/s, >= 0) and direction (rad in [0, 2 pi)), (N,) each, for every window of features."""
+        x = (odometry_inputs(features, self.channels, self.config) - self.mean) / self.sd
+        y = x @ self.weights + self.offset
+        return {"speed": np.maximum(y[:, 0], 0.0), "direction": np.mod(np.arctan2(y[:, 2], y[:, 1]), 2 * np.pi)}
+
+
+def region_channels(channel_names: list[str], regions: list[str], wanted: tuple[str, ...]) -> list[str]:
+    """The channel names whose region is one of `wanted`."""
+    return [c for c, r in zip(channel_names, regions) if r in wanted]
+
+
+def odometry_inputs(features: Features, channels: list[str], cfg: OdometryConfig) -> np.ndarray:
+    """(N, blocks * F * C') normalised log power of the named channels averaged over each block back from
+    every window's end."""
+    cols = [features.channel_names.index(c) for c in channels]
+    last = features.window_start + features.config.window_frames
+    parts = []
+    for b in range(cfg.blocks):
+        acc = np.zeros((len(features), len(features.freqs), len(cols)), dtype=np.float64)
+        for k in range(cfg.block_frames):
+            rows = np.clip(last - 1 - b * cfg.block_frames - k, 0, None)
+            acc += features.normalise(features.frames[rows])[:, :, cols]
+        parts.append((acc / cfg.block_frames).reshape(len(features), -1))
+    return np.concatenate(parts, axis=1)
+
+
+def fit_odometry(features: Features, regions: list[str], cfg: OdometryConfig = OdometryConfig()) -> OdometryModel:
+    """Fit on the moving training windows of a session with labels (session A); regions: each channel's region."""
+    channels = region_channels(features.channel_names, regions, cfg.regions)
+    if not channels:
+        raise ValueError(f"no channel of the regions {cfg.regions} in this session")
+    lab = features.labels
+    train = features.train_idx[features.moving[features.train_idx]]
+    head, tail = split_tail(features, train, 0.1)
+    if len(head) < 10 or len(tail) < 10:
+        raise ValueError("too few moving training windows to fit the odometry model")
+    x_all = odometry_inputs(features, channels, cfg)
+    x = x_all[train]
+    y = np.column_stack([lab.speed[train], np.cos(lab.direction[train]), np.sin(lab.direction[train])])
+    mean, sd = x.mean(axis=0), x.std(axis=0) + 1e-9
+    x = (x - mean) / sd
+    fit, val = np.isin(train, head), np.isin(train, tail)
+    y_fit_mean = y[fit].mean(axis=0)
+    errors = []
+    for a in ALPHAS:
+        w = np.linalg.solve(x[fit].T @ x[fit] + a * fit.sum() * np.eye(x.shape[1]), x[fit].T @ (y[fit] - y_fit_mean))
+        errors.append(((x[val] @ w + y_fit_mean - y[val]) ** 2).mean(axis=0))
+    best = np.argmin(np.array(errors), axis=0)
+    offset = y.mean(axis=0)
+    weights = np.column_stack([
+        np.linalg.solve(x.T @ x + ALPHAS[best[k]] * len(x) * np.eye(x.shape[1]), x.T @ (y[:, k] - offset[k]))
+        for k in range(3)])
+    return OdometryModel(channels, mean, sd, weights, offset, cfg)
+
+
+def train_odometry(session_path: str | Path, out_path: str | Path, model_path: str | Path | None = None,
+                   cfg: OdometryConfig = OdometryConfig(), progress: bool = True) -> OdometryModel:
+    """`brainslam-ti train-odometry`: fit the model on a session with labels and save it. With model_path (a
+    CNN checkpoint), the features use that checkpoint's parameters and normalisation, so one normalisation
+    serves both models on a later session."""
+    from ..features.compute import FeatureConfig, compute_features
+    from ..recording.session import Session
+
+    config = None
+    if model_path is not None:
+        from .cnn.checkpoint import load_checkpoint, normalisation
+
+        ckpt = load_checkpoint(model_path)
+        config = FeatureConfig.from_dict(ckpt["fingerprint"]["config"])
+    features = compute_features(session_path, config, cache=True, progress=progress)
+    if model_path is not None:
+        features = features.with_stats(*normalisation(ckpt))
+    with Session.load(session_path, validate_values=False) as session:
+        regions = list(session.regions)
+    model = fit_odometry(features, regions, cfg)
+    model.save(out_path)
+    return model

@@ -1,0 +1,1 @@
+"""The Bayesian spike decoder on the linearised maze and the rate maps it is built on."""

@@ -1,0 +1,177 @@
+"""The decoder table (paper Table 1): location / direction / speed MAE beside a baseline and a control on the
+same windows.
+
+Baseline: a ridge-regression decoder on log band power (each window's normalised log power averaged over
+four equal time blocks, one weight per block, band and channel). Control (when run, see
+`brainslam_ti.decoders.control`): the CNN trained the same way on time-shifted training labels. Direction
+errors count only windows whose reference speed is at least `min_speed` (the direction is undefined at rest).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .decodes import Decodes
+from ..features.compute import Features, split_tail
+from ..recording.maze import DIRECTION_NAMES, direction_class
+
+#: Location / direction / speed MAE the paper reports for its three rats (cm, deg, cm/s).
+PAPER_RESULTS = {"location_mae_cm": (2.188, 1.641, 1.849), "direction_mae_deg": (7.816, 6.997, 12.354), "speed_mae_cm_s": (0.486, 0.316, 1.487)}
+RIDGE_BLOCKS = 4
+_RIDGE_ALPHAS = np.logspace(-3, 3, 13)
+_RIDGE_MAX_TRAIN = 20_000
+_BATCH = 512
+
+
+def angle_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """|a - b| wrapped to [0, pi] (rad)."""
+    return np.abs(np.angle(np.exp(1j * (np.asarray(a) - np.asarray(b)))))
+
+
+def moving_classes(direction: np.ndarray, moving: np.ndarray) -> np.ndarray:
+    """(N,) int8 cardinal class of each direction where `moving`, -1 elsewhere (see maze.direction_class)."""
+    out = np.full(len(direction), -1, dtype=np.int8)
+    out[moving] = direction_class(direction[moving])
+    return out
+
+
+def errors(decodes: Decodes, min_speed: float = 0.05) -> dict:
+    """MAEs of a decode stream against its reference, over steps whose reference is finite.
+
+    location_mae_cm (mean Euclidean distance), location_median_cm, direction_mae_deg (moving steps only),
+    direction_mae_deg_by_class (per reference cardinal class), speed_mae_cm_s, n_scored, n_moving.
+    """
+    if not decodes.has_reference or decodes.ref_speed is None or decodes.ref_direction is None:
+        raise ValueError("the decodes carry no reference to score against")
+    ok = np.isfinite(decodes.ref_x) & np.isfinite(decodes.ref_y) & np.isfinite(decodes.ref_speed) & np.isfinite(decodes.ref_direction)
+    if not ok.any():
+        raise ValueError("no decode has a finite reference")
+    dist = np.hypot(decodes.x - decodes.ref_x, decodes.y - decodes.ref_y)[ok]
+    moving = ok & (np.nan_to_num(decodes.ref_speed) >= min_speed)
+    derr = np.degrees(angle_error(decodes.direction, decodes.ref_direction))
+    classes = moving_classes(decodes.ref_direction, moving)
+    by_class = {name: (float(derr[classes == k].mean()) if np.any(classes == k) else None) for k, name in enumerate(DIRECTION_NAMES)}
+    return {
+        "location_mae_cm": float(100 * dist.mean()),
+        "location_median_cm": float(100 * np.median(dist)),
+        "direction_mae_deg": float(derr[moving].mean()) if moving.any() else None,
+        "direction_mae_deg_by_class": by_class,
+        "speed_mae_cm_s": float(100 * np.abs(decodes.speed - decodes.ref_speed)[ok].mean()),
+        "n_scored": int(ok.sum()),
+        "n_moving": int(moving.sum()),
+    }
+
+
+def band_power_summary(features: Features, idx: np.ndarray, blocks: int = RIDGE_BLOCKS) -> np.ndarray:
+    """(len(idx), blocks * F * C) float64: normalised log power of each window averaged over `blocks` time blocks."""
+    t = features.config.window_frames
+    blocks = min(blocks, t)
+    edges = np.linspace(0, t, blocks + 1).round().astype(int)
+    out = []
+    for start in range(0, len(idx), _BATCH):
+        w = features.windows(idx[start : start + _BATCH])
+        out.append(np.concatenate([w[:, a:b].mean(axis=1).reshape(len(w), -1) for a, b in zip(edges[:-1], edges[1:])], axis=1))
+    return np.concatenate(out).astype(np.float64)
+
+
+def _ridge_solutions(x: np.ndarray, y: np.ndarray, alphas: np.ndarray) -> np.ndarray:
+    """Ridge weights for every alpha (scaled by the number of rows): (len(alphas), p, k)."""
+    evals, evecs = np.linalg.eigh(x.T @ x)
+    xty = evecs.T @ (x.T @ y)
+    return np.stack([evecs @ (xty / (evals + a * len(x))[:, None]) for a in alphas])
+
+
+def _ridge_targets(features: Features, idx: np.ndarray) -> np.ndarray:
+    lab = features.labels
+    return np.column_stack([lab.x[idx], lab.y[idx], lab.speed[idx], np.cos(lab.direction[idx]), np.sin(lab.direction[idx])])
+
+
+def ridge_decoder(features: Features, eval_idx: np.ndarray) -> Decodes:
+    """Ridge regression from block-averaged log band power to (x, y, speed, cos, sin) of the direction.
+
+    Fitted on the session's training windows with valid labels (at most 20 000, evenly spaced); the
+    regularisation of each output is chosen on the trailing 10 % of them (fitted on the earlier windows that
+    share no LFP with those, `split_tail`), then refitted on all.
+    """
+    train = features.train_idx[features.labels.valid[features.train_idx]]
+    if len(train) > _RIDGE_MAX_TRAIN:
+        train = train[np.linspace(0, len(train) - 1, _RIDGE_MAX_TRAIN).round().astype(np.int64)]
+    x = band_power_summary(features, train)
+    y = _ridge_targets(features, train)
+    head, tail = split_tail(features, train, 0.1)
+    if len(head) == 0 or len(tail) == 0:
+        raise ValueError("too few training windows to choose the ridge regularisation")
+    mean, sd = x.mean(axis=0), x.std(axis=0) + 1e-9
+    x = (x - mean) / sd
+    ymean = y.mean(axis=0)
+    fit, val = slice(0, len(head)), slice(len(x) - len(tail), None)  # head is a prefix of train, tail a suffix
+    w = _ridge_solutions(x[fit], y[fit] - y[fit].mean(axis=0), _RIDGE_ALPHAS)
+    val_err = ((x[val] @ w + y[fit].mean(axis=0) - y[val]) ** 2).mean(axis=1)  # (alphas, k)
+    best = np.argmin(val_err, axis=0)
+    w_all = _ridge_solutions(x, y - ymean, _RIDGE_ALPHAS)
+    weights = w_all[best, :, np.arange(y.shape[1])].T  # (p, k)
+    pred = ((band_power_summary(features, eval_idx) - mean) / sd) @ weights + ymean
+    lab = features.labels
+    return Decodes(
+        t=features.t[eval_idx],
+        x=pred[:, 0],
+        y=pred[:, 1],
+        speed=np.maximum(pred[:, 2], 0.0),
+        direction=np.mod(np.arctan2(pred[:, 4], pred[:, 3]), 2 * np.pi),
+        ref_x=lab.x[eval_idx],
+        ref_y=lab.y[eval_idx],
+        ref_speed=lab.speed[eval_idx],
+        ref_direction=lab.direction[eval_idx],
+    )
+
+
+def against_truth(decodes: Decodes, features: Features, idx: np.ndarray) -> Decodes | None:
+    """The same decodes with the synthetic ground truth as reference, or None without truth."""
+    if not features.truth:
+        return None
+    tr = features.truth
+    return Decodes(
+        t=decodes.t, x=decodes.x, y=decodes.y, speed=decodes.speed, direction=decodes.direction,
+        ref_x=tr["x"][idx], ref_y=tr["y"][idx], ref_speed=tr["speed"][idx], ref_direction=tr["direction"][idx],
+    )
+
+
+def decoder_table(decodes: Decodes, features: Features | None = None, idx: np.ndarray | None = None, control: Decodes | None = None) -> dict:
+    """The decoder table (JSON-able): 'cnn' errors; with the features and window indices of the decodes the
+    'ridge' baseline on the same windows and 'cnn_vs_truth' on synthetic sessions; with `control` (decodes of
+    the same steps by the time-shifted-label control) a 'time_shifted' row."""
+    min_speed = features.config.min_speed_mps if features is not None else 0.05
+    table: dict = {"n_windows": len(decodes), "min_speed_for_direction_mps": min_speed, "cnn": errors(decodes, min_speed)}
+    if features is not None and idx is not None:
+        if len(idx) != len(decodes):
+            raise ValueError(f"{len(idx)} window indices for {len(decodes)} decodes")
+        table["ridge"] = errors(ridge_decoder(features, idx), min_speed)
+        truth = against_truth(decodes, features, idx)
+        if truth is not None:
+            table["cnn_vs_truth"] = errors(truth, min_speed)
+    if control is not None:
+        if not np.array_equal(control.t, decodes.t):
+            raise ValueError("the control's decodes are not at the times of the decodes")
+        table["time_shifted"] = errors(control, min_speed)
+    table["paper"] = {k: list(v) for k, v in PAPER_RESULTS.items()}
+    return table
+
+
+def format_table(table: dict) -> str:
+    """The table as aligned text (cm, deg, cm/s)."""
+    rows = [("CNN", "cnn"), ("ridge on log band power", "ridge"), ("time-shifted labels", "time_shifted"), ("CNN vs ground truth", "cnn_vs_truth")]
+
+    def cell(v: float | None) -> str:
+        return "-" if v is None else f"{v:.2f}"
+
+    lines = [f"{'':<26}{'location MAE cm':>16}{'direction MAE deg':>19}{'speed MAE cm/s':>16}{'windows':>9}"]
+    for label, key in rows:
+        if key in table:
+            r = table[key]
+            lines.append(f"{label:<26}{cell(r['location_mae_cm']):>16}{cell(r['direction_mae_deg']):>19}{cell(r['speed_mae_cm_s']):>16}{r['n_scored']:>9}")
+    p = table["paper"]
+    lines.append(
+        f"{'paper (3 rats)':<26}{min(p['location_mae_cm']):>7.2f} - {max(p['location_mae_cm']):<6.2f}"
+        f"{min(p['direction_mae_deg']):>10.1f} - {max(p['direction_mae_deg']):<6.1f}{min(p['speed_mae_cm_s']):>7.2f} - {max(p['speed_mae_cm_s']):<6.2f}"
+    )
+    return "\n".join(lines)

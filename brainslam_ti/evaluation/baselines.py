@@ -1,0 +1,158 @@
+"""Trajectory baselines that get exactly the SLAM's inputs: the decode stream (t, x, y, speed, direction).
+
+A Kalman filter on the decoded positions, with the decoded velocity (speed along direction) as its control
+input, is the causal baseline for the online SLAM pose; its Rauch-Tung-Striebel smoother is the offline
+baseline for the final map. Per axis, independently and with the same parameters:
+  predict   x[i] = x[i-1] + dt[i] * v[i] + w,   w ~ N(0, (vel_sd_mps * dt[i])^2)   (v: decoded velocity)
+  measure   z[i] = x[i] + e,                    e ~ N(0, pos_sd_m^2)                 (z: decoded position)
+with dt[i] = t[i] - t[i-1] and x[0] = z[0]. By default the ratio of the two noise levels is set so that the
+filter's steady-state gain per step is 1 - exp(-dt / time_constant_s), the time constant of the SLAM front end's
+own position fusion (`RatSLAMConfig.position_fusion_s`, 1 s), so the baselines get the tuning the SLAM got; the
+overall scale (reported, not needed for the estimate) is the maximum-likelihood one. With time_constant_s =
+None both levels are fitted by maximum likelihood of the innovations (label-free), which on decodes with
+time-correlated errors (a CNN's 8-s windows) picks a tiny position noise and so hardly filters at all. Stray
+decodes are gated as the SLAM front end gates them (`RatSLAMConfig.outlier_gate_m`, `outlier_window_s`): a
+decode further than `gate_m` from the prediction is not used, unless the decodes before it have already been
+skipped for half of `gate_window_s`, so a stray run shorter than that is ignored while a filter that has lost
+the rat takes the decodes again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..decoders.decodes import Decodes
+
+#: Candidate noise levels of the maximum-likelihood fit: position s.d. (m) and velocity s.d. (m/s).
+POS_SD_GRID_M = np.geomspace(0.003, 0.5, 16)
+VEL_SD_GRID_MPS = np.geomspace(0.003, 1.0, 16)
+
+
+@dataclass(frozen=True)
+class KalmanConfig:
+    """time_constant_s: fixes the noise ratio by the steady-state gain 1 - exp(-dt / time_constant_s) (s; None:
+    fit both levels); pos_sd_m: s.d. of a decoded position per axis (m; with a time constant it sets the scale,
+    None: fitted); vel_sd_mps: s.d. of the decoded velocity per axis (m/s), white from step to step (with a time
+    constant it follows from the ratio); both given: used as they are. gate_m (m): decodes further than this
+    from the prediction are skipped (0: every decode is used), at most half of gate_window_s (s) in a row."""
+
+    time_constant_s: float | None = 1.0
+    pos_sd_m: float | None = None
+    vel_sd_mps: float | None = None
+    gate_m: float = 0.25
+    gate_window_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("pos_sd_m", "vel_sd_mps"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"KalmanConfig.{name} must be > 0 or None, got {value!r}")
+        if self.time_constant_s is not None and not self.time_constant_s > 0:
+            raise ValueError(f"KalmanConfig.time_constant_s must be > 0 or None, got {self.time_constant_s!r}")
+        if not (self.gate_m >= 0 and self.gate_window_s >= 0):
+            raise ValueError(f"KalmanConfig.gate_m and gate_window_s must be >= 0, got {self.gate_m!r} and {self.gate_window_s!r}")
+
+
+@dataclass
+class KalmanTracks:
+    """filtered (N, 2) m: the causal estimate at each step; smoothed (N, 2) m: the RTS estimate from the
+    whole stream; pos_sd_m, vel_sd_mps: the noise levels used; rejected: decodes skipped by the gate."""
+
+    filtered: np.ndarray
+    smoothed: np.ndarray
+    pos_sd_m: float
+    vel_sd_mps: float
+    rejected: int
+
+
+def _inputs(decodes: Decodes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Measurements z (N, 2) m, control displacements u (N, 2) m (dt * decoded velocity; u[0] = 0) and dt (N,) s."""
+    dt = np.diff(decodes.t, prepend=decodes.t[0])
+    u = (decodes.speed * dt)[:, None] * np.column_stack([np.cos(decodes.direction), np.sin(decodes.direction)])
+    return np.column_stack([decodes.x, decodes.y]), u, dt
+
+
+def innovation_nll(decodes: Decodes, pos_sd_m: np.ndarray, vel_sd_mps: np.ndarray) -> np.ndarray:
+    """Negative log likelihood (up to a constant) of the decoded positions under the filter's model, for each
+    pair of noise levels: pos_sd_m and vel_sd_mps are arrays of one shape (G,), the result has that shape."""
+    z, u, dt = _inputs(decodes)
+    r = np.asarray(pos_sd_m, dtype=np.float64) ** 2
+    q = np.asarray(vel_sd_mps, dtype=np.float64) ** 2
+    x = np.repeat(z[:1], len(r), axis=0)  # (G, 2)
+    p = r.copy()
+    nll = np.zeros(len(r))
+    for i in range(1, len(z)):
+        x = x + u[i]
+        p = p + q * dt[i] ** 2
+        s = p + r
+        e = z[i] - x
+        nll += 2.0 * np.log(s) + np.sum(e * e, axis=1) / s
+        k = p / s
+        x = x + k[:, None] * e
+        p = (1.0 - k) * p
+    return nll
+
+
+def fit_noise(decodes: Decodes, cfg: KalmanConfig = KalmanConfig()) -> tuple[float, float]:
+    """(pos_sd_m, vel_sd_mps): the configured values; unless both are given, either the levels whose ratio gives
+    the steady-state gain of cfg.time_constant_s, scaled to maximum likelihood, or (time constant None) each
+    None replaced by the maximum-likelihood one on the grids POS_SD_GRID_M x VEL_SD_GRID_MPS."""
+    if cfg.pos_sd_m is not None and cfg.vel_sd_mps is not None:
+        return cfg.pos_sd_m, cfg.vel_sd_mps
+    if cfg.time_constant_s is not None:
+        dt = float(np.median(np.diff(decodes.t)))
+        gain = -np.expm1(-dt / cfg.time_constant_s)
+        ratio = np.sqrt(gain * gain / (1.0 - gain)) / dt  # vel_sd / pos_sd: (vel_sd dt)^2 = gain^2 / (1 - gain) pos_sd^2
+        scales = POS_SD_GRID_M if cfg.pos_sd_m is None else np.array([cfg.pos_sd_m])
+        best = int(np.argmin(innovation_nll(decodes, scales, ratio * scales)))
+        return float(scales[best]), float(ratio * scales[best])
+    pos = np.array([cfg.pos_sd_m]) if cfg.pos_sd_m is not None else POS_SD_GRID_M
+    vel = np.array([cfg.vel_sd_mps]) if cfg.vel_sd_mps is not None else VEL_SD_GRID_MPS
+    pp, vv = np.meshgrid(pos, vel, indexing="ij")
+    best = int(np.argmin(innovation_nll(decodes, pp.ravel(), vv.ravel())))
+    return float(pp.ravel()[best]), float(vv.ravel()[best])
+
+
+def kalman_tracks(decodes: Decodes, cfg: KalmanConfig = KalmanConfig()) -> KalmanTracks:
+    """The causal filter and its RTS smoother over the whole stream (see the module doc)."""
+    if len(decodes) < 2:
+        raise ValueError("the Kalman baselines need at least two decodes")
+    pos_sd, vel_sd = fit_noise(decodes, cfg)
+    z, u, dt = _inputs(decodes)
+    n = len(z)
+    r, q = pos_sd**2, vel_sd**2 * dt**2
+    filtered = np.empty((n, 2))
+    p_filt = np.empty(n)
+    p_pred = np.empty(n)
+    filtered[0], p_filt[0], p_pred[0] = z[0], r, r
+    max_skip = max(int(round(cfg.gate_window_s / (2.0 * float(np.median(dt[1:]))))), 1)
+    rejected = run = 0
+    for i in range(1, n):
+        x = filtered[i - 1] + u[i]
+        p = p_filt[i - 1] + q[i]
+        p_pred[i] = p
+        e = z[i] - x
+        if cfg.gate_m > 0 and float(e @ e) > cfg.gate_m**2 and run < max_skip:
+            filtered[i], p_filt[i] = x, p
+            rejected += 1
+            run += 1
+            continue
+        run = 0
+        k = p / (p + r)
+        filtered[i], p_filt[i] = x + k * e, (1.0 - k) * p
+    smoothed = filtered.copy()
+    for i in range(n - 2, -1, -1):
+        c = p_filt[i] / p_pred[i + 1]
+        smoothed[i] = filtered[i] + c * (smoothed[i + 1] - filtered[i] - u[i + 1])
+    return KalmanTracks(filtered, smoothed, pos_sd, vel_sd, rejected)
+
+
+def baseline_trajectories(decodes: Decodes, front_xy: np.ndarray, cfg: KalmanConfig = KalmanConfig()) -> tuple[dict[str, np.ndarray], KalmanTracks]:
+    """The baseline trajectories (N, 2) m of a decode stream, by name: 'decoded' (the raw decodes),
+    'kalman_filter' (causal), 'front_end' (front_xy, the SLAM's own causal front end, as given) and
+    'rts_smoother' (offline); and the Kalman fit they came from."""
+    tracks = kalman_tracks(decodes, cfg)
+    return {"decoded": np.column_stack([decodes.x, decodes.y]), "kalman_filter": tracks.filtered,
+            "front_end": np.asarray(front_xy, dtype=np.float64), "rts_smoother": tracks.smoothed}, tracks

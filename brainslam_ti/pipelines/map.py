@@ -1,0 +1,242 @@
+"""`brainslam-ti map`: session -> decodes -> RatSLAM (every mode) -> metrics, maps and report in one folder.
+
+Nothing is half-written in the output folder: every file is produced in a staging folder beside it and moved in
+only when the whole run has succeeded.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..decoders.spikes.bayes import BayesConfig
+from ..decoders.decodes import Decodes
+from ..evaluation.trajectory import Alignment, EvalConfig, score_run
+from ..outputs.export import write_map_exports
+from ..recording.maze import Maze
+from ..decoders.oracle import OracleConfig, oracle_stream
+from ..decoders.perturb import format_noise
+from ..outputs.render import render_map, render_report
+from ..recording.session import Session
+from ..slam.config import PRESETS as MODES
+from ..slam.ratslam import RatSLAM, SlamResult
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """decoder: 'cnn', 'oracle' or 'bayes' (spikes); oracle: the oracle's step, error model and seed (default: cnn-like noise at the
+    CNN's 0.125 s step); segment: 'test' (the last 1 - train_fraction, for either decoder, so both are
+    scored on the same stretch) or 'all' (slow for the no_loop_closure ablation on long sessions: with priors
+    on and a node per step, every step relaxes the whole graph); mode: the SLAM mode drawn in map.png (a name of `MODES`); preset: CNN preset;
+    model: a trained model to use instead of training one; slam: overrides for every mode's RatSLAMConfig;
+    device: torch device of the CNN's training and decoding (`brainslam_ti.decoders.cnn.device.DEVICES`); bayes: the
+    spike decoder's parameters (decoder 'bayes': rate maps from the first bayes.train_fraction, no LFP needed)."""
+
+    decoder: str = "cnn"
+    oracle: OracleConfig = OracleConfig()
+    segment: str = "test"
+    mode: str = "full"
+    preset: str = "cpu"
+    epochs: int | None = None
+    train_minutes: float | None = None
+    model: Path | None = None
+    train_fraction: float = 0.8
+    slam: dict = field(default_factory=dict)
+    evaluation: EvalConfig = EvalConfig()
+    device: str = "cpu"
+    bayes: BayesConfig = BayesConfig()
+
+    def __post_init__(self) -> None:
+        if self.decoder not in ("cnn", "oracle", "bayes"):
+            raise ValueError(f"decoder must be 'cnn', 'oracle' or 'bayes', got {self.decoder!r}")
+        if self.segment not in ("test", "all"):
+            raise ValueError(f"segment must be 'test' or 'all', got {self.segment!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+
+
+def get_decodes(session_path: Path, session: Session, cfg: MapConfig, out_dir: Path, stage: Path, progress: bool) -> tuple[Decodes, dict]:
+    """The decode stream for SLAM and a JSON-able description of where it came from.
+
+    The CNN path trains into out_dir/model.pt (resumed / reused on later runs) unless cfg.model is given, and
+    writes decodes.csv, the decoder table and its plots into `stage`.
+    """
+    if cfg.decoder == "oracle":
+        start = cfg.train_fraction * session.duration_s if cfg.segment == "test" else 0.0
+        decodes = oracle_stream(session, cfg.oracle, start_s=start)
+        decodes.to_csv(stage / "decodes.csv")
+        return decodes, {"decoder": "oracle", "noise": format_noise(cfg.oracle.noise), "noise_parameters": asdict(cfg.oracle.noise),
+                         "step_s": cfg.oracle.step_s, "seed": cfg.oracle.seed}
+    if cfg.decoder == "bayes":
+        from ..decoders.spikes import bayes
+
+        decodes, table = bayes.decode_and_score(session, stage / "decodes.csv", cfg.bayes, segment=cfg.segment,
+                                                table_path=stage / "decoder_table.json", progress=progress)
+        return decodes, {"decoder": "bayes", "config": asdict(cfg.bayes), "table": table}
+    from ..decoders.cnn.infer import decode_and_score
+    from ..decoders.cnn.train import train_decoder
+
+    model = cfg.model
+    if model is None:
+        model = out_dir / "model.pt"
+        train_decoder(session, model, preset=cfg.preset, epochs=cfg.epochs, minutes=cfg.train_minutes, progress=progress,
+                      device=cfg.device)
+    decodes, table = decode_and_score(session, model, stage / "decodes.csv", segment=cfg.segment,
+                                      table_path=stage / "decoder_table.json", progress=progress, device=cfg.device)
+    return decodes, {"decoder": "cnn", "model": str(model), "preset": cfg.preset, "table": table}
+
+
+def _trajectory_rows(result: SlamResult, decodes: Decodes, aligned: np.ndarray | None) -> np.ndarray:
+    cols = [np.arange(len(result.t)), result.t, result.map_xy[:, 0], result.map_xy[:, 1], result.map_theta,
+            result.map_xy_online[:, 0], result.map_xy_online[:, 1]]
+    nan = np.full(len(result.t), np.nan)
+    cols += [aligned[:, 0], aligned[:, 1]] if aligned is not None else [nan, nan]
+    cols += [decodes.ref_x, decodes.ref_y] if decodes.has_reference else [nan, nan]
+    return np.column_stack(cols)
+
+
+def _write_csv(path: Path, header: str, rows: np.ndarray) -> None:
+    np.savetxt(path, rows, delimiter=",", header=header, comments="", fmt="%.6f")
+
+
+def experience_map_json(result: SlamResult) -> dict:
+    r = result
+    return {
+        "units": {"x": "m", "y": "m", "theta": "rad", "distance": "m", "heading": "rad", "facing": "rad", "t": "s",
+                  "count": "measurements averaged into the link"},
+        "frame": "map frame as SLAM built it, no alignment: it starts at the first decoded position and heading "
+                 "(with position priors it is held to the decoded positions' world frame)",
+        "nodes": [
+            {"id": i, "x": float(r.exp_x[i]), "y": float(r.exp_y[i]), "theta": float(r.exp_theta[i]),
+             "view_cell": int(r.exp_view_cell[i]), "step": int(r.exp_step[i]), "t": float(r.t[r.exp_step[i]])}
+            for i in range(len(r.exp_x))
+        ],
+        "links": [
+            {"source": int(r.link_source[k]), "target": int(r.link_target[k]), "distance": float(r.link_distance[k]),
+             "heading": float(r.link_heading[k]), "facing": float(r.link_facing[k]), "t": float(r.link_time[k]),
+             "count": int(r.link_count[k])}
+            for k in range(len(r.link_source))
+        ],
+    }
+
+
+def strict_json(obj):
+    """obj with every non-finite float replaced by None, so the JSON written is strict (no bare NaN)."""
+    if isinstance(obj, dict):
+        return {k: strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+#: What `map` leaves out on a session without a maze skeleton.
+NO_MAZE_SKIPS = ("no maze skeleton (no maze attribute; pass --maze FILE.json): labels are the tracked positions, "
+                 "not projected onto a skeleton; no map-shape score in metrics.json; no skeleton in map.png and "
+                 "report.png; oracle noise with jumps, aliasing or outliers (cnn-like has jumps) is refused")
+
+
+#: Name prefix of the staging folders inside an output folder: .staging-<pid>-<random>.
+STAGING_PREFIX = ".staging-"
+
+
+def remove_stale_staging(out_dir: Path) -> list[Path]:
+    """Delete the staging folders in out_dir left by runs that died without cleaning up (killed, e.g. by the
+    kernel for memory): those whose process id is no longer running. Returns the folders removed."""
+    removed = []
+    for folder in out_dir.glob(f"{STAGING_PREFIX}*"):
+        pid = folder.name[len(STAGING_PREFIX):].split("-")[0]
+        if folder.is_dir() and not (pid.isdigit() and _running(int(pid))):
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+    return removed
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        pass
+    return True
+
+
+def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapConfig(), fs: float | None = None,
+            metres_per_unit: float = 1.0, progress: bool = True, maze: Maze | None = None) -> dict:
+    """Run the whole stack; returns the metrics dict also written to out_dir/metrics.json. maze: skeleton used
+    instead of the session's maze attribute; without either, logs what is skipped (NO_MAZE_SKIPS)."""
+    session_path = Path(session_path)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_staging(out_dir)
+    stage = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{os.getpid()}-", dir=out_dir))
+    try:
+        with Session.load(session_path, fs=fs, metres_per_unit=metres_per_unit, maze=maze) as session:
+            if session.maze is None:
+                logging.getLogger(__name__).warning("%s: %s", session_path, NO_MAZE_SKIPS)
+            t0 = time.perf_counter()
+            decodes, source = get_decodes(session_path, session, cfg, out_dir, stage, progress)
+            maze = session.maze
+        decode_s = time.perf_counter() - t0
+        results = {}
+        for name, base in MODES.items():
+            slam_cfg = replace(base, **cfg.slam)
+            results[name] = RatSLAM(slam_cfg).run(decodes, progress=progress)
+        metrics: dict = {"session": str(session_path), "source": source, "segment": cfg.segment,
+                         "steps": len(decodes), "duration_s": float(decodes.t[-1] - decodes.t[0]),
+                         "decode_s": decode_s, "drawn_mode": cfg.mode, "evaluation": asdict(cfg.evaluation)}
+        result = results[cfg.mode]
+        node_xy = result.node_xy
+        links = (result.link_source, result.link_target)
+        aligned = None
+        if decodes.has_reference:
+            scores, baselines = score_run(results, decodes, maze, cfg.evaluation)
+            metrics.update(scores)
+            ref = np.c_[decodes.ref_x, decodes.ref_y]
+            fit = metrics["modes"][cfg.mode]["alignment"]  # the drawn mode's rigid fit, as scored
+            rigid = Alignment(np.array(fit["rotation"]), np.array(fit["translation_m"]), 1.0)
+            aligned = rigid.apply(result.map_xy)
+            inverse_maze = None
+            if maze is not None:
+                # draw the skeleton in the map frame: invert the map -> truth alignment
+                back = (maze.nodes - rigid.translation) @ rigid.rotation
+                inverse_maze = Maze(maze.name, back, maze.edges)
+            render_map(stage / "map.png", rigid.apply(node_xy), *links, path_xy=aligned, maze=maze,
+                       title=f"{cfg.mode} map, aligned to truth")
+            render_map(stage / "map_raw.png", node_xy, *links, path_xy=result.map_xy,
+                       maze=inverse_maze, title=f"{cfg.mode} map as built (skeleton drawn in the map frame)")
+            errors = {f"{cfg.mode} final map": result.map_xy, "RTS smoother": baselines["rts_smoother"],
+                      f"{cfg.mode} online": result.map_xy_online, "Kalman filter": baselines["kalman_filter"],
+                      "decoded": baselines["decoded"]}
+            render_report(stage / "report.png", result.t, result.map_xy, ref,
+                          {name: np.linalg.norm(xy - ref, axis=1) for name, xy in errors.items()},
+                          (decodes.speed, decodes.ref_speed), (decodes.direction, decodes.ref_direction),
+                          np.flatnonzero(result.revisit),
+                          {name: m["place_recognition"] for name, m in metrics["modes"].items() if "place_recognition" in m}, maze=maze,
+                          title=f"{session_path.name}: {source['decoder']} decodes, {cfg.mode} SLAM (world frame)")
+        else:
+            metrics["modes"] = {name: {"runtime_s": r.timings["total_s"]} for name, r in results.items()}
+            render_map(stage / "map.png", node_xy, *links, path_xy=result.map_xy, title=f"{cfg.mode} map")
+            render_map(stage / "map_raw.png", node_xy, *links, path_xy=result.map_xy, title=f"{cfg.mode} map")
+        (stage / "experience_map.json").write_text(json.dumps(experience_map_json(result), indent=1))
+        _write_csv(stage / "trajectory.csv", "step,t,x,y,theta,online_x,online_y,aligned_x,aligned_y,ref_x,ref_y",
+                   _trajectory_rows(result, decodes, aligned))
+        write_map_exports(stage, result, decodes)
+        (stage / "metrics.json").write_text(json.dumps(strict_json(metrics), indent=2, allow_nan=False))
+        for item in stage.iterdir():
+            os.replace(item, out_dir / item.name)
+        return metrics
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
