@@ -237,7 +237,7 @@ def _report_decodes(out, table_text: str | None, reference: str) -> int:
 
 
 def cmd_map(args: argparse.Namespace) -> int:
-    from .evaluation.trajectory import format_metrics
+    from .evaluation.scoring import format_metrics
     from .pipelines.map import MapConfig, run_map
     from .decoders.oracle import OracleConfig
     from .decoders.perturb import parse_noise

@@ -305,7 +305,7 @@ def interrupt_training(monkeypatch):
 
 
 def test_feature_cache_falls_back_to_the_user_cache_folder(cli_session, tmp_path, monkeypatch):
-    from brainslam_ti.features.compute import compute as features
+    from brainslam_ti.features import compute as features
     from brainslam_ti.features.compute import CACHE_DIR_ENV, compute_features
 
     monkeypatch.delenv(CACHE_DIR_ENV, raising=False)
@@ -373,7 +373,8 @@ def test_huge_decode_errors_do_not_grow_memory_and_stale_staging_goes(tmp_path, 
     import sys
     import time
 
-    from brainslam_ti.evaluation.trajectory import EvalConfig, map_shape
+    from brainslam_ti.evaluation.config import EvalConfig
+    from brainslam_ti.evaluation.map_graph import map_shape
     from brainslam_ti.pipelines.map import STAGING_PREFIX, remove_stale_staging
 
     maze = Maze.default()

@@ -6,9 +6,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from brainslam_ti.evaluation.trajectory import (EvalConfig, align, closure_events, erroneous_links, evaluate_run, flat_columns, flat_row,
-                                                map_shape, place_recognition, relative_error, revisit_events, score_trajectories,
-                                                trajectory_scores)
+from brainslam_ti.evaluation.config import EvalConfig
+from brainslam_ti.geometry import align
+from brainslam_ti.evaluation.closures import closure_events, place_recognition, revisit_events
+from brainslam_ti.evaluation.map_graph import erroneous_links, map_shape
+from brainslam_ti.evaluation.scoring import evaluate_run, flat_columns, flat_row
+from brainslam_ti.evaluation.trajectory import relative_error, score_trajectories, trajectory_scores
 from brainslam_ti.decoders.decodes import Decodes
 from brainslam_ti.recording.maze import Maze
 

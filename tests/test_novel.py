@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from brainslam_ti.decoders.decodes import Decodes
-from brainslam_ti.evaluation.trajectory import map_topology
+from brainslam_ti.evaluation.map_graph import map_topology
 from brainslam_ti.decoders.familiarity import (alias_places, draw_places, mean_cosine, partner_edges, sequence_templates, standardise,
                                                travelled)
 from brainslam_ti.recording.maze import Maze

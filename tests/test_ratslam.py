@@ -10,7 +10,7 @@ from brainslam_ti.evaluation.baselines import kalman_tracks
 from brainslam_ti.decoders.decodes import Decodes
 from brainslam_ti.slam import PRESETS, RatSLAM, RatSLAMConfig, SlamResult
 from brainslam_ti.slam.front_end import front_end
-from brainslam_ti.evaluation.trajectory import align
+from brainslam_ti.geometry import align
 from brainslam_ti.slam.synthetic import figure8_walk, noisy_decodes
 
 

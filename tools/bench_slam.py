@@ -5,7 +5,7 @@ Seed split: every SLAM, front-end, feature and training default was chosen on se
 generates a default (`realistic`) session, maps its test segment (the last 20 %) from the oracle's decodes
 (the truth plus the default `cnn-like` error model of `brainslam_ti.decoders.perturb`) and from the CNN's (trained on the first 80 % for a fixed number of optimiser steps, so load does not move
 the result), and scores every SLAM mode beside the Kalman filter, RTS smoother and front-end baselines given
-the same decodes (`brainslam_ti.evaluation.trajectory`). Runs are kept in --out and reused, so an interrupted bench resumes.
+the same decodes (`brainslam_ti.evaluation`). Runs are kept in --out and reused, so an interrupted bench resumes.
 The numbers are on synthetic data, not on rats.
 
     python tools/bench_slam.py --seeds 5 [--first-seed 1000] [--minutes 25] [--decoders oracle,cnn]
@@ -25,7 +25,7 @@ from scipy import stats
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
-from brainslam_ti.evaluation.trajectory import CAUSAL_BASELINES, MAP_COLUMNS, OFFLINE_BASELINES, lookup  # noqa: E402
+from brainslam_ti.evaluation.scoring import CAUSAL_BASELINES, MAP_COLUMNS, OFFLINE_BASELINES, lookup  # noqa: E402
 from brainslam_ti.pipelines.map import MODES, MapConfig, run_map  # noqa: E402
 from synth.generate import main as generate  # noqa: E402
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ..runtime.atomic import atomic_path
-from ..evaluation.trajectory import flat_columns, flat_row
+from ..evaluation.scoring import flat_columns, flat_row
 from ..pipelines.map import MapConfig, run_map
 from ..recording.maze import Maze
 from ..runtime.scheduler import open_scheduler

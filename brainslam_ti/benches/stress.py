@@ -27,7 +27,8 @@ import numpy as np
 from tqdm import tqdm
 
 from ..decoders.decodes import Decodes
-from ..evaluation.trajectory import EvalConfig, flat_columns, flat_row, score_run
+from ..evaluation.config import EvalConfig
+from ..evaluation.scoring import flat_columns, flat_row, score_run
 from ..recording.maze import Maze
 from ..decoders.oracle import OracleConfig
 from ..decoders.perturb import FIELDS, Perturbation, format_noise, noise_field, parse_noise, perturb

@@ -19,7 +19,9 @@ import numpy as np
 
 from ..decoders.spikes.bayes import BayesConfig
 from ..decoders.decodes import Decodes
-from ..evaluation.trajectory import Alignment, EvalConfig, score_run
+from ..geometry import Alignment
+from ..evaluation.config import EvalConfig
+from ..evaluation.scoring import score_run
 from ..outputs.export import write_map_exports
 from ..recording.maze import Maze
 from ..decoders.oracle import OracleConfig, oracle_stream

@@ -23,7 +23,11 @@ import numpy as np
 
 from ..runtime.atomic import atomic_path
 from ..decoders.decodes import Decodes
-from ..evaluation.trajectory import EvalConfig, align, evaluate_run, map_topology, trajectory_scores
+from ..evaluation.config import EvalConfig
+from ..geometry import align
+from ..evaluation.scoring import evaluate_run
+from ..evaluation.map_graph import map_topology
+from ..evaluation.trajectory import trajectory_scores
 from ..decoders.familiarity import (FamiliarityConfig, alias_places, cnn_vectors, draw_places, embedding, mean_cosine, sequence_templates,
                                     travelled)
 from ..features.compute import Features
