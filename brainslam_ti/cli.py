@@ -211,7 +211,7 @@ def cmd_train_odometry(args: argparse.Namespace) -> int:
 
 
 def cmd_decode(args: argparse.Namespace) -> int:
-    from .decoders.cnn.infer import decode_and_score
+    from .pipelines.decode import decode_and_score
     from .decoders.table import format_table
 
     if not args.model.exists():
@@ -392,7 +392,7 @@ def cmd_import_neuralynx(args: argparse.Namespace) -> int:
 
 
 def cmd_export_nwb(args: argparse.Namespace) -> int:
-    from .recording.nwb import export_nwb
+    from .outputs.nwb import export_nwb
 
     with _open(args) as session:
         path = export_nwb(session, args.map, args.out, lfp=not args.no_lfp, into=args.into)

@@ -12,7 +12,8 @@ import torch
 from brainslam_ti.cli import main as cli
 from brainslam_ti.decoders.decodes import Decodes
 from brainslam_ti.decoders.control import MIN_SHIFT_S, control_decodes, label_shift_windows, shift_training_labels, train_shifted_control
-from brainslam_ti.decoders.cnn.infer import as_decodes, decode, decode_and_score, predict
+from brainslam_ti.decoders.cnn.infer import as_decodes, decode, predict
+from brainslam_ti.pipelines.decode import decode_and_score
 from brainslam_ti.decoders.table import decoder_table, errors, format_table, ridge_decoder
 from brainslam_ti.decoders.cnn.model import Decoder, ModelConfig, TargetScale
 from brainslam_ti.decoders.cnn.checkpoint import DecoderError, build_model, load_checkpoint

@@ -306,7 +306,8 @@ def test_nwb_units_beside_an_lfp_share_its_clock(tmp_path):
 def test_spikes_only_session_exports_its_units_to_nwb(tmp_path):
     pytest.importorskip("pynwb")
     from brainslam_ti.decoders.decodes import Decodes
-    from brainslam_ti.recording.nwb import export_nwb, import_nwb
+    from brainslam_ti.outputs.nwb import export_nwb
+    from brainslam_ti.recording.nwb import import_nwb
 
     tracking = Tracking(t=np.arange(8) * 0.5, xy=np.c_[np.arange(8) * 0.1, np.zeros(8)])
     session = Session(lfp=None, fs=None, units=_units(), tracking=tracking)

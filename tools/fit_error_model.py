@@ -99,7 +99,7 @@ def parameters(fit, default) -> str:
 def load_decodes(args: argparse.Namespace) -> Decodes:
     if args.decodes is not None:
         return Decodes.from_csv(args.decodes)
-    from brainslam_ti.decoders.cnn.infer import decode_and_score
+    from brainslam_ti.pipelines.decode import decode_and_score
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "decodes.csv"

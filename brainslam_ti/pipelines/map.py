@@ -83,7 +83,7 @@ def get_decodes(session_path: Path, session: Session, cfg: MapConfig, out_dir: P
         decodes, table = bayes.decode_and_score(session, stage / "decodes.csv", cfg.bayes, segment=cfg.segment,
                                                 table_path=stage / "decoder_table.json", progress=progress)
         return decodes, {"decoder": "bayes", "config": asdict(cfg.bayes), "table": table}
-    from ..decoders.cnn.infer import decode_and_score
+    from .decode import decode_and_score
     from ..decoders.cnn.train import train_decoder
 
     model = cfg.model
