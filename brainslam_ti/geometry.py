@@ -1,10 +1,42 @@
-"""Plane geometry shared by the stages: the least-squares rigid / similarity fit of one point set onto another."""
+"""Plane geometry shared by the stages: angles (wrapping, directions of vectors) and the least-squares rigid /
+similarity fit of one point set onto another. Angles in radians, positions in metres."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+TWO_PI = 2.0 * np.pi
+
+
+def wrap_angle(a):
+    """Angle(s) (rad) wrapped to [-pi, pi] by subtracting the nearest whole turn (rounding, not %, which is slow
+    on large arrays; a float stays a float). The SLAM back end's form."""
+    if isinstance(a, float):
+        return a - TWO_PI * round(a / TWO_PI)
+    a = np.asarray(a)
+    return a - TWO_PI * np.round(a / TWO_PI)
+
+
+def phase_angle(a) -> np.ndarray:
+    """Angle(s) (rad) wrapped to [-pi, pi] as the argument of the unit phasor exp(i a).
+
+    The same interval as `wrap_angle`, computed through sin and cos, so it can differ from it in the last bit;
+    the decoder tables, the error models and the synthetic generator (whose sessions are pinned by hash) use
+    this form.
+    """
+    return np.angle(np.exp(1j * a))
+
+
+def angle_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """|a - b| wrapped to [0, pi] (rad), elementwise."""
+    return np.abs(phase_angle(np.asarray(a) - np.asarray(b)))
+
+
+def direction_of(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    """Direction (rad, [0, 2 pi), counter-clockwise from +x) of the vector(s) (dx, dy)."""
+    return np.mod(np.arctan2(dy, dx), 2 * np.pi)
 
 
 @dataclass(frozen=True)

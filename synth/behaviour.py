@@ -52,6 +52,7 @@ from scipy.signal import lfilter
 
 from brainslam_ti.recording.maze import Maze, direction_class
 
+from brainslam_ti.geometry import direction_of, phase_angle
 from .calibration import calibrated
 
 #: Epoch codes in truth["epoch"].
@@ -472,7 +473,7 @@ class _PathBuilder:
         speed = np.clip(cfg.speed_mean_m_s * np.exp(cfg.speed_log_sd * g), *cfg.speed_range_m_s)
         if len(path) > 2:
             heading = np.arctan2(*np.diff(pts, axis=0)[:, ::-1].T)
-            turn = np.abs(np.angle(np.exp(1j * np.diff(heading))))
+            turn = np.abs(phase_angle(np.diff(heading)))
             node_s = np.cumsum(lengths)[:-1]
             frac = 1.0 - (1.0 - cfg.corner_speed_fraction) * np.minimum(turn / (np.pi / 2), 1.0)
             scale = np.full(len(turn), cfg.corner_length_m)
@@ -522,7 +523,7 @@ class _PathBuilder:
             seg_forward=maze.edges[seg[:, 0], 0] == seg[:, 1],
             seg_from=frm,
             seg_unit=unit,
-            seg_direction=np.mod(np.arctan2(unit[:, 1], unit[:, 0]), 2 * np.pi),
+            seg_direction=direction_of(unit[:, 0], unit[:, 1]),
             phase_start_s=ph[:, 0],
             phase_epoch=ph[:, 1].astype(np.int8),
             phase_trial=ph[:, 2].astype(np.int16),

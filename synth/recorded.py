@@ -41,6 +41,7 @@ from scipy.ndimage import gaussian_filter1d
 from brainslam_ti.recording.maze import Maze, direction_class, hold_last
 from brainslam_ti.recording.trajectory_csv import Trajectory, TrajectoryError
 
+from brainslam_ti.geometry import direction_of
 from .behaviour import PAUSE, BehaviourConfig, TaskLayout, task_layout
 
 #: Epoch codes of a recorded path in truth["epoch"] (PAUSE = behaviour.PAUSE = 0; 1 and 2 are the simulated
@@ -229,7 +230,7 @@ def recorded_behaviour(trajectory: Trajectory, maze: Maze, duration_s: float | N
     heading = maze.edge_headings[proj.edge]
     unit = np.stack([np.cos(heading), np.sin(heading)], axis=1)
     along = np.where(off, np.nan, np.einsum("nk,nk->n", velocity, unit))
-    free = np.mod(np.arctan2(velocity[:, 1], velocity[:, 0]), 2 * np.pi)
+    free = direction_of(velocity[:, 0], velocity[:, 1])
     direction = hold_last(np.where(off, free, np.mod(heading + np.where(along < 0, np.pi, 0.0), 2 * np.pi)),
                       speed >= recorded.direction_min_speed_m_s)
     running = _hysteresis(speed, recorded.run_speed_m_s, 0.5 * recorded.run_speed_m_s)

@@ -20,6 +20,7 @@ from scipy.signal import lfilter
 from brainslam_ti.recording.maze import Maze, travel_direction_speed
 from brainslam_ti.recording.session import Tracking
 
+from brainslam_ti.geometry import direction_of, phase_angle
 from .behaviour import Behaviour
 
 
@@ -98,7 +99,7 @@ def track(behaviour: Behaviour, config: TrackingConfig, rng: np.random.Generator
     front = centre + half + config.noise_sd_m * rng.standard_normal((m, 2))
     back = centre - half + config.noise_sd_m * rng.standard_normal((m, 2))
     xy = 0.5 * (front + back)
-    hd = np.mod(np.arctan2(front[:, 1] - back[:, 1], front[:, 0] - back[:, 0]), 2 * np.pi)
+    hd = direction_of(front[:, 0] - back[:, 0], front[:, 1] - back[:, 1])
     lost = dropout_mask(m, config.dropout_rate_hz / config.fs_hz, config.dropout_mean_frames, rng)
     xy[lost] = np.nan
     hd[lost] = np.nan
@@ -147,7 +148,7 @@ class LabLabels:
     def _direction(self, t: np.ndarray) -> np.ndarray:
         c = np.interp(t, self.t, self._dir_xy[:, 0])
         s = np.interp(t, self.t, self._dir_xy[:, 1])
-        return np.mod(np.arctan2(s, c), 2 * np.pi)
+        return direction_of(c, s)
 
     def at(self, t: np.ndarray, dt: float) -> dict[str, np.ndarray]:
         """Labels at times t (s): pos (N, 2) m on the skeleton, speed m/s, direction rad, direction_delta rad (change of
@@ -158,7 +159,7 @@ class LabLabels:
         corner = self._edge[frame] != self._edge[np.minimum(frame + 1, len(self.t) - 1)]
         pos[corner] = self.maze.project(pos[corner]).xy  # frames on two edges: back onto the skeleton
         direction = self._direction(t)
-        delta = np.angle(np.exp(1j * (direction - self._direction(t - dt))))
+        delta = phase_angle(direction - self._direction(t - dt))
         return {
             "pos": pos,
             "speed": np.interp(t, self.t, self.speed),

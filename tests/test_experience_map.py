@@ -6,7 +6,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from brainslam_ti.slam.config import RatSLAMConfig
-from brainslam_ti.slam.experience_map import ExperienceMap, wrap_angle
+from brainslam_ti.geometry import wrap_angle
+from brainslam_ti.slam.experience_map import ExperienceMap
 
 CFG = RatSLAMConfig()
 SHAPE = (CFG.nx, CFG.ny, CFG.ntheta)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..geometry import direction_of
 from ..runtime.atomic import atomic_path
 from ..features.compute import Features, split_tail
 
@@ -67,7 +68,7 @@ class OdometryModel:
         """speed (m/s, >= 0) and direction (rad in [0, 2 pi)), (N,) each, for every window of features."""
         x = (odometry_inputs(features, self.channels, self.config) - self.mean) / self.sd
         y = x @ self.weights + self.offset
-        return {"speed": np.maximum(y[:, 0], 0.0), "direction": np.mod(np.arctan2(y[:, 2], y[:, 1]), 2 * np.pi)}
+        return {"speed": np.maximum(y[:, 0], 0.0), "direction": direction_of(y[:, 1], y[:, 2])}
 
 
 def region_channels(channel_names: list[str], regions: list[str], wanted: tuple[str, ...]) -> list[str]:

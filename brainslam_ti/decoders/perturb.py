@@ -17,6 +17,7 @@ from typing import Callable, Sequence
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
+from ..geometry import angle_error, phase_angle
 from .decodes import Decodes
 from ..recording.maze import Maze
 
@@ -377,7 +378,7 @@ def near_turn(t: np.ndarray, direction: np.ndarray, window_s: float) -> np.ndarr
     to the stream) by more than TURN_ANGLE_RAD."""
     after = np.clip(np.searchsorted(t, t + window_s), 0, len(t) - 1)
     before = np.clip(np.searchsorted(t, t - window_s), 0, len(t) - 1)
-    return np.abs(np.angle(np.exp(1j * (direction[after] - direction[before])))) > TURN_ANGLE_RAD
+    return angle_error(direction[after], direction[before]) > TURN_ANGLE_RAD
 
 
 def direction_error(d: Decodes, sd_rad: float, tau_s: float, turn_sd_rad: float, turn_window_s: float,
@@ -497,10 +498,6 @@ def correlation_time(t: np.ndarray, values: np.ndarray, valid: np.ndarray) -> fl
     return MAX_LAG_S
 
 
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    return np.angle(np.exp(1j * angle))
-
-
 def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x**2))) if len(x) else float("nan")
 
@@ -549,7 +546,7 @@ def error_statistics(d: Decodes, maze: Maze, turn_window_s: float = Perturbation
     stretches_s = [d.t[b[-1]] - d.t[b[0]] + dt for b in np.split(hits, breaks + 1)] if len(hits) else []
     gain = float(d.speed.mean() / d.ref_speed.mean() - 1.0)
     speed_res = d.speed - (1.0 + gain) * d.ref_speed
-    dir_err = _wrap(d.direction - d.ref_direction)
+    dir_err = phase_angle(d.direction - d.ref_direction)
     turn = near_turn(d.t, d.ref_direction, turn_window_s)
     return {
         "pos_sd_rest_m": _rms(err[core & ~moving]),

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import angle_error, direction_of
 from .decodes import Decodes
 from ..features.compute import Features, split_tail
 from ..recording.maze import DIRECTION_NAMES, direction_class
@@ -21,11 +22,6 @@ RIDGE_BLOCKS = 4
 _RIDGE_ALPHAS = np.logspace(-3, 3, 13)
 _RIDGE_MAX_TRAIN = 20_000
 _BATCH = 512
-
-
-def angle_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """|a - b| wrapped to [0, pi] (rad)."""
-    return np.abs(np.angle(np.exp(1j * (np.asarray(a) - np.asarray(b)))))
 
 
 def moving_classes(direction: np.ndarray, moving: np.ndarray) -> np.ndarray:
@@ -117,7 +113,7 @@ def ridge_decoder(features: Features, eval_idx: np.ndarray) -> Decodes:
         x=pred[:, 0],
         y=pred[:, 1],
         speed=np.maximum(pred[:, 2], 0.0),
-        direction=np.mod(np.arctan2(pred[:, 4], pred[:, 3]), 2 * np.pi),
+        direction=direction_of(pred[:, 3], pred[:, 4]),
         ref_x=lab.x[eval_idx],
         ref_y=lab.y[eval_idx],
         ref_speed=lab.speed[eval_idx],

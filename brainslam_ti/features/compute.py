@@ -37,6 +37,7 @@ import platformdirs
 from scipy.ndimage import binary_dilation, gaussian_filter1d
 from tqdm import tqdm
 
+from ..geometry import direction_of
 from ..runtime.atomic import atomic_path
 from ..recording.maze import Maze, direction_class, travel_direction_speed
 from ..recording.session import Session, Tracking
@@ -289,7 +290,7 @@ def tracking_labels(tracking: Tracking, maze: Maze | None, t: np.ndarray, cfg: F
         x=out[0] * nan,
         y=out[1] * nan,
         speed=out[2] * nan,
-        direction=np.mod(np.arctan2(out[4], out[3]), 2 * np.pi) * nan,
+        direction=direction_of(out[3], out[4]) * nan,
         valid=valid,
     )
 

@@ -24,7 +24,7 @@ import numpy as np
 from ..runtime.atomic import atomic_path
 from ..decoders.decodes import Decodes
 from ..evaluation.config import EvalConfig
-from ..geometry import align
+from ..geometry import align, wrap_angle
 from ..evaluation.scoring import evaluate_run
 from ..evaluation.map_graph import map_topology
 from ..evaluation.trajectory import trajectory_scores
@@ -35,7 +35,6 @@ from ..recording.maze import Maze
 from ..decoders.odometry import OdometryModel
 from ..recording.session import Session
 from ..slam.config import RatSLAMConfig
-from ..slam.experience_map import wrap_angle
 from ..slam.ratslam import RatSLAM, SlamResult
 from ..slam.viewcells import VectorMatch
 

@@ -15,6 +15,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
+from ..geometry import angle_error, direction_of
+
 #: Travel-direction classes (anchors.md section 1): index -> (name, angle in rad).
 DIRECTION_NAMES = ("east", "north", "west", "south")
 #: Tolerance of a cardinal direction class (the paper's +-10 degrees), rad.
@@ -168,7 +170,7 @@ class Maze:
     def edge_headings(self) -> np.ndarray:
         """(E,) direction (rad in [0, 2 pi)) of each edge, from its first node to its second."""
         unit = self.edge_units
-        return np.mod(np.arctan2(unit[:, 1], unit[:, 0]), 2 * np.pi)
+        return direction_of(unit[:, 0], unit[:, 1])
 
     @property
     def length(self) -> float:
@@ -339,14 +341,14 @@ def travel_direction_speed(xy: np.ndarray, t: np.ndarray, min_speed: float = 0.0
     vx = np.gradient(xy[:, 0], t)
     vy = np.gradient(xy[:, 1], t)
     speed = np.hypot(vx, vy)
-    return hold_last(np.mod(np.arctan2(vy, vx), 2 * np.pi), speed >= min_speed), speed
+    return hold_last(direction_of(vx, vy), speed >= min_speed), speed
 
 
 def direction_class(direction: np.ndarray, tolerance: float = DIRECTION_TOLERANCE) -> np.ndarray:
     """Cardinal class of each direction (rad): 0 east, 1 north, 2 west, 3 south, -1 if not within `tolerance`."""
     d = np.mod(np.asarray(direction, dtype=np.float64), 2 * np.pi)
     k = np.rint(d / (np.pi / 2)).astype(np.int64) % 4
-    err = np.abs(np.angle(np.exp(1j * (d - k * np.pi / 2))))
+    err = angle_error(d, k * np.pi / 2)
     out = np.where(err <= tolerance + 1e-12, k, -1).astype(np.int8)
     out[~np.isfinite(d)] = -1
     return out

@@ -17,6 +17,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from ..geometry import phase_angle
 from .maze import Maze
 from .session import Session, SessionError, SessionWriter, Tracking, Units, check_increasing
 
@@ -276,7 +277,7 @@ def import_nwb(nwb_path: str | Path, out: str | Path, lfp: str | None = None, po
                     rows["data/timestamps"] = np.asarray(series.timestamps[start : start + chunk_rows], dtype=np.float64) - t0
                 if heading is not None:
                     t = rows.get("data/timestamps", np.arange(start, start + len(block)) / fs)
-                    rows["data/head_direction"] = np.angle(np.exp(1j * np.interp(t, *heading)))
+                    rows["data/head_direction"] = phase_angle(np.interp(t, *heading))
                 if rows:
                     writer.write_rows(start, rows)
             return writer.finish()

@@ -26,22 +26,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import wrap_angle
 from .config import RatSLAMConfig
 from .posecells import circular_distance
 from .viewcells import GrowingArray
 
 RELAX_TOL_M = 1e-6  # residuals (m, and rad) below this are treated as converged
-
-
-TWO_PI = 2.0 * np.pi
-
-
-def wrap_angle(a):
-    """Angle(s) wrapped to [-pi, pi] (rounding, not %, which is slow on large arrays; a float stays a float)."""
-    if isinstance(a, float):
-        return a - TWO_PI * round(a / TWO_PI)
-    a = np.asarray(a)
-    return a - TWO_PI * np.round(a / TWO_PI)
 
 
 class ExperienceMap:

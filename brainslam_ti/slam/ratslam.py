@@ -26,7 +26,8 @@ from tqdm import tqdm
 from ..runtime.atomic import atomic_path
 from ..decoders.decodes import Decodes
 from .config import RatSLAMConfig
-from .experience_map import ExperienceMap, wrap_angle
+from ..geometry import wrap_angle
+from .experience_map import ExperienceMap
 from .front_end import front_end
 from .posecells import make_pose_cells
 from .viewcells import VectorMatch, VectorViewCells, ViewCells

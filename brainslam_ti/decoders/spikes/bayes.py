@@ -46,6 +46,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 from tqdm import tqdm
 
+from ...geometry import direction_of
 from ...runtime.atomic import atomic_path
 from ..decodes import Decodes
 from ...features.compute import FeatureConfig, Labels, session_labels, tracking_labels
@@ -291,7 +292,7 @@ def causal_kinematics(t: np.ndarray, xy: np.ndarray, along: np.ndarray, window_s
         velocity[k] = dt @ (track[start[k] : k + 1] - track[start[k] : k + 1].mean(axis=0)) / (dt @ dt)
     component = np.einsum("nk,nk->n", velocity, along)
     heading = np.where(component >= 0, 1.0, -1.0)[:, None] * along
-    direction = np.mod(np.arctan2(heading[:, 1], heading[:, 0]), 2 * np.pi)
+    direction = direction_of(heading[:, 0], heading[:, 1])
     moving = np.abs(component) >= min_speed
     return np.abs(component), np.where(np.maximum.accumulate(moving), hold_last(direction, moving), 0.0)
 
@@ -471,7 +472,8 @@ def scores(decodes: Decodes, min_speed: float, epochs: np.ndarray | None = None)
     """`decoder.metrics.errors` plus, over the running steps (reference speed >= min_speed, m/s, and inside the
     (N,) bool `epochs` if given): location_median_running_cm, location_mae_running_cm,
     direction_mae_running_deg, speed_mae_running_cm_s and n_running (None where no step runs)."""
-    from ..table import angle_error, errors
+    from ...geometry import angle_error
+    from ..table import errors
 
     out = errors(decodes, min_speed)
     ok = np.isfinite(decodes.ref_x) & np.isfinite(decodes.ref_direction) & (np.nan_to_num(decodes.ref_speed) >= min_speed)
