@@ -50,9 +50,9 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.signal import lfilter
 
+from brainslam_ti.geometry import direction_of, phase_angle
 from brainslam_ti.recording.maze import Maze, direction_class
 
-from brainslam_ti.geometry import direction_of, phase_angle
 from .calibration import calibrated
 
 #: Epoch codes in truth["epoch"].
@@ -201,11 +201,8 @@ class Behaviour:
         return float(np.interp(self.duration_s, self.t_knots, self.dist_knots))
 
     def pauses(self) -> np.ndarray:
-        """(Q, 2) start and end times (s) of every pause phase, clipped to the session."""
-        ends = np.append(self.phase_start_s[1:], np.inf)
-        sel = self.phase_epoch == PAUSE
-        out = np.stack([self.phase_start_s[sel], np.minimum(ends[sel], self.duration_s)], axis=1)
-        return out[out[:, 1] > out[:, 0]]
+        """(Q, 2) start and end times (s) of every pause phase, clipped to the session (`pause_spans`)."""
+        return pause_spans(self.phase_start_s, self.phase_epoch, self.duration_s)
 
     def _on_route(self, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Segment, edge, edge length, distance along the segment (m) and skeleton point (N, 2) at route
@@ -284,6 +281,15 @@ class Behaviour:
             "goal_nodes": np.array(self.layout.goals, dtype=np.int16),
             "home_node": np.array([self.layout.home], dtype=np.int16),
         }
+
+
+def pause_spans(phase_start_s: np.ndarray, phase_epoch: np.ndarray, duration_s: float) -> np.ndarray:
+    """(Q, 2) start and end times (s) of every PAUSE phase of a phase sequence (start times (P,) s, epoch codes
+    (P,)), the last one ending at duration_s; empty spans left out."""
+    ends = np.append(phase_start_s[1:], np.inf)
+    sel = phase_epoch == PAUSE
+    out = np.stack([phase_start_s[sel], np.minimum(ends[sel], duration_s)], axis=1)
+    return out[out[:, 1] > out[:, 0]]
 
 
 def task_layout(maze: Maze) -> TaskLayout:

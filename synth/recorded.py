@@ -38,11 +38,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
+from brainslam_ti.geometry import direction_of
 from brainslam_ti.recording.maze import Maze, direction_class, hold_last
 from brainslam_ti.recording.trajectory_csv import Trajectory, TrajectoryError
 
-from brainslam_ti.geometry import direction_of
-from .behaviour import PAUSE, BehaviourConfig, TaskLayout, task_layout
+from .behaviour import PAUSE, BehaviourConfig, TaskLayout, pause_spans, task_layout
 
 #: Epoch codes of a recorded path in truth["epoch"] (PAUSE = behaviour.PAUSE = 0; 1 and 2 are the simulated
 #: task's forced and choice epochs).
@@ -123,11 +123,8 @@ class RecordedBehaviour:
         return float(np.mean(self.off_track_m > self.config.track_half_width_m))
 
     def pauses(self) -> np.ndarray:
-        """(Q, 2) start and end times (s) of every PAUSE phase, clipped to the session."""
-        ends = np.append(self.phase_start_s[1:], np.inf)
-        sel = self.phase_epoch == PAUSE
-        out = np.stack([self.phase_start_s[sel], np.minimum(ends[sel], self.duration_s)], axis=1)
-        return out[out[:, 1] > out[:, 0]]
+        """(Q, 2) start and end times (s) of every PAUSE phase, clipped to the session (`pause_spans`)."""
+        return pause_spans(self.phase_start_s, self.phase_epoch, self.duration_s)
 
     def head_yaw_at(self, t: np.ndarray) -> np.ndarray:
         """(N,) zeros: a recorded path adds no scan sweeps (its own head movements are in the positions)."""

@@ -17,10 +17,10 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 from scipy.signal import lfilter
 
+from brainslam_ti.geometry import direction_of, phase_angle
 from brainslam_ti.recording.maze import Maze, travel_direction_speed
 from brainslam_ti.recording.session import Tracking
 
-from brainslam_ti.geometry import direction_of, phase_angle
 from .behaviour import Behaviour
 
 

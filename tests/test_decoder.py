@@ -11,7 +11,8 @@ import torch
 
 from brainslam_ti.cli import main as cli
 from brainslam_ti.decoders.decodes import Decodes
-from brainslam_ti.decoders.control import MIN_SHIFT_S, control_decodes, label_shift_windows, shift_training_labels, train_shifted_control
+from brainslam_ti.decoders.control import control_decodes, label_shift_windows, shift_training_labels, train_shifted_control
+from brainslam_ti.decoders.shift import MIN_SHIFT_S
 from brainslam_ti.decoders.cnn.infer import as_decodes, decode, predict
 from brainslam_ti.pipelines.decode import decode_and_score
 from brainslam_ti.decoders.table import decoder_table, errors, format_table, ridge_decoder

@@ -3,7 +3,7 @@ shifted in time.
 
 The labels of the training windows are rotated circularly within the training part, so the control learns
 from the same LFP and the same label statistics (distribution, smoothness, the rat's path) with the link
-between the two broken. The shift is at least `MIN_SHIFT_S` both ways round the circle. A rat that runs laps
+between the two broken. The shift is at least `shift.MIN_SHIFT_S` both ways round the circle. A rat that runs laps
 repeats its labels, and a shift of a whole number of laps would hand the control nearly the true labels, so
 by default the shift is the one (of those allowed) at which the shifted labels correlate least with the
 originals; the control's record keeps that correlation.
@@ -12,20 +12,17 @@ originals; the control's record keeps that correlation.
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 
 import numpy as np
 
 from .decodes import Decodes
+from .shift import choose_shift, rotation_correlation, rotation_source
 from ..features.compute import Features, Labels
 from .cnn.checkpoint import DecoderError, build_model, save_checkpoint
 from .cnn.infer import as_decodes, predict
 from .cnn.model import ModelConfig
 from .cnn.train import TrainConfig, fit
-
-#: Smallest shift (s) of the control's labels, each way round the circle of training windows.
-MIN_SHIFT_S = 60.0
 
 
 def shifted_label_correlation(features: Features) -> np.ndarray:
@@ -40,45 +37,18 @@ def shifted_label_correlation(features: Features) -> np.ndarray:
     return rotation_correlation([v[features.train_idx] for v in values], ok)
 
 
-def rotation_correlation(values: list[np.ndarray], ok: np.ndarray) -> np.ndarray:
-    """(n,) for each circular rotation by 0 .. n - 1 of n regularly spaced label samples: the largest
-    |correlation| between the rotated and the original series over `values` ((n,) each), where entries
-    outside the (n,) mask `ok` count as the series' mean and constant series are left out."""
-    worst = np.zeros(len(ok))
-    for value in values:
-        v = value[ok]
-        if v.std() < 1e-9:
-            continue
-        z = np.zeros(len(ok))
-        z[ok] = (v - v.mean()) / v.std()
-        spectrum = np.fft.rfft(z)
-        worst = np.maximum(worst, np.abs(np.fft.irfft(spectrum * np.conj(spectrum), len(z))) / ok.sum())
-    return worst
-
-
 def label_shift_windows(features: Features, shift_s: float | None = None) -> int:
-    """Windows by which `shift_training_labels` rotates the labels: shift_s (s) in window hops, rounded up,
-    or by default the allowed shift with the smallest `shifted_label_correlation`. DecoderError unless the
-    shift and its complement round the training windows are both at least MIN_SHIFT_S."""
-    hop_s = features.config.hop_samples / features.fs
-    n = len(features.train_idx)
-    least = math.ceil(MIN_SHIFT_S / hop_s - 1e-9)
-    if n - least < least:
-        raise DecoderError(f"{n * hop_s:.1f} s of training windows cannot be shifted by {MIN_SHIFT_S:g} s both ways "
-                           f"(the control needs a training part of at least {2 * MIN_SHIFT_S:g} s)")
-    if shift_s is None:
-        return least + int(np.argmin(shifted_label_correlation(features)[least : n - least + 1]))
-    shift = math.ceil(shift_s / hop_s - 1e-9)
-    if min(shift, n - shift) < least:
-        raise DecoderError(f"a {shift * hop_s:.1f}-s label shift round {n * hop_s:.1f} s of training windows is under {MIN_SHIFT_S:g} s one way")
-    return shift
+    """Windows by which `shift_training_labels` rotates the labels (`choose_shift` over the training windows
+    with `shifted_label_correlation`); DecoderError when the training part is too short."""
+    return choose_shift(len(features.train_idx), features.config.hop_samples / features.fs,
+                        lambda: shifted_label_correlation(features), shift_s, DecoderError)
 
 
 def shift_training_labels(features: Features, shift: int) -> Features:
     """The features with the training windows' labels rotated by `shift` windows: training window
     train_idx[i] gets the labels of train_idx[(i + shift) % n]; test labels are unchanged."""
     train = features.train_idx
-    source = train[(np.arange(len(train)) + shift) % len(train)]
+    source = train[rotation_source(len(train), shift)]
     fields = {}
     for f in dataclasses.fields(Labels):
         value = getattr(features.labels, f.name).copy()

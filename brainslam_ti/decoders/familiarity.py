@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..features.band_power import band_power, trailing_blocks
 from .contrastive import ContrastiveConfig, fit_time_contrastive
 from ..features.compute import Features
 
@@ -61,12 +62,8 @@ def standardise(x: np.ndarray) -> np.ndarray:
 
 def bandpower_vectors(features: Features, recent_frames: int) -> np.ndarray:
     """(N, F * C) float32 normalised log power of every window, averaged over its last recent_frames frames."""
-    last = features.window_start + features.config.window_frames
-    frames = np.clip(last[:, None] - np.arange(1, min(recent_frames, features.config.window_frames) + 1), 0, None)
-    out = np.zeros((len(features), len(features.freqs) * len(features.channel_names)), dtype=np.float32)
-    for k in range(frames.shape[1]):
-        out += features.normalise(features.frames[frames[:, k]]).reshape(len(features), -1)
-    return out / frames.shape[1]
+    window = features.config.window_frames
+    return band_power(features, np.arange(len(features)), trailing_blocks(window, 1, min(recent_frames, window)))
 
 
 def cnn_vectors(model, features: Features, batch: int = 256) -> np.ndarray:

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .ridge import fit_ridge
+from ..features.band_power import band_power, trailing_blocks
 from ..geometry import direction_of
 from ..runtime.atomic import atomic_path
 from ..features.compute import Features, split_tail
@@ -80,15 +82,8 @@ def odometry_inputs(features: Features, channels: list[str], cfg: OdometryConfig
     """(N, blocks * F * C') normalised log power of the named channels averaged over each block back from
     every window's end."""
     cols = [features.channel_names.index(c) for c in channels]
-    last = features.window_start + features.config.window_frames
-    parts = []
-    for b in range(cfg.blocks):
-        acc = np.zeros((len(features), len(features.freqs), len(cols)), dtype=np.float64)
-        for k in range(cfg.block_frames):
-            rows = np.clip(last - 1 - b * cfg.block_frames - k, 0, None)
-            acc += features.normalise(features.frames[rows])[:, :, cols]
-        parts.append((acc / cfg.block_frames).reshape(len(features), -1))
-    return np.concatenate(parts, axis=1)
+    blocks = trailing_blocks(features.config.window_frames, cfg.blocks, cfg.block_frames)
+    return band_power(features, np.arange(len(features)), blocks, cols, dtype=np.float64)
 
 
 def fit_odometry(features: Features, regions: list[str], cfg: OdometryConfig = OdometryConfig()) -> OdometryModel:
@@ -101,23 +96,10 @@ def fit_odometry(features: Features, regions: list[str], cfg: OdometryConfig = O
     head, tail = split_tail(features, train, 0.1)
     if len(head) < 10 or len(tail) < 10:
         raise ValueError("too few moving training windows to fit the odometry model")
-    x_all = odometry_inputs(features, channels, cfg)
-    x = x_all[train]
+    x = odometry_inputs(features, channels, cfg)[train]
     y = np.column_stack([lab.speed[train], np.cos(lab.direction[train]), np.sin(lab.direction[train])])
-    mean, sd = x.mean(axis=0), x.std(axis=0) + 1e-9
-    x = (x - mean) / sd
-    fit, val = np.isin(train, head), np.isin(train, tail)
-    y_fit_mean = y[fit].mean(axis=0)
-    errors = []
-    for a in ALPHAS:
-        w = np.linalg.solve(x[fit].T @ x[fit] + a * fit.sum() * np.eye(x.shape[1]), x[fit].T @ (y[fit] - y_fit_mean))
-        errors.append(((x[val] @ w + y_fit_mean - y[val]) ** 2).mean(axis=0))
-    best = np.argmin(np.array(errors), axis=0)
-    offset = y.mean(axis=0)
-    weights = np.column_stack([
-        np.linalg.solve(x.T @ x + ALPHAS[best[k]] * len(x) * np.eye(x.shape[1]), x.T @ (y[:, k] - offset[k]))
-        for k in range(3)])
-    return OdometryModel(channels, mean, sd, weights, offset, cfg)
+    ridge = fit_ridge(x, y, np.isin(train, head), np.isin(train, tail), ALPHAS)
+    return OdometryModel(channels, ridge.mean, ridge.sd, ridge.weights, ridge.offset, cfg)
 
 
 def train_odometry(session_path: str | Path, out_path: str | Path, model_path: str | Path | None = None,

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .ridge import fit_ridge
+from ..features.band_power import band_power, equal_blocks
 from ..geometry import angle_error, direction_of
 from .decodes import Decodes
 from ..features.compute import Features, split_tail
@@ -21,7 +23,6 @@ PAPER_RESULTS = {"location_mae_cm": (2.188, 1.641, 1.849), "direction_mae_deg": 
 RIDGE_BLOCKS = 4
 _RIDGE_ALPHAS = np.logspace(-3, 3, 13)
 _RIDGE_MAX_TRAIN = 20_000
-_BATCH = 512
 
 
 def moving_classes(direction: np.ndarray, moving: np.ndarray) -> np.ndarray:
@@ -60,21 +61,7 @@ def errors(decodes: Decodes, min_speed: float = 0.05) -> dict:
 
 def band_power_summary(features: Features, idx: np.ndarray, blocks: int = RIDGE_BLOCKS) -> np.ndarray:
     """(len(idx), blocks * F * C) float64: normalised log power of each window averaged over `blocks` time blocks."""
-    t = features.config.window_frames
-    blocks = min(blocks, t)
-    edges = np.linspace(0, t, blocks + 1).round().astype(int)
-    out = []
-    for start in range(0, len(idx), _BATCH):
-        w = features.windows(idx[start : start + _BATCH])
-        out.append(np.concatenate([w[:, a:b].mean(axis=1).reshape(len(w), -1) for a, b in zip(edges[:-1], edges[1:])], axis=1))
-    return np.concatenate(out).astype(np.float64)
-
-
-def _ridge_solutions(x: np.ndarray, y: np.ndarray, alphas: np.ndarray) -> np.ndarray:
-    """Ridge weights for every alpha (scaled by the number of rows): (len(alphas), p, k)."""
-    evals, evecs = np.linalg.eigh(x.T @ x)
-    xty = evecs.T @ (x.T @ y)
-    return np.stack([evecs @ (xty / (evals + a * len(x))[:, None]) for a in alphas])
+    return band_power(features, idx, equal_blocks(features.config.window_frames, blocks)).astype(np.float64)
 
 
 def _ridge_targets(features: Features, idx: np.ndarray) -> np.ndarray:
@@ -92,21 +79,12 @@ def ridge_decoder(features: Features, eval_idx: np.ndarray) -> Decodes:
     train = features.train_idx[features.labels.valid[features.train_idx]]
     if len(train) > _RIDGE_MAX_TRAIN:
         train = train[np.linspace(0, len(train) - 1, _RIDGE_MAX_TRAIN).round().astype(np.int64)]
-    x = band_power_summary(features, train)
-    y = _ridge_targets(features, train)
     head, tail = split_tail(features, train, 0.1)
     if len(head) == 0 or len(tail) == 0:
         raise ValueError("too few training windows to choose the ridge regularisation")
-    mean, sd = x.mean(axis=0), x.std(axis=0) + 1e-9
-    x = (x - mean) / sd
-    ymean = y.mean(axis=0)
-    fit, val = slice(0, len(head)), slice(len(x) - len(tail), None)  # head is a prefix of train, tail a suffix
-    w = _ridge_solutions(x[fit], y[fit] - y[fit].mean(axis=0), _RIDGE_ALPHAS)
-    val_err = ((x[val] @ w + y[fit].mean(axis=0) - y[val]) ** 2).mean(axis=1)  # (alphas, k)
-    best = np.argmin(val_err, axis=0)
-    w_all = _ridge_solutions(x, y - ymean, _RIDGE_ALPHAS)
-    weights = w_all[best, :, np.arange(y.shape[1])].T  # (p, k)
-    pred = ((band_power_summary(features, eval_idx) - mean) / sd) @ weights + ymean
+    fit, val = slice(0, len(head)), slice(len(train) - len(tail), None)  # head is a prefix of train, tail a suffix
+    model = fit_ridge(band_power_summary(features, train), _ridge_targets(features, train), fit, val, _RIDGE_ALPHAS)
+    pred = model.predict(band_power_summary(features, eval_idx))
     lab = features.labels
     return Decodes(
         t=features.t[eval_idx],

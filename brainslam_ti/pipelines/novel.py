@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..decoders.shift import rotation_source
 from ..runtime.atomic import atomic_path
 from ..decoders.decodes import Decodes
 from ..evaluation.config import EvalConfig
@@ -131,7 +132,7 @@ def position_decoder_scores(t: np.ndarray, decoded_xy: np.ndarray, ref: np.ndarr
     """The A-trained position decoder applied to B, and the same decodes shifted circularly by shift_s (s):
     `trajectory_scores` of each (with remapping, the first should be no better than the second)."""
     step_s = float(np.median(np.diff(t)))
-    shifted = np.roll(decoded_xy, int(round(shift_s / step_s)) % len(t), axis=0)
+    shifted = decoded_xy[rotation_source(len(t), -(int(round(shift_s / step_s)) % len(t)))]
     return {"decoded_positions": trajectory_scores(t, decoded_xy, ref, cfg),
             "time_shifted_control": trajectory_scores(t, shifted, ref, cfg)}
 

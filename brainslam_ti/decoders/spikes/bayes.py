@@ -28,7 +28,7 @@ CNN's rule that train and test share no input); `running_only` hands on only tho
 Library entry points: `decoder_table` (decodes and the table), `decode_and_score` (`brainslam-ti decode-bayes`,
 `map --decoder bayes`); `prepare`, `fit`, `posterior` and `decodes_from_posterior` are its steps.
 The time-shifted-label control fits the rate maps to training positions rotated in time by at least
-`control.MIN_SHIFT_S` each way round the training part (by default the least correlated such shift, as for
+`shift.MIN_SHIFT_S` each way round the training part (by default the least correlated such shift, as for
 the CNN), then decodes the same test windows.
 """
 
@@ -415,30 +415,24 @@ def prepare(session: Session, cfg: BayesConfig = BayesConfig()) -> BayesRun:
 
 def shift_samples(run: BayesRun, shift_s: float | None = None) -> int:
     """Samples of the training position stream by which the control rotates it: shift_s (s) rounded up, or the
-    allowed shift whose rotated labels correlate least with the originals (`control.rotation_correlation`).
-    Both ways round the training part the shift is at least `control.MIN_SHIFT_S`."""
-    from ..control import MIN_SHIFT_S, rotation_correlation
+    allowed shift whose rotated labels correlate least with the originals (`shift.rotation_correlation`).
+    Both ways round the training part the shift is at least `shift.MIN_SHIFT_S`."""
+    from ..shift import choose_shift, rotation_correlation
 
-    n, dt = len(run.train_t), run.config.position_dt_s
-    least = math.ceil(MIN_SHIFT_S / dt - 1e-9)
-    if n - least < least:
-        raise BayesError(f"{n * dt:.1f} s of training part cannot be shifted by {MIN_SHIFT_S:g} s both ways")
-    if shift_s is not None:
-        shift = math.ceil(shift_s / dt - 1e-9)
-        if min(shift, n - shift) < least:
-            raise BayesError(f"a {shift_s:g} s shift round {n * dt:.1f} s of training part is under {MIN_SHIFT_S:g} s one way")
-        return shift
     lab = run.train_labels
-    corr = rotation_correlation([lab.x, lab.y, lab.speed, np.cos(lab.direction), np.sin(lab.direction)], lab.valid)
-    return least + int(np.argmin(corr[least : n - least + 1]))
+    return choose_shift(len(run.train_t), run.config.position_dt_s,
+                        lambda: rotation_correlation([lab.x, lab.y, lab.speed, np.cos(lab.direction), np.sin(lab.direction)],
+                                                     lab.valid), shift_s, BayesError)
 
 
 def fit(run: BayesRun, shift: int = 0) -> RateMaps:
     """Rate maps of the training part; with shift > 0 the training positions are rotated by `shift` samples
     (sample i gets the position of sample (i + shift) mod n), the time-shifted-label control."""
+    from ..shift import rotation_source
+
     linear, speed = run.train_linear, run.train_labels.speed
     if shift:
-        source = (np.arange(len(linear)) + shift) % len(linear)
+        source = rotation_source(len(linear), shift)
         linear, speed = linear[source], speed[source]
     s = run.spikes
     inside = s.times_s < run.split_s
