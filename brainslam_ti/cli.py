@@ -205,7 +205,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_train_odometry(args: argparse.Namespace) -> int:
     from .decoders.odometry import train_odometry
 
-    model = train_odometry(args.session, args.out, model_path=args.model, progress=not args.quiet)
+    with _open(args) as session:
+        model = train_odometry(session, args.out, model_path=args.model, progress=not args.quiet)
     print(f"odometry model written to {args.out} (channels {', '.join(model.channels)})")
     return 0
 
@@ -289,25 +290,30 @@ def _bayes_config(args: argparse.Namespace):
 
 
 def cmd_decode_bayes(args: argparse.Namespace) -> int:
-    from .decoders.spikes.bayes import decode_and_score, format_table
+    from .decoders.spikes.bayes import format_table
+    from .pipelines.decode import decode_and_score_spikes
 
     _output_file(args.out)
     with _open(args) as session:
-        _, table = decode_and_score(session, args.out, _bayes_config(args), segment=args.segment, table_path=args.table,
-                                    controls=not args.no_controls, progress=not args.quiet)
+        _, table = decode_and_score_spikes(session, args.out, _bayes_config(args), segment=args.segment, table_path=args.table,
+                                           controls=not args.no_controls, progress=not args.quiet)
     return _report_decodes(args.out, format_table(table) if "bayes" in table else None, "positions")
 
 
 def _map_novel(args: argparse.Namespace) -> int:
+    from .decoders.contrastive import ContrastiveConfig
     from .decoders.familiarity import FamiliarityConfig
     from .pipelines.novel import NovelConfig, format_novel, run_novel_map
     from .slam.viewcells import VectorMatch
 
     if args.model is None or not args.model.exists():
         raise FileNotFoundError("--view-cells lfp needs --model, a decoder trained on another session (its odometry)")
-    cfg = NovelConfig(familiarity=FamiliarityConfig(embedding=args.embedding, sequence_length=args.sequence_length),
-                      match=VectorMatch(threshold=args.similarity))
-    metrics = run_novel_map(args.session, args.model, args.out, cfg, progress=not args.quiet, odometry_path=args.odometry)
+    familiarity = FamiliarityConfig(embedding=args.embedding, sequence_length=args.sequence_length,
+                                    contrastive=ContrastiveConfig(seed=args.seed))
+    cfg = NovelConfig(familiarity=familiarity, match=VectorMatch(threshold=args.similarity), alias_seed=args.seed)
+    with _open(args) as session:
+        metrics = run_novel_map(session, args.model, args.out, cfg, progress=not args.quiet, odometry_path=args.odometry,
+                                device=args.device)
     print(format_novel(metrics))
     print(f"map written to {args.out / 'map.png'} (metrics: {args.out / 'metrics.json'})")
     return 0
@@ -518,9 +524,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--similarity", type=float, default=0.6, help="lfp view cells: cosine similarity that matches (default %(default)s)")
     p.add_argument("--sequence-length", type=int, default=8,
                    help="lfp view cells: templates matched as a sequence of this many points 5 cm apart (default %(default)s)")
-    _add_device_arg(p, "to train and decode the CNN on (--decoder cnn, --view-cells decoded)")
+    _add_device_arg(p, "to train and decode the CNN on (--decoder cnn; with --view-cells lfp, to decode the session)")
     _add_cache_arg(p)
-    _add_run_args(p, "seed of the oracle noise")
+    _add_run_args(p, "seed of the oracle noise (with --view-cells lfp: of the tc encoder)")
     p.set_defaults(func=cmd_map)
 
     p = sub.add_parser(

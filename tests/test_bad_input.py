@@ -375,7 +375,7 @@ def test_huge_decode_errors_do_not_grow_memory_and_stale_staging_goes(tmp_path, 
 
     from brainslam_ti.evaluation.config import EvalConfig
     from brainslam_ti.evaluation.map_graph import map_shape
-    from brainslam_ti.pipelines.map import STAGING_PREFIX, remove_stale_staging
+    from brainslam_ti.outputs.run_folder import STAGING_PREFIX, remove_stale_staging
 
     maze = Maze.default()
     rng = np.random.default_rng(0)

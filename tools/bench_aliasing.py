@@ -25,7 +25,7 @@ import numpy as np
 
 from brainslam_ti.runtime.atomic import atomic_path
 from brainslam_ti.decoders.familiarity import EMBEDDINGS, FamiliarityConfig
-from brainslam_ti.pipelines.map import strict_json
+from brainslam_ti.outputs.run_folder import strict_json
 from brainslam_ti.pipelines.novel import NovelConfig, map_inputs, novel_inputs
 from brainslam_ti.benches.stress_report import breaks
 

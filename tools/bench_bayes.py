@@ -29,7 +29,8 @@ import numpy as np
 
 from brainslam_ti.decoders.spikes.bayes import TABLE_ROWS, BayesConfig, decoder_table
 from brainslam_ti.evaluation.scoring import format_metrics
-from brainslam_ti.pipelines.map import MapConfig, strict_json, run_map
+from brainslam_ti.outputs.run_folder import strict_json
+from brainslam_ti.pipelines.map import MapConfig, run_map
 from brainslam_ti.recording.neuralynx import import_neuralynx
 from brainslam_ti.recording.session import Session
 

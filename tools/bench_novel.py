@@ -25,7 +25,7 @@ from scipy import stats
 
 from brainslam_ti.decoders.cnn.train import train_decoder
 from brainslam_ti.decoders.familiarity import FamiliarityConfig
-from brainslam_ti.pipelines.map import strict_json
+from brainslam_ti.outputs.run_folder import strict_json
 from brainslam_ti.pipelines.novel import NovelConfig, map_novel
 from brainslam_ti.decoders.odometry import train_odometry
 from synth.generate import main as generate

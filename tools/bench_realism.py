@@ -39,7 +39,7 @@ from tqdm import tqdm  # noqa: E402
 
 from brainslam_ti.runtime.atomic import atomic_path  # noqa: E402
 from brainslam_ti.cli import main as cli  # noqa: E402
-from brainslam_ti.pipelines.decode import write_json  # noqa: E402
+from brainslam_ti.outputs.run_folder import write_json  # noqa: E402
 from brainslam_ti.decoders.table import errors, ridge_decoder  # noqa: E402
 from brainslam_ti.features.compute import FeatureConfig, compute_features  # noqa: E402
 from brainslam_ti.decoders.spikes.ratemaps import window_pv_correlation  # noqa: E402

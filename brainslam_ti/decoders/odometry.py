@@ -23,6 +23,7 @@ from ..features.band_power import band_power, trailing_blocks
 from ..geometry import direction_of
 from ..runtime.atomic import atomic_path
 from ..features.compute import Features, split_tail
+from ..recording.session import Session, opened
 
 #: Ridge penalties tried (times the number of rows).
 ALPHAS = np.logspace(-4, 2, 13)
@@ -102,13 +103,13 @@ def fit_odometry(features: Features, regions: list[str], cfg: OdometryConfig = O
     return OdometryModel(channels, ridge.mean, ridge.sd, ridge.weights, ridge.offset, cfg)
 
 
-def train_odometry(session_path: str | Path, out_path: str | Path, model_path: str | Path | None = None,
+def train_odometry(session: Session | str | Path, out_path: str | Path, model_path: str | Path | None = None,
                    cfg: OdometryConfig = OdometryConfig(), progress: bool = True) -> OdometryModel:
-    """`brainslam-ti train-odometry`: fit the model on a session with labels and save it. With model_path (a
-    CNN checkpoint), the features use that checkpoint's parameters and normalisation, so one normalisation
-    serves both models on a later session."""
+    """`brainslam-ti train-odometry`: fit the model on a session with labels (an open Session, e.g. with --fs
+    and --maze as loaded, or a path, opened once) and save it. With model_path (a CNN checkpoint), the features
+    use that checkpoint's parameters and normalisation, so one normalisation serves both models on a later
+    session."""
     from ..features.compute import FeatureConfig, compute_features
-    from ..recording.session import Session
 
     config = None
     if model_path is not None:
@@ -116,11 +117,11 @@ def train_odometry(session_path: str | Path, out_path: str | Path, model_path: s
 
         ckpt = load_checkpoint(model_path)
         config = FeatureConfig.from_dict(ckpt["fingerprint"]["config"])
-    features = compute_features(session_path, config, cache=True, progress=progress)
+    with opened(session) as loaded:
+        features = compute_features(loaded, config, cache=True, progress=progress)
+        regions = list(loaded.regions)
     if model_path is not None:
         features = features.with_stats(*normalisation(ckpt))
-    with Session.load(session_path, validate_values=False) as session:
-        regions = list(session.regions)
     model = fit_odometry(features, regions, cfg)
     model.save(out_path)
     return model

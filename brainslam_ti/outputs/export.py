@@ -114,3 +114,24 @@ def write_map_exports(folder: str | Path, result: SlamResult, decodes: Decodes) 
         paths.append(write_tum(folder / "reference.tum", t, ref[keep], held_heading(direction)[keep]))
     paths.append(write_g2o(folder / "experience_map.g2o", result))
     return paths
+
+
+def experience_map_json(result: SlamResult) -> dict:
+    r = result
+    return {
+        "units": {"x": "m", "y": "m", "theta": "rad", "distance": "m", "heading": "rad", "facing": "rad", "t": "s",
+                  "count": "measurements averaged into the link"},
+        "frame": "map frame as SLAM built it, no alignment: it starts at the first decoded position and heading "
+                 "(with position priors it is held to the decoded positions' world frame)",
+        "nodes": [
+            {"id": i, "x": float(r.exp_x[i]), "y": float(r.exp_y[i]), "theta": float(r.exp_theta[i]),
+             "view_cell": int(r.exp_view_cell[i]), "step": int(r.exp_step[i]), "t": float(r.t[r.exp_step[i]])}
+            for i in range(len(r.exp_x))
+        ],
+        "links": [
+            {"source": int(r.link_source[k]), "target": int(r.link_target[k]), "distance": float(r.link_distance[k]),
+             "heading": float(r.link_heading[k]), "facing": float(r.link_facing[k]), "t": float(r.link_time[k]),
+             "count": int(r.link_count[k])}
+            for k in range(len(r.link_source))
+        ],
+    }

@@ -1,9 +1,10 @@
-"""The `decode` pipeline: decode a session with a trained CNN checkpoint, write the decodes CSV, score the test
-windows into the decoder table (with the time-shifted-label control if asked) and draw its figures."""
+"""The decode pipelines: decode a session with a trained CNN checkpoint (`decode`) or the spike decoder
+(`decode-bayes`), write the decodes CSV and score the test windows into the decoder table (with the
+time-shifted-label control if asked); the CNN's also draws its figures."""
 
 from __future__ import annotations
 
-import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -11,10 +12,13 @@ import numpy as np
 from ..decoders.cnn.infer import as_decodes, load_for_decoding, predict, window_indices
 from ..decoders.control import control_decodes, train_shifted_control
 from ..decoders.decodes import Decodes
+from ..decoders.spikes.bayes import BayesConfig
+from ..decoders.spikes.bayes import decoder_table as spike_decoder_table
+from ..decoders.spikes.bayes import format_table as format_spike_table
 from ..decoders.table import decoder_table
 from ..outputs.decode_plots import direction_histograms, position_plot
-from ..recording.session import Session
-from ..runtime.atomic import atomic_path
+from ..recording.session import Session, opened
+from ..outputs.run_folder import write_json
 
 
 def write_decodes_csv(decodes: Decodes, path: str | Path) -> Path:
@@ -22,20 +26,6 @@ def write_decodes_csv(decodes: Decodes, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     return decodes.to_csv(path)
-
-
-def write_json(obj: dict, path: str | Path) -> Path:
-    """Write a JSON-able dict atomically."""
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(obj, indent=2))
-    return Path(path)
-
-
-def _session_maze(session: Session | str | Path):
-    if isinstance(session, Session):
-        return session.maze
-    with Session.load(session, validate_values=False) as opened:
-        return opened.maze
 
 
 def decode_and_score(
@@ -92,5 +82,21 @@ def decode_and_score(
         if classes is not None:
             classes = np.where(features.moving[features.test_idx], classes, -1)
         direction_histograms(test, f"{stem}.directions.png", true_class=classes, min_speed=features.config.min_speed_mps)
-        position_plot(test, f"{stem}.positions.png", maze=_session_maze(session))
+        with opened(session, validate_values=False) as loaded:
+            maze = loaded.maze
+        position_plot(test, f"{stem}.positions.png", maze=maze)
+    return decodes, table
+
+
+def decode_and_score_spikes(session: Session, out_csv: str | Path, cfg: BayesConfig = BayesConfig(), segment: str = "test",
+                            table_path: str | Path | None = None, controls: bool = True, progress: bool = True) -> tuple[Decodes, dict]:
+    """`brainslam-ti decode-bayes` and `map --decoder bayes`: write the decodes CSV of `segment` and the decoder
+    table JSON (default <out_csv stem>.table.json), log the table; returns the decodes and the table (no scores
+    when the session has no positions at the decode times)."""
+    out_csv = Path(out_csv)
+    decodes, table = spike_decoder_table(session, cfg, segment, controls, progress=progress)
+    decodes.to_csv(out_csv)
+    write_json(table, table_path or out_csv.with_suffix(".table.json"))
+    if "bayes" in table:
+        logging.getLogger(__name__).info("spike decoder table\n%s", format_spike_table(table))
     return decodes, table

@@ -1,16 +1,11 @@
 """`brainslam-ti map`: session -> decodes -> RatSLAM (every mode) -> metrics, maps and report in one folder.
 
-Nothing is half-written in the output folder: every file is produced in a staging folder beside it and moved in
-only when the whole run has succeeded.
+Nothing is half-written in the output folder: the run is written through `outputs.run_folder.RunFolder`.
 """
 
 from __future__ import annotations
 
-import json
 import logging
-import os
-import shutil
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -22,11 +17,12 @@ from ..decoders.decodes import Decodes
 from ..geometry import Alignment
 from ..evaluation.config import EvalConfig
 from ..evaluation.scoring import score_run
-from ..outputs.export import write_map_exports
+from ..outputs.export import experience_map_json, write_map_exports
 from ..recording.maze import Maze
 from ..decoders.oracle import OracleConfig, oracle_stream
 from ..decoders.perturb import format_noise
 from ..outputs.render import render_map, render_report
+from ..outputs.run_folder import RunFolder
 from ..recording.session import Session
 from ..slam.config import PRESETS as MODES
 from ..slam.ratslam import RatSLAM, SlamResult
@@ -78,10 +74,10 @@ def get_decodes(session_path: Path, session: Session, cfg: MapConfig, out_dir: P
         return decodes, {"decoder": "oracle", "noise": format_noise(cfg.oracle.noise), "noise_parameters": asdict(cfg.oracle.noise),
                          "step_s": cfg.oracle.step_s, "seed": cfg.oracle.seed}
     if cfg.decoder == "bayes":
-        from ..decoders.spikes import bayes
+        from .decode import decode_and_score_spikes
 
-        decodes, table = bayes.decode_and_score(session, stage / "decodes.csv", cfg.bayes, segment=cfg.segment,
-                                                table_path=stage / "decoder_table.json", progress=progress)
+        decodes, table = decode_and_score_spikes(session, stage / "decodes.csv", cfg.bayes, segment=cfg.segment,
+                                                 table_path=stage / "decoder_table.json", progress=progress)
         return decodes, {"decoder": "bayes", "config": asdict(cfg.bayes), "table": table}
     from .decode import decode_and_score
     from ..decoders.cnn.train import train_decoder
@@ -96,6 +92,14 @@ def get_decodes(session_path: Path, session: Session, cfg: MapConfig, out_dir: P
     return decodes, {"decoder": "cnn", "model": str(model), "preset": cfg.preset, "table": table}
 
 
+def write_run_files(run: RunFolder, result: SlamResult, decodes: Decodes, aligned: np.ndarray | None) -> None:
+    """Stage what every map run writes beside its metrics: experience_map.json, trajectory.csv (aligned_* NaN
+    without `aligned`, ref_* NaN without a reference), the TUM trajectories and the g2o graph."""
+    run.json("experience_map.json", experience_map_json(result), indent=1)
+    run.csv("trajectory.csv", TRAJECTORY_HEADER, _trajectory_rows(result, decodes, aligned))
+    write_map_exports(run.stage, result, decodes)
+
+
 def _trajectory_rows(result: SlamResult, decodes: Decodes, aligned: np.ndarray | None) -> np.ndarray:
     cols = [np.arange(len(result.t)), result.t, result.map_xy[:, 0], result.map_xy[:, 1], result.map_theta,
             result.map_xy_online[:, 0], result.map_xy_online[:, 1]]
@@ -105,74 +109,13 @@ def _trajectory_rows(result: SlamResult, decodes: Decodes, aligned: np.ndarray |
     return np.column_stack(cols)
 
 
-def _write_csv(path: Path, header: str, rows: np.ndarray) -> None:
-    np.savetxt(path, rows, delimiter=",", header=header, comments="", fmt="%.6f")
-
-
-def experience_map_json(result: SlamResult) -> dict:
-    r = result
-    return {
-        "units": {"x": "m", "y": "m", "theta": "rad", "distance": "m", "heading": "rad", "facing": "rad", "t": "s",
-                  "count": "measurements averaged into the link"},
-        "frame": "map frame as SLAM built it, no alignment: it starts at the first decoded position and heading "
-                 "(with position priors it is held to the decoded positions' world frame)",
-        "nodes": [
-            {"id": i, "x": float(r.exp_x[i]), "y": float(r.exp_y[i]), "theta": float(r.exp_theta[i]),
-             "view_cell": int(r.exp_view_cell[i]), "step": int(r.exp_step[i]), "t": float(r.t[r.exp_step[i]])}
-            for i in range(len(r.exp_x))
-        ],
-        "links": [
-            {"source": int(r.link_source[k]), "target": int(r.link_target[k]), "distance": float(r.link_distance[k]),
-             "heading": float(r.link_heading[k]), "facing": float(r.link_facing[k]), "t": float(r.link_time[k]),
-             "count": int(r.link_count[k])}
-            for k in range(len(r.link_source))
-        ],
-    }
-
-
-def strict_json(obj):
-    """obj with every non-finite float replaced by None, so the JSON written is strict (no bare NaN)."""
-    if isinstance(obj, dict):
-        return {k: strict_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [strict_json(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if np.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
-
+#: Columns of trajectory.csv (step, s, m, m, rad, m ...).
+TRAJECTORY_HEADER = "step,t,x,y,theta,online_x,online_y,aligned_x,aligned_y,ref_x,ref_y"
 
 #: What `map` leaves out on a session without a maze skeleton.
 NO_MAZE_SKIPS = ("no maze skeleton (no maze attribute; pass --maze FILE.json): labels are the tracked positions, "
                  "not projected onto a skeleton; no map-shape score in metrics.json; no skeleton in map.png and "
                  "report.png; oracle noise with jumps, aliasing or outliers (cnn-like has jumps) is refused")
-
-
-#: Name prefix of the staging folders inside an output folder: .staging-<pid>-<random>.
-STAGING_PREFIX = ".staging-"
-
-
-def remove_stale_staging(out_dir: Path) -> list[Path]:
-    """Delete the staging folders in out_dir left by runs that died without cleaning up (killed, e.g. by the
-    kernel for memory): those whose process id is no longer running. Returns the folders removed."""
-    removed = []
-    for folder in out_dir.glob(f"{STAGING_PREFIX}*"):
-        pid = folder.name[len(STAGING_PREFIX):].split("-")[0]
-        if folder.is_dir() and not (pid.isdigit() and _running(int(pid))):
-            shutil.rmtree(folder, ignore_errors=True)
-            removed.append(folder)
-    return removed
-
-
-def _running(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # alive, another user's
-        pass
-    return True
 
 
 def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapConfig(), fs: float | None = None,
@@ -181,10 +124,8 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
     instead of the session's maze attribute; without either, logs what is skipped (NO_MAZE_SKIPS)."""
     session_path = Path(session_path)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    remove_stale_staging(out_dir)
-    stage = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{os.getpid()}-", dir=out_dir))
-    try:
+    with RunFolder(out_dir) as run:
+        stage = run.stage
         with Session.load(session_path, fs=fs, metres_per_unit=metres_per_unit, maze=maze) as session:
             if session.maze is None:
                 logging.getLogger(__name__).warning("%s: %s", session_path, NO_MAZE_SKIPS)
@@ -232,13 +173,7 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
             metrics["modes"] = {name: {"runtime_s": r.timings["total_s"]} for name, r in results.items()}
             render_map(stage / "map.png", node_xy, *links, path_xy=result.map_xy, title=f"{cfg.mode} map")
             render_map(stage / "map_raw.png", node_xy, *links, path_xy=result.map_xy, title=f"{cfg.mode} map")
-        (stage / "experience_map.json").write_text(json.dumps(experience_map_json(result), indent=1))
-        _write_csv(stage / "trajectory.csv", "step,t,x,y,theta,online_x,online_y,aligned_x,aligned_y,ref_x,ref_y",
-                   _trajectory_rows(result, decodes, aligned))
-        write_map_exports(stage, result, decodes)
-        (stage / "metrics.json").write_text(json.dumps(strict_json(metrics), indent=2, allow_nan=False))
-        for item in stage.iterdir():
-            os.replace(item, out_dir / item.name)
+        write_run_files(run, result, decodes, aligned)
+        run.json("metrics.json", metrics)
+        run.commit()
         return metrics
-    finally:
-        shutil.rmtree(stage, ignore_errors=True)

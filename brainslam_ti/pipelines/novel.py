@@ -14,7 +14,6 @@ Data/Pos, Data/Speed, Data/Direction*; Truth/ and the maze are read for scoring 
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -22,7 +21,6 @@ from pathlib import Path
 import numpy as np
 
 from ..decoders.shift import rotation_source
-from ..runtime.atomic import atomic_path
 from ..decoders.decodes import Decodes
 from ..evaluation.config import EvalConfig
 from ..geometry import align, wrap_angle
@@ -34,7 +32,8 @@ from ..decoders.familiarity import (FamiliarityConfig, alias_places, cnn_vectors
 from ..features.compute import Features
 from ..recording.maze import Maze
 from ..decoders.odometry import OdometryModel
-from ..recording.session import Session
+from ..outputs.run_folder import RunFolder
+from ..recording.session import Session, opened
 from ..slam.config import RatSLAMConfig
 from ..slam.ratslam import RatSLAM, SlamResult
 from ..slam.viewcells import VectorMatch
@@ -151,20 +150,22 @@ class NovelInputs:
 
 
 def novel_inputs(session: Session | str | Path, model_path: str | Path, cfg: NovelConfig = NovelConfig(),
-                 progress: bool = True, odometry_path: str | Path | None = None) -> NovelInputs:
-    """Decode B's odometry with the A-trained model and build its familiarity vectors. The odometry (speed,
-    direction) comes from the cortical `OdometryModel` at odometry_path when given, else from the CNN's heads
-    (whose direction, learned from the place in A, does not transfer)."""
+                 progress: bool = True, odometry_path: str | Path | None = None, device: str = "cpu") -> NovelInputs:
+    """Decode B's odometry with the A-trained model on `device` and build its familiarity vectors. The odometry
+    (speed, direction) comes from the cortical `OdometryModel` at odometry_path when given, else from the CNN's
+    heads (whose direction, learned from the place in A, does not transfer). session: an open Session (its
+    --fs, --metres-per-unit and --maze as loaded) or a path, opened once."""
     from ..decoders.cnn.infer import load_for_decoding, predict
 
     t0 = time.perf_counter()
-    model, ckpt, features = load_for_decoding(session, model_path, progress)
+    with opened(session) as b:
+        model, ckpt, features = load_for_decoding(b, model_path, progress, device)
+        maze, name = b.maze, str(b.path)
     pred = predict(model, features, np.arange(len(features)), progress=progress)
     odometry = pred if odometry_path is None else OdometryModel.load(odometry_path).predict(features)
     fam = cfg.familiarity
     vectors = embedding(features, fam, cnn=cnn_vectors(model, features) if fam.embedding == "cnn" else None)
-    maze = session.maze if isinstance(session, Session) else _maze_of(session)
-    info = {"session": str(session.path if isinstance(session, Session) else session), "model": str(model_path),
+    info = {"session": name, "model": str(model_path),
             "embedding": fam.embedding, "model_trained_steps": ckpt["step"],
             "odometry_source": "cnn heads" if odometry_path is None else f"cortical odometry model {odometry_path}",
             "decode_and_templates_s": time.perf_counter() - t0}
@@ -241,16 +242,13 @@ def map_inputs(inputs: NovelInputs, cfg: NovelConfig = NovelConfig(), progress: 
 
 
 def map_novel(session: Session | str | Path, model_path: str | Path, cfg: NovelConfig = NovelConfig(),
-              progress: bool = True, odometry_path: str | Path | None = None) -> tuple[dict, dict[str, SlamResult], Decodes]:
-    """`novel_inputs` then `map_inputs`: returns the metrics, the runs by name and the odometry stream."""
-    inputs = novel_inputs(session, model_path, cfg, progress, odometry_path)
+              progress: bool = True, odometry_path: str | Path | None = None,
+              device: str = "cpu") -> tuple[dict, dict[str, SlamResult], NovelInputs]:
+    """`novel_inputs` then `map_inputs`: returns the metrics, the runs by name and the inputs (their `decodes`:
+    the odometry stream)."""
+    inputs = novel_inputs(session, model_path, cfg, progress, odometry_path, device)
     metrics, results = map_inputs(inputs, cfg, progress)
-    return metrics, results, inputs.decodes
-
-
-def _maze_of(path) -> Maze | None:
-    with Session.load(path, validate_values=False) as opened:
-        return opened.maze
+    return metrics, results, inputs
 
 
 def format_novel(metrics: dict) -> str:
@@ -282,26 +280,28 @@ def format_novel(metrics: dict) -> str:
     return "\n".join(lines)
 
 
-def run_novel_map(session_path: str | Path, model_path: str | Path, out_dir: str | Path, cfg: NovelConfig = NovelConfig(),
-                  progress: bool = True, odometry_path: str | Path | None = None) -> dict:
-    """`brainslam-ti map SESSION --model A.pt --view-cells lfp`: `map_novel`, then metrics.json, map.png (the lfp
-    map after a similarity fit to the truth, when there is one), experience_map.json and decodes.csv in out_dir."""
-    from .map import strict_json, experience_map_json
+def run_novel_map(session: Session | str | Path, model_path: str | Path, out_dir: str | Path, cfg: NovelConfig = NovelConfig(),
+                  progress: bool = True, odometry_path: str | Path | None = None, device: str = "cpu") -> dict:
+    """`brainslam-ti map SESSION --model A.pt --view-cells lfp`: `map_novel`, then, written as a whole
+    (`RunFolder`), metrics.json, map.png (the lfp map after a similarity fit to the truth, when there is one),
+    decodes.csv (the odometry stream) and what `map` writes of its drawn mode (`map.write_run_files`:
+    experience_map.json, trajectory.csv whose aligned_* columns are that similarity fit, the TUM trajectories and
+    experience_map.g2o) for the lfp map."""
     from ..outputs.render import render_map
+    from .map import write_run_files
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    metrics, results, decodes = map_novel(Path(session_path), model_path, cfg, progress, odometry_path)
-    result = results["lfp"]
-    node_xy, path_xy, maze = result.node_xy, result.map_xy, None
+    metrics, results, inputs = map_novel(session, model_path, cfg, progress, odometry_path, device)
+    decodes, result = inputs.decodes, results["lfp"]
+    node_xy, path_xy, maze, aligned = result.node_xy, result.map_xy, None, None
     if decodes.has_reference:
         fit = align(result.map_xy, np.c_[decodes.ref_x, decodes.ref_y], with_scale=True)
-        node_xy, path_xy, maze = fit.apply(node_xy), fit.apply(path_xy), _maze_of(session_path)
-    render_map(out_dir / "map.png", node_xy, result.link_source, result.link_target, path_xy=path_xy, maze=maze,
-               title=f"novel maze, LFP view cells ({cfg.familiarity.embedding})")
-    with atomic_path(out_dir / "experience_map.json") as tmp:
-        tmp.write_text(json.dumps(experience_map_json(result), indent=1))
-    decodes.to_csv(out_dir / "decodes.csv")
-    with atomic_path(out_dir / "metrics.json") as tmp:
-        tmp.write_text(json.dumps(strict_json(metrics), indent=2, allow_nan=False))
+        node_xy, path_xy, maze = fit.apply(node_xy), fit.apply(path_xy), inputs.maze
+        aligned = path_xy
+    with RunFolder(out_dir) as run:
+        render_map(run.stage / "map.png", node_xy, result.link_source, result.link_target, path_xy=path_xy, maze=maze,
+                   title=f"novel maze, LFP view cells ({cfg.familiarity.embedding})")
+        decodes.to_csv(run.stage / "decodes.csv")
+        write_run_files(run, result, decodes, aligned)
+        run.json("metrics.json", metrics)
+        run.commit()
     return metrics

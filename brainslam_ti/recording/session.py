@@ -31,9 +31,10 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import h5py
 import numpy as np
@@ -551,6 +552,17 @@ def check_increasing(values: Any, name: str) -> None:
             raise SessionError(f"{name} is not strictly increasing: sample {start + i} is at {block[i]:.6f} s, "
                                f"sample {start + i - 1} at {before[i]:.6f} s")
         previous = block[-1]
+
+
+@contextmanager
+def opened(session: "Session | str | Path", **load: Any) -> Iterator["Session"]:
+    """The Session itself (left open for its owner), or the file at that path opened once with
+    `Session.load(path, **load)` and closed when the block ends."""
+    if isinstance(session, Session):
+        yield session
+        return
+    with Session.load(session, **load) as loaded:
+        yield loaded
 
 
 class SessionWriter:

@@ -25,8 +25,8 @@ Method (Zhang et al. 1998 J Neurophysiol 79:1017; Brown et al. 1998 J Neurosci 1
   under `min_speed_mps`.
 Test decodes start one window after the split, so no spike of a scored window precedes the split (the
 CNN's rule that train and test share no input); `running_only` hands on only those inside the run intervals.
-Library entry points: `decoder_table` (decodes and the table), `decode_and_score` (`brainslam-ti decode-bayes`,
-`map --decoder bayes`); `prepare`, `fit`, `posterior` and `decodes_from_posterior` are its steps.
+Library entry points: `decoder_table` (decodes and the table; `brainslam-ti decode-bayes` and `map --decoder
+bayes` write them through `pipelines.decode.decode_and_score_spikes`); `prepare`, `fit`, `posterior` and `decodes_from_posterior` are its steps.
 The time-shifted-label control fits the rate maps to training positions rotated in time by at least
 `shift.MIN_SHIFT_S` each way round the training part (by default the least correlated such shift, as for
 the CNN), then decodes the same test windows.
@@ -35,8 +35,6 @@ the CNN), then decodes the same test windows.
 from __future__ import annotations
 
 import dataclasses
-import json
-import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,7 +45,6 @@ from scipy.sparse.csgraph import dijkstra
 from tqdm import tqdm
 
 from ...geometry import direction_of
-from ...runtime.atomic import atomic_path
 from ..decodes import Decodes
 from ...features.compute import FeatureConfig, Labels, session_labels, tracking_labels
 from ...recording.maze import Maze, hold_last
@@ -56,7 +53,6 @@ from .ratemaps import occupancy_and_counts
 from ...recording.session import Session, Units
 
 SEGMENTS = ("test", "all")
-_log = logging.getLogger(__name__)
 #: Most bins a maze may be cut into (its (B, B) distance, kernel and transition matrices are float64).
 MAX_BINS = 4000
 #: Region of the synthetic generator whose cells stand for sorted CA1 units.
@@ -584,18 +580,3 @@ def format_table(table: dict) -> str:
                          f"{cell(r['direction_mae_running_deg']):>15}{cell(r['speed_mae_running_cm_s']):>12}{r['n_running']:>7}"
                          f"{cell(r['location_median_cm']):>16}{r['n_scored']:>9}")
     return "\n".join(lines)
-
-
-def decode_and_score(session: Session, out_csv: str | Path, cfg: BayesConfig = BayesConfig(), segment: str = "test",
-                     table_path: str | Path | None = None, controls: bool = True, progress: bool = True) -> tuple[Decodes, dict]:
-    """`brainslam-ti decode-bayes` and `map --decoder bayes`: write the decodes CSV of `segment` and the decoder
-    table JSON (default <out_csv stem>.table.json), log the table; returns the decodes and the table (no scores
-    when the session has no positions at the decode times)."""
-    out_csv = Path(out_csv)
-    decodes, table = decoder_table(session, cfg, segment, controls, progress=progress)
-    decodes.to_csv(out_csv)
-    with atomic_path(table_path or out_csv.with_suffix(".table.json")) as tmp:
-        tmp.write_text(json.dumps(table, indent=2))
-    if "bayes" in table:
-        _log.info("spike decoder table\n%s", format_table(table))
-    return decodes, table
