@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .ridge import fit_ridge
+from .ridge import RidgeFit, fit_ridge
 from ..features.band_power import band_power, equal_blocks
 from ..geometry import angle_error, direction_of
 from .decodes import Decodes
@@ -70,12 +70,15 @@ def _ridge_targets(features: Features, idx: np.ndarray) -> np.ndarray:
 
 
 def ridge_decoder(features: Features, eval_idx: np.ndarray) -> Decodes:
-    """Ridge regression from block-averaged log band power to (x, y, speed, cos, sin) of the direction.
+    """Ridge regression from block-averaged log band power to (x, y, speed, cos, sin) of the direction
+    (`fit_ridge_baseline`), decoding windows eval_idx (`ridge_decodes`)."""
+    return ridge_decodes(fit_ridge_baseline(features), features, eval_idx)
 
-    Fitted on the session's training windows with valid labels (at most 20 000, evenly spaced); the
-    regularisation of each output is chosen on the trailing 10 % of them (fitted on the earlier windows that
-    share no LFP with those, `split_tail`), then refitted on all.
-    """
+
+def fit_ridge_baseline(features: Features, blocks: int = RIDGE_BLOCKS) -> RidgeFit:
+    """The ridge baseline fitted on the session's training windows with valid labels (at most 20 000, evenly
+    spaced); the regularisation of each output is chosen on the trailing 10 % of them (fitted on the earlier
+    windows that share no LFP with those, `split_tail`), then refitted on all."""
     train = features.train_idx[features.labels.valid[features.train_idx]]
     if len(train) > _RIDGE_MAX_TRAIN:
         train = train[np.linspace(0, len(train) - 1, _RIDGE_MAX_TRAIN).round().astype(np.int64)]
@@ -83,8 +86,12 @@ def ridge_decoder(features: Features, eval_idx: np.ndarray) -> Decodes:
     if len(head) == 0 or len(tail) == 0:
         raise ValueError("too few training windows to choose the ridge regularisation")
     fit, val = slice(0, len(head)), slice(len(train) - len(tail), None)  # head is a prefix of train, tail a suffix
-    model = fit_ridge(band_power_summary(features, train), _ridge_targets(features, train), fit, val, _RIDGE_ALPHAS)
-    pred = model.predict(band_power_summary(features, eval_idx))
+    return fit_ridge(band_power_summary(features, train, blocks), _ridge_targets(features, train), fit, val, _RIDGE_ALPHAS)
+
+
+def ridge_decodes(model: RidgeFit, features: Features, eval_idx: np.ndarray, blocks: int = RIDGE_BLOCKS) -> Decodes:
+    """Decodes of windows eval_idx by a fitted ridge baseline, with the session's labels as reference."""
+    pred = model.predict(band_power_summary(features, eval_idx, blocks))
     lab = features.labels
     return Decodes(
         t=features.t[eval_idx],

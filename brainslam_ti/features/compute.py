@@ -591,3 +591,14 @@ def compute_features(session: Session | str | Path, config: FeatureConfig | None
         with Session.load(session, validate_values=False) as opened:
             return _compute(opened, Path(session), cfg, cache, progress, validate=True)
     return _compute(session, session.path, cfg, cache, progress, validate=False)
+
+
+#: Segments of a session a decoder decodes: the test part or all of it.
+SEGMENTS = ("test", "all")
+
+
+def window_indices(features: Features, segment: str) -> np.ndarray:
+    """Window indices of a segment: 'test' (the last 20 %) or 'all'."""
+    if segment not in SEGMENTS:
+        raise ValueError(f"segment must be one of {SEGMENTS}, got '{segment}'")
+    return features.test_idx if segment == "test" else np.arange(len(features))

@@ -9,13 +9,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..decoders.cnn.infer import as_decodes, load_for_decoding, predict, window_indices
+from ..decoders.cnn.infer import as_decodes, load_for_decoding, predict
 from ..decoders.control import control_decodes, train_shifted_control
 from ..decoders.decodes import Decodes
 from ..decoders.spikes.bayes import BayesConfig
 from ..decoders.spikes.bayes import decoder_table as spike_decoder_table
 from ..decoders.spikes.bayes import format_table as format_spike_table
 from ..decoders.table import decoder_table
+from ..features.compute import window_indices
 from ..outputs.decode_plots import direction_histograms, position_plot
 from ..recording.session import Session, opened
 from ..outputs.run_folder import write_json

@@ -19,7 +19,8 @@ from ..evaluation.config import EvalConfig
 from ..evaluation.scoring import score_run
 from ..outputs.export import experience_map_json, write_map_exports
 from ..recording.maze import Maze
-from ..decoders.oracle import OracleConfig, oracle_stream
+from ..decoders.estimators import CnnDecoder, OracleDecoder
+from ..decoders.oracle import OracleConfig
 from ..decoders.perturb import format_noise
 from ..outputs.render import render_map, render_report
 from ..outputs.run_folder import RunFolder
@@ -53,7 +54,7 @@ class MapConfig:
     bayes: BayesConfig = BayesConfig()
 
     def __post_init__(self) -> None:
-        if self.decoder not in ("cnn", "oracle", "bayes"):
+        if self.decoder not in DECODE_SOURCES:
             raise ValueError(f"decoder must be 'cnn', 'oracle' or 'bayes', got {self.decoder!r}")
         if self.segment not in ("test", "all"):
             raise ValueError(f"segment must be 'test' or 'all', got {self.segment!r}")
@@ -62,34 +63,41 @@ class MapConfig:
 
 
 def get_decodes(session_path: Path, session: Session, cfg: MapConfig, out_dir: Path, stage: Path, progress: bool) -> tuple[Decodes, dict]:
-    """The decode stream for SLAM and a JSON-able description of where it came from.
+    """The decode stream for SLAM and a JSON-able description of where it came from, from the decoder
+    `DECODE_SOURCES[cfg.decoder]`. Each writes decodes.csv (and its decoder table) into `stage`; the CNN trains
+    into out_dir/model.pt (resumed / reused on later runs) unless cfg.model is given."""
+    return DECODE_SOURCES[cfg.decoder](session, cfg, out_dir, stage, progress)
 
-    The CNN path trains into out_dir/model.pt (resumed / reused on later runs) unless cfg.model is given, and
-    writes decodes.csv, the decoder table and its plots into `stage`.
-    """
-    if cfg.decoder == "oracle":
-        start = cfg.train_fraction * session.duration_s if cfg.segment == "test" else 0.0
-        decodes = oracle_stream(session, cfg.oracle, start_s=start)
-        decodes.to_csv(stage / "decodes.csv")
-        return decodes, {"decoder": "oracle", "noise": format_noise(cfg.oracle.noise), "noise_parameters": asdict(cfg.oracle.noise),
-                         "step_s": cfg.oracle.step_s, "seed": cfg.oracle.seed}
-    if cfg.decoder == "bayes":
-        from .decode import decode_and_score_spikes
 
-        decodes, table = decode_and_score_spikes(session, stage / "decodes.csv", cfg.bayes, segment=cfg.segment,
-                                                 table_path=stage / "decoder_table.json", progress=progress)
-        return decodes, {"decoder": "bayes", "config": asdict(cfg.bayes), "table": table}
+def _oracle_source(session: Session, cfg: MapConfig, out_dir: Path, stage: Path, progress: bool) -> tuple[Decodes, dict]:
+    decodes = OracleDecoder(cfg.oracle, cfg.train_fraction).predict(session, cfg.segment)
+    decodes.to_csv(stage / "decodes.csv")
+    return decodes, {"decoder": "oracle", "noise": format_noise(cfg.oracle.noise), "noise_parameters": asdict(cfg.oracle.noise),
+                     "step_s": cfg.oracle.step_s, "seed": cfg.oracle.seed}
+
+
+def _spike_source(session: Session, cfg: MapConfig, out_dir: Path, stage: Path, progress: bool) -> tuple[Decodes, dict]:
+    from .decode import decode_and_score_spikes
+
+    decodes, table = decode_and_score_spikes(session, stage / "decodes.csv", cfg.bayes, segment=cfg.segment,
+                                             table_path=stage / "decoder_table.json", progress=progress)
+    return decodes, {"decoder": "bayes", "config": asdict(cfg.bayes), "table": table}
+
+
+def _cnn_source(session: Session, cfg: MapConfig, out_dir: Path, stage: Path, progress: bool) -> tuple[Decodes, dict]:
     from .decode import decode_and_score
-    from ..decoders.cnn.train import train_decoder
 
     model = cfg.model
     if model is None:
         model = out_dir / "model.pt"
-        train_decoder(session, model, preset=cfg.preset, epochs=cfg.epochs, minutes=cfg.train_minutes, progress=progress,
-                      device=cfg.device)
+        CnnDecoder(model, preset=cfg.preset, epochs=cfg.epochs, minutes=cfg.train_minutes, device=cfg.device).fit(session, progress)
     decodes, table = decode_and_score(session, model, stage / "decodes.csv", segment=cfg.segment,
                                       table_path=stage / "decoder_table.json", progress=progress, device=cfg.device)
     return decodes, {"decoder": "cnn", "model": str(model), "preset": cfg.preset, "table": table}
+
+
+#: The decoders `map` takes (MapConfig.decoder): each gives the decodes and their provenance, and writes them.
+DECODE_SOURCES = {"cnn": _cnn_source, "oracle": _oracle_source, "bayes": _spike_source}
 
 
 def write_run_files(run: RunFolder, result: SlamResult, decodes: Decodes, aligned: np.ndarray | None) -> None:

@@ -12,21 +12,12 @@ import torch
 from tqdm import tqdm
 
 from ..decodes import Decodes
-from ...features.compute import FeatureConfig, Features, compute_features
+from ...features.compute import FeatureConfig, Features, compute_features, window_indices
 from ...recording.session import Session
 from .checkpoint import build_model, check_compatible, load_checkpoint, normalisation
 from .device import resolve_device
 from .model import Decoder
 from .train import set_threads
-
-SEGMENTS = ("test", "all")
-
-
-def window_indices(features: Features, segment: str) -> np.ndarray:
-    """Window indices of a segment: 'test' (the last 20 %) or 'all'."""
-    if segment not in SEGMENTS:
-        raise ValueError(f"segment must be one of {SEGMENTS}, got '{segment}'")
-    return features.test_idx if segment == "test" else np.arange(len(features))
 
 
 @torch.no_grad()
