@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from brainslam_ti.session import Session
+from brainslam_ti.recording.session import Session
 
 #: relative tolerance of float statistics and samples, as a fraction of the array's s.d. (or of |value|).
 RTOL = 1e-4

@@ -20,8 +20,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from brainslam_ti.atomic import atomic_path  # noqa: E402
-from brainslam_ti.session import Session  # noqa: E402
+from brainslam_ti.runtime.atomic import atomic_path  # noqa: E402
+from brainslam_ti.recording.session import Session  # noqa: E402
 from synth import __version__  # noqa: E402
 from synth.fingerprint import fingerprint  # noqa: E402
 from synth.generate import main as generate  # noqa: E402
