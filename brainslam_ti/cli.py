@@ -17,7 +17,7 @@ from pathlib import Path
 
 from . import __version__
 from .runtime import log
-from .runtime.atomic import Terminated, signals_as_exceptions
+from .runtime.atomic import Terminated, atomic_path, signals_as_exceptions
 from .recording.maze import Maze, MazeError
 from .recording.session import Session, SessionError
 from .slam.config import PRESETS as SLAM_MODES
@@ -150,6 +150,26 @@ def _open(args: argparse.Namespace) -> Session:
     if not args.session.exists():
         raise FileNotFoundError(f"session file {args.session} does not exist")
     return Session.load(args.session, fs=args.fs, metres_per_unit=args.metres_per_unit, maze=_maze(args))
+
+
+def cmd_fit_maze(args: argparse.Namespace) -> int:
+    from .outputs.render import render_map
+    from .recording.maze_fit import MazeFitConfig, fit_maze, running_positions
+
+    with _open(args) as session:
+        points = running_positions(session, args.min_speed)
+    fit = fit_maze(points, MazeFitConfig(), name=args.name or args.out.stem)
+    report = fit.report()
+    doc = {**fit.maze.to_dict(), "fit": {**report, "min_speed_m_s": args.min_speed, "session": str(args.session)}}
+    with atomic_path(args.out) as tmp:
+        tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    if args.plot is not None:
+        render_map(args.plot, fit.maze.nodes, fit.maze.edges[:, 0], fit.maze.edges[:, 1], path_xy=points,
+                   title=f"{args.out.name}: {report['junctions']} junctions, median {report['median_cm']} cm")
+    print(f"{args.out}: {report['nodes']} nodes, {report['edges']} edges ({report['junctions']} junctions, "
+          f"{report['dead_ends']} dead ends), {report['track_length_m']:.2f} m of track; {report['positions']} running "
+          f"positions, median distance {report['median_cm']} cm, {100 * report['within_5cm']:.1f} % within 5 cm")
+    return 0
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -423,6 +443,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_session_args(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("fit-maze", help="fit a maze skeleton to a session's running positions",
+                       description="Fit a maze skeleton (nodes and straight edges, the maze JSON format) to the "
+                       "tracked positions while the rat runs: occupancy image, thinning, corridors and junctions, "
+                       "robust refinement. Prints the fit (median distance, share within 5 cm).")
+    _add_session_args(p)
+    p.add_argument("--out", type=Path, required=True, help="maze JSON to write (written atomically)")
+    p.add_argument("--plot", type=Path, default=None, metavar="PNG", help="also draw the fit over the positions")
+    p.add_argument("--min-speed", type=_positive, default=0.05, metavar="M/S",
+                   help="positions count while the smoothed speed exceeds this (m/s, default %(default)s)")
+    p.add_argument("--name", default=None, help="maze name (default: the output file's stem)")
+    p.set_defaults(func=cmd_fit_maze)
 
     p = sub.add_parser(
         "train",

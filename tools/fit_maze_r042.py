@@ -10,11 +10,9 @@
 2. Running samples: task tracking frames inside the 18 runs (times.mat run_start / run_end), finite, at a
    speed (positions smoothed over SMOOTH_S) above RUN_SPEED_M_S. The fit's quality is also reported for the
    running samples of the whole trials (metadata trial_iv), which add the rat's wandering around the start.
-3. Refine: every node moves to minimise the robust (soft-L1, scale ROBUST_SCALE_M) distance of the running
-   samples to the skeleton, so the off-track wandering at the start does not pull it; a weak prior
-   (PRIOR_SCALE_M per node coordinate) holds nodes that few samples pass near. Solved by alternation: project
-   the samples (each becomes a fixed blend of its edge's two nodes), then solve the reweighted linear least
-   squares for the nodes, until no node moves by more than TOLERANCE_M.
+3. Refine (brainslam_ti.recording.maze_fit.refine, settings REFINE): every node moves to minimise the robust
+   (soft-L1) distance of the running samples to the skeleton, so the off-track wandering at the start does not
+   pull it; a weak prior per node coordinate holds nodes that few samples pass near.
 4. Write the maze JSON (metres, camera axes: x right, y down the image) with the fit's settings and the
    distribution of the running samples' distances to it.
 
@@ -36,30 +34,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from brainslam_ti.runtime.atomic import atomic_path  # noqa: E402
 from brainslam_ti.recording.maze import Maze, travel_direction_speed  # noqa: E402
+from brainslam_ti.recording.maze_fit import MazeFitConfig, rdp, refine  # noqa: E402
 from brainslam_ti.recording.neuralynx import read_folder, to_session  # noqa: E402
 
 RDP_TOLERANCE_M = 0.02
 RUN_SPEED_M_S = 0.05
 SMOOTH_S = 0.2
-ROBUST_SCALE_M = 0.02
-PRIOR_SCALE_M = 0.05
-TOLERANCE_M = 1e-4
-MAX_ITERATIONS = 100
-
-
-def rdp(points: np.ndarray, tolerance: float) -> np.ndarray:
-    """Indices of the (N, 2) polyline's vertices kept by Ramer-Douglas-Peucker at `tolerance` (m)."""
-    a, b = points[0], points[-1]
-    if len(points) < 3:
-        return np.arange(len(points))
-    d = b - a
-    rel = points - a
-    dist = np.abs(d[0] * rel[:, 1] - d[1] * rel[:, 0]) / max(np.linalg.norm(d), 1e-12)
-    i = int(np.argmax(dist))
-    if dist[i] <= tolerance:
-        return np.array([0, len(points) - 1])
-    left, right = rdp(points[: i + 1], tolerance), rdp(points[i:], tolerance)
-    return np.concatenate([left, right[1:] + i])
+#: the refinement of brainslam_ti.recording.maze_fit with the settings this maze was fitted with.
+REFINE = MazeFitConfig(rdp_tolerance_m=RDP_TOLERANCE_M, robust_scale_m=0.02, prior_scale_m=0.05, tolerance_m=1e-4,
+                       max_iterations=100)
 
 
 def initial_skeleton(metadata: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -97,27 +80,6 @@ def running_samples(folder: Path, intervals: str) -> np.ndarray:
     return xy[ok & inside & (speed > RUN_SPEED_M_S)]
 
 
-def fit(nodes0: np.ndarray, edges: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, int]:
-    """Nodes (V, 2) m minimising the robust distance of `points` to the skeleton, and the iterations used."""
-    nodes, prior = nodes0.copy(), (ROBUST_SCALE_M / PRIOR_SCALE_M) ** 2
-    rows = np.arange(len(points))
-    for iteration in range(1, MAX_ITERATIONS + 1):
-        maze = Maze("fit", nodes, edges)
-        proj = maze.project(points)
-        share = np.clip(proj.offset / maze.edge_lengths[proj.edge], 0.0, 1.0)
-        blend = np.zeros((len(points), len(nodes)))  # each projected point = blend @ nodes
-        np.add.at(blend, (rows, edges[proj.edge, 0]), 1.0 - share)
-        np.add.at(blend, (rows, edges[proj.edge, 1]), share)
-        weight = 1.0 / np.sqrt(1.0 + (proj.distance / ROBUST_SCALE_M) ** 2)  # soft-L1 reweighting
-        lhs = blend.T @ (weight[:, None] * blend) + prior * np.eye(len(nodes))
-        new = np.linalg.solve(lhs, blend.T @ (weight[:, None] * points) + prior * nodes0)
-        moved = float(np.max(np.linalg.norm(new - nodes, axis=1)))
-        nodes = new
-        if moved < TOLERANCE_M:
-            break
-    return nodes, iteration
-
-
 def distance_stats(maze: Maze, points: np.ndarray) -> dict[str, float]:
     d = maze.project(points).distance
     stats = {f"p{q}_cm": round(float(np.percentile(d, q)) * 100, 2) for q in (50, 75, 90, 95, 99)}
@@ -134,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
 
     nodes0, edges = initial_skeleton(next(args.folder.glob("*metadata.mat")))
     points, trial_points = running_samples(args.folder, "runs_s"), running_samples(args.folder, "trials_s")
-    nodes, iterations = fit(nodes0, edges, points)
+    nodes, iterations = refine(nodes0, edges, points, REFINE)
     maze = Maze("R042_T_maze_139x185cm", nodes, edges)
     before, after = distance_stats(Maze("start", nodes0, edges), points), distance_stats(maze, points)
     doc = {
@@ -146,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         "the image). Fitted by tools/fit_maze_r042.py.",
         "fit": {
             "running_samples": int(len(points)), "iterations": iterations, "run_speed_m_s": RUN_SPEED_M_S, "smooth_s": SMOOTH_S,
-            "rdp_tolerance_m": RDP_TOLERANCE_M, "robust_scale_m": ROBUST_SCALE_M, "prior_scale_m": PRIOR_SCALE_M,
+            "rdp_tolerance_m": RDP_TOLERANCE_M, "robust_scale_m": REFINE.robust_scale_m, "prior_scale_m": REFINE.prior_scale_m,
             "distance_before_refit": before, "distance": after,
             "trial_running_samples": int(len(trial_points)), "trial_distance": distance_stats(maze, trial_points),
         },
