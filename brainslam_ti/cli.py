@@ -38,8 +38,9 @@ def _checked(convert, kind: str, ok, requirement: str):
     return parse
 
 
-#: argparse types: a finite number > 0; an integer seed in [0, 2**32); a whole number >= 1.
+#: argparse types: a finite number > 0; a finite number >= 0; an integer seed in [0, 2**32); a whole number >= 1.
 _positive = _checked(float, "a number", lambda v: math.isfinite(v) and v > 0, "must be a positive finite number")
+_non_negative = _checked(float, "a number", lambda v: math.isfinite(v) and v >= 0, "must be a finite number >= 0")
 _seed = _checked(int, "an integer", lambda v: 0 <= v < 2**32, "a seed must be an integer from 0 to 2**32 - 1")
 _count = _checked(int, "a whole number", lambda v: v >= 1, "must be at least 1")
 
@@ -195,6 +196,17 @@ def cmd_info(args: argparse.Namespace) -> int:
         print("tracking     none")
     else:
         print(f"tracking     {tr['frames']} frames at {tr['fs_hz']:.2f} Hz, {100 * tr['dropout_fraction']:.1f} % dropouts")
+        checks = [f"{info[key]} {label}" for key, label in (("tracking_duplicate_frames", "repeated frames dropped"),
+                                                            ("tracking_stuck_frames", "stuck-tracker frames"),
+                                                            ("tracking_off_maze_frames", "off-maze frames"))
+                  if info.get(key)]
+        if checks:
+            print(f"checks       {', '.join(checks)} (stuck and off-maze frames are dropouts)")
+    for key in ("runs", "rest"):
+        if key in info:
+            print(f"{key:<12} {info[key]['count']} intervals, {info[key]['total_s']:.1f} s")
+    if "intervals" in info:
+        print(f"intervals    {', '.join(f'{name} {n}' for name, n in info['intervals'].items())}")
     mz = info["maze"]
     if mz is None:
         print("maze         none")
@@ -290,6 +302,10 @@ def _add_bayes_args(p: argparse.ArgumentParser) -> None:
     """--bayes-window and --continuity/--no-continuity of the spike decoder (brainslam_ti.decoders.spikes.bayes.BayesConfig)."""
     from .decoders.spikes.bayes import BayesConfig
 
+    p.add_argument("--units", default=BayesConfig.units, metavar="auto|all|LABEL,...",
+                   help="sorted units to decode: auto (the 'good' ones when any unit is labelled good, else all: a file "
+                   "without quality labels decodes every unit), all, or quality labels, e.g. good,mua (default "
+                   "%(default)s; the choice is logged)")
     p.add_argument("--bayes-window", type=_positive, default=BayesConfig.window_s, metavar="S",
                    help="spike decoder: causal window of the flat-prior decoder in s (default %(default)s; with the "
                    "continuity prior each 0.125 s step's spikes enter the filter once and the prior carries the past)")
@@ -305,7 +321,8 @@ def _add_bayes_args(p: argparse.ArgumentParser) -> None:
 def _bayes_config(args: argparse.Namespace):
     from .decoders.spikes.bayes import BayesConfig
 
-    return BayesConfig(window_s=args.bayes_window, continuity=args.continuity, running_only=args.runs_only)
+    return BayesConfig(window_s=args.bayes_window, continuity=args.continuity, running_only=args.runs_only,
+                       units=args.units)
 
 
 def cmd_decode_bayes(args: argparse.Namespace) -> int:
@@ -394,7 +411,11 @@ def cmd_batch(args: argparse.Namespace) -> int:
 def cmd_import_nwb(args: argparse.Namespace) -> int:
     from .recording.nwb import import_nwb
 
-    path = import_nwb(args.nwb, args.out, lfp=args.lfp, position=args.position, electrodes=args.electrodes, maze=_maze(args))
+    from .recording.tracking_checks import TrackingChecks
+
+    checks = TrackingChecks(stuck_s=args.stuck_s, off_maze_m=args.off_maze_m)
+    path = import_nwb(args.nwb, args.out, lfp=args.lfp, position=args.position, electrodes=args.electrodes,
+                      maze=_maze(args), metres_per_unit=args.metres_per_unit, checks=checks)
     print(f"session written to {path}")
     return 0
 
@@ -630,8 +651,10 @@ def build_parser() -> argparse.ArgumentParser:
         "acquisition; int16 with conversion/offset becomes float32 microvolts, streamed in blocks), electrode groups "
         "and locations as channel names and regions (CA1/hippocampus -> hpc, prefrontal -> pfc, parietal -> pc), a "
         "Position SpatialSeries (m, cm or mm) as Tracking/, a CompassDirection as Data/Theta and the Units table as "
-        "Units/ (a file with units and no LFP gives a spikes-only session). Times start at the LFP's first sample "
-        "(the shift is kept as the nwb_start_time_s attribute). Needs the nwb extra.",
+        "Units/ (a file with units and no LFP gives a spikes-only session), and the epochs, trials and other "
+        "TimeIntervals as run and rest intervals (labels or tags naming run / task / maze or rest / sleep). Times start "
+        "at the LFP's first sample, or for a spikes-only file at its first frame, spike or interval (the shift is kept "
+        "as the nwb_start_time_s attribute). Needs the nwb extra.",
     )
     p.add_argument("nwb", type=Path, help="NWB file to read")
     p.add_argument("--out", type=Path, required=True, help="session file to write (HDF5; written atomically)")
@@ -640,6 +663,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--electrodes", default=None, metavar="ROWS|REGION",
                    help="channels to keep: electrode-table rows and ranges and/or region or location names, "
                    "comma-separated, e.g. 0-15,32 or hpc,pfc (default all)")
+    p.add_argument("--metres-per-unit", type=_positive, default=None, metavar="M",
+                   help="metres per unit of a position SpatialSeries in pixels or other camera units, e.g. 0.0029 "
+                   "(a series in m, cm or mm needs none)")
+    p.add_argument("--stuck-s", type=_non_negative, default=10.0, metavar="S",
+                   help="a position exactly constant for this long is a stuck tracker, its frames become dropouts "
+                   "(s, default %(default)s; 0 = keep them). Exactly repeated frames are dropped; info shows the counts")
+    p.add_argument("--off-maze-m", type=_non_negative, default=0.0, metavar="M",
+                   help="positions farther than this from the --maze skeleton become dropouts (m, default 0: no check)")
     _add_maze_arg(p, "maze skeleton JSON to store in the session")
     p.set_defaults(func=cmd_import_nwb)
 

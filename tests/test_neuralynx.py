@@ -284,12 +284,15 @@ def test_nwb_units_of_r042_round_trip(r042, tmp_path):
     session = to_session(r042, epoch="task", quality="all")
     _write_nwb_units(tmp_path / "r042.nwb", session.units, session.tracking)
     import_nwb(tmp_path / "r042.nwb", tmp_path / "r042.h5")
+    start = min(session.units.times_s.min(), session.tracking.t[0])  # a spikes-only session's clock starts there
     with Session.load(tmp_path / "r042.h5") as s:
-        assert s.lfp is None and s.attrs["nwb_start_time_s"] == 0.0
+        assert s.lfp is None and s.attrs["nwb_start_time_s"] == start
         assert s.units.names == session.units.names and s.units.quality == session.units.quality
-        np.testing.assert_array_equal(s.units.times_s, session.units.times_s)
+        np.testing.assert_allclose(s.units.times_s + start, session.units.times_s, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(s.tracking.t + start, session.tracking.t, rtol=0, atol=1e-9)
         np.testing.assert_array_equal(s.units.unit, session.units.unit)
         np.testing.assert_array_equal(s.tracking.xy, session.tracking.xy)
+        assert s.duration_s == pytest.approx(np.ptp(np.r_[session.units.times_s, session.tracking.t]), abs=1e-9)
 
 
 def test_nwb_units_beside_an_lfp_share_its_clock(tmp_path):

@@ -112,7 +112,7 @@ def real_data(folder: Path) -> RatData:
     """R042-style Neuralynx folder (its maze.json): task epoch, good units, laps = runs_s, trials = trials_s."""
     session = to_session(read_folder(folder), maze=Maze.from_json(folder / "maze.json"))
     return rat_data(session, folder.name, session.attrs["runs_s"], session.attrs["trials_s"],
-                    session_spikes(session, ("good",)))
+                    session_spikes(session, "good"))
 
 
 def synthetic_data(path: Path) -> RatData:

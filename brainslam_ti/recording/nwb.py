@@ -24,6 +24,7 @@ from ..runtime.atomic import atomic_path
 from ..decoders.decodes import Decodes
 from .maze import Maze
 from .session import Session, SessionError, SessionWriter, Tracking, Units, check_increasing
+from .tracking_checks import TrackingChecks, checked_tracking
 
 #: Region of a brain location: short names matched as whole words, long ones as word beginnings.
 REGION_WORDS = {
@@ -178,21 +179,50 @@ def _lfp_timing(series, name: str) -> tuple[float, float]:
     return float(head[0]), float(1.0 / np.median(np.diff(head)))
 
 
-def _behaviour(nwbfile, position: str | None, t0: float, nwb_path: Path) -> tuple[Tracking | None, tuple | None, dict]:
-    """Tracking from the Position SpatialSeries, (t s, unwrapped rad) of the first CompassDirection's finite
-    frames, and attributes naming them; times on the session clock (NWB time - t0)."""
-    from pynwb.behavior import CompassDirection, Position, SpatialSeries
+def _positions(spatial, path: str, metres_per_unit: float | None, nwb_path: Path) -> np.ndarray:
+    """(M, 2) m positions of a SpatialSeries: its length unit, or `metres_per_unit` for a series in another unit
+    (pixels); one or the other, never both."""
+    unit = str(spatial.unit).strip().lower()
+    if unit in LENGTH_UNITS:
+        if metres_per_unit is not None:
+            raise NwbError(f"{nwb_path}: SpatialSeries {path} is in {spatial.unit!r}, a length unit; "
+                           "--metres-per-unit is only for series in pixels or other camera units")
+        xy = _values(spatial, LENGTH_UNITS, "SpatialSeries")
+    elif metres_per_unit is None:
+        raise NwbError(f"{nwb_path}: SpatialSeries {path} has unit {spatial.unit!r}, not a length unit "
+                       f"({', '.join(LENGTH_UNITS)}); give --metres-per-unit (metres per {spatial.unit})")
+    else:
+        data = np.asarray(spatial.data[:], dtype=np.float64)
+        xy = (data * spatial.conversion + getattr(spatial, "offset", 0.0)) * metres_per_unit
+    if xy.ndim != 2 or xy.shape[1] < 2:
+        raise NwbError(f"{nwb_path}: SpatialSeries {path} needs x and y columns, got shape {xy.shape}")
+    return xy[:, :2]
+
+
+def _position_series(nwbfile) -> dict[str, Any]:
+    """The file's Position SpatialSeries by path."""
+    from pynwb.behavior import Position, SpatialSeries
+
+    return _series_of(nwbfile, Position, SpatialSeries, "spatial_series")
+
+
+def _behaviour(nwbfile, position: str | None, t0: float, nwb_path: Path, maze: Maze | None = None,
+               metres_per_unit: float | None = None, checks: TrackingChecks = TrackingChecks()
+               ) -> tuple[Tracking | None, tuple | None, dict]:
+    """Tracking from the Position SpatialSeries (checked: `checked_tracking`), (t s, unwrapped rad) of the first
+    CompassDirection's finite frames, and attributes naming them; times on the session clock (NWB time - t0)."""
+    from pynwb.behavior import CompassDirection
 
     tracking, heading, attrs = None, None, {}
-    picked = _pick(_series_of(nwbfile, Position, SpatialSeries, "spatial_series"), position, "position SpatialSeries",
-                   "--position", nwb_path)
+    picked = _pick(_position_series(nwbfile), position, "position SpatialSeries", "--position", nwb_path)
     if picked is not None:
         path, spatial = picked
-        xy = _values(spatial, LENGTH_UNITS, "SpatialSeries")
-        if xy.ndim != 2 or xy.shape[1] < 2:
-            raise NwbError(f"{nwb_path}: SpatialSeries {path} needs x and y columns, got shape {xy.shape}")
-        tracking = Tracking(_times(spatial) - t0, xy[:, :2])
-        attrs.update(nwb_position=path, position_reference_frame=str(spatial.reference_frame or ""))
+        xy = _positions(spatial, path, metres_per_unit, nwb_path)
+        try:
+            tracking, counts = checked_tracking(_times(spatial) - t0, xy, f"{nwb_path}: SpatialSeries {path}", maze, checks)
+        except SessionError as exc:
+            raise NwbError(str(exc)) from exc
+        attrs.update(nwb_position=path, position_reference_frame=str(spatial.reference_frame or ""), **counts)
     compass = _series_of(nwbfile, CompassDirection, (), "spatial_series")
     if compass:
         path, series = next(iter(compass.items()))
@@ -202,6 +232,49 @@ def _behaviour(nwbfile, position: str | None, t0: float, nwb_path: Path) -> tupl
             heading = ((_times(series) - t0)[known], np.unwrap(angle[known]))
             attrs["nwb_head_direction"] = path
     return tracking, heading, attrs
+
+
+#: Words in an interval's label or tags that make it a run (a rest) interval.
+RUN_WORDS, REST_WORDS = ("run", "task", "maze", "track"), ("rest", "sleep", "sws", "rem", "home")
+#: Columns of a TimeIntervals table that may hold an interval's label.
+LABEL_COLUMNS = ("epoch_name", "label", "name", "epoch", "type", "condition", "behavior", "behaviour")
+
+
+def _interval_tables(nwbfile) -> dict[str, Any]:
+    """Every TimeIntervals table of the file by name: epochs, trials and those under intervals/."""
+    tables = {name: getattr(nwbfile, name, None) for name in ("epochs", "trials")}
+    tables.update(dict(getattr(nwbfile, "intervals", None) or {}))
+    return {name: table for name, table in tables.items() if table is not None and len(table) > 0}
+
+
+def _intervals(nwbfile, t0: float) -> dict[str, Any]:
+    """Session attributes from the file's TimeIntervals (session clock, s): `intervals` {table: [[start, stop,
+    label], ...]}, and `runs_s` / `rest_s` from the intervals whose label or tags name a run or a rest
+    (RUN_WORDS / REST_WORDS; rest wins where both match)."""
+    out, runs, rest = {}, [], []
+    for name, table in _interval_tables(nwbfile).items():
+        columns = table.colnames
+        start = np.asarray(table["start_time"].data[:], dtype=np.float64) - t0
+        stop = np.asarray(table["stop_time"].data[:], dtype=np.float64) - t0
+        label_column = next((c for c in LABEL_COLUMNS if c in columns), None)
+        labels = [str(v) for v in table[label_column].data[:]] if label_column else [""] * len(start)
+        if "tags" in columns:
+            labels = [" ".join([label, *map(str, table["tags"][i])]).strip() for i, label in enumerate(labels)]
+        label_of = labels if any(labels) else [name] * len(start)
+        out[name] = [[round(float(a), 6), round(float(b), 6), label] for a, b, label in zip(start, stop, labels)]
+        for a, b, label in zip(start, stop, label_of):
+            words = label.lower()
+            if any(w in words for w in REST_WORDS):
+                rest.append([float(a), float(b)])
+            elif any(w in words for w in RUN_WORDS):
+                runs.append([float(a), float(b)])
+    if out:
+        out = {"intervals": out}
+        if runs:
+            out["runs_s"] = sorted(runs)
+        if rest:
+            out["rest_s"] = sorted(rest)
+    return out
 
 
 #: Quality label of an NWB unit when the Units table has no 'quality' column.
@@ -232,15 +305,21 @@ def _units(nwbfile, t0: float, nwb_path: Path) -> Units | None:
 
 
 def import_nwb(nwb_path: str | Path, out: str | Path, lfp: str | None = None, position: str | None = None,
-               electrodes: str | None = None, maze: Maze | None = None, chunk_rows: int = CHUNK_ROWS) -> Path:
+               electrodes: str | None = None, maze: Maze | None = None, chunk_rows: int = CHUNK_ROWS,
+               metres_per_unit: float | None = None, checks: TrackingChecks = TrackingChecks()) -> Path:
     """Write the session file `out` from an NWB file; returns its path.
 
     lfp / position: name (or path) of the ElectricalSeries / SpatialSeries when the file has several
     (LFP under processing is preferred to acquisition). electrodes: rows and/or regions to keep (see `_select`).
-    maze: skeleton stored in the session. chunk_rows: LFP rows per block (bounds memory). The first
-    CompassDirection series, if any, becomes Data/Theta (head direction at the LFP rate, rad, interpolated
-    over its NaN frames). A Units table becomes Units/ (see `_units`); a file with units and no
-    ElectricalSeries gives a spikes-only session (no Data/LFP, times on the NWB clock).
+    maze: skeleton stored in the session. chunk_rows: LFP rows per block (bounds memory). metres_per_unit:
+    scale of a SpatialSeries in pixels (or another non-length unit). checks: the tracking checks
+    (`checked_tracking`: repeated frames dropped, a stuck tracker and positions off the maze made dropouts).
+    The first CompassDirection series, if any, becomes Data/Theta (head direction at the LFP rate, rad,
+    interpolated over its NaN frames). A Units table becomes Units/ (see `_units`); a file with units and no
+    ElectricalSeries gives a spikes-only session (no Data/LFP), whose clock starts at its first tracking frame,
+    spike or interval. TimeIntervals tables (epochs, trials, intervals/) become the `intervals`, `runs_s` and
+    `rest_s` attributes (`_intervals`). Times are shifted to the session clock; the shift is the
+    nwb_start_time_s attribute.
     """
     pynwb = _pynwb()
     from pynwb.ecephys import LFP, ElectricalSeries
@@ -258,7 +337,7 @@ def import_nwb(nwb_path: str | Path, out: str | Path, lfp: str | None = None, po
             if nwbfile.units is None or len(nwbfile.units) == 0:
                 raise NwbError(f"{nwb_path} holds no ElectricalSeries (looked in acquisition and processing, e.g. "
                                "processing/ecephys/LFP) and no Units table; nothing to import")
-            return _import_units_only(nwbfile, nwb_path, out, position, maze)
+            return _import_units_only(nwbfile, nwb_path, out, position, maze, metres_per_unit, checks)
         lfp_path, series = picked
         data = series.data
         if data.ndim != 2 or data.shape[0] < 2:
@@ -269,7 +348,8 @@ def import_nwb(nwb_path: str | Path, out: str | Path, lfp: str | None = None, po
             scale *= np.asarray(series.channel_conversion[:], dtype=np.float64)[cols]
         offset_uv = 1e6 * getattr(series, "offset", 0.0)
         t0, fs = _lfp_timing(series, f"{nwb_path}: {lfp_path}")
-        tracking, heading, attrs = _behaviour(nwbfile, position, t0, nwb_path)
+        tracking, heading, attrs = _behaviour(nwbfile, position, t0, nwb_path, maze, metres_per_unit, checks)
+        attrs.update(_intervals(nwbfile, t0))
         attrs.update(source="nwb", nwb_file=nwb_path.name, nwb_lfp=lfp_path, nwb_start_time_s=t0,
                      nwb_session_start_time=nwbfile.session_start_time.isoformat(),
                      nwb_session_description=nwbfile.session_description, electrode_locations=locations)
@@ -289,13 +369,23 @@ def import_nwb(nwb_path: str | Path, out: str | Path, lfp: str | None = None, po
             return writer.finish()
 
 
-def _import_units_only(nwbfile, nwb_path: Path, out: str | Path, position: str | None, maze: Maze | None) -> Path:
-    """A spikes-only session (Units/, Tracking/, no LFP) of an NWB file without an ElectricalSeries."""
-    tracking, _, attrs = _behaviour(nwbfile, position, 0.0, nwb_path)
-    attrs.update(source="nwb", nwb_file=nwb_path.name, nwb_start_time_s=0.0,
+def _import_units_only(nwbfile, nwb_path: Path, out: str | Path, position: str | None, maze: Maze | None,
+                       metres_per_unit: float | None, checks: TrackingChecks) -> Path:
+    """A spikes-only session (Units/, Tracking/, no LFP) of an NWB file without an ElectricalSeries; its clock
+    starts at the earliest tracking frame, spike or interval (the NWB clock may start hours earlier)."""
+    nwb_units = _units(nwbfile, 0.0, nwb_path)
+    starts = [float(nwb_units.times_s.min())] if nwb_units is not None and nwb_units.n_spikes else []
+    picked = _pick(_position_series(nwbfile), position, "position SpatialSeries", "--position", nwb_path)
+    if picked is not None and len(picked[1].data):
+        starts.append(float(_times(picked[1])[0]))
+    starts += [float(np.min(table["start_time"].data[:])) for table in _interval_tables(nwbfile).values()]
+    t0 = min(starts, default=0.0)
+    tracking, _, attrs = _behaviour(nwbfile, position, t0, nwb_path, maze, metres_per_unit, checks)
+    attrs.update(_intervals(nwbfile, t0))
+    attrs.update(source="nwb", nwb_file=nwb_path.name, nwb_start_time_s=t0,
                  nwb_session_start_time=nwbfile.session_start_time.isoformat(),
                  nwb_session_description=nwbfile.session_description)
-    session = Session(lfp=None, fs=None, tracking=tracking, units=_units(nwbfile, 0.0, nwb_path), maze=maze, attrs=attrs)
+    session = Session(lfp=None, fs=None, tracking=tracking, units=_units(nwbfile, t0, nwb_path), maze=maze, attrs=attrs)
     return session.save(out)
 
 

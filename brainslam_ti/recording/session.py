@@ -241,13 +241,14 @@ class Session:
 
     @property
     def duration_s(self) -> float:
-        """LFP duration (s); without LFP, the time (s) of the last tracking frame or spike."""
+        """LFP duration (s); without LFP, from the first to the last tracking frame or spike (whatever clock the
+        times use)."""
         if self.has_lfp:
             return self.n_samples / self.fs
-        ends = [self.units.times_s[-1]] if self.units.n_spikes else []
+        times = [self.units.times_s[[0, -1]]] if self.units.n_spikes else []
         if self.tracking is not None and len(self.tracking.t):
-            ends.append(self.tracking.t[-1])
-        return float(max(ends, default=0.0))
+            times.append(self.tracking.t[[0, -1]])
+        return float(np.ptp(np.concatenate(times))) if times else 0.0
 
     def require_lfp(self, purpose: str) -> None:
         """Raise SessionError naming the missing Data/LFP and the `purpose` that needs it (e.g. 'features')."""
@@ -523,9 +524,16 @@ class Session:
         else:
             out["tracking"] = None
         out["units"] = None if self.units is None else units_summary(self.units, self.duration_s)
-        for key in ("generator_version", "seed", "difficulty"):
+        for key in ("generator_version", "seed", "difficulty", "tracking_duplicate_frames", "tracking_stuck_frames",
+                    "tracking_off_maze_frames"):
             if key in self.attrs:
                 out[key] = self.attrs[key]
+        for key in ("runs_s", "rest_s"):
+            if self.attrs.get(key):
+                spans = np.asarray(self.attrs[key], dtype=np.float64).reshape(-1, 2)
+                out[key.replace("_s", "")] = {"count": len(spans), "total_s": float(np.sum(spans[:, 1] - spans[:, 0]))}
+        if self.attrs.get("intervals"):
+            out["intervals"] = {name: len(rows) for name, rows in self.attrs["intervals"].items()}
         return out
 
 
@@ -535,6 +543,24 @@ def units_summary(units: Units, duration_s: float) -> dict[str, Any]:
     by_quality = {label: units.quality.count(label) for label in labels}
     return {"n_units": units.n_units, "by_quality": by_quality, "n_spikes": units.n_spikes,
             "mean_rate_hz": units.n_spikes / units.n_units / duration_s if duration_s > 0 else float("nan")}
+
+
+def select_units(units: Units, spec: str = "auto") -> tuple[Units, str]:
+    """The units a spike decoder uses, and a sentence saying which. spec: 'auto' (the 'good' units when any unit
+    is labelled good, else all: files without quality labels decode every unit), 'all', or comma-separated
+    quality labels (e.g. 'good,mua')."""
+    spec = spec.strip()
+    labels = sorted(set(units.quality))
+    if spec == "auto":
+        spec = "good" if "good" in labels else "all"
+    if spec == "all":
+        return units, f"all {units.n_units} units (qualities: {', '.join(labels)})"
+    wanted = [label.strip() for label in spec.split(",") if label.strip()]
+    keep = np.isin(np.asarray(units.quality), wanted)
+    if not keep.any():
+        raise SessionError(f"no unit has quality {wanted} (the session's qualities: {labels}); choose --units all or "
+                           "one of those")
+    return units.subset(keep), f"{int(keep.sum())} of {units.n_units} units (quality {', '.join(wanted)})"
 
 
 def check_increasing(values: Any, name: str) -> None:

@@ -52,7 +52,7 @@ from ...features.compute import FeatureConfig, Labels, session_labels, tracking_
 from ...recording.maze import Maze, hold_last
 from ..perturb import CNN_STEP_S
 from .ratemaps import occupancy_and_counts
-from ...recording.session import Session, Units
+from ...recording.session import Session, SessionError, Units, select_units
 
 SEGMENTS = ("test", "all")
 _log = logging.getLogger(__name__)
@@ -84,7 +84,8 @@ class BayesConfig:
     the posterior mode, projected on the skeleton (0: the mode's bin centre).
     kinematics_window_s: span (s) of the causal velocity fit of the decoded positions. max_speed_mps: a decoded
     step faster than this (m/s; rats run at up to about 1.5 m/s) is a jump of the decode and left out of it.
-    qualities: unit quality labels (Units/quality) that are decoded. epochs_attr: session attribute with
+    units: which sorted units are decoded: 'auto' (the 'good' ones when any unit is labelled good, else all),
+    'all', or quality labels, comma-separated (`select_units`). epochs_attr: session attribute with
     [start, end] intervals (s) of the running epochs (a real recording's runs, `neuralynx` import): when the
     session has it, rate maps use only samples inside them and 'running' in the error table means inside them
     too (the rat's head moves on the rest pedestal between runs, off the track); None ignores it.
@@ -107,7 +108,7 @@ class BayesConfig:
     local_mean_m: float = 0.2
     kinematics_window_s: float = 1.0
     max_speed_mps: float = 1.5
-    qualities: tuple[str, ...] = ("good",)
+    units: str = "auto"
     epochs_attr: str | None = "runs_s"
     running_only: bool = False
 
@@ -297,15 +298,19 @@ def causal_kinematics(t: np.ndarray, xy: np.ndarray, along: np.ndarray, window_s
 
 
 # ---- session inputs -------------------------------------------------------------------------------------------
-def session_spikes(session: Session, qualities: tuple[str, ...] = ("good",)) -> Units:
-    """The session's sorted units of the given qualities (Units/), else a synthetic session's simulated spikes
-    of its hpc cells (Truth/spike_sample, spike_cell, cell_region; times from the sample clock) as units."""
+def session_spikes(session: Session, units: str = "auto") -> Units:
+    """The session's sorted units chosen by `units` (Units/, see `select_units`; the choice is logged), else a
+    synthetic session's simulated spikes of its hpc cells (Truth/spike_sample, spike_cell, cell_region; times
+    from the sample clock) as units."""
     if session.units is not None:
-        keep = np.isin(np.asarray(session.units.quality), list(qualities))
-        if not keep.any():
-            raise BayesError(f"no unit has quality {list(qualities)} (the session's qualities: "
-                             f"{sorted(set(session.units.quality))})")
-        return session.units.subset(keep)
+        try:
+            chosen, said = select_units(session.units, units)
+        except SessionError as exc:
+            raise BayesError(str(exc)) from exc
+        fallback = units.strip() == "auto" and "good" not in session.units.quality
+        (_log.warning if fallback else _log.info)("spike decoder: %s%s", said,
+                                                  " (no unit is labelled good)" if fallback else "")
+        return chosen
     truth = session.truth or {}
     if not all(k in truth for k in ("spike_sample", "spike_cell", "cell_region")):
         raise BayesError("the session has no sorted units (Units/) and no simulated spikes (Truth/spike_sample, "
@@ -396,7 +401,7 @@ def prepare(session: Session, cfg: BayesConfig = BayesConfig()) -> BayesRun:
     if session.maze is None:
         raise BayesError("the spike decoder bins positions along the maze skeleton, and the session has none "
                          "(pass --maze FILE.json)")
-    spikes = session_spikes(session, cfg.qualities)
+    spikes = session_spikes(session, cfg.units)
     t0, t1 = session_span(session)
     split = t0 + cfg.train_fraction * (t1 - t0)
     train_t = np.arange(t0, split, cfg.position_dt_s)
