@@ -306,6 +306,13 @@ def _add_bayes_args(p: argparse.ArgumentParser) -> None:
                    help="sorted units to decode: auto (the 'good' ones when any unit is labelled good, else all: a file "
                    "without quality labels decodes every unit), all, or quality labels, e.g. good,mua (default "
                    "%(default)s; the choice is logged)")
+    p.add_argument("--test-from", type=_non_negative, default=None, metavar="S",
+                   help="start of the held-out test segment (s, session clock; rate maps come from before it; default: "
+                   "the last 20 %% of the session)")
+    p.add_argument("--test-to", type=_positive, default=None, metavar="S", help="end of the test segment (s; default: the end)")
+    p.add_argument("--test-runs", type=_count, default=0, metavar="K",
+                   help="hold out the last K run intervals (the runs_s attribute: import-neuralynx, or NWB epochs) "
+                   "instead, so a long rest at the end is not the test")
     p.add_argument("--bayes-window", type=_positive, default=BayesConfig.window_s, metavar="S",
                    help="spike decoder: causal window of the flat-prior decoder in s (default %(default)s; with the "
                    "continuity prior each 0.125 s step's spikes enter the filter once and the prior carries the past)")
@@ -321,8 +328,12 @@ def _add_bayes_args(p: argparse.ArgumentParser) -> None:
 def _bayes_config(args: argparse.Namespace):
     from .decoders.spikes.bayes import BayesConfig
 
+    if args.test_runs and (args.test_from is not None or args.test_to is not None):
+        raise ValueError("hold out either the last K runs (--test-runs) or a time span (--test-from / --test-to), not both")
+    if args.test_from is not None and args.test_to is not None and args.test_to <= args.test_from:
+        raise ValueError(f"--test-to ({args.test_to:g} s) must be after --test-from ({args.test_from:g} s)")
     return BayesConfig(window_s=args.bayes_window, continuity=args.continuity, running_only=args.runs_only,
-                       units=args.units)
+                       units=args.units, test_from_s=args.test_from, test_to_s=args.test_to, test_runs=args.test_runs)
 
 
 def cmd_decode_bayes(args: argparse.Namespace) -> int:

@@ -124,3 +124,33 @@ def test_tracking_checks_refuse_time_going_back_and_name_the_frame():
     maze = Maze("line", np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[0, 1]]))
     tracking, counts = checked_tracking(t, xy, "led", maze, TrackingChecks(stuck_s=0, off_maze_m=0.25))
     assert counts["tracking_off_maze_frames"] == 250 and np.isnan(tracking.xy[100:350]).all()
+
+
+def test_test_segment_from_times_or_runs_and_a_warning_for_a_resting_one(lab_nwb, tmp_path, capsys):
+    """Runs 0-150 s and 200-360 s, a rest between: --test-runs 1 holds out 200-360 s; --test-from / --test-to a
+    span; a test segment in the rest is decoded but warned about by name."""
+    path, session, _ = lab_nwb
+    out = tmp_path / "s.h5"
+    assert main(["import-nwb", str(path), "--out", str(out), "--metres-per-unit", str(METRES_PER_PIXEL)]) == 0
+    maze = tmp_path / "maze.json"
+    maze.write_text(Maze.default().to_json())
+    common = ["--maze", str(maze), "--quiet", "--no-continuity"]
+
+    def table(*options: str) -> dict:
+        assert main(["decode-bayes", str(out), "--out", str(tmp_path / "d.csv"), *common, *options]) == 0
+        return json.loads((tmp_path / "d.table.json").read_text())
+
+    runs = table("--test-runs", "1")
+    assert runs["split_s"] == pytest.approx(200.0) and runs["test_to_s"] <= 360.0 + 1e-6
+    assert runs["test_from_s"] == pytest.approx(200.0, abs=0.2)
+    span = table("--test-from", "100", "--test-to", "140")
+    assert span["split_s"] == pytest.approx(100.0) and 139.8 <= span["test_to_s"] <= 140.0
+    capsys.readouterr()
+    rest = table("--test-from", "150", "--test-to", "200")
+    assert rest["test_running_s"] < 60
+    assert "the test segment 150.0-" in capsys.readouterr().err
+    assert main(["decode-bayes", str(out), "--out", str(tmp_path / "d.csv"), *common, "--test-runs", "2",
+                 "--test-from", "5"]) == 2
+    assert "not both" in capsys.readouterr().err
+    assert main(["decode-bayes", str(out), "--out", str(tmp_path / "d.csv"), *common, "--test-runs", "3"]) == 3
+    assert "needs more than 3 run intervals" in capsys.readouterr().err

@@ -76,7 +76,10 @@ class BayesConfig:
     'running' in the error table. min_occupancy_s: smoothed occupancy (s) below which a bin is never decoded.
     min_rate_hz: floor of every rate map (Hz; a silent unit's map would otherwise forbid a bin outright).
     window_s: causal window of the flat-prior decoder (s). step_s: time between decodes (s; the CNN's 0.125).
-    train_fraction: leading fraction of the session whose spikes and positions make the rate maps.
+    train_fraction: leading fraction of the session whose spikes and positions make the rate maps (when no test
+    segment is given). test_from_s / test_to_s: the held-out test segment (s, session clock; rate maps come from
+    before it; None = the last 1 - train_fraction / the end). test_runs: hold out the last K run intervals of
+    `epochs_attr` instead (0 = off).
     position_dt_s: sampling interval of the position stream the rate maps are made from (s).
     continuity: use the continuity prior (forward filter) instead of the flat prior. random_walk_mps: the
     filter's random-walk scale (m/s): sigma of one step's displacement along the graph = random_walk_mps *
@@ -112,6 +115,9 @@ class BayesConfig:
     units: str = "auto"
     epochs_attr: str | None = "runs_s"
     running_only: bool = False
+    test_from_s: float | None = None
+    test_to_s: float | None = None
+    test_runs: int = 0
 
     def __post_init__(self) -> None:
         positive = ("bin_m", "smoothing_m", "window_s", "step_s", "position_dt_s", "random_walk_mps", "kinematics_window_s",
@@ -130,6 +136,16 @@ class BayesConfig:
             raise BayesError(f"BayesConfig.jump_probability must be in [0, 1), got {self.jump_probability}")
         if self.window_s < self.step_s - 1e-12:
             raise BayesError(f"BayesConfig.window_s ({self.window_s} s) must be at least step_s ({self.step_s} s)")
+        for name in ("test_from_s", "test_to_s"):
+            value = getattr(self, name)
+            if value is not None and not math.isfinite(value):
+                raise BayesError(f"BayesConfig.{name} must be a finite time (s) or None, got {value}")
+        if self.test_from_s is not None and self.test_to_s is not None and self.test_to_s <= self.test_from_s:
+            raise BayesError(f"the test segment must end after it starts: --test-from {self.test_from_s:g} s, "
+                             f"--test-to {self.test_to_s:g} s")
+        if self.test_runs < 0 or (self.test_runs and (self.test_from_s is not None or self.test_to_s is not None)):
+            raise BayesError("hold out either the last K runs (--test-runs K >= 1) or a time span (--test-from / "
+                             "--test-to), not both")
 
 
 # ---- bins on the maze graph -----------------------------------------------------------------------------
@@ -367,6 +383,10 @@ def position_labels(session: Session, t: np.ndarray) -> Labels:
 
 
 # ---- the decoder on a session -------------------------------------------------------------------------------
+#: A test segment with less running than this (s) is warned about: its errors would measure a resting rat.
+MIN_TEST_RUNNING_S = 60.0
+
+
 @dataclass
 class BayesRun:
     """What `prepare` reads from a session once: its spikes, the maze and its bins, the training part's position
@@ -382,17 +402,19 @@ class BayesRun:
     split_s: float
     span: tuple[float, float]
     config: BayesConfig
+    test_end_s: float | None = None
 
     def decode_times(self, segment: str) -> np.ndarray:
-        """(N,) decode times (s): every step_s from one window after the split ('test') or after the session's
-        start ('all') to its end."""
+        """(N,) decode times (s): every step_s from one window after the split to the test segment's end
+        ('test'), or from one window after the session's start to its end ('all')."""
         if segment not in SEGMENTS:
             raise BayesError(f"segment must be one of {SEGMENTS}, got '{segment}'")
         cfg = self.config
         start = self.split_s if segment == "test" else self.span[0]
-        t = start + cfg.window_s + cfg.step_s * np.arange(int(np.floor((self.span[1] - start - cfg.window_s) / cfg.step_s + 1e-9)) + 1)
+        end = self.test_end_s if segment == "test" and self.test_end_s is not None else self.span[1]
+        t = start + cfg.window_s + cfg.step_s * np.arange(int(np.floor((end - start - cfg.window_s) / cfg.step_s + 1e-9)) + 1)
         if len(t) < 2:
-            raise BayesError(f"the {segment} segment ({self.span[1] - start:.1f} s) holds fewer than two "
+            raise BayesError(f"the {segment} segment ({end - start:.1f} s) holds fewer than two "
                              f"{cfg.window_s} s windows")
         return t
 
@@ -404,7 +426,7 @@ def prepare(session: Session, cfg: BayesConfig = BayesConfig()) -> BayesRun:
                          "(pass --maze FILE.json)")
     spikes = session_spikes(session, cfg.units)
     t0, t1 = session_span(session)
-    split = t0 + cfg.train_fraction * (t1 - t0)
+    split, end = test_segment(session, cfg, (t0, t1))
     train_t = np.arange(t0, split, cfg.position_dt_s)
     labels = position_labels(session, train_t)
     if not labels.valid.any():
@@ -415,7 +437,29 @@ def prepare(session: Session, cfg: BayesConfig = BayesConfig()) -> BayesRun:
     linear = np.full(len(train_t), np.nan)
     linear[use] = session.maze.project(np.c_[labels.x, labels.y][use]).linear
     return BayesRun(spikes=spikes, maze=session.maze, bins=graph_bins(session.maze, cfg.bin_m), train_t=train_t,
-                    train_labels=labels, train_linear=linear, split_s=split, span=(t0, t1), config=cfg)
+                    train_labels=labels, train_linear=linear, split_s=split, span=(t0, t1), config=cfg,
+                    test_end_s=end)
+
+
+def test_segment(session: Session, cfg: BayesConfig, span: tuple[float, float]) -> tuple[float, float]:
+    """(start, end) s of the held-out test segment: the last `test_runs` runs of the session's `epochs_attr`
+    intervals (start of the first, end of the last), else test_from_s (default: the last 1 - train_fraction of
+    the session) to test_to_s (default: its end). Rate maps come from before the start."""
+    t0, t1 = span
+    if cfg.test_runs:
+        runs = np.asarray(session.attrs.get(cfg.epochs_attr or "", []), dtype=float).reshape(-1, 2)
+        if len(runs) <= cfg.test_runs:
+            raise BayesError(f"--test-runs {cfg.test_runs} needs more than {cfg.test_runs} run intervals in the "
+                             f"session attribute '{cfg.epochs_attr}'; the session has {len(runs)}")
+        runs = runs[np.argsort(runs[:, 0])]
+        start, end = float(runs[-cfg.test_runs, 0]), float(runs[-1, 1])
+    else:
+        start = t0 + cfg.train_fraction * (t1 - t0) if cfg.test_from_s is None else cfg.test_from_s
+        end = t1 if cfg.test_to_s is None else cfg.test_to_s
+    if not t0 < start < min(end, t1):
+        raise BayesError(f"the test segment {start:.1f}-{end:.1f} s must start inside the session ({t0:.1f}-{t1:.1f} s) "
+                         "and leave time before it for the rate maps")
+    return start, min(end, t1)
 
 
 def shift_samples(run: BayesRun, shift_s: float | None = None) -> int:
@@ -550,6 +594,11 @@ def decoder_table(session: Session, cfg: BayesConfig = BayesConfig(), segment: s
     table = {**info, "n_windows": len(t), "test_from_s": float(t[0] - cfg.window_s), "test_to_s": float(t[-1]),
              "min_speed_mps": cfg.min_speed_mps, "running_epochs": cfg.epochs_attr if cfg.epochs_attr in session.attrs
              else None, "bayes": scores(test, cfg.min_speed_mps, test_epochs)}
+    table["test_running_s"] = round(table["bayes"]["n_running"] * cfg.step_s, 3)
+    if table["test_running_s"] < MIN_TEST_RUNNING_S:
+        _log.warning("the test segment %.1f-%.1f s holds %.1f s of running (under %g s): its errors mostly measure a "
+                     "resting rat; hold out running with --test-from / --test-to or --test-runs K",
+                     table["test_from_s"], table["test_to_s"], table["test_running_s"], MIN_TEST_RUNNING_S)
 
     def row(continuity: bool, rate_maps: RateMaps) -> dict:
         """Scores on the test windows of one prior with the given rate maps (the configured decoder's posterior
