@@ -59,7 +59,7 @@ def test_a_checkpoint_that_needs_pickle_is_refused_and_runs_nothing(tmp_path, tw
     assert cli(["map", str(session), "--model", str(model), "--out", str(tmp_path / "map"), "--quiet"]) == 3
     assert "only pickle can load" in capsys.readouterr().err
     assert not marker.exists()
-    assert not (tmp_path / "d.csv").exists() and list((tmp_path / "map").iterdir()) == []
+    assert not (tmp_path / "d.csv").exists() and not (tmp_path / "map").exists()
 
 
 def test_save_then_load_gives_identical_weights_and_statistics(two_epochs):

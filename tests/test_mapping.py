@@ -68,7 +68,11 @@ def test_map_failure_leaves_nothing(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["map", str(no_truth), "--out", str(out), "--decoder", "oracle", "--quiet"]) == 2
     assert "Truth/pos" in capsys.readouterr().err
-    assert list(out.iterdir()) == []
+    assert not out.exists()  # the folder the failed run made is gone too
+    out.mkdir()
+    (out / "keep.txt").write_text("a user's file")
+    assert main(["map", str(no_truth), "--out", str(out), "--decoder", "oracle", "--quiet"]) == 2
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]  # a folder that was there stays, untouched
 
 
 def test_map_oracle_noise_option(lap_file, tmp_path, capsys):

@@ -181,6 +181,7 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
     instead of the session's maze attribute; without either, logs what is skipped (NO_MAZE_SKIPS)."""
     session_path = Path(session_path)
     out_dir = Path(out_dir)
+    created = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_staging(out_dir)
     stage = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{os.getpid()}-", dir=out_dir))
@@ -242,3 +243,5 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
         return metrics
     finally:
         shutil.rmtree(stage, ignore_errors=True)
+        if created and not any(out_dir.iterdir()):  # a failed run leaves no empty folder of its own making
+            out_dir.rmdir()
