@@ -75,13 +75,16 @@ def _running(pid: int) -> bool:
 
 class RunFolder:
     """`with RunFolder(out_dir) as run:` write files under `run.stage` (or with `run.json`, `run.csv`), then
-    `run.commit()` moves them all into out_dir; leaving the block removes the staging folder either way."""
+    `run.commit()` moves them all into out_dir; leaving the block removes the staging folder either way, and
+    out_dir too when this run created it and leaves it empty (a failed run leaves no empty folder behind)."""
 
     def __init__(self, out_dir: str | Path):
         self.out_dir = Path(out_dir)
         self.stage: Path | None = None
+        self.created = False
 
     def __enter__(self) -> "RunFolder":
+        self.created = not self.out_dir.exists()
         self.out_dir.mkdir(parents=True, exist_ok=True)
         remove_stale_staging(self.out_dir)
         self.stage = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{os.getpid()}-", dir=self.out_dir))
@@ -89,6 +92,8 @@ class RunFolder:
 
     def __exit__(self, *exc) -> None:
         shutil.rmtree(self.stage, ignore_errors=True)
+        if self.created and not any(self.out_dir.iterdir()):
+            self.out_dir.rmdir()
 
     def json(self, name: str, obj, indent: int = 2) -> Path:
         """Stage obj as strict JSON file `name`."""
