@@ -35,6 +35,7 @@ the CNN), then decodes the same test windows.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,6 +53,7 @@ from ..perturb import CNN_STEP_S
 from .ratemaps import occupancy_and_counts
 from ...recording.session import Session, SessionError, Units, select_units
 
+_log = logging.getLogger(__name__)
 SEGMENTS = ("test", "all")
 #: Most bins a maze may be cut into (its (B, B) distance, kernel and transition matrices are float64).
 MAX_BINS = 4000
