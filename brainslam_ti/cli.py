@@ -102,10 +102,28 @@ def _maze(args: argparse.Namespace) -> Maze | None:
 MAP_TRAIN_MINUTES = 10.0
 
 
+def _add_quiet_arg(p: argparse.ArgumentParser, help_text: str = "no progress bars") -> None:
+    p.add_argument("--quiet", action="store_true", help=help_text)
+
+
+def _add_segment_arg(p: argparse.ArgumentParser, help_text: str) -> None:
+    """--segment test|all (default test): what to decode or map."""
+    p.add_argument("--segment", choices=("test", "all"), default="test", help=help_text)
+
+
+def _add_table_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--table", type=Path, default=None, help="decoder table JSON to write (default: OUT's stem + .table.json)")
+
+
+def _add_mode_arg(p: argparse.ArgumentParser, help_text: str) -> None:
+    """--mode: the SLAM mode drawn (a name of the slam presets, default full)."""
+    p.add_argument("--mode", choices=tuple(SLAM_MODES), default="full", help=help_text)
+
+
 def _add_run_args(p: argparse.ArgumentParser, seed_help: str) -> None:
     """--seed (what it seeds is `seed_help`) and --quiet."""
     p.add_argument("--seed", type=_seed, default=0, help=f"{seed_help} (default 0)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_quiet_arg(p)
 
 
 def _add_training_args(p: argparse.ArgumentParser, minutes_flag: str, minutes: float | None) -> None:
@@ -416,20 +434,16 @@ def cmd_export_trajectory(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="brainslam-ti",
-        description="SLAM on rat LFP: wavelet CNN decoding of position, speed and direction, and a RatSLAM back end.",
-    )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    sub.required = True
-
+def _add_info_command(sub) -> None:
+    """The `info` subcommand."""
     p = sub.add_parser("info", help="summarise a session file", description="Print duration, sample rate, channels by region, tracking, maze and ground truth of a session file.")
     _add_session_args(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_info)
 
+
+def _add_train_command(sub) -> None:
+    """The `train` subcommand."""
     p = sub.add_parser(
         "train",
         help="train the CNN decoder on the first 80 %% of a session",
@@ -447,6 +461,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_args(p, "seed of weights, batches and noise")
     p.set_defaults(func=cmd_train)
 
+
+def _add_train_odometry_command(sub) -> None:
+    """The `train-odometry` subcommand."""
     p = sub.add_parser(
         "train-odometry",
         help="fit the cortical odometry model (speed, direction) that transfers to other environments",
@@ -458,9 +475,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="model file to write (.npz)")
     p.add_argument("--model", type=Path, default=None, help="CNN checkpoint whose feature parameters and normalisation to use")
     _add_cache_arg(p)
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_quiet_arg(p)
     p.set_defaults(func=cmd_train_odometry)
 
+
+def _add_decode_command(sub) -> None:
+    """The `decode` subcommand."""
     p = sub.add_parser(
         "decode",
         help="decode a session with a trained model and score it",
@@ -472,8 +492,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_session_args(p)
     p.add_argument("--model", type=Path, required=True, help="checkpoint from brainslam-ti train")
     p.add_argument("--out", type=Path, required=True, help="decodes CSV to write")
-    p.add_argument("--segment", choices=("test", "all"), default="test", help="windows to decode (default test)")
-    p.add_argument("--table", type=Path, default=None, help="decoder table JSON to write (default: OUT's stem + .table.json)")
+    _add_segment_arg(p, "windows to decode (default test)")
+    _add_table_arg(p)
     p.add_argument("--no-plots", action="store_true", help="skip the direction-histogram and position PNGs")
     p.add_argument("--controls", action="store_true",
                    help="also train the control (the model's preset and training settings on training labels shifted "
@@ -486,6 +506,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_args(p, "seed of the control's training")
     p.set_defaults(func=cmd_decode)
 
+
+def _add_map_command(sub) -> None:
+    """The `map` subcommand."""
     p = sub.add_parser(
         "map",
         help="decode a session and run RatSLAM: map, trajectory, metrics",
@@ -505,10 +528,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "session's hpc cells; no LFP needed) with rate maps from the first 80 %% (default cnn)")
     _add_noise_arg(p, "cnn-like", "default cnn-like")
     _add_bayes_args(p)
-    p.add_argument("--segment", choices=("test", "all"), default="test",
-                   help="map the test 20 %% (default, for either decoder) or the whole session (oracle; slow on long sessions)")
-    p.add_argument("--mode", choices=tuple(SLAM_MODES), default="full",
-                   help="SLAM mode drawn in map.png and report.png (default full); every mode is in metrics.json")
+    _add_segment_arg(p, "map the test 20 %% (default, for either decoder) or the whole session (oracle; slow on long sessions)")
+    _add_mode_arg(p, "SLAM mode drawn in map.png and report.png (default full); every mode is in metrics.json")
     _add_training_args(p, "--train-minutes", MAP_TRAIN_MINUTES)
     p.add_argument("--view-cells", choices=("decoded", "lfp"), default="decoded",
                    help="decoded: view cells match decoded positions (default); lfp: a novel maze, mapped from LFP alone: "
@@ -529,6 +550,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_args(p, "seed of the oracle noise (with --view-cells lfp: of the tc encoder)")
     p.set_defaults(func=cmd_map)
 
+
+def _add_decode_bayes_command(sub) -> None:
+    """The `decode-bayes` subcommand."""
     p = sub.add_parser(
         "decode-bayes",
         help="decode position, speed and direction from sorted spikes (Bayesian decoder) and score it",
@@ -540,15 +564,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_session_args(p)
     p.add_argument("--out", type=Path, required=True, help="decodes CSV to write")
-    p.add_argument("--segment", choices=("test", "all"), default="test",
-                   help="steps to decode (default test; 'all' decodes the training part with its own rate maps too)")
-    p.add_argument("--table", type=Path, default=None, help="decoder table JSON to write (default: OUT's stem + .table.json)")
+    _add_segment_arg(p, "steps to decode (default test; 'all' decodes the training part with its own rate maps too)")
+    _add_table_arg(p)
     p.add_argument("--no-controls", action="store_true",
                    help="skip the time-shifted-label control (rate maps from training positions shifted by >= 60 s)")
     _add_bayes_args(p)
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_quiet_arg(p)
     p.set_defaults(func=cmd_decode_bayes)
 
+
+def _add_stress_command(sub) -> None:
+    """The `stress` subcommand."""
     p = sub.add_parser(
         "stress",
         help="run SLAM over a grid of perturbed decode streams and find where the map breaks",
@@ -572,9 +598,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "predicted with 99 %% confidence from the pooled run-to-run spread; exact: only when no further "
                    "repeat can change it (a hold then takes every repeat)")
     _add_noise_arg(p, None, "default: the grid's [baseline] noise, cnn-like in the default grid")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_quiet_arg(p, "no progress bar")
     p.set_defaults(func=cmd_stress)
 
+
+def _add_batch_command(sub) -> None:
+    """The `batch` subcommand."""
     p = sub.add_parser(
         "batch",
         help="run map over many sessions and summarise them in one table",
@@ -589,14 +618,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cnn: a decoder trained per session (or --model); oracle: ground truth with --oracle-noise (default cnn)")
     p.add_argument("--model", type=Path, default=None, help="one trained decoder checkpoint for every session (skips training)")
     _add_noise_arg(p, "cnn-like", "default cnn-like")
-    p.add_argument("--segment", choices=("test", "all"), default="test", help="stretch to map (default test, the last 20 %%)")
-    p.add_argument("--mode", choices=tuple(SLAM_MODES), default="full", help="SLAM mode drawn in each map.png (default full)")
+    _add_segment_arg(p, "stretch to map (default test, the last 20 %%)")
+    _add_mode_arg(p, "SLAM mode drawn in each map.png (default full)")
     _add_training_args(p, "--train-minutes", MAP_TRAIN_MINUTES)
     _add_maze_arg(p, "one maze skeleton JSON for every session, instead of each session's maze attribute")
     _add_scheduler_args(p)
     _add_run_args(p, "seed of the oracle noise")
     p.set_defaults(func=cmd_batch)
 
+
+def _add_import_nwb_command(sub) -> None:
+    """The `import-nwb` subcommand."""
     p = sub.add_parser(
         "import-nwb",
         help="convert an NWB file (LFP, electrodes, position, units) into a session file",
@@ -617,6 +649,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_maze_arg(p, "maze skeleton JSON to store in the session")
     p.set_defaults(func=cmd_import_nwb)
 
+
+def _add_import_neuralynx_command(sub) -> None:
+    """The `import-neuralynx` subcommand."""
     p = sub.add_parser(
         "import-neuralynx",
         help="convert a Neuralynx / MClust folder (sorted units, video tracking, keys) into a spikes-only session",
@@ -635,6 +670,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="good: the well-isolated .t units only (default); all: the ._t ones too")
     p.set_defaults(func=cmd_import_neuralynx)
 
+
+def _add_export_nwb_command(sub) -> None:
+    """The `export-nwb` subcommand."""
     p = sub.add_parser(
         "export-nwb",
         help="write a session and a map run's decodes and SLAM trajectory as a new NWB file",
@@ -652,6 +690,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "brainslam module added, instead of a new file (its LFP and tracking are kept as they are)")
     p.set_defaults(func=cmd_export_nwb)
 
+
+def _add_export_trajectory_command(sub) -> None:
+    """The `export-trajectory` subcommand."""
     p = sub.add_parser(
         "export-trajectory",
         help="write a session's tracking as a t,x,y CSV (s, m) for python -m synth.generate --trajectory",
@@ -665,6 +706,20 @@ def build_parser() -> argparse.ArgumentParser:
                    "clock (default %(default)s)")
     p.add_argument("--minutes", type=_positive, default=None, help="minutes to export from --start-s (default: to the end)")
     p.set_defaults(func=cmd_export_trajectory)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="brainslam-ti",
+        description="SLAM on rat LFP: wavelet CNN decoding of position, speed and direction, and a RatSLAM back end.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for add in (_add_info_command, _add_train_command, _add_train_odometry_command, _add_decode_command, _add_map_command,
+                _add_decode_bayes_command, _add_stress_command, _add_batch_command, _add_import_nwb_command,
+                _add_import_neuralynx_command, _add_export_nwb_command, _add_export_trajectory_command):
+        add(sub)
     for p in sub.choices.values():
         p.add_argument("-v", "--verbose", action="count", default=0, help="log more: -v info, -vv debug (default: warnings)")
         p.add_argument("--log-file", type=Path, default=None, metavar="FILE", help="also log everything (debug up) to FILE, appended")

@@ -500,15 +500,10 @@ def place_cell_spikes(truth: dict, fs: float) -> tuple[np.ndarray, np.ndarray, i
     return np.asarray(truth["spike_sample"])[sel] / fs, index[cell[sel]], len(place)
 
 
-def build_population(channel_regions: list[int], region_names: list[str], behaviour: Behaviour, config: CellConfig,
-                     fs: float, rng: np.random.Generator, amplitude_scale: float = 1.0,
-                     setting: Setting = Setting(), dynamics_rng: np.random.Generator | None = None) -> Population:
-    """Cells for every channel: place cells on 'hpc' channels, cortical cells on the others, with their fields in
-    `setting`'s environment and day (the cells themselves come from `rng` alone); only a share
-    `place_active_fraction` of the place cells keeps fields there (drawn per environment from `setting`'s own
-    activity stream, so a fraction of 1 draws nothing). If `config.nonstationary`, the fields (resolved and
-    distant) get within-session dynamics drawn from `dynamics_rng` (required then)."""
-    maze = behaviour.maze
+def _draw_cells(channel_regions: list[int], region_names: list[str], behaviour: Behaviour, config: CellConfig,
+                rng: np.random.Generator, amplitude_scale: float) -> dict[str, np.ndarray]:
+    """The cells of every channel, one array per property (region, channel, kind, amp, base, r0, gain, pref,
+    kappa, other; NaN where a kind has no such property), drawn from rng channel by channel."""
     cells = {k: [] for k in ("region", "channel", "kind", "amp", "base", "r0", "gain", "pref", "kappa", "other")}
     for ch, reg in enumerate(channel_regions):
         hpc = region_names[reg] == "hpc"
@@ -539,6 +534,34 @@ def build_population(channel_regions: list[int], region_names: list[str], behavi
         cells["kappa"].append(np.where(kind == DIRECTION, rng.uniform(*config.direction_kappa, n), np.nan))
         cells["other"].append(np.where(kind == TRAJECTORY, rng.uniform(*config.trajectory_other_gain, n), np.nan))
     cat = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in cells.items()}
+    return cat
+
+
+def _normalise_mua(population: Population, behaviour: Behaviour, n_channels: int, has_fields: bool) -> None:
+    """Set population.mua_norm: each tetrode's summed distant-field rate averaged over the session's running
+    samples (10 Hz, in batches so that memory does not grow with the session length); left at 0 without them."""
+    total, count = np.zeros(n_channels), 0
+    starts = np.arange(0.0, behaviour.duration_s, 600.0) if has_fields else np.zeros(0)
+    for start in starts:
+        state = behaviour.state_at(np.arange(start, min(start + 600.0, behaviour.duration_s), 0.1))
+        running = state["speed"] > _RUN_SPEED
+        total += population._mua_summed(state["pos"][running], state["direction"][running],
+                                        state["speed"][running], n_channels).sum(axis=0)
+        count += int(running.sum())
+    if count:
+        population.mua_norm = total / count
+
+
+def build_population(channel_regions: list[int], region_names: list[str], behaviour: Behaviour, config: CellConfig,
+                     fs: float, rng: np.random.Generator, amplitude_scale: float = 1.0,
+                     setting: Setting = Setting(), dynamics_rng: np.random.Generator | None = None) -> Population:
+    """Cells for every channel: place cells on 'hpc' channels, cortical cells on the others, with their fields in
+    `setting`'s environment and day (the cells themselves come from `rng` alone); only a share
+    `place_active_fraction` of the place cells keeps fields there (drawn per environment from `setting`'s own
+    activity stream, so a fraction of 1 draws nothing). If `config.nonstationary`, the fields (resolved and
+    distant) get within-session dynamics drawn from `dynamics_rng` (required then)."""
+    maze = behaviour.maze
+    cat = _draw_cells(channel_regions, region_names, behaviour, config, rng, amplitude_scale)
     n_cells = len(cat["kind"])
     trough = rng.uniform(*config.trough_sd_ms, n_cells) * 1e-3
     delay = rng.uniform(*config.ahp_delay_ms, n_cells) * 1e-3
@@ -584,18 +607,7 @@ def build_population(channel_regions: list[int], region_names: list[str], behavi
         place_rest_gain=config.place_rest_gain,
         cortex_theta_depth=config.cortex_theta_depth,
     )
-    # normalise each tetrode's summed distant-field rate by its mean over the session's running samples (10 Hz,
-    # in batches so that memory does not grow with the session length)
-    total, count = np.zeros(len(channel_regions)), 0
-    starts = np.arange(0.0, behaviour.duration_s, 600.0) if len(mua_fields) else np.zeros(0)
-    for start in starts:
-        state = behaviour.state_at(np.arange(start, min(start + 600.0, behaviour.duration_s), 0.1))
-        running = state["speed"] > _RUN_SPEED
-        total += population._mua_summed(state["pos"][running], state["direction"][running],
-                                        state["speed"][running], len(channel_regions)).sum(axis=0)
-        count += int(running.sum())
-    if count:
-        population.mua_norm = total / count
+    _normalise_mua(population, behaviour, len(channel_regions), len(mua_fields) > 0)
     if config.nonstationary:
         if dynamics_rng is None:
             raise ValueError("build_population needs dynamics_rng when the config's within-session effects are on")

@@ -18,32 +18,10 @@ from brainslam_ti.recording.session import Session
 from .recorded import GAP, RUN
 
 
-def plot_session(session: Session, out_dir: str | Path) -> list[Path]:
-    """Write PNG figures that show at a glance whether the session looks like a real one; returns their paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from scipy.signal import butter, sosfiltfilt, welch
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+def _trajectory_figure(plt, session: Session, lfp: np.ndarray):
+    """The raw LED track and the true path by epoch on the maze skeleton."""
     tr, fs, maze = session.truth, session.fs, session.maze
-    speed = np.asarray(tr["speed"])
-    epoch = np.asarray(tr["epoch"])
-    pos = np.asarray(tr["pos"])
-    lfp = np.asarray(session.lfp)
-    regions = list(dict.fromkeys(session.regions))
-    first = {r: session.regions.index(r) for r in regions}
-    paths = []
-
-    def save(fig, name):
-        path = out_dir / name
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
-
+    speed, epoch, pos = np.asarray(tr["speed"]), np.asarray(tr["epoch"]), np.asarray(tr["pos"])
     fig, axes = plt.subplots(1, 3, figsize=(12, 5.5))
     step = max(int(fs / 25), 1)
     xy = session.tracking.xy
@@ -65,8 +43,15 @@ def plot_session(session: Session, out_dir: str | Path) -> list[Path]:
         ax.set_xlabel("x (m)")
         ax.set_title(title)
     axes[0].set_ylabel("y (m)")
-    save(fig, "trajectory.png")
+    return fig
 
+
+def _traces_figure(plt, session: Session, lfp: np.ndarray):
+    """Three seconds of LFP per region, running and still (centred on the largest ripple)."""
+    tr, fs = session.truth, session.fs
+    speed = np.asarray(tr["speed"])
+    regions = list(dict.fromkeys(session.regions))
+    first = {r: session.regions.index(r) for r in regions}
     span = int(3 * fs)
     n_win = max(len(speed) // span, 1)
     windows = speed[: n_win * span].reshape(n_win, -1)
@@ -87,8 +72,15 @@ def plot_session(session: Session, out_dir: str | Path) -> list[Path]:
             ax.set_ylabel("uV")
     axes[-1, 0].set_xlabel("time (s)")
     axes[-1, 1].set_xlabel("time (s)")
-    save(fig, "lfp_traces.png")
+    return fig
 
+
+def _spectra_figure(plt, session: Session, lfp: np.ndarray):
+    """Welch power spectra averaged over each region's channels."""
+    from scipy.signal import welch
+
+    fs = session.fs
+    regions = list(dict.fromkeys(session.regions))
     fig, ax = plt.subplots(figsize=(6, 4))
     for r in regions:
         cols = [i for i, g in enumerate(session.regions) if g == r]
@@ -99,8 +91,13 @@ def plot_session(session: Session, out_dir: str | Path) -> list[Path]:
     ax.set_ylabel("PSD (uV^2/Hz)")
     ax.set_title("power spectra by region")
     ax.legend()
-    save(fig, "spectra.png")
+    return fig
 
+
+def _rate_maps_figure(plt, session: Session, lfp: np.ndarray):
+    """Rate maps along the track of the six most active place cells while running."""
+    tr, fs, maze = session.truth, session.fs, session.maze
+    speed = np.asarray(tr["speed"])
     linear = np.asarray(tr["linear"])
     cell = np.asarray(tr["spike_cell"])
     sample = np.asarray(tr["spike_sample"])
@@ -120,20 +117,54 @@ def plot_session(session: Session, out_dir: str | Path) -> list[Path]:
         ax.set_ylabel(f"cell {c}\nHz", fontsize=8)
     axes[-1, 0].set_xlabel("linear position (m)")
     axes[0, 0].set_title("place-cell rate maps while running")
-    save(fig, "rate_maps.png")
+    return fig
 
-    if "hpc" in first:
-        ch = first["hpc"]
-        win = int(fs)
-        n = len(lfp) // win
-        theta = sosfiltfilt(butter(3, [6, 10], "bandpass", fs=fs, output="sos"), lfp[: n * win, ch])
-        power = np.mean(theta.reshape(n, win) ** 2, axis=1)
-        v = speed[: n * win].reshape(n, win).mean(axis=1)
-        fig, ax = plt.subplots(figsize=(5, 4))
-        ax.semilogy(100 * v, power, ".", ms=3)
-        r = np.corrcoef(v, np.log(power))[0, 1]
-        ax.set_xlabel("speed (cm/s)")
-        ax.set_ylabel("6-10 Hz power (uV^2)")
-        ax.set_title(f"theta power vs speed ({session.channel_names[ch]}), r = {r:.2f}")
-        save(fig, "theta_vs_speed.png")
+
+def _theta_figure(plt, session: Session, lfp: np.ndarray):
+    """Theta (6-10 Hz) power against running speed on the first hpc channel."""
+    from scipy.signal import butter, sosfiltfilt
+
+    tr, fs = session.truth, session.fs
+    speed = np.asarray(tr["speed"])
+    regions = list(dict.fromkeys(session.regions))
+    first = {r: session.regions.index(r) for r in regions}
+    ch = first["hpc"]
+    win = int(fs)
+    n = len(lfp) // win
+    theta = sosfiltfilt(butter(3, [6, 10], "bandpass", fs=fs, output="sos"), lfp[: n * win, ch])
+    power = np.mean(theta.reshape(n, win) ** 2, axis=1)
+    v = speed[: n * win].reshape(n, win).mean(axis=1)
+    fig, ax = plt.subplots(figsize=(5, 4))
+    ax.semilogy(100 * v, power, ".", ms=3)
+    r = np.corrcoef(v, np.log(power))[0, 1]
+    ax.set_xlabel("speed (cm/s)")
+    ax.set_ylabel("6-10 Hz power (uV^2)")
+    ax.set_title(f"theta power vs speed ({session.channel_names[ch]}), r = {r:.2f}")
+    return fig
+
+def plot_session(session: Session, out_dir: str | Path) -> list[Path]:
+    """Write PNG figures that show at a glance whether the session looks like a real one; returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    lfp = np.asarray(session.lfp)
+    paths = []
+
+    def save(fig, name):
+        path = out_dir / name
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+
+    save(_trajectory_figure(plt, session, lfp), "trajectory.png")
+    save(_traces_figure(plt, session, lfp), "lfp_traces.png")
+    save(_spectra_figure(plt, session, lfp), "spectra.png")
+    save(_rate_maps_figure(plt, session, lfp), "rate_maps.png")
+    if "hpc" in session.regions:
+        save(_theta_figure(plt, session, lfp), "theta_vs_speed.png")
     return paths

@@ -132,20 +132,8 @@ def base_for(entry: dict, found: list[dict]) -> dict:
     return next((b for b in found if b["params"].get("relax", True) == relax), found[0])
 
 
-def write_report(rows: list[dict], cells: list, out_dir: Path, extra: list[str] = ()) -> None:
-    """Curves per 1-D sweep, heat maps per 2-D sweep, and summary.md with the break points (then the lines of
-    `extra`)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    entries = aggregate(rows, cells)
-    if not entries:
-        return
-    found = baselines(entries)
-    base = found[0]
-    baseline_mae = base["final_world_mae_cm"]
+def _summary_head(cells: list, found: list[dict]) -> list[str]:
+    """The summary's opening lines: the baseline stream and its scores, and the break rule."""
     lines = ["# Stress bench summary", "", f"Baseline stream: {format_noise(cells[0].noise, 3)} error model; every "
              "sweep perturbs it further.", ""]
     for b in found:
@@ -161,6 +149,99 @@ def write_report(rows: list[dict], cells: list, out_dir: Path, extra: list[str] 
              f"{BREAK_PRECISION_DROP:g} below the baseline's. Each series "
              "is judged against the baseline with the same relaxation setting; means over repeats; the break point "
              "is the value nearest the baseline at which the map breaks.", ""]
+    return lines
+
+
+def _curve(plt, name: str, group: list[dict], axis: str, found: list[dict], out_dir: Path) -> list[str]:
+    """curve_<name>.png of a 1-D sweep along `axis` (a series per relaxation setting) and its summary lines."""
+    base = found[0]
+    lines = []
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    for relax in sorted({e["params"].get("relax") for e in group}, reverse=True):
+        sub = sorted((e for e in group if e["params"].get("relax") == relax), key=lambda e: as_number(e["params"][axis]))
+        x = [as_number(e["params"][axis]) for e in sub]
+        label = "relaxation" if relax in (True, "True", None) else "no relaxation"
+        ax[0].errorbar(x, [e["final_world_mae_cm"] for e in sub], yerr=[e["final_world_mae_cm_sd"] for e in sub], marker="o", capsize=3, label=label)
+        if relax in (True, "True", None):
+            ax[0].plot(x, [e["rts_smoother_world_mae_cm"] for e in sub], ls=":", marker="x", color="0.3",
+                       label="RTS smoother of the same stream")
+        ax[1].plot(x, [e["precision"] for e in sub], marker="o", label=f"precision ({label})")
+        ax[1].plot(x, [e["recall"] for e in sub], marker="s", ls="--", label=f"recall ({label})")
+        values = ", ".join(f"{format_value(axis, e['params'][axis])}: {e['final_world_mae_cm']:.1f}" for e in sub)
+        if isinstance(sub[0]["params"][axis], bool):
+            lines.append(f"- **{axis_label(axis)}** ({label}): MAE (cm) {values}.")
+            continue
+        ref = as_number(base["params"].get(axis, 0.0))
+        nearest_first = sorted(sub, key=lambda e: abs(as_number(e["params"][axis]) - ref))
+        first = next((e for e in nearest_first if breaks(e, base_for(e, found))), None)
+        if first:
+            lines.append(f"- **{axis_label(axis)}** ({label}): MAE (cm) {values}; breaks at "
+                         f"{format_value(axis, first['params'][axis])} ({'; '.join(breaks(first, base_for(first, found)))}).")
+        else:
+            lines.append(f"- **{axis_label(axis)}** ({label}): MAE (cm) {values}; holds over the whole range.")
+    ax[0].axhline(base["final_world_mae_cm"], color="0.5", ls=":", label="baseline")
+    ax[0].set_xlabel(axis)
+    ax[0].set_ylabel("final map MAE, world frame (cm)")
+    ax[0].legend(fontsize=8)
+    ax[1].set_xlabel(axis)
+    ax[1].set_ylim(-0.05, 1.05)
+    ax[1].set_ylabel("loop closure")
+    ax[1].legend(fontsize=7)
+    fig.suptitle(name)
+    fig.tight_layout()
+    fig.savefig(out_dir / f"curve_{name}.png", dpi=80)
+    plt.close(fig)
+    return lines
+
+
+def _heatmap(plt, name: str, group: list[dict], a: str, b: str, found: list[dict], out_dir: Path) -> list[str]:
+    """heatmap_<name>.png of a 2-D sweep over axes a and b (MAE and precision) and its summary line."""
+    lines = []
+    va = sorted({as_number(e["params"][a]) for e in group})
+    vb = sorted({as_number(e["params"][b]) for e in group})
+    grid = np.full((len(va), len(vb)), np.nan)
+    prec = np.full_like(grid, np.nan)
+    for e in group:
+        i, j = va.index(as_number(e["params"][a])), vb.index(as_number(e["params"][b]))
+        grid[i, j], prec[i, j] = e["final_world_mae_cm"], e["precision"]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    for k, (data, title) in enumerate(((grid, "SLAM MAE (cm)"), (prec, "closure precision"))):
+        im = ax[k].imshow(data, origin="lower", cmap="viridis" if k else "magma_r", aspect="auto")
+        ax[k].set_xticks(range(len(vb)), [f"{v:g}" for v in vb])
+        ax[k].set_yticks(range(len(va)), [f"{v:g}" for v in va])
+        ax[k].set_xlabel(b)
+        ax[k].set_ylabel(a)
+        ax[k].set_title(title)
+        for i in range(len(va)):
+            for j in range(len(vb)):
+                ax[k].text(j, i, f"{data[i, j]:.1f}" if k == 0 else f"{data[i, j]:.2f}", ha="center", va="center", color="w", fontsize=8)
+        fig.colorbar(im, ax=ax[k])
+    fig.tight_layout()
+    fig.savefig(out_dir / f"heatmap_{name}.png", dpi=80)
+    plt.close(fig)
+    bad = [e for e in group if breaks(e, base_for(e, found))]
+    if bad:
+        edge = min(bad, key=lambda e: (as_number(e["params"][a]) / max(va) + as_number(e["params"][b]) / max(vb)))
+        lines.append(f"- **{axis_label(a)} x {axis_label(b)}**: {len(bad)} of {len(group)} cells break; the mildest "
+                     f"broken cell is {axis_label(a)} {format_value(a, edge['params'][a])}, {axis_label(b)} "
+                     f"{format_value(b, edge['params'][b])} ({'; '.join(breaks(edge, base_for(edge, found)))}).")
+    else:
+        lines.append(f"- **{axis_label(a)} x {axis_label(b)}**: every cell holds (max MAE {np.nanmax(grid):.1f} cm).")
+    return lines
+
+def write_report(rows: list[dict], cells: list, out_dir: Path, extra: list[str] = ()) -> None:
+    """Curves per 1-D sweep, heat maps per 2-D sweep, and summary.md with the break points (then the lines of
+    `extra`)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    entries = aggregate(rows, cells)
+    if not entries:
+        return
+    found = baselines(entries)
+    lines = _summary_head(cells, found)
     sweeps = defaultdict(list)
     for e in entries:
         sweeps[e["sweep"]].append(e)
@@ -171,74 +252,9 @@ def write_report(rows: list[dict], cells: list, out_dir: Path, extra: list[str] 
         series_axis = "relax" if "relax" in axes and len(axes) > 1 else None
         main = [a for a in axes if a != series_axis]
         if len(main) == 1:
-            axis = main[0]
-            fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-            for relax in sorted({e["params"].get("relax") for e in group}, reverse=True):
-                sub = sorted((e for e in group if e["params"].get("relax") == relax), key=lambda e: as_number(e["params"][axis]))
-                x = [as_number(e["params"][axis]) for e in sub]
-                label = "relaxation" if relax in (True, "True", None) else "no relaxation"
-                ax[0].errorbar(x, [e["final_world_mae_cm"] for e in sub], yerr=[e["final_world_mae_cm_sd"] for e in sub], marker="o", capsize=3, label=label)
-                if relax in (True, "True", None):
-                    ax[0].plot(x, [e["rts_smoother_world_mae_cm"] for e in sub], ls=":", marker="x", color="0.3",
-                               label="RTS smoother of the same stream")
-                ax[1].plot(x, [e["precision"] for e in sub], marker="o", label=f"precision ({label})")
-                ax[1].plot(x, [e["recall"] for e in sub], marker="s", ls="--", label=f"recall ({label})")
-                values = ", ".join(f"{format_value(axis, e['params'][axis])}: {e['final_world_mae_cm']:.1f}" for e in sub)
-                if isinstance(sub[0]["params"][axis], bool):
-                    lines.append(f"- **{axis_label(axis)}** ({label}): MAE (cm) {values}.")
-                    continue
-                ref = as_number(base["params"].get(axis, 0.0))
-                nearest_first = sorted(sub, key=lambda e: abs(as_number(e["params"][axis]) - ref))
-                first = next((e for e in nearest_first if breaks(e, base_for(e, found))), None)
-                if first:
-                    lines.append(f"- **{axis_label(axis)}** ({label}): MAE (cm) {values}; breaks at "
-                                 f"{format_value(axis, first['params'][axis])} ({'; '.join(breaks(first, base_for(first, found)))}).")
-                else:
-                    lines.append(f"- **{axis_label(axis)}** ({label}): MAE (cm) {values}; holds over the whole range.")
-            ax[0].axhline(baseline_mae, color="0.5", ls=":", label="baseline")
-            ax[0].set_xlabel(axis)
-            ax[0].set_ylabel("final map MAE, world frame (cm)")
-            ax[0].legend(fontsize=8)
-            ax[1].set_xlabel(axis)
-            ax[1].set_ylim(-0.05, 1.05)
-            ax[1].set_ylabel("loop closure")
-            ax[1].legend(fontsize=7)
-            fig.suptitle(name)
-            fig.tight_layout()
-            fig.savefig(out_dir / f"curve_{name}.png", dpi=80)
-            plt.close(fig)
+            lines += _curve(plt, name, group, main[0], found, out_dir)
         elif len(main) == 2:
-            a, b = main
-            va = sorted({as_number(e["params"][a]) for e in group})
-            vb = sorted({as_number(e["params"][b]) for e in group})
-            grid = np.full((len(va), len(vb)), np.nan)
-            prec = np.full_like(grid, np.nan)
-            for e in group:
-                i, j = va.index(as_number(e["params"][a])), vb.index(as_number(e["params"][b]))
-                grid[i, j], prec[i, j] = e["final_world_mae_cm"], e["precision"]
-            fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-            for k, (data, title) in enumerate(((grid, "SLAM MAE (cm)"), (prec, "closure precision"))):
-                im = ax[k].imshow(data, origin="lower", cmap="viridis" if k else "magma_r", aspect="auto")
-                ax[k].set_xticks(range(len(vb)), [f"{v:g}" for v in vb])
-                ax[k].set_yticks(range(len(va)), [f"{v:g}" for v in va])
-                ax[k].set_xlabel(b)
-                ax[k].set_ylabel(a)
-                ax[k].set_title(title)
-                for i in range(len(va)):
-                    for j in range(len(vb)):
-                        ax[k].text(j, i, f"{data[i, j]:.1f}" if k == 0 else f"{data[i, j]:.2f}", ha="center", va="center", color="w", fontsize=8)
-                fig.colorbar(im, ax=ax[k])
-            fig.tight_layout()
-            fig.savefig(out_dir / f"heatmap_{name}.png", dpi=80)
-            plt.close(fig)
-            bad = [e for e in group if breaks(e, base_for(e, found))]
-            if bad:
-                edge = min(bad, key=lambda e: (as_number(e["params"][a]) / max(va) + as_number(e["params"][b]) / max(vb)))
-                lines.append(f"- **{axis_label(a)} x {axis_label(b)}**: {len(bad)} of {len(group)} cells break; the mildest "
-                             f"broken cell is {axis_label(a)} {format_value(a, edge['params'][a])}, {axis_label(b)} "
-                             f"{format_value(b, edge['params'][b])} ({'; '.join(breaks(edge, base_for(edge, found)))}).")
-            else:
-                lines.append(f"- **{axis_label(a)} x {axis_label(b)}**: every cell holds (max MAE {np.nanmax(grid):.1f} cm).")
+            lines += _heatmap(plt, name, group, *main, found, out_dir)
         else:
             for e in group:
                 lines.append(f"- {name} {e['params']}: MAE {e['final_world_mae_cm']:.1f} cm, precision {e['precision']:.2f}")

@@ -124,6 +124,72 @@ def _to_json(d: dict) -> str:
     return json.dumps(d, sort_keys=True)
 
 
+def _checked_templates(n: int, templates: np.ndarray | None, vector_match: VectorMatch | None) -> np.ndarray | None:
+    """templates as float64, or ValueError unless they are a finite (n, 2) array ((n, D) with vector_match)."""
+    if n == 0:
+        raise ValueError("RatSLAM.run needs at least one decode")
+    if templates is not None:
+        templates = np.asarray(templates, dtype=np.float64)
+        width = templates.shape[1] if templates.ndim == 2 and vector_match is not None else 2
+        if templates.shape != (n, width) or not np.all(np.isfinite(templates)):
+            raise ValueError(f"templates must be a finite ({n}, {'D' if vector_match else 2}) array like the decodes, "
+                             f"got shape {templates.shape}")
+    elif vector_match is not None:
+        raise ValueError("vector_match needs vector templates")
+    return templates
+
+
+def _view_cells(cfg: RatSLAMConfig, front, templates: np.ndarray | None, vector_match: VectorMatch | None):
+    """(tx, ty, unit, view cells): the positions the view cells record (the front end's, or position templates),
+    the unit-length vector templates (None without vector_match) and the view cells that match them."""
+    if vector_match is None:
+        tx, ty = (front.x, front.y) if templates is None else templates.T
+        return tx, ty, None, ViewCells(cfg)
+    norm = np.linalg.norm(templates, axis=1, keepdims=True)
+    unit = (templates / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+    return front.x, front.y, unit, VectorViewCells(cfg, vector_match, unit.shape[1])
+
+
+class _Trace:
+    """What `RatSLAM.run` keeps of every step i: pose-cell centre, current experience, online pose and local
+    offset from the experience (x, y, theta), the view cell matched, whether it was new or injected energy, the
+    step that made it (-1 when new) and whether the step is a revisit."""
+
+    def __init__(self, n: int):
+        self.pc_centre = np.zeros((n, 3))
+        self.experience = np.zeros(n, dtype=np.int64)
+        self.online = np.zeros((n, 3))
+        self.local = np.zeros((n, 3))
+        self.view_cell = np.zeros(n, dtype=np.int64)
+        self.created = np.zeros(n, dtype=bool)
+        self.injected = np.zeros(n, dtype=bool)
+        self.closure = np.full(n, -1, dtype=np.int64)
+        self.revisit = np.zeros(n, dtype=bool)
+
+    def record(self, i: int, centre, emap: ExperienceMap, match, injected: bool) -> None:
+        self.pc_centre[i] = centre
+        self.experience[i] = emap.current
+        self.online[i] = emap.pose()
+        self.local[i] = emap.local_offset()
+        self.view_cell[i] = match.cell
+        self.created[i] = match.created
+        self.injected[i] = injected
+        self.revisit[i] = match.revisit
+        if not match.created:
+            self.closure[i] = match.created_step
+
+
+def _final_poses(emap: ExperienceMap, experience: np.ndarray, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) m and (N,) rad: each step's pose in the relaxed map, its experience's pose composed with the step's
+    local offset (N, 3) from it."""
+    ex, ey, eth = emap.node_xy_theta()
+    th = eth[experience]
+    c, s = np.cos(th), np.sin(th)
+    map_xy = np.column_stack([ex[experience] + c * local[:, 0] - s * local[:, 1],
+                              ey[experience] + s * local[:, 0] + c * local[:, 1]])
+    return map_xy, wrap_angle(th + local[:, 2])
+
+
 class RatSLAM:
     """The RatSLAM back end; `run` is stateless between calls."""
 
@@ -140,42 +206,18 @@ class RatSLAM:
         With vector_match, templates are (N, D) vectors (normalised here to unit length) matched by cosine
         similarity (`VectorViewCells`); the closure offsets and template_xy are then the front-end positions."""
         n = len(decodes)
-        if n == 0:
-            raise ValueError("RatSLAM.run needs at least one decode")
-        if templates is not None:
-            templates = np.asarray(templates, dtype=np.float64)
-            width = templates.shape[1] if templates.ndim == 2 and vector_match is not None else 2
-            if templates.shape != (n, width) or not np.all(np.isfinite(templates)):
-                raise ValueError(f"templates must be a finite ({n}, {'D' if vector_match else 2}) array like the decodes, "
-                                 f"got shape {templates.shape}")
-        elif vector_match is not None:
-            raise ValueError("vector_match needs vector templates")
+        templates = _checked_templates(n, templates, vector_match)
         cfg = self.config
         t_all = time.perf_counter()
         front = front_end(decodes, cfg)
         vtrans, x, y, heading = front.vtrans, front.x, front.y, front.heading
-        if vector_match is None:
-            tx, ty = (x, y) if templates is None else templates.T
-            vcells = ViewCells(cfg)
-        else:
-            tx, ty = x, y
-            norm = np.linalg.norm(templates, axis=1, keepdims=True)
-            unit = (templates / np.where(norm > 0, norm, 1.0)).astype(np.float32)
-            vcells = VectorViewCells(cfg, vector_match, unit.shape[1])
+        tx, ty, unit, vcells = _view_cells(cfg, front, templates, vector_match)
         t = decodes.t
         front_s = time.perf_counter() - t_all
         pc = make_pose_cells(cfg, start=(cfg.nx // 2, cfg.ny // 2, front.heading[0] / (2 * np.pi / cfg.ntheta)))
         emap = ExperienceMap(cfg, pc.shape, facing=pc.theta_rad, origin=(x[0], y[0]))
 
-        pc_centre = np.zeros((n, 3))
-        experience = np.zeros(n, dtype=np.int64)
-        online = np.zeros((n, 3))
-        local = np.zeros((n, 3))
-        view_cell = np.zeros(n, dtype=np.int64)
-        created = np.zeros(n, dtype=bool)
-        injected = np.zeros(n, dtype=bool)
-        closure = np.full(n, -1, dtype=np.int64)
-        revisit = np.zeros(n, dtype=bool)
+        trace = _Trace(n)
         spent = dict.fromkeys(("view_cells_s", "pose_cells_s", "experience_map_s", "relaxation_s"), 0.0)
         spent["front_end_s"] = front_s
         relax_loops = cfg.relax_loops
@@ -203,36 +245,23 @@ class RatSLAM:
             spent["pose_cells_s"] += t2 - t1
             spent["experience_map_s"] += t3 - t2
             spent["relaxation_s"] += t4 - t3
-            pc_centre[i] = centre
-            experience[i] = emap.current
-            online[i] = emap.pose()
-            local[i] = emap.local_offset()
-            view_cell[i] = match.cell
-            created[i] = match.created
-            injected[i] = inject is not None
-            revisit[i] = match.revisit
-            if not match.created:
-                closure[i] = match.created_step
+            trace.record(i, centre, emap, match, inject is not None)
 
         t5 = time.perf_counter()
         if cfg.relax_loops > 0:
             emap.relax(cfg.final_relax_loops, only_if_changed=False)
         spent["relaxation_s"] += time.perf_counter() - t5
-        ex, ey, eth = emap.node_xy_theta()
-        th = eth[experience]
-        c, s = np.cos(th), np.sin(th)
-        map_xy = np.column_stack([ex[experience] + c * local[:, 0] - s * local[:, 1],
-                                  ey[experience] + s * local[:, 0] + c * local[:, 1]])
+        map_xy, map_theta = _final_poses(emap, trace.experience, trace.local)
         spent["total_s"] = time.perf_counter() - t_all
         spent["ms_per_step"] = 1e3 * spent["total_s"] / n
         return SlamResult(
-            t=decodes.t.copy(), pc_centre=pc_centre, experience=experience,
-            map_xy=map_xy, map_theta=wrap_angle(th + local[:, 2]),
-            map_xy_online=online[:, :2].copy(), map_theta_online=online[:, 2].copy(),
+            t=decodes.t.copy(), pc_centre=trace.pc_centre, experience=trace.experience,
+            map_xy=map_xy, map_theta=map_theta,
+            map_xy_online=trace.online[:, :2].copy(), map_theta_online=trace.online[:, 2].copy(),
             odometry_gain=front.odometry_gain, front_xy=np.column_stack([x, y]),
             template_xy=np.column_stack([tx, ty]),
-            view_cell=view_cell, vc_created=created, vc_injected=injected, loop_closure_step=closure,
-            revisit=revisit,
+            view_cell=trace.view_cell, vc_created=trace.created, vc_injected=trace.injected,
+            loop_closure_step=trace.closure, revisit=trace.revisit,
             **emap.arrays(),
             vc_xy=np.column_stack([tx, ty])[vcells.created_step], vc_pose=vcells.pose.copy(),
             vc_step=vcells.created_step.copy(), n_reseeds=int(pc.n_reseeds), n_loop_links=int(emap.loop_links),

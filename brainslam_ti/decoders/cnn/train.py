@@ -266,38 +266,10 @@ def fit(
     out_path.parent.mkdir(parents=True, exist_ok=True)
     set_threads(threads)
     budget_s = math.inf if minutes is None else 60.0 * float(minutes)
-    resume = out_path.exists()
-    if resume:
-        ckpt = load_checkpoint(out_path)
-        check_resumable(ckpt, features, model_cfg, out_path)
-        train_cfg = TrainConfig(**ckpt["train_config"])
-        ckpt["train_config"] = train_cfg.to_dict()  # an older checkpoint gains the newer fields' defaults
-    fit_idx, val_idx = split_validation(features, train_cfg.val_fraction)
-    if len(val_idx) > train_cfg.val_max_windows:
-        val_idx = val_idx[np.linspace(0, len(val_idx) - 1, train_cfg.val_max_windows).round().astype(np.int64)]
-    if resume:
-        model = build_model(ckpt, "state")
-        rng = np.random.default_rng()
-        rng.bit_generator.state = ckpt["numpy_rng"]
-        noise_gen = torch.Generator().set_state(ckpt["torch_rng"])
-    else:
-        lab = features.labels
-        scale = TargetScale.fit(lab.x[fit_idx], lab.y[fit_idx], lab.speed[fit_idx])
-        torch.manual_seed(seed)
-        model = Decoder(model_cfg, features.window_shape, scale)
-        ckpt = new_checkpoint(features, model_cfg, train_cfg, scale, seed)
-        rng = np.random.default_rng(seed)
-        noise_gen = torch.Generator().manual_seed(seed)
+    ckpt, train_cfg, model, rng, noise_gen, fit_idx, val_idx = _start(features, out_path, model_cfg, train_cfg, seed)
     model.to(target)
     data = TrainingData(features, model, device=target)
-    optimiser = make_optimiser(model, train_cfg)
-    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
-        optimiser, factor=train_cfg.plateau_factor, patience=train_cfg.plateau_patience, min_lr=train_cfg.min_lr
-    )
-    if "optimiser" in ckpt:
-        optimiser.load_state_dict(ckpt["optimiser"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-
+    optimiser, scheduler = _optimisers(model, train_cfg, ckpt)
     total_steps = int(steps) if steps is not None else int(epochs) * train_cfg.steps_per_epoch
     cosine = train_cfg.lr_schedule == "cosine"
     step, elapsed = int(ckpt["step"]), float(ckpt["elapsed_s"])
@@ -332,36 +304,94 @@ def fit(
             if not cosine:
                 scheduler.step(val["total"])
             elapsed += time.perf_counter() - started
-            epoch = math.ceil(step / train_cfg.steps_per_epoch)
-            record = {"epoch": epoch, "step": step, "elapsed_s": elapsed, "lr": optimiser.param_groups[0]["lr"]}
-            record.update({f"train_{k}": v for k, v in zip(LOSS_NAMES, (sums / max(n_steps, 1)).tolist())})
-            record.update({f"val_{k}": v for k, v in val.items()})
-            ckpt["history"].append(record)
-            if val["total"] < ckpt["best_val"]:
-                ckpt.update(best_val=val["total"], best_epoch=epoch, best_state=_cpu(model.state_dict(), copy=True))
-            ckpt.update(
-                step=step,
-                elapsed_s=elapsed,
-                state=_cpu(model.state_dict()),
-                optimiser=_cpu(optimiser.state_dict()),
-                scheduler=scheduler.state_dict(),
-                numpy_rng=rng.bit_generator.state,
-                torch_rng=noise_gen.get_state(),
-            )
-            save_checkpoint(out_path, ckpt)
-            log.info("epoch %d (step %d, %.0f s): validation loss %.3f (best %.3f, epoch %d), lr %.1e",
-                     epoch, step, elapsed, val["total"], ckpt["best_val"], ckpt["best_epoch"], record["lr"])
+            record = _end_epoch(ckpt, out_path, train_cfg, model, optimiser, scheduler, (rng, noise_gen), step, elapsed,
+                                (sums / max(n_steps, 1)).tolist(), val)
             bar.set_postfix({"val": f"{val['total']:.3f}", "best": f"{ckpt['best_val']:.3f}", "lr": f"{record['lr']:.1e}"})
     except KeyboardInterrupt:
         bar.close()
-        if out_path.exists():
-            log.warning("training interrupted; %s holds the state after step %d: rerun the same command to resume",
-                        out_path, load_checkpoint(out_path)["step"])
-        else:
-            log.warning("training interrupted before its first epoch ended: no model was written to %s", out_path)
+        _log_interrupted(out_path)
         raise
     bar.close()
     return ckpt
+
+
+def _optimisers(model: Decoder, train_cfg: TrainConfig, ckpt: dict):
+    """The optimiser and its plateau scheduler, in the state the checkpoint holds when it holds one."""
+    optimiser = make_optimiser(model, train_cfg)
+    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        optimiser, factor=train_cfg.plateau_factor, patience=train_cfg.plateau_patience, min_lr=train_cfg.min_lr
+    )
+    if "optimiser" in ckpt:
+        optimiser.load_state_dict(ckpt["optimiser"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+    return optimiser, scheduler
+
+
+def _log_interrupted(out_path: Path) -> None:
+    """Say, after Ctrl-C, whether out_path holds a state to resume from."""
+    if out_path.exists():
+        log.warning("training interrupted; %s holds the state after step %d: rerun the same command to resume",
+                    out_path, load_checkpoint(out_path)["step"])
+    else:
+        log.warning("training interrupted before its first epoch ended: no model was written to %s", out_path)
+
+
+def _start(features: Features, out_path: Path, model_cfg: ModelConfig, train_cfg: TrainConfig, seed: int):
+    """What `fit` starts from: the checkpoint at out_path to resume (its TrainConfig, weights and random states)
+    or a new one (targets scaled on the fitting windows, weights from `seed`), and the fitting and validation
+    windows (at most val_max_windows of the latter, evenly spaced). Returns (checkpoint, train_cfg, model,
+    numpy rng, torch noise generator, fit_idx, val_idx)."""
+    resume = out_path.exists()
+    if resume:
+        ckpt = load_checkpoint(out_path)
+        check_resumable(ckpt, features, model_cfg, out_path)
+        train_cfg = TrainConfig(**ckpt["train_config"])
+        ckpt["train_config"] = train_cfg.to_dict()  # an older checkpoint gains the newer fields' defaults
+    fit_idx, val_idx = split_validation(features, train_cfg.val_fraction)
+    if len(val_idx) > train_cfg.val_max_windows:
+        val_idx = val_idx[np.linspace(0, len(val_idx) - 1, train_cfg.val_max_windows).round().astype(np.int64)]
+    if resume:
+        model = build_model(ckpt, "state")
+        rng = np.random.default_rng()
+        rng.bit_generator.state = ckpt["numpy_rng"]
+        noise_gen = torch.Generator().set_state(ckpt["torch_rng"])
+    else:
+        lab = features.labels
+        scale = TargetScale.fit(lab.x[fit_idx], lab.y[fit_idx], lab.speed[fit_idx])
+        torch.manual_seed(seed)
+        model = Decoder(model_cfg, features.window_shape, scale)
+        ckpt = new_checkpoint(features, model_cfg, train_cfg, scale, seed)
+        rng = np.random.default_rng(seed)
+        noise_gen = torch.Generator().manual_seed(seed)
+    return ckpt, train_cfg, model, rng, noise_gen, fit_idx, val_idx
+
+
+def _end_epoch(ckpt: dict, out_path: Path, train_cfg: TrainConfig, model: Decoder, optimiser, scheduler, rngs, step: int,
+               elapsed: float, train_losses: list[float], val: dict) -> dict:
+    """Record an epoch in the checkpoint (history, best weights, the state to resume from: weights, optimiser,
+    scheduler and the numpy and torch random states `rngs`), write it to out_path and log it; returns the
+    epoch's history record."""
+    rng, noise_gen = rngs
+    epoch = math.ceil(step / train_cfg.steps_per_epoch)
+    record = {"epoch": epoch, "step": step, "elapsed_s": elapsed, "lr": optimiser.param_groups[0]["lr"]}
+    record.update({f"train_{k}": v for k, v in zip(LOSS_NAMES, train_losses)})
+    record.update({f"val_{k}": v for k, v in val.items()})
+    ckpt["history"].append(record)
+    if val["total"] < ckpt["best_val"]:
+        ckpt.update(best_val=val["total"], best_epoch=epoch, best_state=_cpu(model.state_dict(), copy=True))
+    ckpt.update(
+        step=step,
+        elapsed_s=elapsed,
+        state=_cpu(model.state_dict()),
+        optimiser=_cpu(optimiser.state_dict()),
+        scheduler=scheduler.state_dict(),
+        numpy_rng=rng.bit_generator.state,
+        torch_rng=noise_gen.get_state(),
+    )
+    save_checkpoint(out_path, ckpt)
+    log.info("epoch %d (step %d, %.0f s): validation loss %.3f (best %.3f, epoch %d), lr %.1e",
+             epoch, step, elapsed, val["total"], ckpt["best_val"], ckpt["best_epoch"], record["lr"])
+    return record
 
 
 def _cpu(obj, copy: bool = False):
