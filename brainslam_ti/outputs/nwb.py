@@ -55,6 +55,46 @@ def _csv_columns(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]
     return {name: table[:, i] for i, name in enumerate(header)}
 
 
+def _session_nwbfile(pynwb, session: Session, t0: float, frame: str, lfp: bool):
+    """A new NWBFile of the session: its LFP (unless lfp=False or it has none), tracking and units, times shifted
+    by t0 (s) onto the NWB clock; `frame` describes the spatial reference frame."""
+    from pynwb.behavior import Position, SpatialSeries
+    from pynwb.ecephys import LFP, ElectricalSeries
+
+    start = session.attrs.get("nwb_session_start_time")
+    nwbfile = pynwb.NWBFile(
+        session_description=str(session.attrs.get("nwb_session_description", f"brainslam-ti session {session.path}")),
+        identifier=str(uuid.uuid4()),
+        session_start_time=datetime.fromisoformat(start) if start else datetime.now(timezone.utc),
+    )
+    if lfp and session.has_lfp:
+        device = nwbfile.create_device(name="brainslam-ti", description="channels of the session file")
+        groups = {r: nwbfile.create_electrode_group(name=r, description=f"{r} channels", location=r, device=device)
+                  for r in dict.fromkeys(session.regions)}
+        nwbfile.add_electrode_column(name="channel_name", description="channel name in the session file")
+        for name, region in zip(session.channel_names, session.regions):
+            nwbfile.add_electrode(group=groups[region], location=region, channel_name=name)
+        region = nwbfile.create_electrode_table_region(list(range(session.n_channels)), "all channels")
+        timing = ({"timestamps": _row_blocks(session.timestamps, t0)} if session.timestamps is not None
+                  else {"rate": float(session.fs), "starting_time": t0})
+        series = ElectricalSeries(name="lfp", data=_row_blocks(session.lfp), electrodes=region, conversion=1e-6,
+                                  description="LFP in microvolts (data * conversion gives volts)", **timing)
+        container = LFP()
+        nwbfile.create_processing_module("ecephys", "LFP from brainslam-ti").add(container)
+        container.add_electrical_series(series)  # once the container is in the file, beside the electrodes table
+    if session.tracking is not None:
+        behavior = nwbfile.create_processing_module("behavior", "tracking from brainslam-ti")
+        behavior.add(Position(name="Position", spatial_series=SpatialSeries(
+            name="tracking", data=session.tracking.xy, timestamps=session.tracking.t + t0, reference_frame=frame,
+            unit="meters", description="raw head position; NaN rows are tracker dropouts")))
+    if session.units is not None:
+        nwbfile.add_unit_column(name="unit_name", description="unit name in the session file")
+        nwbfile.add_unit_column(name="quality", description="unit quality label in the session file")
+        for i, (name, label) in enumerate(zip(session.units.names, session.units.quality)):
+            nwbfile.add_unit(spike_times=session.units.times_s[session.units.unit == i] + t0, unit_name=name, quality=label)
+    return nwbfile
+
+
 def export_nwb(session: Session, map_dir: str | Path, out: str | Path, lfp: bool = True,
                into: str | Path | None = None) -> Path:
     """Write NWB file `out` (atomically) holding, in processing/brainslam, the map run's decodes
@@ -67,7 +107,6 @@ def export_nwb(session: Session, map_dir: str | Path, out: str | Path, lfp: bool
     nwb_start_time_s)."""
     pynwb = require_pynwb()
     from pynwb.behavior import CompassDirection, Position, SpatialSeries
-    from pynwb.ecephys import LFP, ElectricalSeries
 
     map_dir = Path(map_dir)
     if not (map_dir / "decodes.csv").exists():
@@ -105,37 +144,7 @@ def export_nwb(session: Session, map_dir: str | Path, out: str | Path, lfp: bool
                 add_module(nwbfile)
                 io.write(nwbfile)
         return Path(out)
-    start = session.attrs.get("nwb_session_start_time")
-    nwbfile = pynwb.NWBFile(
-        session_description=str(session.attrs.get("nwb_session_description", f"brainslam-ti session {session.path}")),
-        identifier=str(uuid.uuid4()),
-        session_start_time=datetime.fromisoformat(start) if start else datetime.now(timezone.utc),
-    )
-    if lfp and session.has_lfp:
-        device = nwbfile.create_device(name="brainslam-ti", description="channels of the session file")
-        groups = {r: nwbfile.create_electrode_group(name=r, description=f"{r} channels", location=r, device=device)
-                  for r in dict.fromkeys(session.regions)}
-        nwbfile.add_electrode_column(name="channel_name", description="channel name in the session file")
-        for name, region in zip(session.channel_names, session.regions):
-            nwbfile.add_electrode(group=groups[region], location=region, channel_name=name)
-        region = nwbfile.create_electrode_table_region(list(range(session.n_channels)), "all channels")
-        timing = ({"timestamps": _row_blocks(session.timestamps, t0)} if session.timestamps is not None
-                  else {"rate": float(session.fs), "starting_time": t0})
-        series = ElectricalSeries(name="lfp", data=_row_blocks(session.lfp), electrodes=region, conversion=1e-6,
-                                  description="LFP in microvolts (data * conversion gives volts)", **timing)
-        container = LFP()
-        nwbfile.create_processing_module("ecephys", "LFP from brainslam-ti").add(container)
-        container.add_electrical_series(series)  # once the container is in the file, beside the electrodes table
-    if session.tracking is not None:
-        behavior = nwbfile.create_processing_module("behavior", "tracking from brainslam-ti")
-        behavior.add(Position(name="Position", spatial_series=SpatialSeries(
-            name="tracking", data=session.tracking.xy, timestamps=session.tracking.t + t0, reference_frame=frame,
-            unit="meters", description="raw head position; NaN rows are tracker dropouts")))
-    if session.units is not None:
-        nwbfile.add_unit_column(name="unit_name", description="unit name in the session file")
-        nwbfile.add_unit_column(name="quality", description="unit quality label in the session file")
-        for i, (name, label) in enumerate(zip(session.units.names, session.units.quality)):
-            nwbfile.add_unit(spike_times=session.units.times_s[session.units.unit == i] + t0, unit_name=name, quality=label)
+    nwbfile = _session_nwbfile(pynwb, session, t0, frame, lfp)
     add_module(nwbfile)
     with atomic_path(out, suffix=".nwb") as tmp, pynwb.NWBHDF5IO(str(tmp), "w") as io:
         io.write(nwbfile)

@@ -120,33 +120,8 @@ def running_mean(values: np.ndarray, width: int) -> np.ndarray:
         return np.where(count > 0, total / count, np.nan)
 
 
-def render_report(
-    path: str | Path,
-    t: np.ndarray,
-    map_xy: np.ndarray,
-    ref_xy: np.ndarray,
-    errors: dict[str, np.ndarray],
-    speed: tuple[np.ndarray, np.ndarray],
-    direction: tuple[np.ndarray, np.ndarray],
-    closure_steps: np.ndarray,
-    place_recognition: dict[str, dict],
-    maze: Maze | None = None,
-    title: str = "",
-) -> None:
-    """A 2 x 3 matplotlib summary of one run, written atomically as PNG.
-
-    t (N,) s; map_xy, ref_xy (N, 2) m in the world frame (no alignment); errors: name -> (N,) position error
-    (m) of each trajectory (the SLAM and its baselines), drawn over time and as distributions; speed and
-    direction: (decoded, true) pairs of (N,) arrays in m/s and rad; closure_steps: indices of loop-closure
-    events, marked on the path; place_recognition: mode -> `evaluate.place_recognition` dict (PR curves).
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(2, 3, figsize=(17, 9))
-    a = ax[0, 0]
+def _map_panel(a, map_xy: np.ndarray, ref_xy: np.ndarray, closure_steps: np.ndarray, maze: Maze | None) -> None:
+    """The final map over the truth and the skeleton, closure events marked."""
     if maze is not None:
         for i, j in maze.edges:
             a.plot(*maze.nodes[[i, j]].T, color="0.85", lw=8, solid_capstyle="round", zorder=0)
@@ -161,7 +136,9 @@ def render_report(
     a.legend(loc="upper right", fontsize=8)
     a.set_title("map vs truth (world frame)")
 
-    a = ax[0, 1]
+
+def _error_panel(a, t: np.ndarray, errors: dict[str, np.ndarray]) -> None:
+    """Each trajectory's position error over time (running mean)."""
     step = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
     width = min(max(int(round(ERROR_SMOOTHING_S / step)), 1), max(len(t), 1))
     for name, err in errors.items():
@@ -171,7 +148,9 @@ def render_report(
     a.legend(fontsize=7)
     a.set_title("position error over time")
 
-    a = ax[0, 2]
+
+def _recognition_panel(a, place_recognition: dict[str, dict]) -> None:
+    """Each mode's place-recognition curve."""
     for k, (name, pr) in enumerate(place_recognition.items()):
         a.plot(pr["recall"], pr["precision"], marker=".", ms=3, lw=1.2, ls=("-", "--", ":", "-.")[k % 4],
                label=f"{name} (R@100%P {pr['recall_at_full_precision']:.2f})")
@@ -182,6 +161,10 @@ def render_report(
     a.legend(fontsize=7)
     a.set_title("place recognition over the match threshold")
 
+
+def _decode_panels(ax, t: np.ndarray, errors: dict[str, np.ndarray], speed: tuple, direction: tuple) -> None:
+    """The bottom row of ax (2, 3): decoded against true speed and direction over time, and the error
+    distributions."""
     a = ax[1, 0]
     a.plot(t, 100 * speed[1], color="0.3", lw=0.8, label="true")
     a.plot(t, 100 * speed[0], color="tab:green", lw=0.6, alpha=0.8, label="decoded")
@@ -208,6 +191,38 @@ def render_report(
     a.set_ylabel("fraction of steps")
     a.legend(fontsize=7)
     a.set_title("error distribution")
+
+
+def render_report(
+    path: str | Path,
+    t: np.ndarray,
+    map_xy: np.ndarray,
+    ref_xy: np.ndarray,
+    errors: dict[str, np.ndarray],
+    speed: tuple[np.ndarray, np.ndarray],
+    direction: tuple[np.ndarray, np.ndarray],
+    closure_steps: np.ndarray,
+    place_recognition: dict[str, dict],
+    maze: Maze | None = None,
+    title: str = "",
+) -> None:
+    """A 2 x 3 matplotlib summary of one run, written atomically as PNG.
+
+    t (N,) s; map_xy, ref_xy (N, 2) m in the world frame (no alignment); errors: name -> (N,) position error
+    (m) of each trajectory (the SLAM and its baselines), drawn over time and as distributions; speed and
+    direction: (decoded, true) pairs of (N,) arrays in m/s and rad; closure_steps: indices of loop-closure
+    events, marked on the path; place_recognition: mode -> `evaluation.closures.place_recognition` dict (PR curves).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(2, 3, figsize=(17, 9))
+    _map_panel(ax[0, 0], map_xy, ref_xy, closure_steps, maze)
+    _error_panel(ax[0, 1], t, errors)
+    _recognition_panel(ax[0, 2], place_recognition)
+    _decode_panels(ax, t, errors, speed, direction)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
