@@ -83,7 +83,7 @@ class Difficulty:
 
 
 #: easy: 15 place cells per HPC tetrode, 9 cortical cells per PFC/PC tetrode, spikes and hum x1.5, background
-#: x0.5, tracking noise x0.5. realistic (default, physiological ranges of anchors.md sec. 5): all x1 (10 place
+#: x0.5, tracking noise x0.5. realistic (default, physiological ranges of rat CA1 and cortex, README 'The synthetic bench'): all x1 (10 place
 #: cells and 40 distant fields in the hum per HPC tetrode, 6 cortical cells per PFC/PC tetrode, spikes 40-500 uV
 #: HPC / 40-200 uV cortex, hum 10 uV RMS HPC, 1/f PSD 100 uV^2/Hz at 10 Hz at rest, sway 1.5 cm, LED noise
 #: 4 mm, 0.1 dropout bursts/s). hard: 5 place / 3 cortical cells per tetrode, spikes and hum x0.5, background

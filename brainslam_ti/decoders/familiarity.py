@@ -33,10 +33,9 @@ EMBEDDINGS = ("tc", "cnn", "bandpower")
 
 @dataclass(frozen=True)
 class FamiliarityConfig:
-    """embedding: a name of EMBEDDINGS (default cnn: on tuning seed 1, A1 -> B1 on a plus maze, its map came out
-    at a 24 cm similarity-aligned ATE against 36-40 cm for bandpower and 47 cm, no better than odometry alone,
-    for tc, whose slow features closed almost no loops); recent_frames: frames (0.125 s each for the mindmap
-    features) averaged into a band-power vector (default 8: the last 1 s); sequence_length and
+    """embedding: a name of EMBEDDINGS (default cnn, the A-trained CNN's penultimate layer; how it was chosen:
+    docs/results.md, "Tuning record"); recent_frames: frames (0.125 s each for the mindmap features) averaged
+    into a band-power vector (default 8: the last 1 s); sequence_length and
     sequence_spacing_m: the sequence matched (default 8 points 5 cm apart: the last 35 cm of track);
     contrastive: the tc encoder's fit."""
 

@@ -112,21 +112,14 @@ class Perturbation:
 
 #: The old oracle's noise: white, 3 cm per axis, 2 cm/s, 10 degrees.
 WHITE = Perturbation(pos_noise_m=0.03, speed_noise_mps=0.02, direction_noise_rad=math.radians(10.0))
-#: The CNN's errors on a realistic session (the generator calibrated to R042), from `fit_cnn_like` (6 rounds,
-#: values rounded to 3 digits) on the test-segment decodes (the last 20 %, 2314 decodes over 289 s) of the
-#: cpu-preset CNN trained for 16,000 steps on tuning seed 1, a default (realism 1) 25-min session:
+#: The CNN's errors on a realistic session (the generator calibrated to R042): `fit_cnn_like` on the test-segment
+#: decodes of the cpu-preset CNN trained for 16,000 steps on tuning seed 1, a default 25-min session:
 #:     python -m synth.generate --out seed1.h5 --seed 1
 #:     brainslam-ti train seed1.h5 --out seed1.pt --epochs 32 --quiet
 #:     python tools/fit_error_model.py seed1.h5 --model seed1.pt
-#: That CNN's location MAE was 20.9 cm (ridge on band power: 46.9 cm): 6.8 / 13.6 cm per axis at rest / running
-#: outside the tail, an error time of 1.2 s, 13 % of decodes more than 40 cm off in stretches of 1.7 s, a 5 %
-#: speed underestimate with 12.3 cm/s error while running, directions off by 40 degrees away from turns and 74
-#: near them. The speed and direction parameters are that fit's (each statistic within 1 %). Its position
-#: parameters are not: from only 23 measured tail stretches it went to rare 39-s jumps and no white noise, which
-#: simulate a 26 % tail (2x the CNN's) and miss 4 of the 6 position statistics by 37-95 %. The position parameters
-#: below are the previous fit's (the same commands before the calibration, CNN at 21.9 cm), which on this CNN
-#: miss 3 of them by 38-52 % (rest s.d. 9.4 cm, error time 1.7 s, tail 20 %: a noisier stream than the CNN's).
-#: place_scale_m is assumed (see FitConfig), not fitted.
+#: Speed and direction parameters from that fit, position parameters from the previous fit (before the
+#: calibration); place_scale_m is assumed (see FitConfig), not fitted. The fit's statistics and why the position
+#: parameters were kept: docs/results.md ("Tuning record").
 CNN_LIKE = Perturbation(
     pos_noise_m=0.022, pos_tau_s=0.293, pos_jitter_s=0.567, place_bias_m=0.0923, place_scale_m=0.35,
     jump_rate_hz=0.0291, jump_duration_s=7.28, jump_min_m=0.5,

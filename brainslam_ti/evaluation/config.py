@@ -10,10 +10,8 @@ class EvalConfig:
     """Thresholds of the metrics (metres, seconds).
 
     match_radius_m: the view cells' match distance (the paper's 20 px, 58 mm).
-    noise_radius_m: the decode noise allowed on top of it when judging a closure: 3 cm, the same for every
-        decoder so that precisions compare (about the per-axis position error of a good decoder: the white
-        oracle's 3 cm, the stationary generator's CNN 2.3 / 5.6 cm resting / running; the realistic CNN's
-        9.5 / 12.8 cm would judge its own closures by its errors). lc_correct_m = match_radius_m + noise_radius_m.
+    noise_radius_m: the decode noise allowed on top of it when judging a closure (m, default 0.03), the same
+        for every decoder so that precisions compare. lc_correct_m = match_radius_m + noise_radius_m.
     lc_min_gap_s: a closure or a revisit must be to a moment at least this long before.
     place_bin_m: side of the square places whose re-entries are the revisit events.
     event_window_s: a revisit event lasts until the rat leaves the place, and at least this long.

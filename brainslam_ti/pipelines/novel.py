@@ -50,10 +50,10 @@ REVISIT_GAP_S = 10.0
 
 @dataclass(frozen=True)
 class NovelConfig:
-    """familiarity: the templates; match: their cosine threshold and recency (default 0.6, chosen on tuning seed
-    1 among 0.6-0.8 with sequences of 4-16 points, and 10 s); slam: the
-    RatSLAM configuration (default NOVEL_SLAM); control_shift_s: the position-decoder control's time shift
-    (s; default 300: the decodes of five minutes earlier, circularly); junction_radius_m, turn_window_s: a
+    """familiarity: the templates; match: their cosine threshold and recency (default 0.6 and 10 s; how they
+    were chosen: docs/results.md, "Tuning record"); slam: the RatSLAM configuration (default NOVEL_SLAM);
+    control_shift_s: the position-decoder control's time shift (s; default 300: the decodes of five minutes
+    earlier, circularly); junction_radius_m, turn_window_s: a
     junction passage is a visit within this radius (m) of a maze node of degree >= 3, its turn the change of
     the mean travel direction between the turn_window_s (s) before and after it; alias_mix, alias_seed: the
     template-aliasing stress (`familiarity.alias_places`: a mix in [0, 0.5]; 0 measures the pairing without

@@ -17,7 +17,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 from ..geometry import angle_error, direction_of
 
-#: Travel-direction classes (anchors.md section 1): index -> (name, angle in rad).
+#: Travel-direction classes (the four directions of the BrainSLAM paper, Freud et al., AAMAS 2024): index -> name.
 DIRECTION_NAMES = ("east", "north", "west", "south")
 #: Tolerance of a cardinal direction class (the paper's +-10 degrees), rad.
 DIRECTION_TOLERANCE = np.deg2rad(10.0)
@@ -101,7 +101,7 @@ class Maze:
     # ---- construction -------------------------------------------------------------------------------
     @classmethod
     def default(cls) -> "Maze":
-        """The 1.3 m x 1.7 m figure-8 (continuous alternation) skeleton of anchors.md section 5.
+        """A figure-8 (continuous alternation) skeleton that fits the BrainSLAM paper's 1.3 m x 1.7 m maze (Freud et al., AAMAS 2024), every segment axis-aligned.
 
         Nodes: 0 (0, 0), 1 (0.65, 0) stem base, 2 (1.3, 0), 3 (0, 1.7), 4 (0.65, 1.7) choice point, 5 (1.3, 1.7).
         Edges: 0 stem 1-4, 1/2 top arms 4-3 and 4-5, 3/4 outer side arms 3-0 and 5-2, 5/6 return arms 0-1 and 2-1.

@@ -9,102 +9,63 @@ BACKENDS = ("taichi", "numpy")
 
 @dataclass(frozen=True)
 class RatSLAMConfig:
-    """Every RatSLAM parameter, with OpenRatSLAM's defaults unless stated.
+    """Every RatSLAM parameter, with OpenRatSLAM's defaults unless stated (`paper()`: the BrainSLAM paper's
+    system). Why each default is what it is, with the measurements: docs/results.md ("Tuning record").
 
     Pose cells (units: cells unless a name says otherwise)
-      nx, ny, ntheta: pose grid size; every axis wraps. Layer k codes heading k * 2 pi / ntheta rad.
-      cell_size_m: metres per x/y cell. 0.1 m makes the 21-cell period 2.1 m, longer than the 1.7 m side
-        of the 1.3 x 1.7 m maze, so no two maze places share a pose cell through the wrap, and a rat at
-        0.2-0.4 m/s moves only 0.06-0.13 cell per 32 ms step.
-      exc_size, exc_sigma: excitatory Gaussian kernel, exc_size^3 cells, sigma in cells (normalised to sum 1).
-      inh_size, inh_sigma: inhibitory Gaussian kernel applied to the excited state.
-      global_inhibition: psi, subtracted from every cell after local inhibition, then clamped at 0.
-      centre_window: half-width of the window around the arg-max used for the circular-mean centre.
+      nx, ny, ntheta: pose grid size (21, 21, 36); every axis wraps. Layer k codes heading k * 2 pi / ntheta rad.
+      cell_size_m: metres per x/y cell (0.1: the 2.1 m period is longer than the maze's 1.7 m side).
+      exc_size, exc_sigma: excitatory Gaussian kernel, exc_size^3 cells, sigma in cells (7, 1.0; sum 1).
+      inh_size, inh_sigma: inhibitory Gaussian kernel applied to the excited state (5, 2.0).
+      global_inhibition: psi (2e-5), subtracted from every cell after local inhibition, then clamped at 0.
+      centre_window: half-width (3 cells) of the window around the arg-max used for the circular-mean centre.
     Decode front end (what the view cells, the pose cells and the map see)
-      still_speed_mps: a decoded speed below this (m/s) counts as standing still: no translation, and the
-        heading is held. The decoded speed of a resting rat is noise clipped at zero, i.e. always positive;
-        integrated over the pauses (half of a session) it is metres of spurious travel. 0: off (the paper).
-      heading_filter_s: time constant (s) of a causal low-pass of the decoded direction (an exponential
-        filter of its unit vector, advanced only on moving steps) before it drives the odometry. The
-        paper's vrot = wrap(direction - theta) makes the pose-cell heading copy each decode's noise (10 deg
-        per decode for the oracle, one theta cell); that jitter alone breaks the experience match
-        (`exp_delta_pc` counts theta cells): 300 experiences instead of 180 on a 10-min session (without
-        the position fusion and link averaging it also made the map 10 % small). 0: raw directions (the
-        paper).
-      outlier_gate_m, outlier_window_s: a decoded position further than outlier_gate_m (m) from the median
-        of the decodes of the last outlier_window_s (s), each moved forward by the odometry since it, is
-        replaced by that median before the fusion (0: off). A linear filter would follow a stray decode a
-        fraction of the way (a decoder's occasional jump to another arm), a median ignores it.
-      speed_calibration_s: the odometry (decoded speed) is scaled by a causal gain, the least-squares
-        factor between odometry displacement and decoded displacement over windows of this length (s),
-        accumulated over the session so far (0: off, the default). On decodes with white position noise it
-        corrects a biased speed decoder (oracle +-20 % speed gain: 1.5-1.7 cm instead of 3-4 cm), but a CNN
-        whose 7.8 s feature windows smooth its positions in time moves its decoded position less than the
-        rat over short windows (measured: 0.73-0.89 of the true displacement over 1-2 s on two realistic
-        25-min sessions), so the gain came out 0.83-0.85 for speed decodes that were right to 2-6 %, and the
-        map 8-24 % too small. `position_prior` ties the scale to the decoded positions without that bias.
-      position_fusion_s: time constant (s) of a complementary filter that fuses the decoded positions with
-        the decoded odometry (world frame: filtered heading and speed): each step the estimate moves by the
-        odometry and then a fraction 1 - exp(-dt / this) of the way to the decode. It has no lag while the
-        rat runs (the odometry carries it) and the noise of ~(2 this / dt) decodes averaged. The view cells
-        match on it and the loop-closure offsets (`decode_offsets`) are measured on it. 0: off (raw decodes
-        with 3 cm noise, half the match distance, flip between cells every few steps). 1 s: the oracle's
-        32 ms decodes do as well with 0.5 s, but 8 Hz decodes with 8-12 cm noise (a CNN) need the longer
-        average (with 0.5 s their map came out nearly twice as far off and 12 % small).
+      still_speed_mps: a decoded speed below this (m/s, default 0.04) counts as standing still: no
+        translation, heading held. 0: off (the paper).
+      heading_filter_s: time constant (s, default 0.05) of a causal low-pass of the decoded direction's unit
+        vector, advanced only on moving steps, before it drives the odometry. 0: raw directions (the paper).
+      outlier_gate_m, outlier_window_s: a decoded position further than outlier_gate_m (m, default 0.25)
+        from the median of the decodes of the last outlier_window_s (s, default 0.5), each moved forward by
+        the odometry since it, is replaced by that median before the fusion. 0: off.
+      speed_calibration_s: window (s) of a causal least-squares gain between odometry and decoded
+        displacement that scales the odometry (default 0: off).
+      position_fusion_s: time constant (s, default 1.0) of the complementary filter that moves the estimate
+        by the odometry each step and then a fraction 1 - exp(-dt / this) of the way to the decode; the view
+        cells match on it and the closure offsets are measured on it. 0: off (raw decodes).
     View cells
-      match_median: view cells see the per-axis median of the last this-many decoded positions (causal,
-        before the fusion), not each raw decode (1: raw). The median lags a running rat by
-        (this - 1) / 2 steps, so it is off by default now that the fusion removes the noise without lag.
+      match_median: view cells see the per-axis median of the last this-many decoded positions (default 1:
+        each raw decode).
       match_distance_m: a decode within this distance (m) of a view cell's decoded position re-activates it
-        (the paper's 20 px, about 58 mm).
-      inject_energy: E0 in OpenRatSLAM's injection E0 * (30 - exp(1.2 * decay)) / 30.
-      active_decay: added to a view cell's decay each step it stays the active cell.
-      restore: subtracted from every view cell's decay each step (floor: active_decay).
+        (default 0.058: the paper's 20 px).
+      inject_energy: E0 in OpenRatSLAM's injection E0 * (30 - exp(1.2 * decay)) / 30 (default 0.15).
+      active_decay: added to a view cell's decay each step it stays the active cell (default 1.0).
+      restore: subtracted from every view cell's decay each step (default 0.05; floor: active_decay).
       exclude_recent: the this-many most recently created view cells (other than the active one) cannot be
-        matched, inject no energy and do not count as loop closures (OpenRatSLAM uses 10), so re-seeing the
-        place just left is not a loop closure.
-      recent_max_age_s: a cell stops being recent once older than this (s). A camera makes templates all
-        the time, so OpenRatSLAM's newest 10 are always the last moments; position templates stop being
-        made once the maze is covered, and the newest 10 can then be minutes old: a return to the places
-        they cover could never close, and the active cell was dragged 20-30 cm along them, making links
-        that join places over 20 cm apart. inf: count only (OpenRatSLAM).
+        matched, inject no energy and do not count as loop closures (default 10, as OpenRatSLAM).
+      recent_max_age_s: a cell stops being recent once older than this (s, default 2.0; inf: count only,
+        OpenRatSLAM).
       keep_active_cell: the active cell keeps being re-activated while a decode stays within its match
-        distance, even if another cell is nearer (hysteresis). Decode noise then cannot flip between
-        neighbouring cells; every such flip would add a map link measured from a premature switch, and
-        those links are biased short, so relaxation would shrink the map. False: always the nearest.
+        distance, even if another cell is nearer (default True; False: always the nearest).
       loop_closure: False is the paper's ablation: a decode never matches an existing view cell.
-      inject_current_heading: inject at the view cell's (x, y) pose cell but in the current heading layer.
-        A decoded-position template says where, not which way: re-seeing a place on the way back must not
-        turn the bump round. False injects at the stored (x, y, theta) as OpenRatSLAM's visual templates do.
+      inject_current_heading: inject at the view cell's (x, y) pose cell in the current heading layer
+        (default True); False injects at the stored (x, y, theta) as OpenRatSLAM's visual templates do.
     Experience map
       position_prior: weight, in link measurements, of one visit's decoded position as a prior on an
-        experience's map position in the relaxation (0: off, the paper and OpenRatSLAM). The prior is the
-        mean of the front-end positions seen while the experience was current, each taken back by the
-        odometry since it, and the map frame becomes the world frame. Odometry alone sets a map's scale
-        and drifts between loop closures; the decoded positions are noisy and correlated in time but
-        drift-free. CNN decodes of two realistic 25-min sessions (no speed calibration): 0 -> 0.3 changed
-        the map from 13.0 cm / scale 1.071 to 11.5 cm / 1.021 and from 8.9 cm / 0.965 to 10.7 cm / 1.045
-        (that decoder's own positions were 4.9 % small, and the map takes their scale); the oracle map
-        went from 1.0 to 0.8 cm. 0.1-1 made little difference.
-      exp_delta_pc: pose-cell distance (cells, x/y/theta together) beyond which the current view cell's
-        experiences no longer match and a new experience is made.
-      relax_loops: graph-relaxation iterations after each step that changed the graph's loops (a new
-        loop-closing link, or a re-measured link); 0 is the paper's (uncorrected) map. (Iterating every
-        step while nothing changed cost half the run time and did not change the map's accuracy.)
-      decode_offsets: on a loop closure, place the rat at the matched experience plus the offset between
-        this decode and the one that experience was made from (position and direction), instead of exactly
-        at it. A position template matches anywhere within match_distance_m, mostly as the rat enters its
-        radius, so OpenRatSLAM's exact snap (False) makes loop-closure links too short, and relaxation
-        then shrinks the map. This is the position analogue of OpenRatSLAM's template rotation offset.
-      link_averaging: every later transition between two linked experiences (either way) is another
-        measurement of their link: fold it into the link's running mean, and weight each link in the
-        relaxation by its number of measurements. OpenRatSLAM (False) keeps the first measurement only,
-        so the map is the first lap's dead reckoning plus the few links that close loops, however often
-        the rat runs the maze; averaging makes each lap refine it.
-      correction: fraction of each link's error removed per iteration (OpenRatSLAM's 0.5).
-      final_relax_loops: extra iterations once the stream ends (only when relax_loops > 0), so the
-        returned map is the settled one.
-    backend: 'taichi' (active-region kernels) or 'numpy' (dense reference).
+        experience's map position in the relaxation (default 0.3; 0: off, the paper and OpenRatSLAM). The
+        prior is the mean of the front-end positions seen while the experience was current, each taken back
+        by the odometry since it; the map frame becomes the world frame.
+      exp_delta_pc: pose-cell distance (cells, x/y/theta together; default 2.0) beyond which the current view
+        cell's experiences no longer match and a new experience is made.
+      relax_loops: graph-relaxation iterations after each step that changed the graph's loops (default 10;
+        0: the paper's uncorrected map).
+      decode_offsets: on a loop closure, place the rat at the matched experience plus the offset between this
+        decode and the one that experience was made from (default True; False: OpenRatSLAM's exact snap).
+      link_averaging: fold every later transition between two linked experiences into the link's running
+        mean and weight links in the relaxation by their measurement count (default True; False: the first
+        measurement only, as OpenRatSLAM).
+      correction: fraction of each link's error removed per iteration (default 0.5, OpenRatSLAM's).
+      final_relax_loops: extra iterations once the stream ends, when relax_loops > 0 (default 200).
+    backend: 'taichi' (active-region kernels, default) or 'numpy' (dense reference).
     """
 
     nx: int = 21

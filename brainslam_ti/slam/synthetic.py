@@ -1,5 +1,5 @@
 """Ground-truth walks and noisy decode streams for testing and benchmarking the back end alone
-(no CNN, no LFP generator): a figure-8 round the 1.3 x 1.7 m maze skeleton (anchors.md section 5)."""
+(no CNN, no LFP generator): a figure-8 round the 1.3 x 1.7 m maze skeleton (`Maze.default`)."""
 
 from __future__ import annotations
 

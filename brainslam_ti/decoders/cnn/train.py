@@ -80,18 +80,9 @@ class TrainConfig:
 
     @classmethod
     def cpu(cls) -> "TrainConfig":
-        """The paper recipe with cheaper validation, a cosine schedule and more input noise.
-
-        Validation: scoring the ~950 validation windows of a 25-min session costs 2.4 ms of CPU each (2.3 s)
-        beside 8 s for 250 cpu-preset steps, 22 % of a time budget; 512 windows every 500 steps cost 7 % (the
-        windows are 1/8 s apart with 8 s of context, so neighbours carry almost the same information).
-        Measured on the validation split of the default realistic 25-min session (seed 0), 10 min on the
-        2-core VM (load average 1-2, 14-16k steps), location / direction / speed MAE: plateau LR with noise
-        1.0 4.79 cm / 11.5 deg / 2.59 cm/s (the plateau rule first cut the rate after 12.7k steps); cosine,
-        noise 1.0 4.28 / 12.4 / 2.55; cosine, noise 2.0 3.75 / 11.8 / 2.41; cosine, noise 3.0 4.49 / 12.1 /
-        2.58. A per-window offset (s.d. 0.5, constant over the window's frames) on top of noise 2.0 did
-        worse (4.07 / 12.1 / 2.46) and was dropped.
-        """
+        """The paper recipe with cheaper validation (at most 512 windows every 500 steps), a cosine learning-rate
+        schedule and input noise of s.d. 2.0 (in normalised log-power units). The measurements behind it:
+        docs/results.md ("Tuning record")."""
         return cls(steps_per_epoch=500, val_max_windows=512, lr_schedule="cosine", input_noise_sd=2.0)
 
     @classmethod
