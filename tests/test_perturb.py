@@ -8,9 +8,10 @@ import pytest
 
 from brainslam_ti.decoders.decodes import Decodes
 from brainslam_ti.recording.maze import Maze
+from brainslam_ti.decoders.error_fit import FitConfig, error_statistics, fit_cnn_like
 from brainslam_ti.decoders.perturb import (
-    CNN_LIKE, NOISE_MODELS, WHITE, FitConfig, Perturbation, alias_places, aliasing, bias_field, drop_steps,
-    error_statistics, fit_cnn_like, format_noise, near_turn, outliers, parse_noise, perturb, slow_bias,
+    CNN_LIKE, NOISE_MODELS, WHITE, Perturbation, alias_places, aliasing, bias_field, drop_steps,
+    format_noise, near_turn, outliers, parse_noise, perturb, slow_bias,
 )
 
 MAZE = Maze.default()

@@ -4,7 +4,7 @@
     .venv/bin/python tools/fit_error_model.py SESSION --model model.pt        (decodes the test segment first)
 
 decodes.csv is what `brainslam-ti map` or `brainslam-ti decode` writes: t, x, y, speed, direction and the ref_*
-columns. The fit (`brainslam_ti.decoders.perturb.fit_cnn_like`) measures the errors against the reference
+columns. The fit (`brainslam_ti.decoders.error_fit.fit_cnn_like`) measures the errors against the reference
 (`error_statistics`: position error s.d., autocorrelation time, bias-map variance, tail fraction and stretch
 length, speed gain, speed error s.d. and time, direction error s.d. near turns and away from them, direction
 error time), then simulates the model on the same reference stream and corrects each parameter until the
@@ -36,10 +36,10 @@ os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 from brainslam_ti.runtime.atomic import atomic_path  # noqa: E402
 from brainslam_ti.decoders.decodes import Decodes  # noqa: E402
-from brainslam_ti.decoders.perturb import (  # noqa: E402
-    CNN_LIKE, FIELDS, NOISE_KEYS, STATISTICS, FitConfig, fit_cnn_like, format_noise, reference_stream,
-    simulated_statistics,
+from brainslam_ti.decoders.error_fit import (  # noqa: E402
+    STATISTICS, FitConfig, fit_cnn_like, reference_stream, simulated_statistics,
 )
+from brainslam_ti.decoders.perturb import CNN_LIKE, FIELDS, NOISE_KEYS, format_noise  # noqa: E402
 from brainslam_ti.recording.session import Session  # noqa: E402
 
 #: A simulated statistic within this fraction of the measured one matches.
