@@ -3,7 +3,7 @@
 Per seed s: session A = seed s, cells seed s, environment 0, the default figure-8 (with tracking); session B =
 seed s, cells seed s, environment 1, a plus maze; both `--minutes` long. The CNN trains on A for exactly
 `--epochs` epochs (the cpu preset's 500-step epochs) and the cortical odometry model is fitted on A
-(`odometry.train_odometry`); B is mapped from its LFP alone (`novel.map_novel`) with
+(`odometry.train_odometry`); B is mapped from its LFP alone (`pipelines.novel.map_novel`) with
 each `--embedding`. Times: generation, training (CNN and odometry model) and mapping per seed (2-core machine); a model already
 trained to the asked epochs is reused (training resumes from its last epoch).
 

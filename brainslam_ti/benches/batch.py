@@ -1,8 +1,8 @@
 """`brainslam-ti batch`: `map` over many sessions on one scheduler; one summary table and figure across them.
 
-Each session maps into OUT/<session file stem>/ exactly as `brainslam-ti map` does (`mapping.run_map`, which
+Each session maps into OUT/<session file stem>/ exactly as `brainslam-ti map` does (`pipelines.map.run_map`, which
 moves its files in only when the run succeeds). A session whose folder holds metrics.json is done, so a rerun
-maps only the rest. summary.csv has one row per session and SLAM mode with `evaluate.flat_row`'s columns (cm
+maps only the rest. summary.csv has one row per session and SLAM mode with `evaluation.scoring.flat_row`'s columns (cm
 unless stated); errors.png shows each trajectory's world-frame MAE across sessions.
 """
 
@@ -21,7 +21,7 @@ from ..pipelines.map import MapConfig, run_map
 from ..recording.maze import Maze
 from ..runtime.scheduler import open_scheduler
 
-#: summary.csv columns before `evaluate.flat_columns()`.
+#: summary.csv columns before `evaluation.scoring.flat_columns()`.
 ID_COLUMNS = ("session", "mode", "decoder", "steps", "duration_s")
 
 

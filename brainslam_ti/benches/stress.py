@@ -39,7 +39,7 @@ from ..runtime.scheduler import open_scheduler
 SLAM_AXES = ("relax", "loop_closure", "match_distance_m", "grid")
 PERTURBATION_AXES = FIELDS
 #: Metric columns of results.csv (cm unless stated): the SLAM run's online and final trajectories, its map, and
-#: every baseline of the same perturbed stream, as `evaluate.flat_row` names them.
+#: every baseline of the same perturbed stream, as `evaluation.scoring.flat_row` names them.
 METRIC_COLUMNS = tuple(flat_columns())
 
 DEFAULT_GRID = """

@@ -25,7 +25,7 @@ BREAK_PRECISION_DROP = 0.1
 #: precision is a fraction): what lets a search stop repeating a probe once no further run can change its verdict.
 BREAK_METRIC_RANGE = {"final_world_mae_cm": (0.0, math.inf), "erroneous_links": (0.0, math.inf), "precision": (0.0, 1.0)}
 
-#: Columns of results.csv (see `evaluate.flat_row`) aggregated per cell. MAE is the final map's, in the world frame.
+#: Columns of results.csv (see `evaluation.scoring.flat_row`) aggregated per cell. MAE is the final map's, in the world frame.
 _METRICS = ("final_world_mae_cm", "final_rigid_mae_cm", "final_scale_factor", "precision", "recall", "recall_at_full_precision",
             "erroneous_links", "runtime_s", "decoded_world_mae_cm", "rts_smoother_world_mae_cm", "kalman_filter_world_mae_cm")
 

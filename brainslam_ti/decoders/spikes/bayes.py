@@ -458,7 +458,7 @@ def decodes_from_posterior(run: BayesRun, t: np.ndarray, post: np.ndarray, refer
 
 # ---- the decoder table --------------------------------------------------------------------------------------
 def scores(decodes: Decodes, min_speed: float, epochs: np.ndarray | None = None) -> dict:
-    """`decoder.metrics.errors` plus, over the running steps (reference speed >= min_speed, m/s, and inside the
+    """`decoders.table.errors` plus, over the running steps (reference speed >= min_speed, m/s, and inside the
     (N,) bool `epochs` if given): location_median_running_cm, location_mae_running_cm,
     direction_mae_running_deg, speed_mae_running_cm_s and n_running (None where no step runs)."""
     from ...geometry import angle_error
