@@ -117,3 +117,18 @@ def test_fit_maze_command_on_a_synthetic_session(tmp_path, capsys):
     short = _session_with_tracking(np.full((100, 2), 0.5)).save(tmp_path / "still.h5")
     assert main(["fit-maze", str(short), "--out", str(tmp_path / "no.json")]) == 3
     assert "finite positions" in capsys.readouterr().err and not (tmp_path / "no.json").exists()
+
+
+def test_fit_on_r042_finds_the_lab_t_maze():
+    """R042's own tracking (data/R042) gives the T-maze of data/R042/maze.json (fitted from the lab's linearised
+    paths by tools/fit_maze_r042.py): one junction, three dead ends, corridors within 10 %, 2 cm apart."""
+    from pathlib import Path
+
+    from brainslam_ti.recording.neuralynx import read_folder, to_session
+
+    folder = Path(__file__).resolve().parents[1] / "data" / "R042"
+    session = to_session(read_folder(folder), epoch="task", quality="all")
+    score = compare_mazes(fit_maze(running_positions(session)).maze, Maze.from_json(folder / "maze.json"))
+    assert (score["junctions"], score["dead_ends"]) == (1, 3)
+    assert score["max_corridor_length_error"] < 0.10
+    assert score["true_to_fitted_p90_cm"] < 2 and score["fitted_to_true_p90_cm"] < 2
