@@ -98,6 +98,15 @@ class HmmConfig:
         if self.checkpoint_steps < 1:
             raise ValueError(f"HmmConfig.checkpoint_steps must be >= 1, got {self.checkpoint_steps!r}")
 
+    @classmethod
+    def skeleton(cls, **changes) -> "HmmConfig":
+        """The skeleton HMM's defaults (SKELETON_DEFAULTS over the grid HMM's, the class defaults), then changes."""
+        return cls(**{**SKELETON_DEFAULTS, **changes})
+
+
+#: Where the skeleton HMM's defaults differ from the grid HMM's (HmmConfig's own), chosen the same way.
+SKELETON_DEFAULTS: dict[str, float] = {}
+
 
 @dataclass
 class HmmResult:
@@ -161,15 +170,16 @@ def _forward_backward(model: _Model, t: np.ndarray, cfg: HmmConfig, jump_density
             raise ValueError(f"step {i}: the decode has zero likelihood at every state (set floor_weight > 0 or jump_rate_hz > 0)")
         return np.divide(a, total, out=a)
 
-    def restarted(a: np.ndarray) -> np.ndarray:
-        """(1 - restart) a + restart * (a's mass per regime spread evenly over the positions), in place."""
+    def restarted(moved: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """(1 - restart) moved + restart * (a's mass per regime spread evenly over the positions), in place in
+        moved: the restart's part of the transition applied to a (it is its own transpose)."""
         spread = a.reshape(2, -1).sum(axis=1) * cfg.restart_prob / n_states
-        a *= 1 - cfg.restart_prob
-        a += spread.reshape((2,) + (1,) * (a.ndim - 1))
-        return a
+        moved *= 1 - cfg.restart_prob
+        moved += spread.reshape((2,) + (1,) * (a.ndim - 1))
+        return moved
 
     def forward(a: np.ndarray, i: int) -> np.ndarray:
-        pred = restarted(model.predict(a, i))
+        pred = restarted(model.predict(a, i), a)
         normal = (1 - p_in[i]) * pred[0] + p_out[i] * pred[1]
         pred[1] = p_in[i] * pred[0] + (1 - p_out[i]) * pred[1]
         pred[0] = normal
@@ -181,7 +191,7 @@ def _forward_backward(model: _Model, t: np.ndarray, cfg: HmmConfig, jump_density
         normal = (1 - p_in[i]) * g[0] + p_in[i] * g[1]
         g[1] = p_out[i] * g[0] + (1 - p_out[i]) * g[1]
         g[0] = normal
-        back = restarted(model.adjoint(g, i))
+        back = restarted(model.adjoint(g, i), g)
         return np.divide(back, back.max(), out=back)
 
     def summary(p: np.ndarray) -> tuple[np.ndarray, float]:
@@ -225,7 +235,7 @@ def grid_axes(bounds: tuple[float, float, float, float], cfg: HmmConfig) -> tupl
     xmin, ymin, xmax, ymax = bounds
     axes = []
     for lo, hi in ((xmin, xmax), (ymin, ymax)):
-        count = int(np.ceil((hi - lo + 2 * cfg.margin_m) / cfg.cell_m)) + 1
+        count = int(np.ceil((hi - lo + 2 * cfg.margin_m) / cfg.cell_m - 1e-9)) + 1
         axes.append((lo + hi) / 2 + (np.arange(count) - (count - 1) / 2) * cfg.cell_m)
     if len(axes[0]) * len(axes[1]) > MAX_GRID_CELLS:
         raise ValueError(f"the grid HMM's grid over {xmax - xmin:.2f} m x {ymax - ymin:.2f} m at {cfg.cell_m} m cells has "
