@@ -4,7 +4,9 @@ causality and the outlier gate."""
 import numpy as np
 import pytest
 
-from brainslam_ti.evaluation.baselines import KalmanConfig, baseline_trajectories, fit_noise, kalman_tracks
+from brainslam_ti.evaluation.baselines import SKELETON_BASELINES, KalmanConfig, baseline_trajectories, fit_noise, kalman_tracks
+from brainslam_ti.evaluation.hmm import HmmConfig, grid_hmm, skeleton_hmm
+from brainslam_ti.recording.maze import Maze
 from brainslam_ti.decoders.decodes import Decodes
 
 DT = 0.125
@@ -103,7 +105,13 @@ def test_baseline_trajectories_names_and_inputs():
     d, _ = model_stream(400, seed=5)
     front = np.c_[d.x, d.y] + 0.01
     trajectories, tracks = baseline_trajectories(d, front)
-    assert list(trajectories) == ["decoded", "kalman_filter", "front_end", "rts_smoother"]
+    assert list(trajectories) == ["decoded", "kalman_filter", "front_end", "rts_smoother", "grid_hmm_filter", "grid_hmm"]
+    grid = grid_hmm(d)
+    np.testing.assert_array_equal(trajectories["grid_hmm"], grid.offline_xy)
+    np.testing.assert_array_equal(trajectories["grid_hmm_filter"], grid.causal_xy)
+    with_maze, _ = baseline_trajectories(d, front, maze=Maze.default())
+    assert list(with_maze)[-2:] == list(SKELETON_BASELINES) == ["skeleton_hmm_filter", "skeleton_hmm"]
+    np.testing.assert_array_equal(with_maze["skeleton_hmm"], skeleton_hmm(d, Maze.default(), HmmConfig.skeleton()).offline_xy)
     np.testing.assert_array_equal(trajectories["decoded"], np.c_[d.x, d.y])
     np.testing.assert_array_equal(trajectories["front_end"], front)
     np.testing.assert_array_equal(trajectories["kalman_filter"], tracks.filtered)

@@ -2,7 +2,8 @@
 
 A Kalman filter on the decoded positions, with the decoded velocity (speed along direction) as its control
 input, is the causal baseline for the online SLAM pose; its Rauch-Tung-Striebel smoother is the offline
-baseline for the final map. Per axis, independently and with the same parameters:
+baseline for the final map (`baseline_trajectories` adds the HMM smoothers of `hmm`, which model the decoder's
+jumps to other places, and with a maze the skeleton HMM). Per axis, independently and with the same parameters:
   predict   x[i] = x[i-1] + dt[i] * v[i] + w,   w ~ N(0, (vel_sd_mps * dt[i])^2)   (v: decoded velocity)
   measure   z[i] = x[i] + e,                    e ~ N(0, pos_sd_m^2)                 (z: decoded position)
 with dt[i] = t[i] - t[i-1] and x[0] = z[0]. By default the ratio of the two noise levels is set so that the
@@ -24,6 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..decoders.decodes import Decodes
+from ..recording.maze import Maze
+from .hmm import HmmConfig, grid_hmm, skeleton_hmm
 
 #: Candidate noise levels of the maximum-likelihood fit: position s.d. (m) and velocity s.d. (m/s).
 POS_SD_GRID_M = np.geomspace(0.003, 0.5, 16)
@@ -149,10 +152,24 @@ def kalman_tracks(decodes: Decodes, cfg: KalmanConfig = KalmanConfig()) -> Kalma
     return KalmanTracks(filtered, smoothed, pos_sd, vel_sd, rejected)
 
 
-def baseline_trajectories(decodes: Decodes, front_xy: np.ndarray, cfg: KalmanConfig = KalmanConfig()) -> tuple[dict[str, np.ndarray], KalmanTracks]:
+#: The baselines that also use the maze skeleton: compared only with an estimator that uses it too.
+SKELETON_BASELINES = ("skeleton_hmm_filter", "skeleton_hmm")
+
+
+def baseline_trajectories(decodes: Decodes, front_xy: np.ndarray, cfg: KalmanConfig = KalmanConfig(), maze: Maze | None = None,
+                          grid_cfg: HmmConfig = HmmConfig(), skeleton_cfg: HmmConfig = HmmConfig.skeleton()
+                          ) -> tuple[dict[str, np.ndarray], KalmanTracks]:
     """The baseline trajectories (N, 2) m of a decode stream, by name: 'decoded' (the raw decodes),
-    'kalman_filter' (causal), 'front_end' (front_xy, the SLAM's own causal front end, as given) and
-    'rts_smoother' (offline); and the Kalman fit they came from."""
+    'kalman_filter' (causal), 'front_end' (front_xy, the SLAM's own causal front end, as given), 'rts_smoother'
+    (offline), the grid HMM's forward filter 'grid_hmm_filter' (causal) and smoother 'grid_hmm' (offline) and,
+    with a maze, the skeleton HMM's 'skeleton_hmm_filter' and 'skeleton_hmm' (SKELETON_BASELINES; `hmm`);
+    and the Kalman fit they came from."""
     tracks = kalman_tracks(decodes, cfg)
-    return {"decoded": np.column_stack([decodes.x, decodes.y]), "kalman_filter": tracks.filtered,
-            "front_end": np.asarray(front_xy, dtype=np.float64), "rts_smoother": tracks.smoothed}, tracks
+    out = {"decoded": np.column_stack([decodes.x, decodes.y]), "kalman_filter": tracks.filtered,
+           "front_end": np.asarray(front_xy, dtype=np.float64), "rts_smoother": tracks.smoothed}
+    grid = grid_hmm(decodes, grid_cfg)
+    out.update(grid_hmm_filter=grid.causal_xy, grid_hmm=grid.offline_xy)
+    if maze is not None:
+        skeleton = skeleton_hmm(decodes, maze, skeleton_cfg)
+        out.update(skeleton_hmm_filter=skeleton.causal_xy, skeleton_hmm=skeleton.offline_xy)
+    return out, tracks
