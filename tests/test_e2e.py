@@ -42,7 +42,7 @@ def test_cnn_map_writes_outputs_and_its_decoder_beats_the_time_shifted_control(s
     assert len(rows) == metrics["steps"] and float(rows[-1]["t"]) > float(rows[0]["t"])
     for name in ("map.png", "map_raw.png", "report.png"):
         assert cv2.imread(str(out / name)) is not None
-    assert set(metrics["baselines"]) == {"decoded", "kalman_filter", "front_end", "rts_smoother"}
+    assert set(metrics["baselines"]) == {"decoded", "kalman_filter", "front_end", "rts_smoother", "grid_hmm_filter", "grid_hmm", "skeleton_hmm_filter", "skeleton_hmm"}
 
     # the model trained by `map` serves `brainslam-ti decode`; --table, --no-plots and --controls as a user
     # passes them: the same model family trained as long on labels shifted >= 60 s decodes far worse
@@ -81,7 +81,7 @@ def test_oracle_slam_meets_its_bounds(oracle_run):
     assert full["final"]["world_mae_cm"] < 0.5 * modes["odometry_only"]["final"]["world_mae_cm"]
     assert full["final"]["world_mae_cm"] < 0.6 * modes["no_priors"]["final"]["world_mae_cm"]
     # every baseline is scored the same ways, and the comparison is stated whichever way it falls
-    for name in ("decoded", "kalman_filter", "front_end", "rts_smoother"):
+    for name in base:
         assert set(base[name]) == set(full["final"])
     assert {"online_vs_causal", "final_vs_offline"} <= set(metrics["comparison"])
 

@@ -31,7 +31,7 @@ def test_map_oracle_writes_every_output(lap_file, tmp_path, capsys):
     text = (out / "metrics.json").read_text()
     metrics = json.loads(text, parse_constant=lambda c: pytest.fail(f"metrics.json holds a bare {c}"))
     assert set(metrics["modes"]) == {"full", "no_loop_closure", "no_priors", "odometry_only", "paper"}
-    assert set(metrics["baselines"]) == {"decoded", "kalman_filter", "front_end", "rts_smoother"}
+    assert set(metrics["baselines"]) == {"decoded", "kalman_filter", "front_end", "rts_smoother", "grid_hmm_filter", "grid_hmm", "skeleton_hmm_filter", "skeleton_hmm"}
     steps = metrics["steps"]
     assert steps == int(90 / 0.125)  # the oracle decodes at the CNN's step
     assert metrics["source"]["noise"] == "cnn-like" and metrics["source"]["step_s"] == 0.125
@@ -50,9 +50,13 @@ def test_map_oracle_writes_every_output(lap_file, tmp_path, capsys):
     assert full["online"]["world_mae_cm"] == pytest.approx(100 * np.linalg.norm(online - ref, axis=1).mean(), rel=1e-4)
     # the comparison states the full system against the best baseline of each causality
     comp = metrics["comparison"]
-    causal = min(("decoded", "kalman_filter", "front_end"), key=lambda n: metrics["baselines"][n]["world_mae_cm"])
-    assert comp["online_vs_causal"]["best_baseline"] == causal
-    assert comp["final_vs_offline"]["slam_better"] == (full["final"]["world_mae_cm"] < metrics["baselines"]["rts_smoother"]["world_mae_cm"])
+    # (the skeleton HMM uses the maze, which the SLAM does not: it is scored and marked, not compared)
+    base = metrics["baselines"]
+    causal = min(("decoded", "kalman_filter", "front_end", "grid_hmm_filter"), key=lambda n: base[n]["world_mae_cm"])
+    offline = min(("rts_smoother", "grid_hmm"), key=lambda n: base[n]["world_mae_cm"])
+    assert comp["online_vs_causal"]["best_baseline"] == causal and comp["final_vs_offline"]["best_baseline"] == offline
+    assert comp["final_vs_offline"]["slam_better"] == (full["final"]["world_mae_cm"] < base[offline]["world_mae_cm"])
+    assert "skeleton_hmm*" in printed and "uses the maze skeleton" in printed
     assert "place_recognition" in full and "place_recognition" not in metrics["modes"]["odometry_only"]
     image = cv2.imread(str(out / "map.png"))
     assert image is not None and image.shape[0] > 400 and image.shape[1] > 300

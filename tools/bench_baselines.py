@@ -11,7 +11,7 @@ time per step (process time, ms) on the whole session. Seeds from 1000 up are he
 chosen with --tune on tuning seeds below 100. Synthetic data, not rats.
 
     python tools/bench_baselines.py [--seeds 1000-1004] [--minutes 25] [--sessions bench_baselines/sessions]
-    python tools/bench_baselines.py --tune --seeds 1,3      # coordinate search of the HMM defaults, test segment
+    python tools/bench_baselines.py --tune --seeds 1,3 [--part whole] [--rounds 1] [--models grid,skeleton] [--fields ...]
 """
 
 from __future__ import annotations
@@ -43,10 +43,10 @@ ESTIMATORS = {"RTS": ("kalman", "offline"), "Kalman": ("kalman", "causal"),
 #: Share of the session before the test segment (that of `map --segment test`).
 TRAIN_FRACTION = 0.8
 #: Candidate values of the --tune coordinate search, per HmmConfig field (the default is added to each).
-TUNE_GRID = {"decode_sd_m": (0.05, 0.07, 0.1, 0.14, 0.2), "floor_weight": (0.005, 0.02, 0.1, 0.3),
+TUNE_GRID = {"decode_sd_m": (0.05, 0.07, 0.1, 0.14, 0.2, 0.3), "floor_weight": (0.005, 0.02, 0.1, 0.3),
              "motion_sd_mps": (0.02, 0.05, 0.1, 0.2), "speed_sd_frac": (0.2, 0.35, 0.5, 0.8, 1.2),
              "jump_rate_hz": (0.01, 0.03, 0.1), "jump_duration_s": (2.0, 4.0, 7.0, 14.0),
-             "jump_spread_m": (0.1, 0.3, 1.0)}
+             "jump_spread_m": (0.1, 0.3, 1.0), "restart_prob": (1e-12, 1e-30, 1e-60, 1e-100)}
 
 
 def interval(values) -> tuple[float, float]:
@@ -129,17 +129,22 @@ def bench(args) -> str:
 
 
 def tune(args) -> str:
-    """Coordinate search over TUNE_GRID, two rounds, of each HMM's mean offline MAE on the tuning seeds' test segments."""
+    """Coordinate search over TUNE_GRID (args.rounds rounds, from the current defaults) of each of args.models'
+    mean offline MAE on the tuning seeds' args.part ('test' or 'whole') streams; only args.fields if given."""
     data = [streams(session_path(seed, args.minutes, args.sessions)) for seed in args.seeds]
     lines = []
     for name, cfg in (("grid", HmmConfig()), ("skeleton", HmmConfig.skeleton())):
+        if name not in args.models:
+            continue
+
         def score(c: HmmConfig) -> float:
-            return float(np.mean([mae_cm(run(d["test"], maze, c, c, (name,))[0][name]["offline"], d["test"]) for d, maze in data]))
+            return float(np.mean([mae_cm(run(d[args.part], maze, c, c, (name,))[0][name]["offline"], d[args.part])
+                                  for d, maze in data]))
 
         best = score(cfg)
-        for _ in range(2):
+        for _ in range(args.rounds):
             for field, values in TUNE_GRID.items():
-                if name == "grid" and field == "jump_spread_m":
+                if (name == "grid" and field == "jump_spread_m") or (args.fields and field not in args.fields):
                     continue
                 for value in sorted(set(values) | {getattr(cfg, field)}):
                     trial = replace(cfg, **{field: value})
@@ -170,6 +175,10 @@ def main(argv=None) -> int:
     p.add_argument("--sessions", type=Path, default=Path("bench_baselines/sessions"),
                    help="folder of the generated sessions, seed<S>_<M>min.h5 (reused when there)")
     p.add_argument("--tune", action="store_true", help="search the HMM defaults on tuning seeds (< 100) instead")
+    p.add_argument("--part", choices=("test", "whole"), default="whole", help="--tune: the streams scored (default whole)")
+    p.add_argument("--rounds", type=int, default=1, help="--tune: rounds of the coordinate search (default 1)")
+    p.add_argument("--models", default="grid,skeleton", help="--tune: comma list of grid and/or skeleton")
+    p.add_argument("--fields", default="", help="--tune: comma list of HmmConfig fields searched (default all of TUNE_GRID)")
     args = p.parse_args(argv)
     try:
         args.seeds = seed_list(args.seeds or ("1" if args.tune else "1000-1004"))
@@ -177,6 +186,10 @@ def main(argv=None) -> int:
         p.error(f"--seeds takes '1000-1004' or '1,3', got {args.seeds!r}")
     if not args.seeds or not args.minutes > 0:
         p.error("--seeds must name at least one seed and --minutes must be > 0")
+    args.models = [m for m in args.models.split(",") if m]
+    args.fields = [f for f in args.fields.split(",") if f]
+    if set(args.models) - {"grid", "skeleton"} or set(args.fields) - set(TUNE_GRID) or args.rounds < 1:
+        p.error(f"--models takes grid and/or skeleton, --fields some of {', '.join(TUNE_GRID)}, --rounds >= 1")
     if args.tune and max(args.seeds) >= 100:
         p.error("--tune takes tuning seeds below 100 only")
     if not args.tune and min(args.seeds) < 100:

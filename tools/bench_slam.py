@@ -4,7 +4,7 @@ Seed split: every SLAM, front-end, feature and training default was chosen on se
 (mostly 0, 3 and 5); this script reports on seeds from 1000 up, which no tuning has seen. For each seed it
 generates a default (`realistic`) session, maps its test segment (the last 20 %) from the oracle's decodes
 (the truth plus the default `cnn-like` error model of `brainslam_ti.decoders.perturb`) and from the CNN's (trained on the first 80 % for a fixed number of optimiser steps, so load does not move
-the result), and scores every SLAM mode beside the Kalman filter, RTS smoother and front-end baselines given
+the result), and scores every SLAM mode beside the Kalman filter, RTS smoother, front-end and HMM baselines given
 the same decodes (`brainslam_ti.evaluation`). Runs are kept in --out and reused, so an interrupted bench resumes.
 The numbers are on synthetic data, not on rats.
 
@@ -25,6 +25,7 @@ from scipy import stats
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
+from brainslam_ti.evaluation.baselines import SKELETON_BASELINES  # noqa: E402
 from brainslam_ti.evaluation.scoring import CAUSAL_BASELINES, MAP_COLUMNS, OFFLINE_BASELINES, lookup  # noqa: E402
 from brainslam_ti.pipelines.map import MODES, MapConfig, run_map  # noqa: E402
 from synth.generate import main as generate  # noqa: E402
@@ -71,7 +72,10 @@ def rows_of(runs: list[dict]) -> list[tuple[str, dict]]:
     groups = (("online", CAUSAL_BASELINES), ("final", OFFLINE_BASELINES))
     for part, baselines in groups:
         for name in baselines:
-            table.append((f"{name}", {c: interval([r["baselines"][name][c] for r in runs]) for c in COLUMNS}))
+            if not all(name in r["baselines"] for r in runs):  # the skeleton HMM needs a maze; older runs lack the HMMs
+                continue
+            label = f"{name} (uses the skeleton)" if name in SKELETON_BASELINES else name
+            table.append((label, {c: interval([r["baselines"][name][c] for r in runs]) for c in COLUMNS}))
         for mode in MODES:
             label = f"{mode} ({'online' if part == 'online' else 'final map'})"
             table.append((label, {c: interval([r["modes"][mode][part][c] for r in runs]) for c in COLUMNS}))
@@ -121,9 +125,10 @@ def compact(summary: dict[str, list[dict]]) -> str:
     head = "| trajectory | " + " | ".join(f"{d}: MAE world (cm) | {d}: MAE rigid (cm)" for d in names) + " |"
     lines = [head, "|---|" + "---|---|" * len(names)]
     tables = {d: dict(rows_of(runs)) for d, runs in summary.items()}
-    for label in tables[names[0]]:
-        lines.append(f"| {label} | " + " | ".join(f"{fmt(tables[d][label]['world_mae_cm'], 1)} | {fmt(tables[d][label]['rigid_mae_cm'], 1)}"
-                                                  for d in names) + " |")
+    missing = {c: (float("nan"), float("nan"), 0) for c in COLUMNS}
+    for label in dict.fromkeys(label for d in names for label in tables[d]):
+        cells = [tables[d].get(label, missing) for d in names]
+        lines.append(f"| {label} | " + " | ".join(f"{fmt(c['world_mae_cm'], 1)} | {fmt(c['rigid_mae_cm'], 1)}" for c in cells) + " |")
     lines += ["", "| full SLAM map | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for key in MAP_ROWS:
         path, label, _ = MAP_COLUMNS[key]

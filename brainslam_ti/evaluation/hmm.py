@@ -73,12 +73,12 @@ class HmmConfig:
     cell_m: float = 0.025
     margin_m: float = 0.15
     reach_m: float = 0.35
-    decode_sd_m: float = 0.10
-    floor_weight: float = 0.02
+    decode_sd_m: float = 0.2
+    floor_weight: float = 0.005
     motion_sd_mps: float = 0.05
-    speed_sd_frac: float = 0.5
-    jump_rate_hz: float = 0.03
-    jump_duration_s: float = 7.0
+    speed_sd_frac: float = 0.35
+    jump_rate_hz: float = 0.01
+    jump_duration_s: float = 2.0
     jump_spread_m: float = 0.3
     restart_prob: float = 1e-100
     memory_mb: float = 256.0
@@ -105,7 +105,7 @@ class HmmConfig:
 
 
 #: Where the skeleton HMM's defaults differ from the grid HMM's (HmmConfig's own), chosen the same way.
-SKELETON_DEFAULTS: dict[str, float] = {}
+SKELETON_DEFAULTS: dict[str, float] = {"floor_weight": 0.1, "speed_sd_frac": 0.5, "jump_rate_hz": 0.03, "jump_duration_s": 4.0}
 
 
 @dataclass

@@ -10,7 +10,7 @@ import numpy as np
 from ..decoders.decodes import Decodes
 from ..geometry import align
 from ..recording.maze import Maze
-from .baselines import baseline_trajectories
+from .baselines import SKELETON_BASELINES, baseline_trajectories
 from .closures import closure_events, place_recognition
 from .config import EvalConfig
 from .map_graph import erroneous_links, map_shape
@@ -18,9 +18,10 @@ from .trajectory import score_trajectories, trajectory_scores, valid_reference
 
 
 #: The trajectories every run is scored on besides the SLAM's, by causality: the causal ones are compared
-#: with the online SLAM pose, the offline ones with the final map (names as `baselines.baseline_trajectories`).
-CAUSAL_BASELINES = ("decoded", "kalman_filter", "front_end")
-OFFLINE_BASELINES = ("rts_smoother",)
+#: with the online SLAM pose, the offline ones with the final map (names as `baselines.baseline_trajectories`;
+#: the skeleton HMM's only where a maze is given).
+CAUSAL_BASELINES = ("decoded", "kalman_filter", "front_end", "grid_hmm_filter", "skeleton_hmm_filter")
+OFFLINE_BASELINES = ("rts_smoother", "grid_hmm", "skeleton_hmm")
 
 
 def evaluate_run(result, decodes: Decodes, maze: Maze | None, cfg: EvalConfig = EvalConfig()) -> dict:
@@ -64,12 +65,13 @@ def evaluate_run(result, decodes: Decodes, maze: Maze | None, cfg: EvalConfig = 
     return out
 
 
-def comparison(baselines: dict[str, dict], mode: dict, metric: str = "world_mae_cm") -> dict:
+def comparison(baselines: dict[str, dict], mode: dict, metric: str = "world_mae_cm", uses_skeleton: bool = False) -> dict:
     """The two questions the bench exists for, on `metric`: does the online SLAM pose beat the best causal
-    baseline, and does the final map beat the best offline one (each given exactly the SLAM's decodes)?"""
+    baseline, and does the final map beat the best offline one (each given exactly the SLAM's decodes, and the
+    maze skeleton only when the SLAM used it too: SKELETON_BASELINES count only with uses_skeleton)?"""
     out = {}
     for label, slam_key, names in (("online_vs_causal", "online", CAUSAL_BASELINES), ("final_vs_offline", "final", OFFLINE_BASELINES)):
-        present = [n for n in names if n in baselines]
+        present = [n for n in names if n in baselines and (uses_skeleton or n not in SKELETON_BASELINES)]
         if not present:
             continue
         best = min(present, key=lambda n: baselines[n][metric])
@@ -85,7 +87,7 @@ def score_run(results: dict, decodes: Decodes, maze: Maze | None, cfg: EvalConfi
     {'baselines': {name: scores}, 'kalman': its fitted noise, 'modes': {name: scores}, 'comparison': the
     `main` mode against the best causal and offline baselines}, and the baseline trajectories. The baselines
     get exactly the decodes the SLAM got; the front-end baseline is the `main` run's own front end."""
-    trajectories, tracks = baseline_trajectories(decodes, results[main].front_xy)
+    trajectories, tracks = baseline_trajectories(decodes, results[main].front_xy, maze=maze)
     ref = np.c_[decodes.ref_x, decodes.ref_y]
     out = {"baselines": score_trajectories(decodes.t, trajectories, ref, cfg),
            "kalman": {"pos_sd_m": tracks.pos_sd_m, "vel_sd_mps": tracks.vel_sd_mps, "rejected": tracks.rejected},
@@ -157,10 +159,15 @@ def format_metrics(metrics: dict) -> str:
         for name, scores in rows:
             lines.append(f"{name:<28}" + "".join(f"{_cell(scores.get(c), fmt):>12}" for c, (_, fmt) in TRAJECTORY_COLUMNS.items()))
 
-    block("causal (online) estimates", [(n, base[n]) for n in CAUSAL_BASELINES if n in base]
+    def label(name: str) -> str:
+        return f"{name}*" if name in SKELETON_BASELINES else name
+
+    block("causal (online) estimates", [(label(n), base[n]) for n in CAUSAL_BASELINES if n in base]
           + [(f"{m} (online)", s["online"]) for m, s in modes.items() if "online" in s])
-    block("offline estimates", [(n, base[n]) for n in OFFLINE_BASELINES if n in base]
+    block("offline estimates", [(label(n), base[n]) for n in OFFLINE_BASELINES if n in base]
           + [(f"{m} (final map)", s["final"]) for m, s in modes.items() if "final" in s])
+    if any(n in base for n in SKELETON_BASELINES):
+        lines.append("* uses the maze skeleton: compared only with a back end that uses it too")
     names = list(modes)
     lines.extend(["", f"{'maps':<28}" + "".join(f"{n:>16}" for n in names)])
     for path, label, fmt in MAP_COLUMNS.values():
