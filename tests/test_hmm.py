@@ -18,7 +18,7 @@ from lap_session import lap_session
 DT = 0.125
 #: A tiny model with every part switched on strongly enough to matter.
 TINY = HmmConfig(cell_m=0.1, margin_m=0.0, reach_m=0.25, decode_sd_m=0.08, floor_weight=0.1, motion_sd_mps=0.3,
-                 speed_sd_frac=0.5, jump_rate_hz=1.0, jump_duration_s=0.5, jump_spread_m=0.2, restart_prob=0.01)
+                 speed_sd_frac=0.5, undirected_weight=0.3, jump_rate_hz=1.0, jump_duration_s=0.5, jump_spread_m=0.2, restart_prob=0.01)
 
 
 def random_stream(n, lo, hi, seed):
@@ -31,9 +31,13 @@ def gauss(d, sd):
     return np.exp(-0.5 * (d / sd) ** 2)
 
 
-def step_sd(d, cfg):
+def step_moves(d, cfg):
+    """[(weight, move (N, 2) m, s.d. (N,) m)] of the directed and the undirected part of each step's motion."""
     dt = np.diff(d.t, prepend=d.t[0])
-    return np.maximum(dt * np.sqrt(cfg.motion_sd_mps**2 + (cfg.speed_sd_frac * d.speed) ** 2), MIN_SD_CELLS * cfg.cell_m)
+    u = (dt * d.speed)[:, None] * np.c_[np.cos(d.direction), np.sin(d.direction)]
+    sd = np.maximum(dt * np.sqrt(cfg.motion_sd_mps**2 + (cfg.speed_sd_frac * d.speed) ** 2), MIN_SD_CELLS * cfg.cell_m)
+    free = np.sqrt(sd**2 + (dt * d.speed) ** 2 / 2)
+    return [(1 - cfg.undirected_weight, u, sd), (cfg.undirected_weight, np.zeros_like(u), free)]
 
 
 def dense_model(d, cfg, xy, position_kernel, jump_density):
@@ -83,21 +87,20 @@ def summaries(marginals, xy):
 
 
 def grid_reference(d, cfg, bounds):
-    """The grid model with the Gaussian kernel normalised per source over the grid, per axis (separable)."""
+    """The grid model: the directed and undirected Gaussian kernels, each normalised per source over the grid."""
     xmin, ymin, xmax, ymax = bounds
     xs = np.arange(xmin, xmax + 1e-9, cfg.cell_m)
     ys = np.arange(ymin, ymax + 1e-9, cfg.cell_m)
     gx, gy = np.meshgrid(xs, ys)  # position index row-major over (y, x), as the module's (H, W) arrays
     xy = np.c_[gx.ravel(), gy.ravel()]
-    dt = np.diff(d.t, prepend=d.t[0])
-    ux, uy = dt * d.speed * np.cos(d.direction), dt * d.speed * np.sin(d.direction)
-    sd = step_sd(d, cfg)
+    parts = step_moves(d, cfg)
 
     def kernel(i):
-        kx = gauss(xy[:, None, 0] - xy[None, :, 0] - ux[i], sd[i])
-        ky = gauss(xy[:, None, 1] - xy[None, :, 1] - uy[i], sd[i])
-        # per-axis normalisation over the destinations of each source = normalising the product
-        return kx * ky / (kx * ky).sum(axis=0, keepdims=True)
+        out = 0
+        for weight, u, sd in parts:
+            g = gauss(np.linalg.norm(xy[:, None, :] - xy[None, :, :] - u[i], axis=2), sd[i])
+            out = out + weight * g / g.sum(axis=0, keepdims=True)  # normalised over the destinations of each source
+        return out
 
     return xy, kernel, 1.0 / (len(xy) * cfg.cell_m**2)
 
@@ -161,8 +164,8 @@ def test_track_states_and_distances_along_the_track():
 
 
 def test_skeleton_hmm_equals_dense_forward_backward():
-    """The T-maze's 9 states over 50 steps: the kernel is a Gaussian of (displacement - decoded move) over the
-    states within reach_m along the track, normalised per source."""
+    """The T-maze's 9 states over 50 steps: the kernel mixes a Gaussian of (displacement - decoded move) and one
+    of the displacement alone over the states within reach_m along the track, each normalised per source."""
     maze = t_maze()
     cfg = TINY
     states = track_states(maze, cfg.cell_m, cfg.reach_m)
@@ -170,14 +173,14 @@ def test_skeleton_hmm_equals_dense_forward_backward():
     reach = np.zeros((len(xy), len(xy)), dtype=bool)
     reach[states.target, states.source] = True  # [dest, source]
     d = random_stream(50, (0, -0.25), (0.45, 0.35), seed=3)
-    dt = np.diff(d.t, prepend=d.t[0])
-    u = (dt * d.speed)[:, None] * np.c_[np.cos(d.direction), np.sin(d.direction)]
-    sd = step_sd(d, cfg)
+    parts = step_moves(d, cfg)
 
     def kernel(i):
-        disp = xy[:, None, :] - xy[None, :, :] - u[i]
-        w = np.where(reach, gauss(np.linalg.norm(disp, axis=2), sd[i]), 0.0)
-        return w / w.sum(axis=0, keepdims=True)
+        out = 0
+        for weight, u, sd in parts:
+            w = np.where(reach, gauss(np.linalg.norm(xy[:, None, :] - xy[None, :, :] - u[i], axis=2), sd[i]), 0.0)
+            out = out + weight * w / w.sum(axis=0, keepdims=True)
+        return out
 
     alpha, post = dense_forward_backward(*dense_model(d, cfg, xy, kernel, 1.0 / (maze.length * cfg.jump_spread_m)))
     got = skeleton_hmm(d, maze, cfg)
@@ -212,11 +215,13 @@ def test_hmms_recover_the_truth_through_planted_jumps_better_than_rts():
 
 
 def test_causal_filter_does_not_look_ahead():
+    """The filter at step i is the same when the stream ends at i (the grid's bounds fixed: by default they
+    are the decodes' extent); the smoother's is not."""
     d, maze = planted_jumps_stream(minutes=1.0)
     bounds = (-0.2, -0.2, 1.5, 1.9)
     cfg = HmmConfig(memory_mb=0.0, checkpoint_steps=16)
     full_grid, full_skeleton = grid_hmm(d, cfg, bounds), skeleton_hmm(d, maze, cfg)
-    for stop in (1 + 2, 100, 301):
+    for stop in (3, 100, 301):
         part = d.slice(0, stop)
         np.testing.assert_array_equal(grid_hmm(part, cfg, bounds).causal_xy, full_grid.causal_xy[:stop])
         np.testing.assert_array_equal(skeleton_hmm(part, maze, cfg).causal_xy, full_skeleton.causal_xy[:stop])

@@ -12,7 +12,11 @@ cell so that a move shorter than a cell is not lost to rounding. On the grid thi
 applied as two 1-D convolutions (one per axis; mass that would leave the grid is renormalised onto it). On the
 skeleton a state moves to the states at most reach_m away along the track, weighted by the same Gaussian of
 (their displacement - u) and renormalised over them, so only the move's component along the track counts and at
-a junction it picks the branch the decoded direction points into.
+a junction it picks the branch the decoded direction points into. The decoded direction is often wrong (by tens
+of degrees, most near turns), so a share undirected_weight of every step ignores it: a zero-mean Gaussian move of
+s.d. sqrt(sd^2 + |u|^2 / 2) per axis (the decoded distance in an unknown direction), mixed with the directed one
+(each normalised on its own). Without it an HMM on the wrong branch cannot follow a rat whose decoded velocity
+points along the right one.
 Decoder regime: a two-state Markov chain independent of position, entered at jump_rate_hz and left after
 jump_duration_s on average (the decoder's persistent stretches on another arm). Normal: a decode is the position
 plus Gaussian noise of decode_sd_m per axis, mixed (weight floor_weight) with the flat density; jumped: every
@@ -59,6 +63,7 @@ class HmmConfig:
     floor_weight: weight of the flat density in the normal regime's decode likelihood.
     motion_sd_mps, speed_sd_frac: diffusion of a step, dt * sqrt(motion_sd_mps^2 + (speed_sd_frac * speed)^2)
         (m/s; fraction of the decoded speed).
+    undirected_weight: share of each step's move that ignores the decoded direction (see the module doc).
     jump_rate_hz, jump_duration_s: entry rate (1/s) and mean length (s) of the jumped regime.
     jump_spread_m: skeleton HMM only: width of the band around the track a jumped decode spreads over (m).
     restart_prob: probability per step that the position is redrawn uniformly over the states: a numerical
@@ -75,8 +80,9 @@ class HmmConfig:
     reach_m: float = 0.35
     decode_sd_m: float = 0.2
     floor_weight: float = 0.005
-    motion_sd_mps: float = 0.05
-    speed_sd_frac: float = 0.35
+    motion_sd_mps: float = 0.02
+    speed_sd_frac: float = 0.2
+    undirected_weight: float = 0.0
     jump_rate_hz: float = 0.01
     jump_duration_s: float = 2.0
     jump_spread_m: float = 0.3
@@ -91,6 +97,8 @@ class HmmConfig:
         for name in ("margin_m", "motion_sd_mps", "speed_sd_frac", "jump_rate_hz", "memory_mb"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"HmmConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0 <= self.undirected_weight <= 1:
+            raise ValueError(f"HmmConfig.undirected_weight must be in [0, 1], got {self.undirected_weight!r}")
         if not 0 <= self.restart_prob < 1:
             raise ValueError(f"HmmConfig.restart_prob must be in [0, 1), got {self.restart_prob!r}")
         if not 0 <= self.floor_weight < 1:
@@ -105,7 +113,7 @@ class HmmConfig:
 
 
 #: Where the skeleton HMM's defaults differ from the grid HMM's (HmmConfig's own), chosen the same way.
-SKELETON_DEFAULTS: dict[str, float] = {"floor_weight": 0.1, "speed_sd_frac": 0.5, "jump_rate_hz": 0.03, "jump_duration_s": 4.0}
+SKELETON_DEFAULTS: dict[str, float] = {"floor_weight": 0.02, "motion_sd_mps": 0.1, "speed_sd_frac": 0.8, "jump_duration_s": 14.0}
 
 
 @dataclass
@@ -132,12 +140,13 @@ class _Model:
     shape: tuple[int, ...]
 
 
-def motion(decodes: Decodes, cfg: HmmConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Decoded move u (N, 2) m into each step (u[0] = 0) and the diffusion s.d. (N,) m of each step."""
+def motion(decodes: Decodes, cfg: HmmConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Decoded move u (N, 2) m into each step (u[0] = 0), the diffusion s.d. (N,) m of the directed move and
+    the s.d. (N,) m of the undirected one."""
     dt = np.diff(decodes.t, prepend=decodes.t[0])
     u = (decodes.speed * dt)[:, None] * np.column_stack([np.cos(decodes.direction), np.sin(decodes.direction)])
-    sd = dt * np.hypot(cfg.motion_sd_mps, cfg.speed_sd_frac * decodes.speed)
-    return u, np.maximum(sd, MIN_SD_CELLS * cfg.cell_m)
+    sd = np.maximum(dt * np.hypot(cfg.motion_sd_mps, cfg.speed_sd_frac * decodes.speed), MIN_SD_CELLS * cfg.cell_m)
+    return u, sd, np.sqrt(sd**2 + 0.5 * np.sum(u * u, axis=1))
 
 
 def regime_chain(t: np.ndarray, cfg: HmmConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -278,29 +287,32 @@ class AxisMove:
 def grid_hmm(decodes: Decodes, cfg: HmmConfig = HmmConfig(),
              bounds: tuple[float, float, float, float] | None = None) -> HmmResult:
     """The grid HMM (see the module doc) of a decode stream over bounds (xmin, ymin, xmax, ymax) m plus
-    cfg.margin_m (default: the decodes' own extent, so it uses nothing but the decodes). Arrays have N rows."""
+    cfg.margin_m (default: the decodes' own extent, so it uses nothing but the decodes; that extent is the one
+    thing the causal filter takes from later decodes: pass the arena's bounds for a strictly causal run).
+    Arrays have N rows."""
     _check(decodes)
     if bounds is None:
         bounds = (float(decodes.x.min()), float(decodes.y.min()), float(decodes.x.max()), float(decodes.y.max()))
     xs, ys = grid_axes(bounds, cfg)
-    u, sd = motion(decodes, cfg)
-    u, sd = u / cfg.cell_m, sd / cfg.cell_m
-    kernels: dict[int, tuple[AxisMove, AxisMove]] = {}
+    u, sd, sd_free = (m / cfg.cell_m for m in motion(decodes, cfg))
+    w = cfg.undirected_weight
+    kernels: dict[int, list[tuple[float, AxisMove, AxisMove]]] = {}
 
-    def moves(i: int) -> tuple[AxisMove, AxisMove]:
-        """(along y, along x) of step i; the last one is kept (the backward pass asks twice)."""
+    def moves(i: int) -> list[tuple[float, AxisMove, AxisMove]]:
+        """(weight, along y, along x) of the directed and the undirected move of step i (those of weight > 0);
+        the last step's are kept (the backward pass asks twice)."""
         if i not in kernels:
             kernels.clear()
-            kernels[i] = AxisMove(len(ys), u[i, 1], sd[i], axis=-2), AxisMove(len(xs), u[i, 0], sd[i], axis=-1)
+            parts = [(1 - w, u[i], sd[i]), (w, (0.0, 0.0), sd_free[i])]
+            kernels[i] = [(weight, AxisMove(len(ys), shift[1], s, axis=-2), AxisMove(len(xs), shift[0], s, axis=-1))
+                          for weight, shift, s in parts if weight > 0]
         return kernels[i]
 
     def predict(a: np.ndarray, i: int) -> np.ndarray:
-        along_y, along_x = moves(i)
-        return along_x.apply(along_y.apply(a))
+        return sum(weight * along_x.apply(along_y.apply(a)) for weight, along_y, along_x in moves(i))
 
     def adjoint(b: np.ndarray, i: int) -> np.ndarray:
-        along_y, along_x = moves(i)
-        return along_y.adjoint(along_x.adjoint(b))
+        return sum(weight * along_y.adjoint(along_x.adjoint(b)) for weight, along_y, along_x in moves(i))
 
     def likelihood(i: int) -> np.ndarray:
         gx = np.exp(-0.5 * ((xs - decodes.x[i]) / cfg.decode_sd_m) ** 2)
@@ -359,20 +371,24 @@ def skeleton_hmm(decodes: Decodes, maze: Maze, cfg: HmmConfig = HmmConfig()) -> 
     _check(decodes)
     states = track_states(maze, cfg.cell_m, cfg.reach_m)
     n_states = len(states.xy)
-    u, sd = motion(decodes, cfg)
+    u, sd, sd_free = motion(decodes, cfg)
     source, target = states.source, states.target
     disp = states.xy[target] - states.xy[source]
     half_sq = 0.5 * np.sum(disp * disp, axis=1)
     starts = np.searchsorted(source, np.arange(n_states))
     indptr = np.r_[starts, len(source)]
+
+    def normalised_per_source(log_w: np.ndarray) -> np.ndarray:
+        w = np.exp(log_w - np.maximum.reduceat(log_w, starts)[source])
+        return w / np.add.reduceat(w, starts)[source]
     kernels: dict[int, csc_matrix] = {}
 
     def transition(i: int):
         if i not in kernels:
-            # log of exp(-|d - u|^2 / (2 sd^2)) up to a term constant per source (|u|^2)
-            a = (disp @ u[i] - half_sq) / sd[i] ** 2
-            w = np.exp(a - np.maximum.reduceat(a, starts)[source])
-            w /= np.add.reduceat(w, starts)[source]
+            # log of exp(-|d - u|^2 / (2 sd^2)) up to a term constant per source (|u|^2), and the undirected move's
+            directed = normalised_per_source((disp @ u[i] - half_sq) / sd[i] ** 2)
+            w = directed if cfg.undirected_weight == 0 else (
+                (1 - cfg.undirected_weight) * directed + cfg.undirected_weight * normalised_per_source(-half_sq / sd_free[i] ** 2))
             kernels.clear()
             kernels[i] = csc_matrix((w, target, indptr), shape=(n_states, n_states))  # [target, source]
         return kernels[i]
