@@ -240,3 +240,15 @@ def test_bad_input_is_refused():
     far = random_stream(10, (0, 0), (500, 500), seed=0)
     with pytest.raises(ValueError, match="cells"):
         grid_hmm(far)
+
+
+def test_grid_keeps_the_mass_of_a_rat_moving_out_at_the_edge():
+    """A fast move out of the grid from its edge cell: the kernel's in-grid mass is ~1e-16 of it, and the
+    step must still put the whole mass back on the grid (at the edge) rather than lose or blow it up."""
+    from brainslam_ti.evaluation.hmm import AxisMove
+
+    move = AxisMove(50, -5.2, 0.6, axis=-1)
+    a = np.zeros(50)
+    a[0] = 1.0
+    out = move.apply(a)
+    assert np.all(np.isfinite(out)) and out.sum() == pytest.approx(1.0, rel=1e-9) and out[0] > 0.99

@@ -261,11 +261,13 @@ class AxisMove:
     def __init__(self, cells: int, shift: float, sd: float, axis: int):
         reach = int(min(cells - 1, np.ceil(abs(shift) + TRUNCATE_SD * sd)))
         self.weights = np.exp(-0.5 * ((np.arange(-reach, reach + 1) - shift) / sd) ** 2)
-        total = np.r_[0.0, np.cumsum(self.weights)]
-        j = np.arange(cells)
-        # source j reaches dest 0..K-1: lags -j..K-1-j, clipped to -reach..reach (weights index lag + reach)
-        lo, hi = np.clip(reach - j, 0, 2 * reach + 1), np.clip(reach + cells - j, 0, 2 * reach + 1)
-        self.mass = total[hi] - total[lo]
+        # source j reaches dest 0..K-1: lags -j..K-1-j (weights index lag + reach); summed directly, as a
+        # difference of cumulative sums would cancel to 0 for a source whose kernel lies almost all off the grid
+        j = np.arange(cells)[:, None]
+        index = np.arange(2 * reach + 1)[None, :]
+        on_grid = (index >= reach - j) & (index < reach + cells - j)
+        # a source whose whole kernel underflows off the grid (> 38 s.d. out) loses its mass instead of dividing by 0
+        self.mass = np.maximum(on_grid @ self.weights, np.finfo(np.float64).tiny)
         self.axis = axis
 
     def _shape(self, ndim: int) -> tuple[int, ...]:
