@@ -6,148 +6,145 @@ a Pose2 chain would only add heading drift the decodes do not have):
   keyframes   one node per `keyframe_s` of travel; the steps of a pause are merged into one node (up to
               `rest_merge_s`). A keyframe's node is the position at its last step (its anchor).
   odometry    between consecutive nodes: the decoded displacement (speed * dt along the decoded direction,
-              0 below `rest_speed_mps`) summed over the steps between their anchors and scaled by the
-              odometry gain; isotropic noise with variance odometry_var_m2ps * (time between the anchors).
+              0 below `rest_speed_mps`) summed over the steps between their anchors, times `odometry_gain`;
+              isotropic noise with variance odometry_var_m2ps * (time between the anchors).
   decodes     a prior on each node: the mean of its steps' decoded positions, each moved to the anchor by the
-              odometry after it; s.d. decode_sd_m shrunk by the pause length over `decode_correlation_s`,
-              under a Cauchy kernel so that a stretch of decodes on another arm does not pull.
-  closures    view cells propose them: a keyframe whose view-cell position (the decodes, or independent
-              templates such as LFP familiarity) lies within `closure_radius_m` of one at least
-              `closure_min_gap_s` earlier, over `closure_sequence` consecutive keyframes; the offset
-              measured between the two positions, s.d. `closure_sd_m`. A proposal is kept only if the
-              current (online) estimate agrees with it (Mahalanobis gate `closure_gate_chi2`); the batch
-              solution then weighs every kept one by graduated non-convexity (gtsam's GncLMOptimizer, Yang
-              et al. 2020, IEEE RA-L 5:1127), so a wrong one ends with weight near 0 and cannot pull the map.
-  skeleton    with a maze, a prior to the nearest skeleton point that constrains only the distance to it
-              (s.d. track_half_width_m / sqrt(3), the s.d. of a position uniform across the track), re-linearised
-              at the estimate `skeleton_relinearise` times in the batch solution.
-Statistics (`estimate_statistics`, label-free): the odometry gain (decoded displacements are short: noisy
-directions shorten the sum, and speed decoders under-read) by expectation-maximisation against a smoothing of
-the stream, and both noise levels from how the mismatch between decoded and odometry displacement grows with
-the window length (intercept: twice the decode variance; slope: the odometry's variance rate), by robust
-(MAD) variances so the decoder's jumps do not count.
-Online pose: iSAM2, one update per keyframe, so the estimate at step i uses steps <= i only (given the
-statistics; pass `stats` estimated on other data for a strictly causal run). Final map: the batch solution.
-Units: m, s, rad.
+              odometry after it. The decode errors are correlated over `decode_correlation_s`, so a keyframe
+              spanning less counts as that fraction of an independent measurement: s.d. decode_sd_m *
+              sqrt(decode_correlation_s / span) (no less than decode_sd_m). Whether a decode is an outlier (a
+              stretch on another arm) is judged on decode_sd_m itself: online (iSAM2) by a Cauchy kernel, in
+              the batch solution by graduated non-convexity (`gnc`), whose final weight is `decode_weight`.
+  closures    view cells propose them: a keyframe whose template (a position, e.g. the decodes or an
+              independent estimate; or a vector such as LFP familiarity, matched by cosine similarity) matches
+              one at least `closure_min_gap_s` earlier, over `closure_sequence` consecutive keyframes. The
+              offset is the difference of the two template positions (0 for vector templates), s.d.
+              `closure_sd_m`. A proposal is kept only if the current iSAM2 estimate agrees with it
+              (Mahalanobis distance under the joint marginal covariance of the two nodes plus the closure's,
+              gate `closure_gate_chi2`); online it enters under a Cauchy kernel, in the batch solution GNC
+              weighs it, and only closures with weight > `inlier_weight` count as kept.
+  skeleton    with a maze, a factor on each node whose residual is the distance (m) to the nearest skeleton
+              edge, s.d. track_half_width_m / sqrt(3) (the s.d. of a position uniform across the track),
+              point-to-line: linearised at the nearest skeleton point of the current estimate. Only in the
+              batch solution, after GNC has weighed the decodes and closures without it: a node that stands on
+              the wrong arm is held there by it, which on tuning seed 1 cost the online pose 14 cm and the map
+              13 cm when it was in the online graph and the GNC rounds.
+GNC (`gnc`): graduated non-convexity with the truncated-least-squares or Geman-McClure loss (Yang, Antonante,
+Tzoumas & Carlone 2020, IEEE RA-L 5:1127): the decode priors and closures are reweighted between
+Levenberg-Marquardt solutions while the loss is made gradually less convex; odometry and skeleton factors are
+known inliers. It runs here rather than in gtsam's GncOptimizer so that the decodes' weights are judged on
+decode_sd_m while their information uses the correlation-inflated s.d.
+Online pose: iSAM2, one update per keyframe, so the estimate at step i uses steps <= i only. Final map: the
+batch solution started from the last iSAM2 estimate. Units: m, s, rad.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
-from scipy.spatial import cKDTree
 
 from ..decoders.decodes import Decodes
 from ..recording.maze import Maze
 from .experience_map import wrap_angle
 from .ratslam import SlamResult
 
-#: chi-square quantiles (2 degrees of freedom) for the closure gate, by name of the default probability.
+#: chi-square 0.99 quantile with 2 degrees of freedom: the default closure gate.
 CHI2_2DOF_99 = 9.21
-#: s.d. (m) along the track of the skeleton prior: large, so that it constrains only the distance to the track.
-SKELETON_ALONG_SD_M = 10.0
-#: GNC loss names -> gtsam loss types.
-GNC_LOSSES = {"tls": gtsam.GncLossType.TLS, "gm": gtsam.GncLossType.GM}
+#: GNC losses.
+GNC_LOSSES = ("tls", "gm")
+#: GNC's factor on its control parameter per round (Yang et al. 2020).
+GNC_MU_STEP = 1.4
 
 
 @dataclass(frozen=True)
 class PoseGraphConfig:
-    """Every pose-graph parameter (m, s, rad). Defaults fixed on tuning seeds < 100.
+    """Every pose-graph parameter (m, s, rad). Defaults fixed on tuning seed 1 (cnn-like oracle stream at the
+    CNN's 0.125 s step, 25-min realistic session).
 
     keyframe_s: time (s) a moving keyframe spans (0.25 s = 2 CNN steps).
     rest_speed_mps: a decoded speed below this (m/s) counts as rest: no odometry, and rest steps are merged.
     rest_merge_s: longest span (s) of a keyframe of rest steps.
-    odometry_gain: factor on the decoded displacements; None: estimated (`estimate_statistics`).
-    gain_iterations: expectation-maximisation rounds of the gain estimate.
-    gain_window_s: window (s) over which smoothed and odometry displacements are compared for the gain.
-    noise_windows_s: window lengths (s) of the noise fit (beyond the decode errors' correlation time).
-    decode_correlation_s: decodes closer in time than this (s) are treated as one measurement.
-    decode_kernel: 'cauchy' or 'huber', the robust kernel of the decode priors; decode_kernel_k its width in
-        decode s.d.s.
+    odometry_gain: factor on the decoded displacements.
+    odometry_var_m2ps: variance per axis of the odometry error per second of integration (m^2/s).
     odometry_floor_m: s.d. (m) added in quadrature to every odometry factor.
+    decode_sd_m: s.d. per axis of one decoded position (m), outliers aside.
+    decode_correlation_s: correlation time (s) of the decode errors (see the module doc).
+    decode_cauchy_k: width of the online decode priors' Cauchy kernel, in decode_sd_m.
     closures: propose loop closures at all.
-    closure_radius_m: view-cell match distance (m; the paper's 20 px, 58 mm).
+    closure_radius_m: position-template match distance (m; the paper's 20 px, 58 mm).
+    vector_match_cos: vector templates match at cosine similarity >= this.
     closure_min_gap_s: a closure joins keyframes at least this far apart in time (s).
-    closure_sequence: that many consecutive keyframes must match (each within closure_sequence_m of the
-        matched keyframe's neighbours, either direction of travel) before a closure is proposed.
-    closure_sequence_m: match distance (m) of the sequence check.
+    closure_sequence: that many consecutive keyframes must match, each match within closure_sequence
+        keyframes of the previous one (either direction of travel), before a closure is proposed.
+    closure_every: at most one proposal per this many keyframes.
     closure_sd_m: s.d. (m, per axis) of a closure's offset.
     closure_gate_chi2: Mahalanobis gate (2 dof) of a proposal against the online estimate.
-    closure_every: at most one closure per this many keyframes of one revisit.
-    gnc_loss: 'tls' or 'gm', the loss of the GNC batch solution over the closures.
-    inlier_weight: a closure whose final GNC weight exceeds this is kept in the map.
-    track_half_width_m: half the track width (m); the skeleton prior's s.d. is this / sqrt(3).
-    skeleton: use the maze skeleton when one is given.
-    skeleton_relinearise: batch solutions, each with the skeleton priors re-linearised at the last one.
+    closure_cauchy_k: width (in closure_sd_m) of the online closures' Cauchy kernel.
+    gnc: weigh decodes and closures by GNC in the batch solution (else plain LM with the Cauchy kernels).
+    gnc_loss: 'tls' or 'gm'; gnc_chi2: the inlier threshold (2 dof) on the squared residual in s.d.s
+        (decode_sd_m for decodes, closure_sd_m for closures); gnc_rounds: at most that many reweightings.
+    inlier_weight: a closure whose final weight exceeds this is kept in the map.
+    track_half_width_m: half the track width (m); the skeleton factor's s.d. is this / sqrt(3).
+    skeleton: use the maze skeleton when one is given; skeleton_rounds: LM solutions with the skeleton
+        factors, each re-linearised at the last, after the weights are fixed.
     isam_relinearize_m: iSAM2's relinearisation threshold (m).
     """
 
     keyframe_s: float = 0.25
     rest_speed_mps: float = 0.04
     rest_merge_s: float = 2.0
-    odometry_gain: float | None = None
-    gain_iterations: int = 4
-    gain_window_s: float = 4.0
-    noise_windows_s: tuple = (2.0, 3.0, 4.0, 6.0, 8.0)
-    decode_correlation_s: float = 1.0
-    decode_kernel: str = "cauchy"
-    decode_kernel_k: float = 1.0
+    odometry_gain: float = 1.0
+    odometry_var_m2ps: float = 0.01
     odometry_floor_m: float = 0.005
+    decode_sd_m: float = 0.11
+    decode_correlation_s: float = 1.0
+    decode_cauchy_k: float = 3.0
     closures: bool = True
     closure_radius_m: float = 0.058
+    vector_match_cos: float = 0.9
     closure_min_gap_s: float = 10.0
     closure_sequence: int = 3
-    closure_sequence_m: float = 0.10
+    closure_every: int = 2
     closure_sd_m: float = 0.05
     closure_gate_chi2: float = CHI2_2DOF_99
-    closure_every: int = 2
+    closure_cauchy_k: float = 1.0
+    gnc: bool = True
     gnc_loss: str = "tls"
+    gnc_chi2: float = CHI2_2DOF_99
+    gnc_rounds: int = 40
     inlier_weight: float = 0.5
     track_half_width_m: float = 0.05
     skeleton: bool = True
-    skeleton_relinearise: int = 2
+    skeleton_rounds: int = 3
     isam_relinearize_m: float = 0.01
 
     def __post_init__(self) -> None:
-        positive = ("keyframe_s", "rest_merge_s", "gain_window_s", "decode_correlation_s", "decode_kernel_k",
-                    "closure_radius_m", "closure_sequence_m", "closure_sd_m", "closure_gate_chi2",
-                    "track_half_width_m", "isam_relinearize_m")
+        positive = ("keyframe_s", "rest_merge_s", "odometry_gain", "odometry_var_m2ps", "decode_sd_m",
+                    "decode_correlation_s", "decode_cauchy_k", "closure_radius_m", "closure_sd_m", "closure_gate_chi2",
+                    "closure_cauchy_k", "gnc_chi2", "track_half_width_m", "isam_relinearize_m")
         for name in positive:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"PoseGraphConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("rest_speed_mps", "odometry_floor_m", "closure_min_gap_s"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"PoseGraphConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-        for name in ("gain_iterations", "closure_sequence", "closure_every", "skeleton_relinearise"):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < (0 if name == "gain_iterations" else 1):
-                raise ValueError(f"PoseGraphConfig.{name} must be an int >= {0 if name == 'gain_iterations' else 1}, "
-                                 f"got {value!r}")
-        if self.odometry_gain is not None and not self.odometry_gain > 0:
-            raise ValueError(f"PoseGraphConfig.odometry_gain must be > 0 or None, got {self.odometry_gain!r}")
-        if not self.noise_windows_s or min(self.noise_windows_s) <= 0:
-            raise ValueError(f"PoseGraphConfig.noise_windows_s must be positive lengths, got {self.noise_windows_s!r}")
-        if self.decode_kernel not in ("cauchy", "huber"):
-            raise ValueError(f"PoseGraphConfig.decode_kernel must be 'cauchy' or 'huber', got {self.decode_kernel!r}")
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
+                raise ValueError(f"PoseGraphConfig.{name} must be a finite number > 0, got {value!r}")
+        for name in ("rest_speed_mps", "odometry_floor_m", "closure_min_gap_s"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"PoseGraphConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("closure_sequence", "closure_every", "gnc_rounds", "skeleton_rounds"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"PoseGraphConfig.{name} must be an int >= 1, got {value!r}")
         if self.gnc_loss not in GNC_LOSSES:
             raise ValueError(f"PoseGraphConfig.gnc_loss must be one of {', '.join(GNC_LOSSES)}, got {self.gnc_loss!r}")
-        if not 0 < self.inlier_weight < 1:
-            raise ValueError(f"PoseGraphConfig.inlier_weight must be in (0, 1), got {self.inlier_weight!r}")
+        for name in ("inlier_weight", "vector_match_cos"):
+            if not 0 < getattr(self, name) < 1:
+                raise ValueError(f"PoseGraphConfig.{name} must be in (0, 1), got {getattr(self, name)!r}")
 
-
-@dataclass(frozen=True)
-class DecodeStatistics:
-    """The stream's error statistics the factors use: odometry_gain (factor on the decoded displacement),
-    odometry_var_m2ps (variance per axis of the odometry error per second of integration, m^2/s),
-    decode_sd_m (s.d. per axis of one decoded position, m)."""
-
-    odometry_gain: float
-    odometry_var_m2ps: float
-    decode_sd_m: float
+    def to_dict(self) -> dict:
+        """The config as plain JSON-able values."""
+        return asdict(self)
 
 
 @dataclass(frozen=True)
@@ -164,41 +161,33 @@ class Keyframes:
         return len(self.anchor)
 
 
-@dataclass
+@dataclass(frozen=True)
 class Closures:
-    """C loop closures kept by the online gate: keyframes a (later) and b (earlier), their anchor steps, the
-    measured offset (C, 2) m (position at a minus position at b) and the final GNC weight (C,) in [0, 1]."""
+    """C loop closures the online gate let through: keyframes a (later) and b (earlier), the measured offset
+    (C, 2) m (position at a minus position at b), the batch weight (C,) in [0, 1] and kept (C,) bool (weight >
+    inlier_weight); proposed: proposals before the gate."""
 
     a: np.ndarray
     b: np.ndarray
-    step_a: np.ndarray
-    step_b: np.ndarray
     offset: np.ndarray
     weight: np.ndarray
-    proposed: int = 0
-
-    @property
-    def kept(self) -> np.ndarray:
-        """(C,) bool placeholder filled by `PoseGraph.run` (weight above the config's inlier_weight)."""
-        return self._kept
-
-    @kept.setter
-    def kept(self, value: np.ndarray) -> None:
-        self._kept = value
+    kept: np.ndarray
+    proposed: int
 
 
 @dataclass
 class PoseGraphResult:
     """A pose-graph run: slam, the run as a `SlamResult` (keyframes as experiences, odometry and kept
-    closures as links) so it is scored and exported like RatSLAM's; keyframes; closures; decode_weight (K,):
-    the robust kernel's final weight of each keyframe's decode prior (near 0: a decode the graph rejected);
-    stats: the statistics used."""
+    closures as links) so it is scored and exported like RatSLAM's; keyframes; closures; node_xy (K, 2) m the
+    batch solution and node_online (K, 2) m each node's iSAM2 estimate right after it was added;
+    decode_weight (K,): the batch weight of each keyframe's decode prior (near 0: a decode the graph rejected)."""
 
     slam: SlamResult
     keyframes: Keyframes
     closures: Closures
+    node_xy: np.ndarray
+    node_online: np.ndarray
     decode_weight: np.ndarray
-    stats: DecodeStatistics
     timings: dict = field(default_factory=dict)
 
 
@@ -239,129 +228,95 @@ def keyframe_means(xy: np.ndarray, travelled: np.ndarray, kf: Keyframes) -> np.n
     return sums / (kf.anchor - kf.first + 1)[:, None]
 
 
-def robust_var(r: np.ndarray) -> float:
-    """Mean over the columns of r (M, 2) of (1.4826 MAD)^2: a variance that outliers do not inflate."""
-    med = np.median(r, axis=0)
-    return float(np.mean((1.4826 * np.median(np.abs(r - med), axis=0)) ** 2))
+#: s.d. (m) of the skeleton factor along the edge: large, so that it constrains only the distance to the edge.
+SKELETON_ALONG_SD_M = 10.0
 
 
-def window_noise(t: np.ndarray, xy: np.ndarray, travelled: np.ndarray, gain: float, windows_s) -> tuple[float, float]:
-    """(decode_sd_m, odometry_var_m2ps) from the robust variance of (xy[i + w] - xy[i]) - gain * odometry over
-    windows w of windows_s (s): a line in the window length whose intercept is twice the decode variance and
-    whose slope is the odometry's variance rate."""
-    step = float(np.median(np.diff(t)))
-    lengths, variances = [], []
-    for w_s in windows_s:
-        w = max(int(round(w_s / step)), 1)
-        if w >= len(t):
-            continue
-        r = (xy[w:] - xy[:-w]) - gain * (travelled[w:] - travelled[:-w])
-        lengths.append(w * step)
-        variances.append(robust_var(r))
-    if len(lengths) < 2:
-        raise ValueError(f"the stream ({len(t)} steps) is too short for the noise windows {windows_s} s")
-    slope, intercept = np.polyfit(lengths, variances, 1)
-    floor = 1e-6
-    return float(np.sqrt(max(intercept, floor) / 2.0)), float(max(slope, floor))
+class SkeletonDistance:
+    """The maze's edges as segments, for the skeleton factor."""
+
+    def __init__(self, maze: Maze) -> None:
+        self.maze = maze
+
+    def nearest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For (M, 2) points (m): the nearest skeleton points (M, 2) m, distances (M,) m and unit normals
+        (M, 2) from the edge towards the point (on an edge, that edge's left normal)."""
+        proj = self.maze.project(np.asarray(points, dtype=np.float64).reshape(-1, 2))
+        off = points - proj.xy
+        units = self.maze.edge_units[proj.edge]
+        left = np.column_stack([-units[:, 1], units[:, 0]])
+        on = proj.distance <= 1e-12
+        normal = np.where(on[:, None], left, off / np.where(on, 1.0, proj.distance)[:, None])
+        return proj.xy, proj.distance, normal
+
+    def factors(self, keys, points: np.ndarray, sd_m: float) -> list:
+        """One skeleton factor per key, linearised at the matching row of points (M, 2) m (see `skeleton_factor`)."""
+        near, _, normal = self.nearest(points)
+        return [skeleton_factor(key, near[i], normal[i], sd_m) for i, key in enumerate(keys)]
 
 
-def estimate_statistics(decodes: Decodes, cfg: PoseGraphConfig = PoseGraphConfig()) -> DecodeStatistics:
-    """The stream's label-free error statistics (see the module doc). Gain: starting from 1, each round
-    smooths the stream (decode priors and odometry at the current statistics, no closures, no skeleton) and
-    sets the gain to the least-squares factor between the smoothed displacement over cfg.gain_window_s and
-    the odometry's over the same windows."""
-    steps = odometry_steps(decodes, cfg.rest_speed_mps)
-    travelled = np.cumsum(steps, axis=0)
-    xy = np.column_stack([decodes.x, decodes.y])
-    gain = 1.0 if cfg.odometry_gain is None else cfg.odometry_gain
-    sd, var = window_noise(decodes.t, xy, travelled, gain, cfg.noise_windows_s)
-    if cfg.odometry_gain is not None:
-        return DecodeStatistics(gain, var, sd)
-    kf = make_keyframes(decodes.t, decodes.speed >= cfg.rest_speed_mps, cfg)
-    step = float(np.median(np.diff(decodes.t)))
-    w = max(int(round(cfg.gain_window_s / step)), 1)
-    for _ in range(cfg.gain_iterations):
-        stats = DecodeStatistics(gain, var, sd)
-        graph, values = _base_graph(decodes, kf, travelled, stats, cfg)
-        est = _solve_lm(graph, values, len(kf))
-        smooth = _per_step(est, kf, travelled * gain)
-        dx = smooth[w:] - smooth[:-w]
-        du = travelled[w:] - travelled[:-w]
-        gain = float(np.sum(dx * du) / max(np.sum(du * du), 1e-12))
-        sd, var = window_noise(decodes.t, xy, travelled, gain, cfg.noise_windows_s)
-    return DecodeStatistics(gain, var, sd)
-
-
-def _kernel(cfg: PoseGraphConfig):
-    k = cfg.decode_kernel_k
-    return gtsam.noiseModel.mEstimator.Cauchy.Create(k) if cfg.decode_kernel == "cauchy" else gtsam.noiseModel.mEstimator.Huber.Create(k)
-
-
-def _decode_noise(kf: Keyframes, t: np.ndarray, stats: DecodeStatistics, cfg: PoseGraphConfig) -> np.ndarray:
-    """(K,) s.d. (m) of each keyframe's decode prior: decode_sd_m over sqrt(span / decode_correlation_s), at
-    least one measurement."""
-    step = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
-    span = t[kf.anchor] - t[kf.first] + step
-    return stats.decode_sd_m / np.sqrt(np.maximum(span / cfg.decode_correlation_s, 1.0))
-
-
-def _odometry_noise(kf: Keyframes, t: np.ndarray, stats: DecodeStatistics, cfg: PoseGraphConfig) -> np.ndarray:
-    """(K,) s.d. (m) of the odometry factor into each keyframe (entry 0 unused)."""
-    gap = np.diff(t[kf.anchor], prepend=t[kf.anchor[0]])
-    return np.sqrt(stats.odometry_var_m2ps * gap + cfg.odometry_floor_m**2)
-
-
-def _decode_factor(k: int, z: np.ndarray, sd: float, kernel) -> gtsam.PriorFactorPoint2:
-    return gtsam.PriorFactorPoint2(X(k), z, gtsam.noiseModel.Robust.Create(kernel, gtsam.noiseModel.Isotropic.Sigma(2, sd)))
-
-
-def _odometry_factor(k: int, delta: np.ndarray, sd: float) -> gtsam.BetweenFactorPoint2:
-    return gtsam.BetweenFactorPoint2(X(k - 1), X(k), delta, gtsam.noiseModel.Isotropic.Sigma(2, sd))
-
-
-def skeleton_prior(key: int, xy: np.ndarray, maze: Maze, sd_m: float) -> gtsam.PriorFactorPoint2:
-    """A Point2 prior on node `key` at the skeleton point nearest to xy (2,) m, constraining only the
-    direction from it to xy (s.d. sd_m; along it SKELETON_ALONG_SD_M): its error at xy is half the squared
-    distance to the skeleton over sd_m^2, and near xy it is the linearisation of that distance."""
-    proj = maze.project(np.asarray(xy, dtype=np.float64)[None])
-    point = proj.xy[0]
-    off = np.asarray(xy, dtype=np.float64) - point
-    dist = float(np.hypot(*off))
-    if dist > 1e-9:
-        normal = off / dist
-    else:
-        a, b = maze.nodes[maze.edges[proj.edge[0]]]
-        along = (b - a) / np.linalg.norm(b - a)
-        normal = np.array([-along[1], along[0]])
+def skeleton_factor(key: int, near: np.ndarray, normal: np.ndarray, sd_m: float) -> gtsam.PriorFactorPoint2:
+    """The skeleton factor on the Point2 `key`, linearised where the nearest skeleton point is `near` (2,) m
+    with unit normal `normal` (2,): a prior at `near` with s.d. sd_m along the normal and SKELETON_ALONG_SD_M
+    along the edge (point-to-line, as in point-to-plane ICP). At a point whose nearest skeleton point is
+    `near`, its whitened residual along the normal is the distance to the skeleton over sd_m; the batch
+    solution re-linearises it at every round."""
     tangent = np.array([-normal[1], normal[0]])
     cov = sd_m**2 * np.outer(normal, normal) + SKELETON_ALONG_SD_M**2 * np.outer(tangent, tangent)
-    return gtsam.PriorFactorPoint2(key, point, gtsam.noiseModel.Gaussian.Covariance(cov))
+    return gtsam.PriorFactorPoint2(key, np.asarray(near, dtype=np.float64), gtsam.noiseModel.Gaussian.Covariance(cov))
 
 
-def _base_graph(decodes: Decodes, kf: Keyframes, travelled: np.ndarray, stats: DecodeStatistics,
-                cfg: PoseGraphConfig) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
-    """Decode priors and odometry factors of every keyframe, and the initial values (the decode means)."""
+def skeleton_sd(cfg: PoseGraphConfig) -> float:
+    """s.d. (m) of the skeleton factor: that of a position uniform across the track's full width."""
+    return cfg.track_half_width_m / np.sqrt(3.0)
+
+
+def _isotropic(sd: float):
+    return gtsam.noiseModel.Isotropic.Sigma(2, float(sd))
+
+
+def _cauchy(k: float, sd: float):
+    """An isotropic 2-d noise model of s.d. sd (m) under a Cauchy kernel of width k (m)."""
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(k / sd), _isotropic(sd))
+
+
+@dataclass(frozen=True)
+class _Stream:
+    """What the factors are built from (K keyframes): decode means z (K, 2) m and their s.d. (K,) m, odometry
+    deltas into each keyframe (K, 2) m (row 0 zero) and their s.d. (K,) m, the gained cumulative odometry
+    (N, 2) m and the decoded positions (N, 2) m."""
+
+    decodes: Decodes
+    kf: Keyframes
+    odo: np.ndarray
+    xy: np.ndarray
+    z: np.ndarray
+    z_sd: np.ndarray
+    delta: np.ndarray
+    delta_sd: np.ndarray
+
+
+def _stream(decodes: Decodes, cfg: PoseGraphConfig) -> _Stream:
+    if len(decodes) < 2:
+        raise ValueError(f"the pose graph needs at least two decodes, got {len(decodes)}")
+    kf = make_keyframes(decodes.t, decodes.speed >= cfg.rest_speed_mps, cfg)
+    odo = np.cumsum(odometry_steps(decodes, cfg.rest_speed_mps), axis=0) * cfg.odometry_gain
     xy = np.column_stack([decodes.x, decodes.y])
-    odo = travelled * stats.odometry_gain
-    z = keyframe_means(xy, odo, kf)
-    dsd = _decode_noise(kf, decodes.t, stats, cfg)
-    osd = _odometry_noise(kf, decodes.t, stats, cfg)
+    t = decodes.t
+    span = t[kf.anchor] - t[kf.first] + float(np.median(np.diff(t)))
+    z_sd = cfg.decode_sd_m * np.sqrt(np.maximum(cfg.decode_correlation_s / span, 1.0))
+    gap = np.diff(t[kf.anchor], prepend=t[kf.anchor[0]])
+    delta_sd = np.sqrt(cfg.odometry_var_m2ps * gap + cfg.odometry_floor_m**2)
     delta = np.diff(odo[kf.anchor], axis=0, prepend=odo[kf.anchor[:1]])
-    kernel = _kernel(cfg)
-    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    for k in range(len(kf)):
-        graph.add(_decode_factor(k, z[k], dsd[k], kernel))
-        if k:
-            graph.add(_odometry_factor(k, delta[k], osd[k]))
-        values.insert(X(k), z[k])
-    return graph, values
+    return _Stream(decodes, kf, odo, xy, keyframe_means(xy, odo, kf), z_sd, delta, delta_sd)
 
 
-def _solve_lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int) -> np.ndarray:
-    """(n, 2) Levenberg-Marquardt solution of nodes X(0..n-1), starting from `values` (robust kernels need
-    a start near the answer: first a Huber-like convex pass is not done here; callers start from a smoothing)."""
-    result = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
-    return _points(result, n)
+def _odometry_graph(s: _Stream) -> gtsam.NonlinearFactorGraph:
+    """The odometry factors between consecutive keyframes."""
+    graph = gtsam.NonlinearFactorGraph()
+    for k in range(1, len(s.kf)):
+        graph.add(gtsam.BetweenFactorPoint2(X(k - 1), X(k), s.delta[k], _isotropic(s.delta_sd[k])))
+    return graph
 
 
 def _points(values: gtsam.Values, n: int) -> np.ndarray:
@@ -372,3 +327,258 @@ def _per_step(node_xy: np.ndarray, kf: Keyframes, odo: np.ndarray) -> np.ndarray
     """(N, 2) per-step positions: each step's keyframe node moved back by the odometry odo (N, 2) cumulative
     (m, gain applied) between the step and the anchor."""
     return node_xy[kf.of_step] - (odo[kf.anchor][kf.of_step] - odo)
+
+
+class _TemplateMatcher:
+    """Causal view cells over keyframes: each keyframe's template is matched against those of keyframes at
+    least cfg.closure_min_gap_s older; `propose` returns (b, offset) after a matching sequence, else None."""
+
+    def __init__(self, templates: np.ndarray, vector: bool, anchor_t: np.ndarray, cfg: PoseGraphConfig) -> None:
+        self.templates, self.vector, self.anchor_t, self.cfg = templates, vector, anchor_t, cfg
+        self.match = np.full(len(templates), -1, dtype=np.int64)
+        self.n_old = 0
+        self.last = -cfg.closure_every
+
+    def propose(self, k: int) -> tuple[int, np.ndarray] | None:
+        cfg = self.cfg
+        while self.n_old < k and self.anchor_t[self.n_old] <= self.anchor_t[k] - cfg.closure_min_gap_s:
+            self.n_old += 1
+        if self.n_old == 0:
+            return None
+        old = self.templates[: self.n_old]
+        if self.vector:
+            sims = old @ self.templates[k]
+            j = int(np.argmax(sims))
+            ok = sims[j] >= cfg.vector_match_cos
+        else:
+            d2 = np.sum((old - self.templates[k]) ** 2, axis=1)
+            j = int(np.argmin(d2))
+            ok = d2[j] < cfg.closure_radius_m**2
+        if not ok:
+            return None
+        self.match[k] = j
+        seq = self.match[max(k - cfg.closure_sequence + 1, 0): k + 1]
+        if len(seq) < cfg.closure_sequence or np.any(seq < 0) or np.any(np.abs(np.diff(seq)) > cfg.closure_sequence):
+            return None
+        if k - self.last < cfg.closure_every:
+            return None
+        self.last = k
+        return j, (np.zeros(2) if self.vector else self.templates[k] - self.templates[j])
+
+
+def _keyframe_templates(s: _Stream, templates: np.ndarray | None, vectors: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Per-step template positions (N, 2) m (the decodes unless templates are given), per-keyframe templates
+    ((K, 2) positions moved to the anchor like the decodes, or (K, D) unit vectors), and whether they are vectors."""
+    n = len(s.decodes)
+    if vectors is not None:
+        vectors = np.asarray(vectors, dtype=np.float64)
+        if vectors.ndim != 2 or len(vectors) != n or not np.all(np.isfinite(vectors)):
+            raise ValueError(f"vector templates must be a finite ({n}, D) array like the decodes, got shape {vectors.shape}")
+        sums = np.zeros((len(s.kf), vectors.shape[1]))
+        np.add.at(sums, s.kf.of_step, vectors)
+        norm = np.linalg.norm(sums, axis=1, keepdims=True)
+        return s.xy, sums / np.where(norm > 0, norm, 1.0), True
+    xy = s.xy if templates is None else np.asarray(templates, dtype=np.float64)
+    if xy.shape != (n, 2) or not np.all(np.isfinite(xy)):
+        raise ValueError(f"position templates must be a finite ({n}, 2) array like the decodes, got shape {xy.shape}")
+    return xy, keyframe_means(xy, s.odo, s.kf), False
+
+
+def _online(s: _Stream, cfg: PoseGraphConfig, matcher: _TemplateMatcher | None) -> tuple[np.ndarray, np.ndarray, gtsam.Values, list, int]:
+    """The causal pass: iSAM2, one update per keyframe (plus one per closure the gate lets through), without
+    the skeleton (see the module doc).
+    Returns the online pose per step (N, 2) m, each node's estimate right after it was added (K, 2) m, the
+    final iSAM2 estimate, the gated closures [(a, b, offset)] and the number of proposals."""
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(cfg.isam_relinearize_m)
+    isam = gtsam.ISAM2(params)
+    kf, n_kf = s.kf, len(s.kf)
+    node_online = np.zeros((n_kf, 2))
+    closure_model = _cauchy(cfg.closure_cauchy_k * cfg.closure_sd_m, cfg.closure_sd_m)
+    gated, proposed = [], 0
+    for k in range(n_kf):
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        graph.add(gtsam.PriorFactorPoint2(X(k), s.z[k], _cauchy(cfg.decode_cauchy_k * cfg.decode_sd_m, s.z_sd[k])))
+        if k:
+            graph.add(gtsam.BetweenFactorPoint2(X(k - 1), X(k), s.delta[k], _isotropic(s.delta_sd[k])))
+        values.insert(X(k), s.z[k] if k == 0 else node_online[k - 1] + s.delta[k])
+        isam.update(graph, values)
+        proposal = matcher.propose(k) if matcher is not None else None
+        if proposal is not None:
+            proposed += 1
+            b, offset = proposal
+            cov = isam.jointMarginalCovariance(gtsam.KeyVector([X(b), X(k)])).fullMatrix()
+            diff_cov = cov[:2, :2] + cov[2:, 2:] - cov[:2, 2:] - cov[2:, :2] + cfg.closure_sd_m**2 * np.eye(2)
+            r = isam.calculateEstimatePoint2(X(k)) - isam.calculateEstimatePoint2(X(b)) - offset
+            if float(r @ np.linalg.solve(diff_cov, r)) < cfg.closure_gate_chi2:
+                closure = gtsam.NonlinearFactorGraph()
+                closure.add(gtsam.BetweenFactorPoint2(X(b), X(k), offset, closure_model))
+                isam.update(closure, gtsam.Values())
+                gated.append((k, b, offset))
+        node_online[k] = isam.calculateEstimatePoint2(X(k))
+    online = np.empty((len(s.decodes), 2))
+    at_anchor = np.arange(len(s.decodes)) == kf.anchor[kf.of_step]
+    online[at_anchor] = node_online[kf.of_step[at_anchor]]
+    prev = kf.of_step - 1
+    inside = ~at_anchor & (prev >= 0)
+    online[inside] = node_online[prev[inside]] + s.odo[inside] - s.odo[kf.anchor[prev[inside]]]
+    before = ~at_anchor & (prev < 0)
+    online[before] = s.xy[before]
+    return online, node_online, isam.calculateEstimate(), gated, proposed
+
+
+def gnc_weights(r2: np.ndarray, mu: float, chi2: float, loss: str) -> np.ndarray:
+    """GNC weights (M,) in [0, 1] of squared residuals r2 (M,) (in s.d.s) at control parameter mu and
+    inlier threshold chi2 (Yang et al. 2020, eqs. for truncated least squares and Geman-McClure)."""
+    if loss == "gm":
+        return (mu * chi2 / (r2 + mu * chi2)) ** 2
+    w = np.sqrt(chi2 * mu * (mu + 1.0) / np.maximum(r2, 1e-300)) - mu
+    w = np.where(r2 >= (mu + 1.0) / mu * chi2, 0.0, w)
+    return np.clip(np.where(r2 <= mu / (mu + 1.0) * chi2, 1.0, w), 0.0, 1.0)
+
+
+def _batch(s: _Stream, cfg: PoseGraphConfig, skeleton: SkeletonDistance | None, gated: list,
+           initial: gtsam.Values) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The batch solution from the online estimate: node positions (K, 2) m, the decode priors' weights (K,),
+    the closures' weights (C,) and the GNC rounds run (0 without GNC)."""
+    n_kf = len(s.kf)
+    fixed = _odometry_graph(s)
+    sk_sd = skeleton_sd(cfg)
+    a = np.array([g[0] for g in gated], dtype=np.int64)
+    b = np.array([g[1] for g in gated], dtype=np.int64)
+    offset = np.array([g[2] for g in gated], dtype=np.float64).reshape(-1, 2)
+    dec_scale, clo_scale = cfg.decode_sd_m, cfg.closure_sd_m
+
+    def solve(values: gtsam.Values, w_dec: np.ndarray | None, w_clo: np.ndarray | None, with_skeleton: bool = False) -> gtsam.Values:
+        graph = gtsam.NonlinearFactorGraph(fixed)
+        if skeleton is not None and with_skeleton:
+            for factor in skeleton.factors([X(k) for k in range(n_kf)], _points(values, n_kf), sk_sd):
+                graph.add(factor)
+        for k in range(n_kf):
+            if w_dec is None:
+                graph.add(gtsam.PriorFactorPoint2(X(k), s.z[k], _cauchy(cfg.decode_cauchy_k * dec_scale, s.z_sd[k])))
+            elif w_dec[k] > 0:
+                graph.add(gtsam.PriorFactorPoint2(X(k), s.z[k], _isotropic(s.z_sd[k] / np.sqrt(w_dec[k]))))
+        for c in range(len(a)):
+            if w_clo is None:
+                graph.add(gtsam.BetweenFactorPoint2(X(b[c]), X(a[c]), offset[c], _cauchy(cfg.closure_cauchy_k * clo_scale, clo_scale)))
+            elif w_clo[c] > 0:
+                graph.add(gtsam.BetweenFactorPoint2(X(b[c]), X(a[c]), offset[c], _isotropic(clo_scale / np.sqrt(w_clo[c]))))
+        return gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
+
+    def residuals(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r_dec = np.sum((xy - s.z) ** 2, axis=1) / dec_scale**2
+        r_clo = np.sum((xy[a] - xy[b] - offset) ** 2, axis=1) / clo_scale**2
+        return r_dec, r_clo
+
+    if not cfg.gnc:
+        values = solve(initial, None, None)
+        for _ in range(cfg.skeleton_rounds if skeleton is not None else 0):
+            values = solve(values, None, None, True)
+        xy = _points(values, n_kf)
+        r_dec, r_clo = residuals(xy)
+        return xy, 1.0 / (1.0 + r_dec / cfg.decode_cauchy_k**2), 1.0 / (1.0 + r_clo / cfg.closure_cauchy_k**2), 0
+    values, w, rounds = _gnc(solve, residuals, initial, n_kf, len(a), cfg)
+    for _ in range(cfg.skeleton_rounds if skeleton is not None else 0):
+        values = solve(values, w[:n_kf], w[n_kf:], True)
+    return _points(values, n_kf), w[:n_kf], w[n_kf:], rounds
+
+
+def _gnc(solve, residuals, initial: gtsam.Values, n_kf: int, n_closures: int, cfg: PoseGraphConfig) -> tuple[gtsam.Values, np.ndarray, int]:
+    """GNC over the decode priors and closures: solve(values, w_dec, w_clo) is one weighted LM solution,
+    residuals(xy) the squared residuals in s.d.s. Returns the solution, the weights (K + C,) and the rounds."""
+    values = solve(initial, np.ones(n_kf), np.ones(n_closures))
+    r2 = np.concatenate(residuals(_points(values, n_kf)))
+    chi2 = cfg.gnc_chi2
+    top = float(r2.max())
+    if top <= chi2:
+        return values, np.ones(len(r2)), 0
+    mu = chi2 / max(2.0 * top - chi2, 1e-12) if cfg.gnc_loss == "tls" else max(2.0 * top / chi2, 1.0)
+    w = np.ones(len(r2))
+    rounds = 0
+    for rounds in range(1, cfg.gnc_rounds + 1):
+        w_new = gnc_weights(r2, mu, chi2, cfg.gnc_loss)
+        values = solve(values, w_new[:n_kf], w_new[n_kf:])
+        r2 = np.concatenate(residuals(_points(values, n_kf)))
+        settled = np.max(np.abs(w_new - w)) < 1e-4 and (cfg.gnc_loss == "gm" and mu <= 1.0 or cfg.gnc_loss == "tls"
+                                                        and np.all((w_new < 1e-6) | (w_new > 1 - 1e-6)))
+        w = w_new
+        if settled:
+            break
+        mu = mu * GNC_MU_STEP if cfg.gnc_loss == "tls" else max(mu / GNC_MU_STEP, 1.0)
+    return values, w, rounds
+
+
+class PoseGraph:
+    """The pose-graph back end; `run` is stateless between calls."""
+
+    def __init__(self, config: PoseGraphConfig | None = None) -> None:
+        self.config = config or PoseGraphConfig()
+
+    def run(self, decodes: Decodes, maze: Maze | None = None, templates: np.ndarray | None = None,
+            vectors: np.ndarray | None = None) -> PoseGraphResult:
+        """Map the decode stream (see the module doc). maze: the skeleton of the skeleton factor (used when
+        cfg.skeleton); templates (N, 2) m: positions the view cells match on instead of the decodes;
+        vectors (N, D): view-cell template vectors matched by cosine similarity instead (closure offset 0)."""
+        cfg = self.config
+        if templates is not None and vectors is not None:
+            raise ValueError("give position templates or vector templates, not both")
+        t0 = time.perf_counter()
+        s = _stream(decodes, cfg)
+        skeleton = SkeletonDistance(maze) if (maze is not None and cfg.skeleton) else None
+        template_xy, kf_templates, vector = _keyframe_templates(s, templates, vectors)
+        matcher = _TemplateMatcher(kf_templates, vector, decodes.t[s.kf.anchor], cfg) if cfg.closures else None
+        online, node_online, estimate, gated, proposed = _online(s, cfg, matcher)
+        t1 = time.perf_counter()
+        node_xy, decode_w, closure_w, rounds = _batch(s, cfg, skeleton, gated, estimate)
+        t2 = time.perf_counter()
+        closures = Closures(
+            a=np.array([g[0] for g in gated], dtype=np.int64), b=np.array([g[1] for g in gated], dtype=np.int64),
+            offset=np.array([g[2] for g in gated], dtype=np.float64).reshape(-1, 2),
+            weight=closure_w, kept=closure_w > cfg.inlier_weight, proposed=proposed)
+        n = len(decodes)
+        timings = {"online_s": t1 - t0, "batch_s": t2 - t1, "total_s": t2 - t0, "gnc_rounds": rounds,
+                   "ms_per_step": 1e3 * (t2 - t0) / n, "online_ms_per_step": 1e3 * (t1 - t0) / n}
+        config = {**cfg.to_dict(), "backend": "pose-graph", "view_templates": "vector" if vector else "position",
+                  "loop_closure": cfg.closures, "match_distance_m": cfg.closure_radius_m, "skeleton_used": skeleton is not None}
+        slam = _slam_result(decodes, s, _per_step(node_xy, s.kf, s.odo), online, node_xy, template_xy, closures, timings, config)
+        return PoseGraphResult(slam, s.kf, closures, node_xy, node_online, decode_w, timings)
+
+
+def _slam_result(decodes: Decodes, s: _Stream, map_xy: np.ndarray, online: np.ndarray, node_xy: np.ndarray,
+                 template_xy: np.ndarray, closures: Closures, timings: dict, config: dict) -> SlamResult:
+    """The run in RatSLAM's result format: keyframes are the experiences and the view cells, odometry and
+    kept closures the links; headings are the decoded directions (the graph has positions only); a kept
+    closure re-activates the earlier keyframe's view cell on every step of the later keyframe, and its first
+    step counts as a revisit when the keyframe before had no kept closure."""
+    kf, n, n_kf = s.kf, len(decodes), len(s.kf)
+    theta = decodes.direction.copy()
+    view_cell = kf.of_step.copy()
+    closure_step = np.full(n, -1, dtype=np.int64)
+    revisit = np.zeros(n, dtype=bool)
+    closed = np.full(n_kf, -1, dtype=np.int64)
+    for a, b in zip(closures.a[closures.kept], closures.b[closures.kept]):
+        closed[a] = b
+    for a in np.flatnonzero(closed >= 0):
+        steps = slice(kf.first[a], kf.anchor[a] + 1)
+        view_cell[steps] = closed[a]
+        closure_step[steps] = kf.anchor[closed[a]]
+        revisit[kf.first[a]] = a == 0 or closed[a - 1] < 0
+    created = np.zeros(n, dtype=bool)
+    created[kf.first[closed < 0]] = True
+    src = np.concatenate([np.arange(n_kf - 1), closures.b[closures.kept]]).astype(np.int64)
+    dst = np.concatenate([np.arange(1, n_kf), closures.a[closures.kept]]).astype(np.int64)
+    exp_theta = theta[kf.anchor]
+    d = node_xy[dst] - node_xy[src]
+    zeros3 = np.zeros((n_kf, 3))
+    return SlamResult(
+        t=decodes.t.copy(), pc_centre=np.zeros((n, 3)), experience=kf.of_step.copy(), map_xy=map_xy, map_theta=theta,
+        map_xy_online=online, map_theta_online=theta.copy(), odometry_gain=np.full(n, config['odometry_gain']),
+        front_xy=s.xy, template_xy=template_xy, view_cell=view_cell, vc_created=created,
+        vc_injected=np.zeros(n, dtype=bool), loop_closure_step=closure_step, revisit=revisit,
+        exp_x=node_xy[:, 0].copy(), exp_y=node_xy[:, 1].copy(), exp_theta=exp_theta, exp_pc=zeros3,
+        exp_view_cell=np.arange(n_kf), exp_step=kf.anchor.copy(), link_source=src, link_target=dst,
+        link_distance=np.linalg.norm(d, axis=1), link_heading=wrap_angle(np.arctan2(d[:, 1], d[:, 0]) - exp_theta[src]),
+        link_facing=wrap_angle(exp_theta[dst] - exp_theta[src]), link_time=decodes.t[kf.anchor[dst]] - decodes.t[kf.anchor[src]],
+        link_count=np.ones(len(src), dtype=np.int64), vc_xy=template_xy[kf.anchor], vc_pose=zeros3.copy(),
+        vc_step=kf.anchor.copy(), n_reseeds=0, n_loop_links=int(closures.kept.sum()), timings=timings, config=config)
