@@ -33,8 +33,9 @@ Tzoumas & Carlone 2020, IEEE RA-L 5:1127): the decode priors and closures are re
 Levenberg-Marquardt solutions while the loss is made gradually less convex; odometry and skeleton factors are
 known inliers. It runs here rather than in gtsam's GncOptimizer so that the decodes' weights are judged on
 decode_sd_m while their information uses the correlation-inflated s.d.
-Online pose: iSAM2, one update per keyframe, so the estimate at step i uses steps <= i only. Final map: the
-batch solution started from the last iSAM2 estimate. Units: m, s, rad.
+Online pose: iSAM2, one update per keyframe, so the estimate at step i uses steps <= i only; with a skeleton,
+moved to its nearest skeleton point (causal too). Final map: the batch solution started from the last iSAM2
+estimate. Units: m, s, rad.
 """
 
 from __future__ import annotations
@@ -150,12 +151,14 @@ class PoseGraphConfig:
 @dataclass(frozen=True)
 class Keyframes:
     """K keyframes of an N-step stream: first (K,) and anchor (K,) steps (inclusive), the step -> keyframe
-    index (N,), and whether each keyframe is a pause (K,) bool."""
+    index (N,), whether each keyframe is a pause (K,) bool, and whether the last one was closed only because
+    the stream ended (open_last; a longer stream would have gone on filling it)."""
 
     first: np.ndarray
     anchor: np.ndarray
     of_step: np.ndarray
     rest: np.ndarray
+    open_last: bool = False
 
     def __len__(self) -> int:
         return len(self.anchor)
@@ -201,22 +204,25 @@ def odometry_steps(decodes: Decodes, rest_speed_mps: float) -> np.ndarray:
 
 def make_keyframes(t: np.ndarray, moving: np.ndarray, cfg: PoseGraphConfig) -> Keyframes:
     """Causal keyframes: a keyframe closes at step i once it spans at least cfg.keyframe_s and step i is
-    moving, or once it spans cfg.rest_merge_s (a pause), or at the last step."""
+    moving, or once it spans cfg.rest_merge_s (a pause); the steps after the last one form a last, open one."""
     n = len(t)
     first, anchor, rest = [], [], []
     start = 0
     any_moving = False
+    step = t[1] - t[0] if n > 1 else 0.0
+    open_last = False
     for i in range(n):
         any_moving |= bool(moving[i])
-        span = t[i] - t[start] + (t[1] - t[0] if n > 1 else 0.0)
-        if (span >= cfg.keyframe_s - 1e-9 and moving[i]) or span >= cfg.rest_merge_s - 1e-9 or i == n - 1:
+        span = t[i] - t[start] + step
+        closes = (span >= cfg.keyframe_s - 1e-9 and moving[i]) or span >= cfg.rest_merge_s - 1e-9
+        if closes or i == n - 1:
             first.append(start)
             anchor.append(i)
             rest.append(not any_moving)
-            start, any_moving = i + 1, False
+            start, any_moving, open_last = i + 1, False, not closes
     first, anchor = np.array(first, dtype=np.int64), np.array(anchor, dtype=np.int64)
     of_step = np.repeat(np.arange(len(anchor)), anchor - first + 1)
-    return Keyframes(first, anchor, of_step, np.array(rest, dtype=bool))
+    return Keyframes(first, anchor, of_step, np.array(rest, dtype=bool), open_last)
 
 
 def keyframe_means(xy: np.ndarray, travelled: np.ndarray, kf: Keyframes) -> np.ndarray:
@@ -418,6 +424,8 @@ def _online(s: _Stream, cfg: PoseGraphConfig, matcher: _TemplateMatcher | None) 
         node_online[k] = isam.calculateEstimatePoint2(X(k))
     online = np.empty((len(s.decodes), 2))
     at_anchor = np.arange(len(s.decodes)) == kf.anchor[kf.of_step]
+    if kf.open_last:  # not a keyframe yet at that step: the prediction, as in a longer stream
+        at_anchor[-1] = False
     online[at_anchor] = node_online[kf.of_step[at_anchor]]
     prev = kf.of_step - 1
     inside = ~at_anchor & (prev >= 0)
@@ -529,6 +537,8 @@ class PoseGraph:
         template_xy, kf_templates, vector = _keyframe_templates(s, templates, vectors)
         matcher = _TemplateMatcher(kf_templates, vector, decodes.t[s.kf.anchor], cfg) if cfg.closures else None
         online, node_online, estimate, gated, proposed = _online(s, cfg, matcher)
+        if skeleton is not None:
+            online = skeleton.nearest(online)[0]
         t1 = time.perf_counter()
         node_xy, decode_w, closure_w, rounds = _batch(s, cfg, skeleton, gated, estimate)
         t2 = time.perf_counter()

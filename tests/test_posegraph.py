@@ -1,0 +1,195 @@
+"""The pose-graph back end on streams with a known answer: a figure-8 with time-correlated decode errors and
+planted wrong closures (GNC rejects them, laps average), the skeleton factor against a NumPy point-to-segment
+distance, and the online pose's causality."""
+
+import numpy as np
+import pytest
+
+gtsam = pytest.importorskip("gtsam")
+
+from brainslam_ti.decoders.decodes import Decodes  # noqa: E402
+from brainslam_ti.evaluation.baselines import kalman_tracks  # noqa: E402
+from brainslam_ti.recording.maze import Maze  # noqa: E402
+from brainslam_ti.slam.posegraph import (  # noqa: E402
+    PoseGraph, PoseGraphConfig, SkeletonDistance, gnc_weights, skeleton_factor, skeleton_sd,
+)
+from brainslam_ti.slam.synthetic import figure8_walk  # noqa: E402
+
+STEP_S = 0.125
+#: the stream's decode errors: AR(1) per axis, s.d. (m) and time constant (s), independent between laps.
+DECODE_SD_M, DECODE_TAU_S = 0.08, 3.0
+#: the planted wrong closures: template stretches (start, length, start of the first lap's stretch they are
+#: copied from; s), each copied from a different place at least 0.6 m from where the rat is then.
+PLANTED = ((75.0, 3.0, 5.0), (110.0, 3.0, 13.0), (140.0, 3.0, 21.0))
+#: the test graph's statistics: the stream's own (decode s.d. and correlation time; odometry nearly exact).
+CONFIG = PoseGraphConfig(decode_sd_m=DECODE_SD_M, decode_correlation_s=DECODE_TAU_S, odometry_var_m2ps=0.002,
+                         closure_radius_m=0.05)
+
+
+def ar1(rng, n: int, sd: float, tau_s: float) -> np.ndarray:
+    """(n, 2) stationary AR(1) noise of s.d. sd per axis and time constant tau_s at STEP_S steps."""
+    a = np.exp(-STEP_S / tau_s)
+    e = np.empty((n, 2))
+    e[0] = rng.normal(0, sd, 2)
+    for i in range(1, n):
+        e[i] = a * e[i - 1] + rng.normal(0, sd * np.sqrt(1 - a * a), 2)
+    return e
+
+
+def figure8_stream(cycles: int = 5, seed: int = 0) -> tuple[Decodes, np.ndarray, np.ndarray]:
+    """Decodes round the figure-8 (truth as the reference) with correlated position errors and nearly exact
+    odometry; position templates (truth + 1 cm) with PLANTED stretches copied from elsewhere; and the truth
+    (N, 2) of what each template claims (where the template's copy was taken)."""
+    t, xy, direction, speed = figure8_walk(cycles, speed=0.3, rate_hz=1 / STEP_S)
+    rng = np.random.default_rng(seed)
+    n = len(t)
+    err = ar1(rng, n, DECODE_SD_M, DECODE_TAU_S)
+    decodes = Decodes(t=t + STEP_S, x=xy[:, 0] + err[:, 0], y=xy[:, 1] + err[:, 1],
+                      speed=speed * (1 + rng.normal(0, 0.03, n)), direction=direction + rng.normal(0, np.radians(3), n),
+                      ref_x=xy[:, 0], ref_y=xy[:, 1], ref_speed=speed, ref_direction=direction)
+    claimed = xy.copy()
+    for start_s, length_s, source_s in PLANTED:
+        i, j, m = int(start_s / STEP_S), int(source_s / STEP_S), int(length_s / STEP_S)
+        claimed[i:i + m] = xy[j:j + m]
+        assert np.min(np.linalg.norm(xy[i:i + m] - xy[j:j + m], axis=1)) > 0.6  # the stretches are far apart
+    templates = claimed + rng.normal(0, 0.01, (n, 2))
+    return decodes, templates, claimed
+
+
+def world_mae(xy: np.ndarray, decodes: Decodes) -> float:
+    return float(np.mean(np.linalg.norm(xy - np.c_[decodes.ref_x, decodes.ref_y], axis=1)))
+
+
+@pytest.fixture(scope="module")
+def stream():
+    return figure8_stream()
+
+
+def closure_truth_error(result, decodes: Decodes) -> np.ndarray:
+    """(C,) m: how far each closure's claim (position at a minus at b = offset) is from the truth."""
+    ref = np.c_[decodes.ref_x, decodes.ref_y]
+    anchor = result.keyframes.anchor
+    c = result.closures
+    return np.linalg.norm(ref[anchor[c.a]] - ref[anchor[c.b]] - c.offset, axis=1)
+
+
+def test_gnc_rejects_planted_closures_that_pass_an_open_gate(stream):
+    decodes, templates, _ = stream
+    cfg = PoseGraphConfig(**{**CONFIG.to_dict(), "closure_gate_chi2": 1e9})  # the gate lets everything through
+    result = PoseGraph(cfg).run(decodes, templates=templates)
+    wrong = closure_truth_error(result, decodes) > 0.3
+    assert wrong.sum() >= len(PLANTED)  # every planted stretch reached the optimiser
+    assert np.all(result.closures.weight[wrong] < 0.5)
+    assert np.mean(result.closures.weight[~wrong] > 0.5) > 0.9
+    assert not np.any(result.closures.kept[wrong])
+    assert world_mae(result.slam.map_xy, decodes) < 0.7 * world_mae(kalman_tracks(decodes).smoothed, decodes)
+
+
+def test_gate_stops_planted_closures_and_laps_average(stream):
+    decodes, templates, _ = stream
+    result = PoseGraph(CONFIG).run(decodes, templates=templates)
+    err = closure_truth_error(result, decodes)
+    assert result.closures.proposed > len(result.closures.a)  # the gate turned proposals away
+    assert np.all(err[result.closures.kept] < 0.3)
+    assert result.closures.kept.sum() >= 20
+    no_closures = PoseGraph(PoseGraphConfig(**{**CONFIG.to_dict(), "closures": False})).run(decodes)
+    final, alone = world_mae(result.slam.map_xy, decodes), world_mae(no_closures.slam.map_xy, decodes)
+    decoded = world_mae(np.c_[decodes.x, decodes.y], decodes)
+    rts = world_mae(kalman_tracks(decodes).smoothed, decodes)
+    # five laps tied together by correct closures average the decode errors, which are independent between laps
+    assert final < 0.7 * alone
+    assert final < 0.7 * decoded
+    assert final < 0.7 * rts
+
+
+def segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(M,) m: NumPy reference distance of each point to the nearest of the segments a[k]-b[k]."""
+    d = np.full(len(points), np.inf)
+    for p, q in zip(a, b):
+        u = np.clip(((points - p) @ (q - p)) / ((q - p) @ (q - p)), 0.0, 1.0)
+        d = np.minimum(d, np.linalg.norm(points - (p + u[:, None] * (q - p)), axis=1))
+    return d
+
+
+def test_skeleton_factor_residual_is_the_distance_to_the_nearest_edge():
+    maze = Maze.default()
+    rng = np.random.default_rng(3)
+    points = np.vstack([rng.uniform([-0.3, -0.3], [1.6, 2.0], (200, 2)), maze.nodes + 0.04, maze.nodes[:2] - 0.2])
+    expected = segment_distance(points, maze.nodes[maze.edges[:, 0]], maze.nodes[maze.edges[:, 1]])
+    skeleton = SkeletonDistance(maze)
+    sd = skeleton_sd(PoseGraphConfig())
+    got = []
+    for i, factor in enumerate(skeleton.factors([gtsam.symbol("x", i) for i in range(len(points))], points, sd)):
+        values = gtsam.Values()
+        values.insert(gtsam.symbol("x", i), points[i])
+        got.append(np.sqrt(2.0 * factor.error(values)) * sd)  # error = 0.5 (distance / sd)^2
+    np.testing.assert_allclose(got, expected, atol=1e-9)
+    # moving along the edge costs (almost) nothing: only the distance to the track is constrained
+    near, _, normal = skeleton.nearest(np.array([[0.7, 0.9]]))
+    factor = skeleton_factor(gtsam.symbol("x", 0), near[0], normal[0], sd)
+    values = gtsam.Values()
+    values.insert(gtsam.symbol("x", 0), np.array([0.7, 1.2]))
+    assert factor.error(values) == pytest.approx(0.5 * (0.05 / sd) ** 2, rel=1e-3)
+
+
+def test_skeleton_pulls_the_map_onto_the_track(stream):
+    decodes, templates, _ = stream
+    maze = Maze(  # the figure-8 walk's own skeleton
+        "figure8", np.array([(0, 0), (0.65, 0), (1.3, 0), (0, 1.7), (0.65, 1.7), (1.3, 1.7)], dtype=float),
+        np.array([[1, 4], [4, 3], [4, 5], [3, 0], [5, 2], [0, 1], [2, 1]]))
+    with_maze = PoseGraph(CONFIG).run(decodes, maze=maze, templates=templates)
+    without = PoseGraph(CONFIG).run(decodes, templates=templates)
+    off_with = maze.project(with_maze.slam.map_xy).distance
+    off_without = maze.project(without.slam.map_xy).distance
+    assert np.median(off_with) < 0.5 * np.median(off_without)
+    assert world_mae(with_maze.slam.map_xy, decodes) < world_mae(without.slam.map_xy, decodes)
+
+
+def test_online_pose_is_causal(stream):
+    decodes, templates, _ = stream
+    maze = Maze.default()
+    full = PoseGraph(CONFIG).run(decodes, maze=maze, templates=templates).slam.map_xy_online
+    for stop in (37, 400, 801):
+        part = PoseGraph(CONFIG).run(decodes.slice(0, stop), maze=maze, templates=templates[:stop]).slam.map_xy_online
+        np.testing.assert_allclose(part, full[:stop], atol=1e-9)
+    # and the final map is not: it uses later decodes
+    stop = 801
+    final_part = PoseGraph(CONFIG).run(decodes.slice(0, stop), maze=maze, templates=templates[:stop]).slam.map_xy
+    final_full = PoseGraph(CONFIG).run(decodes, maze=maze, templates=templates).slam.map_xy[:stop]
+    assert np.max(np.abs(final_part - final_full)) > 1e-3
+
+
+def test_gnc_weights_follow_the_truncated_least_squares_rule():
+    chi2, mu = 9.0, 2.0
+    r2 = np.array([0.0, mu / (mu + 1) * chi2 - 1e-9, 7.0, (mu + 1) / mu * chi2 + 1e-9, 100.0])
+    w = gnc_weights(r2, mu, chi2, "tls")
+    assert w[0] == 1.0 and w[1] == 1.0 and w[3] == 0.0 and w[4] == 0.0
+    assert w[2] == pytest.approx(np.sqrt(chi2 * mu * (mu + 1) / 7.0) - mu)
+    gm = gnc_weights(r2, 1.0, chi2, "gm")
+    np.testing.assert_allclose(gm, (chi2 / (r2 + chi2)) ** 2)
+
+
+def test_result_is_scored_like_ratslam(stream):
+    from brainslam_ti.evaluation.trajectory import evaluate_run
+
+    decodes, templates, _ = stream
+    result = PoseGraph(CONFIG).run(decodes, templates=templates)
+    scores = evaluate_run(result.slam, decodes, None)
+    assert scores["final"]["world_mae_cm"] == pytest.approx(100 * world_mae(result.slam.map_xy, decodes))
+    assert scores["links"]["count"] == len(result.keyframes) - 1 + int(result.closures.kept.sum())
+    assert scores["loop_closure"]["events"] > 0
+
+
+@pytest.mark.parametrize("bad", [dict(decode_sd_m=0.0), dict(keyframe_s=-1.0), dict(gnc_loss="huber"),
+                                 dict(inlier_weight=1.5), dict(closure_sequence=0), dict(odometry_var_m2ps=float("nan"))])
+def test_bad_config_is_refused_with_the_field_named(bad):
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        PoseGraphConfig(**bad)
+
+
+def test_bad_templates_are_refused(stream):
+    decodes, templates, _ = stream
+    with pytest.raises(ValueError, match="templates"):
+        PoseGraph(CONFIG).run(decodes, templates=templates[:-1])
+    with pytest.raises(ValueError, match="not both"):
+        PoseGraph(CONFIG).run(decodes, templates=templates, vectors=np.ones((len(decodes), 4)))
