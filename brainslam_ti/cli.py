@@ -244,8 +244,11 @@ def cmd_map(args: argparse.Namespace) -> int:
 
     _output_folder(args.out)
     if args.view_cells == "lfp":
+        if args.backend != "ratslam":
+            raise ValueError("--view-cells lfp runs the RatSLAM back end only; leave out --backend or pass --backend ratslam")
         return _map_novel(args)
     cfg = MapConfig(
+        backend=args.backend,
         decoder=args.decoder,
         oracle=OracleConfig(noise=parse_noise(args.oracle_noise), seed=args.seed),
         segment=args.segment,
@@ -501,8 +504,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bayes_args(p)
     p.add_argument("--segment", choices=("test", "all"), default="test",
                    help="map the test 20 %% (default, for either decoder) or the whole session (oracle; slow on long sessions)")
+    p.add_argument("--backend", choices=("ratslam", "pose-graph"), default="ratslam",
+                   help="SLAM back end: ratslam (pose cells, view cells, experience map; default) or pose-graph (gtsam: "
+                   "keyframes, robust decode priors, gated closures weighed by GNC, the maze skeleton as a soft factor; "
+                   "runs pose_graph and its ablations, draws pose_graph)")
     p.add_argument("--mode", choices=tuple(SLAM_MODES), default="full",
-                   help="SLAM mode drawn in map.png and report.png (default full); every mode is in metrics.json")
+                   help="RatSLAM mode drawn in map.png and report.png (default full); every mode is in metrics.json")
     _add_training_args(p, "--train-minutes", MAP_TRAIN_MINUTES)
     p.add_argument("--view-cells", choices=("decoded", "lfp"), default="decoded",
                    help="decoded: view cells match decoded positions (default); lfp: a novel maze, mapped from LFP alone: "

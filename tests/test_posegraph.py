@@ -193,3 +193,25 @@ def test_bad_templates_are_refused(stream):
         PoseGraph(CONFIG).run(decodes, templates=templates[:-1])
     with pytest.raises(ValueError, match="not both"):
         PoseGraph(CONFIG).run(decodes, templates=templates, vectors=np.ones((len(decodes), 4)))
+
+
+def test_vector_templates_close_loops_at_zero_offset(stream):
+    decodes, _, _ = stream
+    # a place code: Gaussian tuning (10 cm) to 60 centres along the track, plus noise; independent of the decodes
+    rng = np.random.default_rng(5)
+    ref = np.c_[decodes.ref_x, decodes.ref_y]
+    centres = Maze.default().point_at(rng.integers(0, 7, 60), rng.uniform(0, 0.6, 60))
+    code = np.exp(-np.sum((ref[:, None] - centres[None]) ** 2, axis=2) / (2 * 0.1**2)) + rng.normal(0, 0.02, (len(ref), 60))
+    cfg = PoseGraphConfig(**{**CONFIG.to_dict(), "vector_match_cos": 0.97})
+    result = PoseGraph(cfg).run(decodes, vectors=code)
+    c = result.closures
+    assert c.kept.sum() >= 10 and np.all(c.offset == 0)
+    assert np.median(closure_truth_error(result, decodes)[c.kept]) < 0.05
+    assert result.slam.config["view_templates"] == "vector"
+
+
+def test_decoded_positions_propose_closures_only_when_asked(stream):
+    decodes, _, _ = stream
+    assert PoseGraph(CONFIG).run(decodes).closures.proposed == 0
+    cfg = PoseGraphConfig(**{**CONFIG.to_dict(), "closures_from_decodes": True})
+    assert PoseGraph(cfg).run(decodes).closures.proposed > 0

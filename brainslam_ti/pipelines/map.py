@@ -30,6 +30,10 @@ from ..slam.config import PRESETS as MODES
 from ..slam.ratslam import RatSLAM, SlamResult
 
 
+#: The SLAM back ends of `map`.
+BACKENDS = ("ratslam", "pose-graph")
+
+
 @dataclass(frozen=True)
 class MapConfig:
     """decoder: 'cnn', 'oracle' or 'bayes' (spikes); oracle: the oracle's step, error model and seed (default: cnn-like noise at the
@@ -37,6 +41,8 @@ class MapConfig:
     scored on the same stretch) or 'all' (slow for the no_loop_closure ablation on long sessions: with priors
     on and a node per step, every step relaxes the whole graph); mode: the SLAM mode drawn in map.png (a name of `MODES`); preset: CNN preset;
     model: a trained model to use instead of training one; slam: overrides for every mode's RatSLAMConfig;
+    backend: 'ratslam' (every mode of `MODES`) or 'pose-graph' (`slam.posegraph.POSE_GRAPH_MODES`, drawn and
+    compared: its main run; `mode` is then unused); posegraph: overrides for every pose-graph run's config;
     device: torch device of the CNN's training and decoding (`brainslam_ti.decoders.cnn.device.DEVICES`); bayes: the
     spike decoder's parameters (decoder 'bayes': rate maps from the first bayes.train_fraction, no LFP needed)."""
 
@@ -53,8 +59,12 @@ class MapConfig:
     evaluation: EvalConfig = EvalConfig()
     device: str = "cpu"
     bayes: BayesConfig = BayesConfig()
+    backend: str = "ratslam"
+    posegraph: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
         if self.decoder not in ("cnn", "oracle", "bayes"):
             raise ValueError(f"decoder must be 'cnn', 'oracle' or 'bayes', got {self.decoder!r}")
         if self.segment not in ("test", "all"):
@@ -173,6 +183,16 @@ def _running(pid: int) -> bool:
     return True
 
 
+def _run_backend(decodes: Decodes, maze: Maze | None, cfg: MapConfig, progress: bool) -> tuple[dict[str, SlamResult], str, str]:
+    """Every run of the configured back end by name, the run compared with the baselines and the one drawn."""
+    if cfg.backend == "pose-graph":
+        from ..slam.posegraph import POSE_GRAPH_MAIN, run_modes
+
+        return run_modes(decodes, maze, cfg.posegraph), POSE_GRAPH_MAIN, POSE_GRAPH_MAIN
+    results = {name: RatSLAM(replace(base, **cfg.slam)).run(decodes, progress=progress) for name, base in MODES.items()}
+    return results, "full", cfg.mode
+
+
 def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapConfig(), fs: float | None = None,
             metres_per_unit: float = 1.0, progress: bool = True, maze: Maze | None = None) -> dict:
     """Run the whole stack; returns the metrics dict also written to out_dir/metrics.json. maze: skeleton used
@@ -190,22 +210,19 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
             decodes, source = get_decodes(session_path, session, cfg, out_dir, stage, progress)
             maze = session.maze
         decode_s = time.perf_counter() - t0
-        results = {}
-        for name, base in MODES.items():
-            slam_cfg = replace(base, **cfg.slam)
-            results[name] = RatSLAM(slam_cfg).run(decodes, progress=progress)
+        results, main, drawn = _run_backend(decodes, maze, cfg, progress)
         metrics: dict = {"session": str(session_path), "source": source, "segment": cfg.segment,
                          "steps": len(decodes), "duration_s": float(decodes.t[-1] - decodes.t[0]),
-                         "decode_s": decode_s, "drawn_mode": cfg.mode, "evaluation": asdict(cfg.evaluation)}
-        result = results[cfg.mode]
+                         "decode_s": decode_s, "backend": cfg.backend, "drawn_mode": drawn, "evaluation": asdict(cfg.evaluation)}
+        result = results[drawn]
         node_xy = result.node_xy
         links = (result.link_source, result.link_target)
         aligned = None
         if decodes.has_reference:
-            scores, baselines = score_run(results, decodes, maze, cfg.evaluation)
+            scores, baselines = score_run(results, decodes, maze, cfg.evaluation, main=main)
             metrics.update(scores)
             ref = np.c_[decodes.ref_x, decodes.ref_y]
-            fit = metrics["modes"][cfg.mode]["alignment"]  # the drawn mode's rigid fit, as scored
+            fit = metrics["modes"][drawn]["alignment"]  # the drawn mode's rigid fit, as scored
             rigid = Alignment(np.array(fit["rotation"]), np.array(fit["translation_m"]), 1.0)
             aligned = rigid.apply(result.map_xy)
             inverse_maze = None
@@ -214,22 +231,22 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
                 back = (maze.nodes - rigid.translation) @ rigid.rotation
                 inverse_maze = Maze(maze.name, back, maze.edges)
             render_map(stage / "map.png", rigid.apply(node_xy), *links, path_xy=aligned, maze=maze,
-                       title=f"{cfg.mode} map, aligned to truth")
+                       title=f"{drawn} map, aligned to truth")
             render_map(stage / "map_raw.png", node_xy, *links, path_xy=result.map_xy,
-                       maze=inverse_maze, title=f"{cfg.mode} map as built (skeleton drawn in the map frame)")
-            errors = {f"{cfg.mode} final map": result.map_xy, "RTS smoother": baselines["rts_smoother"],
-                      f"{cfg.mode} online": result.map_xy_online, "Kalman filter": baselines["kalman_filter"],
+                       maze=inverse_maze, title=f"{drawn} map as built (skeleton drawn in the map frame)")
+            errors = {f"{drawn} final map": result.map_xy, "RTS smoother": baselines["rts_smoother"],
+                      f"{drawn} online": result.map_xy_online, "Kalman filter": baselines["kalman_filter"],
                       "decoded": baselines["decoded"]}
             render_report(stage / "report.png", result.t, result.map_xy, ref,
                           {name: np.linalg.norm(xy - ref, axis=1) for name, xy in errors.items()},
                           (decodes.speed, decodes.ref_speed), (decodes.direction, decodes.ref_direction),
                           np.flatnonzero(result.revisit),
                           {name: m["place_recognition"] for name, m in metrics["modes"].items() if "place_recognition" in m}, maze=maze,
-                          title=f"{session_path.name}: {source['decoder']} decodes, {cfg.mode} SLAM (world frame)")
+                          title=f"{session_path.name}: {source['decoder']} decodes, {drawn} SLAM (world frame)")
         else:
             metrics["modes"] = {name: {"runtime_s": r.timings["total_s"]} for name, r in results.items()}
-            render_map(stage / "map.png", node_xy, *links, path_xy=result.map_xy, title=f"{cfg.mode} map")
-            render_map(stage / "map_raw.png", node_xy, *links, path_xy=result.map_xy, title=f"{cfg.mode} map")
+            render_map(stage / "map.png", node_xy, *links, path_xy=result.map_xy, title=f"{drawn} map")
+            render_map(stage / "map_raw.png", node_xy, *links, path_xy=result.map_xy, title=f"{drawn} map")
         (stage / "experience_map.json").write_text(json.dumps(experience_map_json(result), indent=1))
         _write_csv(stage / "trajectory.csv", "step,t,x,y,theta,online_x,online_y,aligned_x,aligned_y,ref_x,ref_y",
                    _trajectory_rows(result, decodes, aligned))

@@ -75,6 +75,10 @@ class PoseGraphConfig:
     decode_correlation_s: correlation time (s) of the decode errors (see the module doc).
     decode_cauchy_k: width of the online decode priors' Cauchy kernel, in decode_sd_m.
     closures: propose loop closures at all.
+    closures_from_decodes: without templates, let the decoded positions be the templates. Off by default:
+        such closures add nothing the decodes lack, and a jumped stretch of decodes that lands on a known place
+        makes closures that agree with it and hold the map there (tuning seeds 1, 3 and 7: -0.7, +0.6 and
+        -4.4 cm of final-map error with them on).
     closure_radius_m: position-template match distance (m; the paper's 20 px, 58 mm).
     vector_match_cos: vector templates match at cosine similarity >= this.
     closure_min_gap_s: a closure joins keyframes at least this far apart in time (s).
@@ -104,6 +108,7 @@ class PoseGraphConfig:
     decode_correlation_s: float = 1.0
     decode_cauchy_k: float = 3.0
     closures: bool = True
+    closures_from_decodes: bool = False
     closure_radius_m: float = 0.058
     vector_match_cos: float = 0.9
     closure_min_gap_s: float = 10.0
@@ -535,7 +540,8 @@ class PoseGraph:
         s = _stream(decodes, cfg)
         skeleton = SkeletonDistance(maze) if (maze is not None and cfg.skeleton) else None
         template_xy, kf_templates, vector = _keyframe_templates(s, templates, vectors)
-        matcher = _TemplateMatcher(kf_templates, vector, decodes.t[s.kf.anchor], cfg) if cfg.closures else None
+        proposing = cfg.closures and (templates is not None or vectors is not None or cfg.closures_from_decodes)
+        matcher = _TemplateMatcher(kf_templates, vector, decodes.t[s.kf.anchor], cfg) if proposing else None
         online, node_online, estimate, gated, proposed = _online(s, cfg, matcher)
         if skeleton is not None:
             online = skeleton.nearest(online)[0]
@@ -550,7 +556,7 @@ class PoseGraph:
         timings = {"online_s": t1 - t0, "batch_s": t2 - t1, "total_s": t2 - t0, "gnc_rounds": rounds,
                    "ms_per_step": 1e3 * (t2 - t0) / n, "online_ms_per_step": 1e3 * (t1 - t0) / n}
         config = {**cfg.to_dict(), "backend": "pose-graph", "view_templates": "vector" if vector else "position",
-                  "loop_closure": cfg.closures, "match_distance_m": cfg.closure_radius_m, "skeleton_used": skeleton is not None}
+                  "loop_closure": proposing, "match_distance_m": cfg.closure_radius_m, "skeleton_used": skeleton is not None}
         slam = _slam_result(decodes, s, _per_step(node_xy, s.kf, s.odo), online, node_xy, template_xy, closures, timings, config)
         return PoseGraphResult(slam, s.kf, closures, node_xy, node_online, decode_w, timings)
 
@@ -592,3 +598,22 @@ def _slam_result(decodes: Decodes, s: _Stream, map_xy: np.ndarray, online: np.nd
         link_facing=wrap_angle(exp_theta[dst] - exp_theta[src]), link_time=decodes.t[kf.anchor[dst]] - decodes.t[kf.anchor[src]],
         link_count=np.ones(len(src), dtype=np.int64), vc_xy=template_xy[kf.anchor], vc_pose=zeros3.copy(),
         vc_step=kf.anchor.copy(), n_reseeds=0, n_loop_links=int(closures.kept.sum()), timings=timings, config=config)
+
+
+#: The pose-graph runs `map --backend pose-graph` makes, by name: the main one and its ablations
+#: (config overrides). The skeleton ablation is run only when a maze is given.
+POSE_GRAPH_MAIN = "pose_graph"
+POSE_GRAPH_MODES = {POSE_GRAPH_MAIN: {}, "pg_no_skeleton": {"skeleton": False},
+                    "pg_dec_closures": {"closures_from_decodes": True}}
+
+
+def run_modes(decodes: Decodes, maze: Maze | None, overrides: dict | None = None) -> dict[str, SlamResult]:
+    """Every run of POSE_GRAPH_MODES (overrides on top of each mode's config) as SlamResults by name; without a
+    maze, the no-skeleton ablation is the main run and is not repeated."""
+    results = {}
+    for name, mode in POSE_GRAPH_MODES.items():
+        if maze is None and mode.get("skeleton") is False:
+            continue
+        cfg = PoseGraphConfig(**{**PoseGraphConfig().to_dict(), **(overrides or {}), **mode})
+        results[name] = PoseGraph(cfg).run(decodes, maze=maze).slam
+    return results
