@@ -1,0 +1,180 @@
+"""Held-out pose-graph benchmark: the pose-graph back end (with and without the maze skeleton) beside RatSLAM,
+the RTS smoother and the Kalman filter, all given the same decodes, over seeds no tuning used.
+
+Seed split: every pose-graph default was chosen on sessions of seeds below 100 (1, 3 and 7); this script
+reports seeds from 1000 up. Per seed: a default (`realistic`) session of --minutes (generated if absent, into
+--sessions as seed<S>_<M>min.h5, via a temporary file and a rename), its test segment (the last 20 %) decoded
+by the oracle with the default `cnn-like` errors at the CNN's 0.125 s step (what `map --decoder oracle` and
+tools/bench_slam.py map), then every estimator on that one stream: world-frame MAE (cm, no alignment) of the
+final map (offline) and the online pose (causal). Cost: ms per 0.125-s step of each back end on the same
+stream, timed in the same run (RatSLAM full mode with its Taichi pose cells; the pose graph's online iSAM2
+pass plus its batch solution), and with --whole also over the whole session. Synthetic data, not rats.
+
+    python tools/bench_posegraph.py [--seeds 5] [--first-seed 1000] [--minutes 25] [--whole]
+        [--sessions /work/coord/sessions] [--out bench_posegraph]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+
+from brainslam_ti.decoders.oracle import OracleConfig, oracle_stream  # noqa: E402
+from brainslam_ti.evaluation.baselines import kalman_tracks  # noqa: E402
+from brainslam_ti.recording.session import Session  # noqa: E402
+from brainslam_ti.runtime.atomic import atomic_path  # noqa: E402
+from brainslam_ti.slam.config import PRESETS  # noqa: E402
+from brainslam_ti.slam.posegraph import PoseGraph, PoseGraphConfig  # noqa: E402
+from brainslam_ti.slam.ratslam import RatSLAM  # noqa: E402
+from synth.generate import main as generate  # noqa: E402
+
+#: Estimators of the report: name -> (label, causal online pose reported too).
+ROWS = {"pose_graph": "pose graph + skeleton", "pg_no_skeleton": "pose graph, no skeleton",
+        "ratslam": "RatSLAM (full)", "rts_smoother": "RTS smoother", "kalman_filter": "Kalman filter", "decoded": "decoded"}
+#: The offline baselines the final maps are compared with (given the same decodes, no skeleton).
+OFFLINE = ("rts_smoother",)
+CAUSAL = ("kalman_filter", "decoded")
+
+
+def interval(values) -> tuple[float, float]:
+    """Mean and the half-width of its 95 % t interval (nan for fewer than two values)."""
+    v = np.asarray(values, dtype=float)
+    half = float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("nan")
+    return float(v.mean()), half
+
+
+def session_path(folder: Path, seed: int, minutes: float) -> Path:
+    """The cached session of one seed, generated (temporary name, then rename) unless present."""
+    path = folder / f"seed{seed}_{minutes:g}min.h5"
+    if not path.exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp:
+            code = generate(["--out", str(tmp), "--minutes", f"{minutes:g}", "--seed", str(seed), "--quiet"])
+            if code != 0:
+                raise SystemExit(f"synth.generate --seed {seed} exited {code}")
+    return path
+
+
+def mae_cm(xy: np.ndarray, ref: np.ndarray) -> float:
+    return 100.0 * float(np.mean(np.linalg.norm(xy - ref, axis=1)))
+
+
+def timed(run):
+    t0 = time.perf_counter()
+    out = run()
+    return out, time.perf_counter() - t0
+
+
+def score_stream(decodes, maze) -> dict:
+    """Every estimator on one decode stream: {name: {'final': cm, 'online': cm}}, ms per step per back end."""
+    ref = np.c_[decodes.ref_x, decodes.ref_y]
+    n = len(decodes)
+    out: dict = {"steps": n}
+    pg, pg_s = timed(lambda: PoseGraph(PoseGraphConfig()).run(decodes, maze=maze))
+    plain = PoseGraph(PoseGraphConfig(skeleton=False)).run(decodes)
+    rat, rat_s = timed(lambda: RatSLAM(PRESETS["full"]).run(decodes, progress=False))
+    tracks = kalman_tracks(decodes)
+    out["pose_graph"] = {"final": mae_cm(pg.slam.map_xy, ref), "online": mae_cm(pg.slam.map_xy_online, ref)}
+    out["pg_no_skeleton"] = {"final": mae_cm(plain.slam.map_xy, ref), "online": mae_cm(plain.slam.map_xy_online, ref)}
+    out["ratslam"] = {"final": mae_cm(rat.map_xy, ref), "online": mae_cm(rat.map_xy_online, ref)}
+    out["rts_smoother"] = {"final": mae_cm(tracks.smoothed, ref)}
+    out["kalman_filter"] = {"online": mae_cm(tracks.filtered, ref)}
+    out["decoded"] = {"online": mae_cm(np.c_[decodes.x, decodes.y], ref)}
+    out["ms_per_step"] = {"pose_graph": 1e3 * pg_s / n, "pose_graph_online": pg.timings["online_ms_per_step"],
+                          "ratslam": 1e3 * rat_s / n}
+    out["decode_rejected"] = float(np.mean(pg.decode_weight < 0.5))
+    return out
+
+
+def run_seed(seed: int, args) -> dict:
+    """The scores of one seed, computed unless cached in --out."""
+    done = args.out / f"seed{seed}{'_whole' if args.whole else ''}.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    print(f"seed {seed} ...", file=sys.stderr, flush=True)
+    with Session.load(session_path(args.sessions, seed, args.minutes)) as session:
+        test = oracle_stream(session, OracleConfig(), start_s=0.8 * session.duration_s)
+        whole = oracle_stream(session, OracleConfig()) if args.whole else None
+        maze = session.maze
+    result = {"seed": seed, "test": score_stream(test, maze)}
+    if whole is not None:
+        result["whole"] = score_stream(whole, maze)
+    args.out.mkdir(parents=True, exist_ok=True)
+    with atomic_path(done) as tmp:
+        Path(tmp).write_text(json.dumps(result, indent=1))
+    return result
+
+
+def fmt(cell: tuple[float, float], digits: int = 1) -> str:
+    mean, half = cell
+    return f"{mean:.{digits}f} ± {half:.{digits}f}" if np.isfinite(half) else f"{mean:.{digits}f}"
+
+
+def report(part: str, runs: list[dict]) -> str:
+    seeds = [r["seed"] for r in runs]
+    rows = [r[part] for r in runs]
+    lines = [f"### {part} ({'last 20 %' if part == 'test' else 'whole session'}), seeds {', '.join(map(str, seeds))}: "
+             f"world-frame MAE (cm), mean ± 95 % interval over {len(runs)} seeds; {rows[0]['steps']} steps per seed",
+             "", "| estimator | final map (offline) | online pose (causal) | per seed (final; online) |", "|---|---|---|---|"]
+    for name, label in ROWS.items():
+        cells = []
+        for key in ("final", "online"):
+            cells.append(fmt(interval([r[name][key] for r in rows])) if key in rows[0][name] else "-")
+        per = "; ".join("/".join(f"{r[name][k]:.1f}" for k in ("final", "online") if k in r[name]) for r in rows)
+        lines.append(f"| {label} | {cells[0]} | {cells[1]} | {per} |")
+    best_off = [min(r[b]["final"] for b in OFFLINE) for r in rows]
+    best_causal = [min(r[b]["online"] for b in CAUSAL) for r in rows]
+    for name in ("pose_graph", "pg_no_skeleton"):
+        ratio = [r[name]["final"] / b for r, b in zip(rows, best_off)]
+        wins = sum(r[name]["final"] < b for r, b in zip(rows, best_off))
+        o_ratio = [r[name]["online"] / b for r, b in zip(rows, best_causal)]
+        o_wins = sum(r[name]["online"] < b for r, b in zip(rows, best_causal))
+        lines.append(f"\n{ROWS[name]}: final / RTS = {fmt(interval(ratio), 3)} (better on {wins} of {len(rows)} seeds); "
+                     f"online / best causal (Kalman, decoded) = {fmt(interval(o_ratio), 3)} (better on {o_wins} of {len(rows)})")
+    ms = {k: [r["ms_per_step"][k] for r in rows] for k in rows[0]["ms_per_step"]}
+    ratio = [p / q for p, q in zip(ms["pose_graph"], ms["ratslam"])]
+    lines.append(f"\ncost (ms per 0.125-s step, same stream, same run): pose graph {fmt(interval(ms['pose_graph']), 2)} "
+                 f"(its online iSAM2 pass {fmt(interval(ms['pose_graph_online']), 2)}), RatSLAM {fmt(interval(ms['ratslam']), 2)}; "
+                 f"pose graph / RatSLAM = {fmt(interval(ratio), 3)}")
+    lines.append(f"decode priors the pose graph rejected (GNC weight < 0.5): {fmt(interval([100 * r['decode_rejected'] for r in rows]))} %")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=5, help="number of held-out seeds (default 5)")
+    p.add_argument("--first-seed", type=int, default=1000, help="first seed (default 1000; tuning used seeds < 100)")
+    p.add_argument("--minutes", type=float, default=25.0, help="session length in minutes (default 25)")
+    p.add_argument("--whole", action="store_true", help="also run every estimator on the whole session (cost target)")
+    p.add_argument("--sessions", type=Path, default=Path("bench_posegraph/sessions"),
+                   help="folder of cached sessions seed<S>_<M>min.h5 (reused, created when absent)")
+    p.add_argument("--out", type=Path, default=Path("bench_posegraph"), help="folder for per-seed results (reused)")
+    args = p.parse_args(argv)
+    if args.first_seed < 100:
+        p.error("--first-seed must be >= 100: seeds below 100 are the tuning seeds")
+    if args.seeds < 1 or not args.minutes > 0:
+        p.error(f"--seeds must be >= 1 and --minutes > 0, got {args.seeds} and {args.minutes}")
+    runs = [run_seed(seed, args) for seed in range(args.first_seed, args.first_seed + args.seeds)]
+    parts = [f"Held-out pose-graph benchmark (`python tools/bench_posegraph.py --seeds {args.seeds} --first-seed "
+             f"{args.first_seed} --minutes {args.minutes:g}{' --whole' if args.whole else ''}`): realistic sessions, "
+             "oracle decodes with the cnn-like errors; synthetic data.", report("test", runs)]
+    if args.whole:
+        parts.append(report("whole", runs))
+    text = "\n\n".join(parts)
+    print(text)
+    with atomic_path(args.out / "report.md") as tmp:
+        Path(tmp).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
