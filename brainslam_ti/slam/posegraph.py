@@ -14,9 +14,9 @@ a Pose2 chain would only add heading drift the decodes do not have):
               sqrt(decode_correlation_s / span) (no less than decode_sd_m). Whether a decode is an outlier (a
               stretch on another arm) is judged on decode_sd_m itself: online (iSAM2) by a Cauchy kernel, in
               the batch solution by graduated non-convexity (`gnc`), whose final weight is `decode_weight`.
-  closures    view cells propose them: a keyframe whose template (a position, e.g. the decodes or an
-              independent estimate; or a vector such as LFP familiarity, matched by cosine similarity) matches
-              one at least `closure_min_gap_s` earlier, over `closure_sequence` consecutive keyframes. The
+  closures    view cells propose them: a keyframe whose template (a position, e.g. an independent estimate
+              or, with `closures_from_decodes`, the decodes; or a vector such as LFP familiarity, matched by
+              cosine similarity) matches one at least `closure_min_gap_s` earlier, over `closure_sequence` consecutive keyframes. The
               offset is the difference of the two template positions (0 for vector templates), s.d.
               `closure_sd_m`. A proposal is kept only if the current iSAM2 estimate agrees with it
               (Mahalanobis distance under the joint marginal covariance of the two nodes plus the closure's,
@@ -26,8 +26,8 @@ a Pose2 chain would only add heading drift the decodes do not have):
               edge, s.d. track_half_width_m / sqrt(3) (the s.d. of a position uniform across the track),
               point-to-line: linearised at the nearest skeleton point of the current estimate. Only in the
               batch solution, after GNC has weighed the decodes and closures without it: a node that stands on
-              the wrong arm is held there by it, which on tuning seed 1 cost the online pose 14 cm and the map
-              13 cm when it was in the online graph and the GNC rounds.
+              the wrong arm is held there by it: on tuning seed 1 (test 20 %), with it in the online graph and
+              in the GNC rounds, the online pose was 43.7 cm off instead of 29.4, the map 37.7 instead of 20.1.
 GNC (`gnc`): graduated non-convexity with the truncated-least-squares or Geman-McClure loss (Yang, Antonante,
 Tzoumas & Carlone 2020, IEEE RA-L 5:1127): the decode priors and closures are reweighted between
 Levenberg-Marquardt solutions while the loss is made gradually less convex; odometry and skeleton factors are
@@ -156,13 +156,12 @@ class PoseGraphConfig:
 @dataclass(frozen=True)
 class Keyframes:
     """K keyframes of an N-step stream: first (K,) and anchor (K,) steps (inclusive), the step -> keyframe
-    index (N,), whether each keyframe is a pause (K,) bool, and whether the last one was closed only because
-    the stream ended (open_last; a longer stream would have gone on filling it)."""
+    index (N,), and whether the last one was closed only because the stream ended (open_last; a longer
+    stream would have gone on filling it)."""
 
     first: np.ndarray
     anchor: np.ndarray
     of_step: np.ndarray
-    rest: np.ndarray
     open_last: bool = False
 
     def __len__(self) -> int:
@@ -211,23 +210,20 @@ def make_keyframes(t: np.ndarray, moving: np.ndarray, cfg: PoseGraphConfig) -> K
     """Causal keyframes: a keyframe closes at step i once it spans at least cfg.keyframe_s and step i is
     moving, or once it spans cfg.rest_merge_s (a pause); the steps after the last one form a last, open one."""
     n = len(t)
-    first, anchor, rest = [], [], []
+    first, anchor = [], []
     start = 0
-    any_moving = False
     step = t[1] - t[0] if n > 1 else 0.0
     open_last = False
     for i in range(n):
-        any_moving |= bool(moving[i])
         span = t[i] - t[start] + step
         closes = (span >= cfg.keyframe_s - 1e-9 and moving[i]) or span >= cfg.rest_merge_s - 1e-9
         if closes or i == n - 1:
             first.append(start)
             anchor.append(i)
-            rest.append(not any_moving)
-            start, any_moving, open_last = i + 1, False, not closes
+            start, open_last = i + 1, not closes
     first, anchor = np.array(first, dtype=np.int64), np.array(anchor, dtype=np.int64)
     of_step = np.repeat(np.arange(len(anchor)), anchor - first + 1)
-    return Keyframes(first, anchor, of_step, np.array(rest, dtype=bool), open_last)
+    return Keyframes(first, anchor, of_step, open_last)
 
 
 def keyframe_means(xy: np.ndarray, travelled: np.ndarray, kf: Keyframes) -> np.ndarray:
@@ -271,7 +267,7 @@ def skeleton_factor(key: int, near: np.ndarray, normal: np.ndarray, sd_m: float)
     with unit normal `normal` (2,): a prior at `near` with s.d. sd_m along the normal and SKELETON_ALONG_SD_M
     along the edge (point-to-line, as in point-to-plane ICP). At a point whose nearest skeleton point is
     `near`, its whitened residual along the normal is the distance to the skeleton over sd_m; the batch
-    solution re-linearises it at every round."""
+    solution re-linearises it (`skeleton_rounds`)."""
     tangent = np.array([-normal[1], normal[0]])
     cov = sd_m**2 * np.outer(normal, normal) + SKELETON_ALONG_SD_M**2 * np.outer(tangent, tangent)
     return gtsam.PriorFactorPoint2(key, np.asarray(near, dtype=np.float64), gtsam.noiseModel.Gaussian.Covariance(cov))
