@@ -5,7 +5,9 @@ Seed split: every pose-graph default was chosen on sessions of seeds below 100 (
 reports seeds from 1000 up. Per seed: a default (`realistic`) session of --minutes (generated if absent, into
 --sessions as seed<S>_<M>min.h5, via a temporary file and a rename), its test segment (the last 20 %) decoded
 by the oracle with the default `cnn-like` errors at the CNN's 0.125 s step (what `map --decoder oracle` and
-tools/bench_slam.py map), then every estimator on that one stream: world-frame MAE (cm, no alignment) of the
+tools/bench_slam.py map), then every estimator on that one stream (the pose graph with the skeleton is also
+compared with the Kalman filter and RTS smoother moved to their nearest skeleton points, which get the same
+information): world-frame MAE (cm, no alignment) of the
 final map (offline) and the online pose (causal). Cost: ms per 0.125-s step of each back end on the same
 stream, timed in the same run (RatSLAM full mode with its Taichi pose cells; the pose graph's online iSAM2
 pass plus its batch solution), and with --whole also over the whole session. Synthetic data, not rats.
@@ -39,10 +41,13 @@ from synth.generate import main as generate  # noqa: E402
 
 #: Estimators of the report: name -> (label, causal online pose reported too).
 ROWS = {"pose_graph": "pose graph + skeleton", "pg_no_skeleton": "pose graph, no skeleton",
-        "ratslam": "RatSLAM (full)", "rts_smoother": "RTS smoother", "kalman_filter": "Kalman filter", "decoded": "decoded"}
-#: The offline baselines the final maps are compared with (given the same decodes, no skeleton).
-OFFLINE = ("rts_smoother",)
-CAUSAL = ("kalman_filter", "decoded")
+        "ratslam": "RatSLAM (full)", "rts_smoother": "RTS smoother", "rts_on_skeleton": "RTS smoother, projected onto the skeleton",
+        "kalman_filter": "Kalman filter", "kalman_on_skeleton": "Kalman filter, projected onto the skeleton",
+        "decoded": "decoded"}
+#: The baselines each pose graph is compared with: offline for its final map, causal for its online pose, each
+#: given the same information (the decodes; and the skeleton for the pose graph that uses it).
+BASELINES = {"pose_graph": (("rts_smoother", "rts_on_skeleton"), ("kalman_filter", "kalman_on_skeleton", "decoded")),
+             "pg_no_skeleton": (("rts_smoother",), ("kalman_filter", "decoded"))}
 
 
 def interval(values) -> tuple[float, float]:
@@ -87,7 +92,9 @@ def score_stream(decodes, maze) -> dict:
     out["pg_no_skeleton"] = {"final": mae_cm(plain.slam.map_xy, ref), "online": mae_cm(plain.slam.map_xy_online, ref)}
     out["ratslam"] = {"final": mae_cm(rat.map_xy, ref), "online": mae_cm(rat.map_xy_online, ref)}
     out["rts_smoother"] = {"final": mae_cm(tracks.smoothed, ref)}
+    out["rts_on_skeleton"] = {"final": mae_cm(maze.project(tracks.smoothed).xy, ref)}
     out["kalman_filter"] = {"online": mae_cm(tracks.filtered, ref)}
+    out["kalman_on_skeleton"] = {"online": mae_cm(maze.project(tracks.filtered).xy, ref)}
     out["decoded"] = {"online": mae_cm(np.c_[decodes.x, decodes.y], ref)}
     out["ms_per_step"] = {"pose_graph": 1e3 * pg_s / n, "pose_graph_online": pg.timings["online_ms_per_step"],
                           "ratslam": 1e3 * rat_s / n}
@@ -131,15 +138,16 @@ def report(part: str, runs: list[dict]) -> str:
             cells.append(fmt(interval([r[name][key] for r in rows])) if key in rows[0][name] else "-")
         per = "; ".join("/".join(f"{r[name][k]:.1f}" for k in ("final", "online") if k in r[name]) for r in rows)
         lines.append(f"| {label} | {cells[0]} | {cells[1]} | {per} |")
-    best_off = [min(r[b]["final"] for b in OFFLINE) for r in rows]
-    best_causal = [min(r[b]["online"] for b in CAUSAL) for r in rows]
-    for name in ("pose_graph", "pg_no_skeleton"):
+    for name, (offline, causal) in BASELINES.items():
+        best_off = [min(r[b]["final"] for b in offline) for r in rows]
+        best_causal = [min(r[b]["online"] for b in causal) for r in rows]
         ratio = [r[name]["final"] / b for r, b in zip(rows, best_off)]
         wins = sum(r[name]["final"] < b for r, b in zip(rows, best_off))
         o_ratio = [r[name]["online"] / b for r, b in zip(rows, best_causal)]
         o_wins = sum(r[name]["online"] < b for r, b in zip(rows, best_causal))
-        lines.append(f"\n{ROWS[name]}: final / RTS = {fmt(interval(ratio), 3)} (better on {wins} of {len(rows)} seeds); "
-                     f"online / best causal (Kalman, decoded) = {fmt(interval(o_ratio), 3)} (better on {o_wins} of {len(rows)})")
+        lines.append(f"\n{ROWS[name]}: final / best of {', '.join(offline)} (per seed) = {fmt(interval(ratio), 3)} (better on "
+                     f"{wins} of {len(rows)} seeds); online / best of {', '.join(causal)} = {fmt(interval(o_ratio), 3)} "
+                     f"(better on {o_wins} of {len(rows)})")
     ms = {k: [r["ms_per_step"][k] for r in rows] for k in rows[0]["ms_per_step"]}
     ratio = [p / q for p, q in zip(ms["pose_graph"], ms["ratslam"])]
     lines.append(f"\ncost (ms per 0.125-s step, same stream, same run): pose graph {fmt(interval(ms['pose_graph']), 2)} "
