@@ -126,6 +126,14 @@ def _training_minutes(args: argparse.Namespace, given: float | None) -> float | 
     return args.default_minutes
 
 
+def _add_backend_arg(p: argparse.ArgumentParser) -> None:
+    """--backend: the SLAM back end of `map` and `batch` (brainslam_ti.pipelines.map.BACKENDS)."""
+    p.add_argument("--backend", choices=("ratslam", "pose-graph"), default="ratslam",
+                   help="SLAM back end: ratslam (pose cells, view cells, experience map; default) or pose-graph (gtsam: "
+                   "keyframes, robust decode priors, gated closures weighed by GNC, the maze skeleton as a soft factor; "
+                   "runs pose_graph and its ablations, draws pose_graph)")
+
+
 def _add_noise_arg(p: argparse.ArgumentParser, default: str | None, default_help: str) -> None:
     """--oracle-noise: the error model of an oracle stream, in the syntax of `perturb.parse_noise`."""
     from .decoders.perturb import NOISE_KEYS, NOISE_MODELS
@@ -364,7 +372,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     _output_folder(args.out)
     cfg = MapConfig(decoder=args.decoder, oracle=OracleConfig(noise=parse_noise(args.oracle_noise), seed=args.seed),
                     segment=args.segment, mode=args.mode, preset=args.preset, epochs=args.epochs,
-                    train_minutes=_training_minutes(args, args.train_minutes), model=args.model)
+                    train_minutes=_training_minutes(args, args.train_minutes), model=args.model, backend=args.backend)
     if args.model is not None and not args.model.exists():
         raise FileNotFoundError(f"model {args.model} does not exist")
     rows = run_batch(args.sessions, args.out, cfg, scheduler=args.scheduler, jobs=args.jobs, progress=not args.quiet,
@@ -504,10 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bayes_args(p)
     p.add_argument("--segment", choices=("test", "all"), default="test",
                    help="map the test 20 %% (default, for either decoder) or the whole session (oracle; slow on long sessions)")
-    p.add_argument("--backend", choices=("ratslam", "pose-graph"), default="ratslam",
-                   help="SLAM back end: ratslam (pose cells, view cells, experience map; default) or pose-graph (gtsam: "
-                   "keyframes, robust decode priors, gated closures weighed by GNC, the maze skeleton as a soft factor; "
-                   "runs pose_graph and its ablations, draws pose_graph)")
+    _add_backend_arg(p)
     p.add_argument("--mode", choices=tuple(SLAM_MODES), default="full",
                    help="RatSLAM mode drawn in map.png and report.png (default full); every mode is in metrics.json")
     _add_training_args(p, "--train-minutes", MAP_TRAIN_MINUTES)
@@ -592,6 +597,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_noise_arg(p, "cnn-like", "default cnn-like")
     p.add_argument("--segment", choices=("test", "all"), default="test", help="stretch to map (default test, the last 20 %%)")
     p.add_argument("--mode", choices=tuple(SLAM_MODES), default="full", help="SLAM mode drawn in each map.png (default full)")
+    _add_backend_arg(p)
     _add_training_args(p, "--train-minutes", MAP_TRAIN_MINUTES)
     _add_maze_arg(p, "one maze skeleton JSON for every session, instead of each session's maze attribute")
     _add_scheduler_args(p)

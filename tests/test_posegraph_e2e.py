@@ -57,3 +57,19 @@ def test_lfp_view_cells_refuse_the_pose_graph(pose_graph_run, tmp_path, capsys):
     assert cli(["map", str(session), "--out", str(tmp_path / "o"), "--view-cells", "lfp", "--backend", "pose-graph",
                 "--quiet"]) == 2
     assert "--view-cells lfp runs the RatSLAM back end only" in capsys.readouterr().err
+
+
+def test_batch_runs_the_pose_graph(tmp_path):
+    from lap_session import lap_session
+
+    session = tmp_path / "laps.h5"
+    lap_session(minutes=1.0).save(session)
+    out = tmp_path / "batch"
+    assert cli(["batch", str(session), "--out", str(out), "--decoder", "oracle", "--backend", "pose-graph",
+                "--jobs", "1", "--quiet"]) == 0
+    with open(out / "summary.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["mode"] for r in rows] == ["pose_graph", "pg_no_skeleton", "pg_dec_closures"]
+    metrics = json.loads((out / "laps" / "metrics.json").read_text())
+    assert metrics["backend"] == "pose-graph"
+    assert float(rows[0]["final_world_mae_cm"]) == pytest.approx(metrics["modes"]["pose_graph"]["final"]["world_mae_cm"])
