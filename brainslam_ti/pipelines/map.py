@@ -19,7 +19,9 @@ import numpy as np
 
 from ..decoders.spikes.bayes import BayesConfig
 from ..decoders.decodes import Decodes
-from ..evaluation.trajectory import Alignment, EvalConfig, score_run
+from ..geometry import Alignment
+from ..evaluation.config import EvalConfig
+from ..evaluation.scoring import score_run
 from ..outputs.export import write_map_exports
 from ..recording.maze import Maze
 from ..decoders.oracle import OracleConfig, oracle_stream
@@ -91,7 +93,7 @@ def get_decodes(session_path: Path, session: Session, cfg: MapConfig, out_dir: P
         decodes, table = bayes.decode_and_score(session, stage / "decodes.csv", cfg.bayes, segment=cfg.segment,
                                                 table_path=stage / "decoder_table.json", progress=progress)
         return decodes, {"decoder": "bayes", "config": asdict(cfg.bayes), "table": table}
-    from ..decoders.cnn.infer import decode_and_score
+    from .decode import decode_and_score
     from ..decoders.cnn.train import train_decoder
 
     model = cfg.model
