@@ -170,7 +170,7 @@ def test_gnc_weights_follow_the_truncated_least_squares_rule():
 
 
 def test_result_is_scored_like_ratslam(stream):
-    from brainslam_ti.evaluation.trajectory import evaluate_run
+    from brainslam_ti.evaluation.scoring import evaluate_run
 
     decodes, templates, _ = stream
     result = PoseGraph(CONFIG).run(decodes, templates=templates)
