@@ -108,10 +108,13 @@ def run_seed(seed: int, args) -> dict:
     if done.exists():
         return json.loads(done.read_text())
     print(f"seed {seed} ...", file=sys.stderr, flush=True)
-    with Session.load(session_path(args.sessions, seed, args.minutes)) as session:
+    path = session_path(args.sessions, seed, args.minutes)
+    with Session.load(path) as session:
         test = oracle_stream(session, OracleConfig(), start_s=0.8 * session.duration_s)
         whole = oracle_stream(session, OracleConfig()) if args.whole else None
         maze = session.maze
+    if maze is None:
+        raise SystemExit(f"{path}: the session has no maze skeleton; the bench compares the pose graph with and without it")
     result = {"seed": seed, "test": score_stream(test, maze)}
     if whole is not None:
         result["whole"] = score_stream(whole, maze)
