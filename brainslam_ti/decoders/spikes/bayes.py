@@ -46,13 +46,14 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 from tqdm import tqdm
 
+from ...geometry import direction_of
 from ...runtime.atomic import atomic_path
 from ..decodes import Decodes
 from ...features.compute import FeatureConfig, Labels, session_labels, tracking_labels
 from ...recording.maze import Maze, hold_last
 from ..perturb import CNN_STEP_S
 from .ratemaps import occupancy_and_counts
-from ...recording.session import Session, Units
+from ...recording.session import Session, SessionError, Units, select_units
 
 SEGMENTS = ("test", "all")
 _log = logging.getLogger(__name__)
@@ -84,7 +85,8 @@ class BayesConfig:
     the posterior mode, projected on the skeleton (0: the mode's bin centre).
     kinematics_window_s: span (s) of the causal velocity fit of the decoded positions. max_speed_mps: a decoded
     step faster than this (m/s; rats run at up to about 1.5 m/s) is a jump of the decode and left out of it.
-    qualities: unit quality labels (Units/quality) that are decoded. epochs_attr: session attribute with
+    units: which sorted units are decoded: 'auto' (the 'good' ones when any unit is labelled good, else all),
+    'all', or quality labels, comma-separated (`select_units`). epochs_attr: session attribute with
     [start, end] intervals (s) of the running epochs (a real recording's runs, `neuralynx` import): when the
     session has it, rate maps use only samples inside them and 'running' in the error table means inside them
     too (the rat's head moves on the rest pedestal between runs, off the track); None ignores it.
@@ -107,7 +109,7 @@ class BayesConfig:
     local_mean_m: float = 0.2
     kinematics_window_s: float = 1.0
     max_speed_mps: float = 1.5
-    qualities: tuple[str, ...] = ("good",)
+    units: str = "auto"
     epochs_attr: str | None = "runs_s"
     running_only: bool = False
 
@@ -291,21 +293,25 @@ def causal_kinematics(t: np.ndarray, xy: np.ndarray, along: np.ndarray, window_s
         velocity[k] = dt @ (track[start[k] : k + 1] - track[start[k] : k + 1].mean(axis=0)) / (dt @ dt)
     component = np.einsum("nk,nk->n", velocity, along)
     heading = np.where(component >= 0, 1.0, -1.0)[:, None] * along
-    direction = np.mod(np.arctan2(heading[:, 1], heading[:, 0]), 2 * np.pi)
+    direction = direction_of(heading[:, 0], heading[:, 1])
     moving = np.abs(component) >= min_speed
     return np.abs(component), np.where(np.maximum.accumulate(moving), hold_last(direction, moving), 0.0)
 
 
 # ---- session inputs -------------------------------------------------------------------------------------------
-def session_spikes(session: Session, qualities: tuple[str, ...] = ("good",)) -> Units:
-    """The session's sorted units of the given qualities (Units/), else a synthetic session's simulated spikes
-    of its hpc cells (Truth/spike_sample, spike_cell, cell_region; times from the sample clock) as units."""
+def session_spikes(session: Session, units: str = "auto") -> Units:
+    """The session's sorted units chosen by `units` (Units/, see `select_units`; the choice is logged), else a
+    synthetic session's simulated spikes of its hpc cells (Truth/spike_sample, spike_cell, cell_region; times
+    from the sample clock) as units."""
     if session.units is not None:
-        keep = np.isin(np.asarray(session.units.quality), list(qualities))
-        if not keep.any():
-            raise BayesError(f"no unit has quality {list(qualities)} (the session's qualities: "
-                             f"{sorted(set(session.units.quality))})")
-        return session.units.subset(keep)
+        try:
+            chosen, said = select_units(session.units, units)
+        except SessionError as exc:
+            raise BayesError(str(exc)) from exc
+        fallback = units.strip() == "auto" and "good" not in session.units.quality
+        (_log.warning if fallback else _log.info)("spike decoder: %s%s", said,
+                                                  " (no unit is labelled good)" if fallback else "")
+        return chosen
     truth = session.truth or {}
     if not all(k in truth for k in ("spike_sample", "spike_cell", "cell_region")):
         raise BayesError("the session has no sorted units (Units/) and no simulated spikes (Truth/spike_sample, "
@@ -396,7 +402,7 @@ def prepare(session: Session, cfg: BayesConfig = BayesConfig()) -> BayesRun:
     if session.maze is None:
         raise BayesError("the spike decoder bins positions along the maze skeleton, and the session has none "
                          "(pass --maze FILE.json)")
-    spikes = session_spikes(session, cfg.qualities)
+    spikes = session_spikes(session, cfg.units)
     t0, t1 = session_span(session)
     split = t0 + cfg.train_fraction * (t1 - t0)
     train_t = np.arange(t0, split, cfg.position_dt_s)
@@ -471,7 +477,8 @@ def scores(decodes: Decodes, min_speed: float, epochs: np.ndarray | None = None)
     """`decoder.metrics.errors` plus, over the running steps (reference speed >= min_speed, m/s, and inside the
     (N,) bool `epochs` if given): location_median_running_cm, location_mae_running_cm,
     direction_mae_running_deg, speed_mae_running_cm_s and n_running (None where no step runs)."""
-    from ..table import angle_error, errors
+    from ...geometry import angle_error
+    from ..table import errors
 
     out = errors(decodes, min_speed)
     ok = np.isfinite(decodes.ref_x) & np.isfinite(decodes.ref_direction) & (np.nan_to_num(decodes.ref_speed) >= min_speed)
