@@ -133,6 +133,10 @@ def _add_backend_arg(p: argparse.ArgumentParser) -> None:
                    help="SLAM back end: ratslam (pose cells, view cells, experience map; default) or pose-graph (gtsam: "
                    "keyframes, robust decode priors, gated closures weighed by GNC, the maze skeleton as a soft factor; "
                    "runs pose_graph and its ablations, draws pose_graph)")
+    p.add_argument("--no-skeleton", dest="skeleton", action="store_false",
+                   help="withhold the maze skeleton (the session's or --maze) from the back end and keep it for scoring "
+                   "only: the pose graph maps without it and writes maze_estimate.json, a skeleton fitted to its final "
+                   "map, scored against the true maze in metrics.json (RatSLAM never uses the skeleton)")
 
 
 def _add_noise_arg(p: argparse.ArgumentParser, default: str | None, default_help: str) -> None:
@@ -289,6 +293,7 @@ def cmd_map(args: argparse.Namespace) -> int:
         return _map_novel(args)
     cfg = MapConfig(
         backend=args.backend,
+        skeleton=args.skeleton,
         decoder=args.decoder,
         oracle=OracleConfig(noise=parse_noise(args.oracle_noise), seed=args.seed),
         segment=args.segment,
@@ -409,7 +414,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
     _output_folder(args.out)
     cfg = MapConfig(decoder=args.decoder, oracle=OracleConfig(noise=parse_noise(args.oracle_noise), seed=args.seed),
                     segment=args.segment, mode=args.mode, preset=args.preset, epochs=args.epochs,
-                    train_minutes=_training_minutes(args, args.train_minutes), model=args.model, backend=args.backend)
+                    train_minutes=_training_minutes(args, args.train_minutes), model=args.model, backend=args.backend,
+                    skeleton=args.skeleton)
     if args.model is not None and not args.model.exists():
         raise FileNotFoundError(f"model {args.model} does not exist")
     rows = run_batch(args.sessions, args.out, cfg, scheduler=args.scheduler, jobs=args.jobs, progress=not args.quiet,

@@ -1,16 +1,20 @@
 """Held-out pose-graph benchmark: the pose-graph back end (with and without the maze skeleton) beside RatSLAM,
-the RTS smoother and the Kalman filter, all given the same decodes, over seeds no tuning used.
+the RTS smoother, the Kalman filter, the grid HMM and the skeleton HMM, all given the same decodes, over seeds
+no tuning used.
 
 Seed split: every pose-graph default was chosen on sessions of seeds below 100 (1, 3 and 7); this script
 reports seeds from 1000 up. Per seed: a default (`realistic`) session of --minutes (generated if absent, into
 --sessions as seed<S>_<M>min.h5, via a temporary file and a rename), its test segment (the last 20 %) decoded
 by the oracle with the default `cnn-like` errors at the CNN's 0.125 s step (what `map --decoder oracle` and
-tools/bench_slam.py map), then every estimator on that one stream (the pose graph with the skeleton is also
-compared with the Kalman filter and RTS smoother moved to their nearest skeleton points, which get the same
-information): world-frame MAE (cm, no alignment) of the
+tools/bench_slam.py map), then every estimator on that one stream. Each pose graph is compared with the best
+baseline given the same information: without the skeleton RTS, the Kalman filter, the decodes and the grid HMM
+(smoother offline, forward filter causal; `evaluation.hmm`); with it also the skeleton HMM (map matching) and
+the Kalman filter and RTS smoother moved to their nearest skeleton points. World-frame MAE (cm, no alignment) of the
 final map (offline) and the online pose (causal). Cost: ms per 0.125-s step of each back end on the same
 stream, timed in the same run (RatSLAM full mode with its Taichi pose cells; the pose graph's online iSAM2
-pass plus its batch solution), and with --whole also over the whole session. Synthetic data, not rats.
+pass plus its batch solution), and with --whole also over the whole session. The maze estimate `map --no-skeleton`
+writes (`pipelines.map.estimate_maze` on the no-skeleton pose graph's final map) is scored against the true maze
+(`recording.maze_fit.compare_mazes`). Synthetic data, not rats.
 
     python tools/bench_posegraph.py [--seeds 5] [--first-seed 1000] [--minutes 25] [--whole]
         [--sessions /work/coord/sessions] [--out bench_posegraph]
@@ -31,7 +35,9 @@ from scipy import stats
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 from brainslam_ti.decoders.oracle import OracleConfig, oracle_stream  # noqa: E402
-from brainslam_ti.evaluation.baselines import kalman_tracks  # noqa: E402
+from brainslam_ti.evaluation.baselines import baseline_trajectories  # noqa: E402
+from brainslam_ti.pipelines.map import estimate_maze  # noqa: E402
+from brainslam_ti.recording.maze_fit import MazeFitError, compare_mazes  # noqa: E402
 from brainslam_ti.recording.session import Session  # noqa: E402
 from brainslam_ti.runtime.atomic import atomic_path  # noqa: E402
 from brainslam_ti.slam.config import PRESETS  # noqa: E402
@@ -42,12 +48,14 @@ from synth.generate import main as generate  # noqa: E402
 #: Estimators of the report: name -> (label, causal online pose reported too).
 ROWS = {"pose_graph": "pose graph + skeleton", "pg_no_skeleton": "pose graph, no skeleton",
         "ratslam": "RatSLAM (full)", "rts_smoother": "RTS smoother", "rts_on_skeleton": "RTS smoother, projected onto the skeleton",
+        "grid_hmm": "grid HMM", "skeleton_hmm": "skeleton HMM (map matching)",
         "kalman_filter": "Kalman filter", "kalman_on_skeleton": "Kalman filter, projected onto the skeleton",
         "decoded": "decoded"}
 #: The baselines each pose graph is compared with: offline for its final map, causal for its online pose, each
 #: given the same information (the decodes; and the skeleton for the pose graph that uses it).
-BASELINES = {"pose_graph": (("rts_smoother", "rts_on_skeleton"), ("kalman_filter", "kalman_on_skeleton", "decoded")),
-             "pg_no_skeleton": (("rts_smoother",), ("kalman_filter", "decoded"))}
+BASELINES = {"pose_graph": (("rts_smoother", "rts_on_skeleton", "grid_hmm", "skeleton_hmm"),
+                            ("kalman_filter", "kalman_on_skeleton", "decoded", "grid_hmm", "skeleton_hmm")),
+             "pg_no_skeleton": (("rts_smoother", "grid_hmm"), ("kalman_filter", "decoded", "grid_hmm"))}
 
 
 def interval(values) -> tuple[float, float]:
@@ -87,18 +95,24 @@ def score_stream(decodes, maze) -> dict:
     pg, pg_s = timed(lambda: PoseGraph(PoseGraphConfig()).run(decodes, maze=maze))
     plain = PoseGraph(PoseGraphConfig(skeleton=False)).run(decodes)
     rat, rat_s = timed(lambda: RatSLAM(PRESETS["full"]).run(decodes, progress=False))
-    tracks = kalman_tracks(decodes)
+    base, tracks = baseline_trajectories(decodes, np.c_[decodes.x, decodes.y], maze=maze)
     out["pose_graph"] = {"final": mae_cm(pg.slam.map_xy, ref), "online": mae_cm(pg.slam.map_xy_online, ref)}
     out["pg_no_skeleton"] = {"final": mae_cm(plain.slam.map_xy, ref), "online": mae_cm(plain.slam.map_xy_online, ref)}
     out["ratslam"] = {"final": mae_cm(rat.map_xy, ref), "online": mae_cm(rat.map_xy_online, ref)}
     out["rts_smoother"] = {"final": mae_cm(tracks.smoothed, ref)}
     out["rts_on_skeleton"] = {"final": mae_cm(maze.project(tracks.smoothed).xy, ref)}
+    for name in ("grid_hmm", "skeleton_hmm"):
+        out[name] = {"final": mae_cm(base[name], ref), "online": mae_cm(base[f"{name}_filter"], ref)}
     out["kalman_filter"] = {"online": mae_cm(tracks.filtered, ref)}
     out["kalman_on_skeleton"] = {"online": mae_cm(maze.project(tracks.filtered).xy, ref)}
     out["decoded"] = {"online": mae_cm(np.c_[decodes.x, decodes.y], ref)}
     out["ms_per_step"] = {"pose_graph": 1e3 * pg_s / n, "pose_graph_online": pg.timings["online_ms_per_step"],
                           "ratslam": 1e3 * rat_s / n}
     out["decode_rejected"] = float(np.mean(pg.decode_weight < 0.5))
+    try:
+        out["maze_estimate"] = compare_mazes(estimate_maze(plain.slam, decodes).maze, maze)
+    except MazeFitError as err:
+        out["maze_estimate"] = {"error": str(err)}
     return out
 
 
@@ -148,15 +162,33 @@ def report(part: str, runs: list[dict]) -> str:
         wins = sum(r[name]["final"] < b for r, b in zip(rows, best_off))
         o_ratio = [r[name]["online"] / b for r, b in zip(rows, best_causal)]
         o_wins = sum(r[name]["online"] < b for r, b in zip(rows, best_causal))
+        best = [min(offline, key=lambda b: r[b]["final"]) for r in rows]
         lines.append(f"\n{ROWS[name]}: final / best of {', '.join(offline)} (per seed) = {fmt(interval(ratio), 3)} (better on "
-                     f"{wins} of {len(rows)} seeds); online / best of {', '.join(causal)} = {fmt(interval(o_ratio), 3)} "
-                     f"(better on {o_wins} of {len(rows)})")
+                     f"{wins} of {len(rows)} seeds; the best baseline: {', '.join(f'{b} on {best.count(b)}' for b in offline if b in best)}); "
+                     f"online / best of {', '.join(causal)} = {fmt(interval(o_ratio), 3)} (better on {o_wins} of {len(rows)})")
     ms = {k: [r["ms_per_step"][k] for r in rows] for k in rows[0]["ms_per_step"]}
     ratio = [p / q for p, q in zip(ms["pose_graph"], ms["ratslam"])]
     lines.append(f"\ncost (ms per 0.125-s step, same stream, same run): pose graph {fmt(interval(ms['pose_graph']), 2)} "
                  f"(its online iSAM2 pass {fmt(interval(ms['pose_graph_online']), 2)}), RatSLAM {fmt(interval(ms['ratslam']), 2)}; "
                  f"pose graph / RatSLAM = {fmt(interval(ratio), 3)}")
     lines.append(f"decode priors the pose graph rejected (GNC weight < 0.5): {fmt(interval([100 * r['decode_rejected'] for r in rows]))} %")
+    lines.append("\nmaze estimate (`map --no-skeleton`'s maze_estimate.json: fit_maze on the no-skeleton pose graph's final "
+                 "map while moving) against the true maze, per seed: junctions fitted / true, dead ends fitted / true, "
+                 "corridors fitted / true, largest corridor-length error (only when the corridor counts agree), "
+                 "track-length error, p90 distance true -> fitted and fitted -> true (cm)")
+    for seed, r in zip(seeds, rows):
+        m = r["maze_estimate"]
+        if "error" in m:
+            lines.append(f"- {seed}: no fit ({m['error']})")
+            continue
+        err = "-" if m["max_corridor_length_error"] is None else f"{100 * m['max_corridor_length_error']:.1f} %"
+        lines.append(f"- {seed}: junctions {m['junctions']}/{m['true_junctions']}, dead ends {m['dead_ends']}/{m['true_dead_ends']}, "
+                     f"corridors {len(m['corridor_lengths_m'])}/{len(m['true_corridor_lengths_m'])}, corridor length {err}, "
+                     f"track length {100 * m['track_length_error']:.1f} %, p90 {m['true_to_fitted_p90_cm']:.1f} / {m['fitted_to_true_p90_cm']:.1f} cm")
+    right = sum("error" not in r["maze_estimate"] and r["maze_estimate"]["junctions"] == r["maze_estimate"]["true_junctions"]
+                and r["maze_estimate"]["max_corridor_length_error"] is not None and r["maze_estimate"]["max_corridor_length_error"] <= 0.15
+                for r in rows)
+    lines.append(f"junction count right and every corridor within 15 %: {right} of {len(rows)} seeds")
     return "\n".join(lines)
 
 

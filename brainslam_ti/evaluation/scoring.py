@@ -85,14 +85,15 @@ def score_run(results: dict, decodes: Decodes, maze: Maze | None, cfg: EvalConfi
               main: str = "full") -> tuple[dict, dict[str, np.ndarray]]:
     """Every mode and every baseline of one decode stream, scored the same ways (see `brainslam_ti.evaluation.trajectory`, `closures`, `map_graph`):
     {'baselines': {name: scores}, 'kalman': its fitted noise, 'modes': {name: scores}, 'comparison': the
-    `main` mode against the best causal and offline baselines}, and the baseline trajectories. The baselines
-    get exactly the decodes the SLAM got; the front-end baseline is the `main` run's own front end."""
+    `main` mode against the best causal and offline baselines, the skeleton HMM's among them when the `main`
+    run's config says 'skeleton_used'}, and the baseline trajectories. The baselines get exactly the decodes the
+    SLAM got; the front-end baseline is the `main` run's own front end."""
     trajectories, tracks = baseline_trajectories(decodes, results[main].front_xy, maze=maze)
     ref = np.c_[decodes.ref_x, decodes.ref_y]
     out = {"baselines": score_trajectories(decodes.t, trajectories, ref, cfg),
            "kalman": {"pos_sd_m": tracks.pos_sd_m, "vel_sd_mps": tracks.vel_sd_mps, "rejected": tracks.rejected},
            "modes": {name: evaluate_run(r, decodes, maze, cfg) for name, r in results.items()}}
-    out["comparison"] = comparison(out["baselines"], out["modes"][main])
+    out["comparison"] = comparison(out["baselines"], out["modes"][main], uses_skeleton=bool(results[main].config.get("skeleton_used")))
     return out, trajectories
 
 

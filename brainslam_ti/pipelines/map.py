@@ -24,6 +24,7 @@ from ..evaluation.config import EvalConfig
 from ..evaluation.scoring import score_run
 from ..outputs.export import write_map_exports
 from ..recording.maze import Maze
+from ..recording.maze_fit import MazeFit, MazeFitConfig, MazeFitError, compare_mazes, fit_maze
 from ..decoders.oracle import OracleConfig, oracle_stream
 from ..decoders.perturb import format_noise
 from ..outputs.render import render_map, render_report
@@ -45,6 +46,9 @@ class MapConfig:
     model: a trained model to use instead of training one; slam: overrides for every mode's RatSLAMConfig;
     backend: 'ratslam' (every mode of `MODES`) or 'pose-graph' (`slam.posegraph.POSE_GRAPH_MODES`, drawn and
     compared: its main run; `mode` is then unused); posegraph: overrides for every pose-graph run's config;
+    skeleton: give the maze skeleton (the session's or --maze) to the back end; False withholds it from the
+    back end, which must then map without it (the pose graph also writes `maze_estimate.json`), while the
+    scoring still uses it (RatSLAM never uses the skeleton);
     device: torch device of the CNN's training and decoding (`brainslam_ti.decoders.cnn.device.DEVICES`); bayes: the
     spike decoder's parameters (decoder 'bayes': rate maps from the first bayes.train_fraction, no LFP needed)."""
 
@@ -63,6 +67,7 @@ class MapConfig:
     bayes: BayesConfig = BayesConfig()
     backend: str = "ratslam"
     posegraph: dict = field(default_factory=dict)
+    skeleton: bool = True
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -186,13 +191,47 @@ def _running(pid: int) -> bool:
 
 
 def _run_backend(decodes: Decodes, maze: Maze | None, cfg: MapConfig, progress: bool) -> tuple[dict[str, SlamResult], str, str]:
-    """Every run of the configured back end by name, the run compared with the baselines and the one drawn."""
+    """Every run of the configured back end by name, the run compared with the baselines and the one drawn
+    (maze: the skeleton the back end may use, None when withheld)."""
     if cfg.backend == "pose-graph":
         from ..slam.posegraph import POSE_GRAPH_MAIN, run_modes
 
         return run_modes(decodes, maze, cfg.posegraph), POSE_GRAPH_MAIN, POSE_GRAPH_MAIN
     results = {name: RatSLAM(replace(base, **cfg.slam)).run(decodes, progress=progress) for name, base in MODES.items()}
     return results, "full", cfg.mode
+
+
+#: fit_maze's parameters for a SLAM map's positions rather than a tracker's: the map's errors are some 20 cm, not
+#: 1 cm, so a coarser occupancy (2 cm pixels, 7 cm blur, 8 cm closing), longer spurs pruned (40 cm), nearer
+#: junctions merged (15 cm) and looser polylines and refinement (5 cm). Chosen on the no-skeleton pose graph's maps
+#: of tuning seeds 1, 3 (test 20 %) and 7 (a 6-min session); the tracker defaults found 6 to 32 junctions there.
+MAP_MAZE_FIT = MazeFitConfig(pixel_m=0.02, blur_m=0.07, min_fraction=0.2, close_m=0.08, spur_m=0.4, merge_m=0.15,
+                             rdp_tolerance_m=0.05, robust_scale_m=0.05, prior_scale_m=0.05)
+
+
+def estimate_maze(result: SlamResult, decodes: Decodes, cfg: MazeFitConfig = MAP_MAZE_FIT) -> MazeFit:
+    """A maze skeleton fitted (`recording.maze_fit.fit_maze`) to the final map's positions (m) while the decoded
+    speed is at least the back end's rest speed (config 'rest_speed_mps', else every step). Raises
+    MazeFitError when the map covers too little track."""
+    moving = decodes.speed >= result.config.get("rest_speed_mps", 0.0)
+    return fit_maze(result.map_xy[moving], cfg, name="maze_estimate")
+
+
+def write_maze_estimate(path: Path, result: SlamResult, decodes: Decodes, true_maze: Maze | None) -> dict:
+    """`estimate_maze` written to `path` in the maze JSON format with the fit's summary; returns that summary
+    plus, with the true maze, 'vs_true': `compare_mazes` against it (junction and dead-end counts, corridor
+    lengths and their largest relative error, distances between the skeletons; the map is in the world frame,
+    so no alignment). A map that covers too little track gives {'error': why} and no file."""
+    try:
+        fit = estimate_maze(result, decodes)
+    except MazeFitError as err:
+        logging.getLogger(__name__).warning("no maze estimate: %s", err)
+        return {"error": str(err)}
+    summary = fit.report()
+    path.write_text(json.dumps({**fit.maze.to_dict(), "fit": summary}, indent=1) + "\n")
+    if true_maze is not None:
+        summary["vs_true"] = compare_mazes(fit.maze, true_maze)
+    return summary
 
 
 def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapConfig(), fs: float | None = None,
@@ -212,11 +251,14 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
             decodes, source = get_decodes(session_path, session, cfg, out_dir, stage, progress)
             maze = session.maze
         decode_s = time.perf_counter() - t0
-        results, main, drawn = _run_backend(decodes, maze, cfg, progress)
+        results, main, drawn = _run_backend(decodes, maze if cfg.skeleton else None, cfg, progress)
         metrics: dict = {"session": str(session_path), "source": source, "segment": cfg.segment,
                          "steps": len(decodes), "duration_s": float(decodes.t[-1] - decodes.t[0]),
-                         "decode_s": decode_s, "backend": cfg.backend, "drawn_mode": drawn, "evaluation": asdict(cfg.evaluation)}
+                         "decode_s": decode_s, "backend": cfg.backend, "drawn_mode": drawn,
+                         "skeleton_to_backend": bool(cfg.skeleton and maze is not None), "evaluation": asdict(cfg.evaluation)}
         result = results[drawn]
+        if cfg.backend == "pose-graph" and not metrics["skeleton_to_backend"]:
+            metrics["maze_estimate"] = write_maze_estimate(stage / "maze_estimate.json", result, decodes, maze)
         node_xy = result.node_xy
         links = (result.link_source, result.link_target)
         aligned = None
