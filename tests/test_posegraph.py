@@ -9,6 +9,7 @@ gtsam = pytest.importorskip("gtsam")
 
 from brainslam_ti.decoders.decodes import Decodes  # noqa: E402
 from brainslam_ti.evaluation.baselines import kalman_tracks  # noqa: E402
+from brainslam_ti.geometry import align  # noqa: E402
 from brainslam_ti.recording.maze import Maze  # noqa: E402
 from brainslam_ti.slam.posegraph import (  # noqa: E402
     PoseGraph, PoseGraphConfig, SkeletonDistance, gnc_weights, skeleton_factor, skeleton_sd,
@@ -215,3 +216,33 @@ def test_decoded_positions_propose_closures_only_when_asked(stream):
     assert PoseGraph(CONFIG).run(decodes).closures.proposed == 0
     cfg = PoseGraphConfig(**{**CONFIG.to_dict(), "closures_from_decodes": True})
     assert PoseGraph(cfg).run(decodes).closures.proposed > 0
+
+
+def test_without_decode_priors_the_graph_is_odometry_and_template_closures(stream):
+    """decode_priors off (the novel-maze path: no decoded positions): without closures the map is the dead
+    reckoning of the odometry from the first position; with place-code closures (right ones) its error after a
+    rigid fit is well under that of the dead reckoning (6.1 -> 2.6 cm when written)."""
+    decodes, _, _ = stream
+    ref = np.c_[decodes.ref_x, decodes.ref_y]
+    # odometry whose direction drifts by 0.1 deg/s, and x, y that are no measurement (the truth shifted 5 m)
+    drifting = Decodes(t=decodes.t, x=decodes.ref_x + 5.0, y=decodes.ref_y, speed=decodes.speed,
+                       direction=decodes.direction + np.radians(0.1) * decodes.t, ref_x=decodes.ref_x, ref_y=decodes.ref_y,
+                       ref_speed=decodes.ref_speed, ref_direction=decodes.ref_direction)
+    cfg = PoseGraphConfig(**{**CONFIG.to_dict(), "decode_priors": False, "vector_match_cos": 0.97})
+    alone = PoseGraph(cfg).run(drifting)
+    dt = np.diff(drifting.t, prepend=drifting.t[0])
+    step = np.where(drifting.speed >= cfg.rest_speed_mps, drifting.speed, 0.0) * dt
+    dead = np.c_[drifting.x[0], drifting.y[0]] + np.cumsum(step[:, None] * np.c_[np.cos(drifting.direction), np.sin(drifting.direction)], axis=0)
+    np.testing.assert_allclose(alone.slam.map_xy, dead, atol=1e-3)
+    assert np.all(np.isnan(alone.decode_weight))
+    rng = np.random.default_rng(5)
+    centres = Maze.default().point_at(rng.integers(0, 7, 60), rng.uniform(0, 0.6, 60))
+    code = np.exp(-np.sum((ref[:, None] - centres[None]) ** 2, axis=2) / (2 * 0.1**2)) + rng.normal(0, 0.02, (len(ref), 60))
+    closed = PoseGraph(cfg).run(drifting, vectors=code)
+    assert closed.closures.kept.sum() >= 10
+    assert np.median(closure_truth_error(closed, drifting)[closed.closures.kept]) < 0.05
+
+    def rigid_error(xy):  # the map has no world frame: error after its best rigid fit to the truth (m)
+        return np.mean(np.linalg.norm(align(xy, ref, with_scale=False).apply(xy) - ref, axis=1))
+
+    assert rigid_error(closed.slam.map_xy) < 0.6 * rigid_error(alone.slam.map_xy)

@@ -74,6 +74,9 @@ class PoseGraphConfig:
     decode_sd_m: s.d. per axis of one decoded position (m), outliers aside.
     decode_correlation_s: correlation time (s) of the decode errors (see the module doc).
     decode_cauchy_k: width of the online decode priors' Cauchy kernel, in decode_sd_m.
+    decode_priors: the decoded positions are measurements. False where they are not (the novel-maze path, whose
+        x, y are dead reckoning): the graph is odometry and closures, its frame fixed by a prior on node 0 at
+        its first position (s.d. decode_sd_m), and every decode weight is nan.
     closures: propose loop closures at all.
     closures_from_decodes: without templates, let the decoded positions be the templates. Off by default:
         such closures add nothing the decodes lack, and a jumped stretch of decodes that lands on a known place
@@ -107,6 +110,7 @@ class PoseGraphConfig:
     decode_sd_m: float = 0.11
     decode_correlation_s: float = 1.0
     decode_cauchy_k: float = 3.0
+    decode_priors: bool = True
     closures: bool = True
     closures_from_decodes: bool = False
     closure_radius_m: float = 0.058
@@ -187,7 +191,8 @@ class PoseGraphResult:
     """A pose-graph run: slam, the run as a `SlamResult` (keyframes as experiences, odometry and kept
     closures as links) so it is scored and exported like RatSLAM's; keyframes; closures; node_xy (K, 2) m the
     batch solution and node_online (K, 2) m each node's iSAM2 estimate right after it was added;
-    decode_weight (K,): the batch weight of each keyframe's decode prior (near 0: a decode the graph rejected)."""
+    decode_weight (K,): the batch weight of each keyframe's decode prior (near 0: a decode the graph rejected; nan:
+    no decode prior, `decode_priors` off)."""
 
     slam: SlamResult
     keyframes: Keyframes
@@ -291,7 +296,7 @@ def _cauchy(k: float, sd: float):
 class _Stream:
     """What the factors are built from (K keyframes): decode means z (K, 2) m and their s.d. (K,) m, odometry
     deltas into each keyframe (K, 2) m (row 0 zero) and their s.d. (K,) m, the gained cumulative odometry
-    (N, 2) m and the decoded positions (N, 2) m."""
+    (N, 2) m, the decoded positions (N, 2) m and the keyframes (indices) that get a decode prior."""
 
     decodes: Decodes
     kf: Keyframes
@@ -301,6 +306,7 @@ class _Stream:
     z_sd: np.ndarray
     delta: np.ndarray
     delta_sd: np.ndarray
+    prior_keys: np.ndarray
 
 
 def _stream(decodes: Decodes, cfg: PoseGraphConfig) -> _Stream:
@@ -315,15 +321,23 @@ def _stream(decodes: Decodes, cfg: PoseGraphConfig) -> _Stream:
     gap = np.diff(t[kf.anchor], prepend=t[kf.anchor[0]])
     delta_sd = np.sqrt(cfg.odometry_var_m2ps * gap + cfg.odometry_floor_m**2)
     delta = np.diff(odo[kf.anchor], axis=0, prepend=odo[kf.anchor[:1]])
-    return _Stream(decodes, kf, odo, xy, keyframe_means(xy, odo, kf), z_sd, delta, delta_sd)
+    priors = np.arange(len(kf)) if cfg.decode_priors else np.empty(0, dtype=np.int64)
+    return _Stream(decodes, kf, odo, xy, keyframe_means(xy, odo, kf), z_sd, delta, delta_sd, priors)
 
 
-def _odometry_graph(s: _Stream) -> gtsam.NonlinearFactorGraph:
-    """The odometry factors between consecutive keyframes."""
+def _odometry_graph(s: _Stream, cfg: PoseGraphConfig) -> gtsam.NonlinearFactorGraph:
+    """The odometry factors between consecutive keyframes, and without decode priors the anchor of node 0."""
     graph = gtsam.NonlinearFactorGraph()
+    if not cfg.decode_priors:
+        graph.add(_anchor(s, cfg))
     for k in range(1, len(s.kf)):
         graph.add(gtsam.BetweenFactorPoint2(X(k - 1), X(k), s.delta[k], _isotropic(s.delta_sd[k])))
     return graph
+
+
+def _anchor(s: _Stream, cfg: PoseGraphConfig) -> gtsam.PriorFactorPoint2:
+    """Without decode priors, the one prior that fixes the map's frame: node 0 at its first position, s.d. decode_sd_m."""
+    return gtsam.PriorFactorPoint2(X(0), s.z[0], _isotropic(cfg.decode_sd_m))
 
 
 def _points(values: gtsam.Values, n: int) -> np.ndarray:
@@ -405,7 +419,10 @@ def _online(s: _Stream, cfg: PoseGraphConfig, matcher: _TemplateMatcher | None) 
     gated, proposed = [], 0
     for k in range(n_kf):
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        graph.add(gtsam.PriorFactorPoint2(X(k), s.z[k], _cauchy(cfg.decode_cauchy_k * cfg.decode_sd_m, s.z_sd[k])))
+        if cfg.decode_priors:
+            graph.add(gtsam.PriorFactorPoint2(X(k), s.z[k], _cauchy(cfg.decode_cauchy_k * cfg.decode_sd_m, s.z_sd[k])))
+        elif k == 0:
+            graph.add(_anchor(s, cfg))
         if k:
             graph.add(gtsam.BetweenFactorPoint2(X(k - 1), X(k), s.delta[k], _isotropic(s.delta_sd[k])))
         values.insert(X(k), s.z[k] if k == 0 else node_online[k - 1] + s.delta[k])
@@ -451,23 +468,25 @@ def _batch(s: _Stream, cfg: PoseGraphConfig, skeleton: SkeletonDistance | None, 
     """The batch solution from the online estimate: node positions (K, 2) m, the decode priors' weights (K,),
     the closures' weights (C,) and the GNC rounds run (0 without GNC)."""
     n_kf = len(s.kf)
-    fixed = _odometry_graph(s)
+    fixed = _odometry_graph(s, cfg)
     sk_sd = skeleton_sd(cfg)
     a = np.array([g[0] for g in gated], dtype=np.int64)
     b = np.array([g[1] for g in gated], dtype=np.int64)
     offset = np.array([g[2] for g in gated], dtype=np.float64).reshape(-1, 2)
     dec_scale, clo_scale = cfg.decode_sd_m, cfg.closure_sd_m
 
+    dec = s.prior_keys
+
     def solve(values: gtsam.Values, w_dec: np.ndarray | None, w_clo: np.ndarray | None, with_skeleton: bool = False) -> gtsam.Values:
         graph = gtsam.NonlinearFactorGraph(fixed)
         if skeleton is not None and with_skeleton:
             for factor in skeleton.factors([X(k) for k in range(n_kf)], _points(values, n_kf), sk_sd):
                 graph.add(factor)
-        for k in range(n_kf):
+        for i, k in enumerate(dec):
             if w_dec is None:
                 graph.add(gtsam.PriorFactorPoint2(X(k), s.z[k], _cauchy(cfg.decode_cauchy_k * dec_scale, s.z_sd[k])))
-            elif w_dec[k] > 0:
-                graph.add(gtsam.PriorFactorPoint2(X(k), s.z[k], _isotropic(s.z_sd[k] / np.sqrt(w_dec[k]))))
+            elif w_dec[i] > 0:
+                graph.add(gtsam.PriorFactorPoint2(X(k), s.z[k], _isotropic(s.z_sd[k] / np.sqrt(w_dec[i]))))
         for c in range(len(a)):
             if w_clo is None:
                 graph.add(gtsam.BetweenFactorPoint2(X(b[c]), X(a[c]), offset[c], _cauchy(cfg.closure_cauchy_k * clo_scale, clo_scale)))
@@ -476,7 +495,7 @@ def _batch(s: _Stream, cfg: PoseGraphConfig, skeleton: SkeletonDistance | None, 
         return gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
 
     def residuals(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r_dec = np.sum((xy - s.z) ** 2, axis=1) / dec_scale**2
+        r_dec = np.sum((xy[dec] - s.z[dec]) ** 2, axis=1) / dec_scale**2
         r_clo = np.sum((xy[a] - xy[b] - offset) ** 2, axis=1) / clo_scale**2
         return r_dec, r_clo
 
@@ -486,28 +505,35 @@ def _batch(s: _Stream, cfg: PoseGraphConfig, skeleton: SkeletonDistance | None, 
             values = solve(values, None, None, True)
         xy = _points(values, n_kf)
         r_dec, r_clo = residuals(xy)
-        return xy, 1.0 / (1.0 + r_dec / cfg.decode_cauchy_k**2), 1.0 / (1.0 + r_clo / cfg.closure_cauchy_k**2), 0
-    values, w, rounds = _gnc(solve, residuals, initial, n_kf, len(a), cfg)
-    for _ in range(cfg.skeleton_rounds if skeleton is not None else 0):
-        values = solve(values, w[:n_kf], w[n_kf:], True)
-    return _points(values, n_kf), w[:n_kf], w[n_kf:], rounds
+        w_dec, w_clo, rounds = 1.0 / (1.0 + r_dec / cfg.decode_cauchy_k**2), 1.0 / (1.0 + r_clo / cfg.closure_cauchy_k**2), 0
+    else:
+        values, w, rounds = _gnc(solve, residuals, initial, n_kf, len(dec), len(a), cfg)
+        w_dec, w_clo = w[:len(dec)], w[len(dec):]
+        for _ in range(cfg.skeleton_rounds if skeleton is not None else 0):
+            values = solve(values, w_dec, w_clo, True)
+        xy = _points(values, n_kf)
+    decode_w = np.full(n_kf, np.nan)
+    decode_w[dec] = w_dec
+    return xy, decode_w, w_clo, rounds
 
 
-def _gnc(solve, residuals, initial: gtsam.Values, n_kf: int, n_closures: int, cfg: PoseGraphConfig) -> tuple[gtsam.Values, np.ndarray, int]:
-    """GNC over the decode priors and closures: solve(values, w_dec, w_clo) is one weighted LM solution,
-    residuals(xy) the squared residuals in s.d.s. Returns the solution, the weights (K + C,) and the rounds."""
-    values = solve(initial, np.ones(n_kf), np.ones(n_closures))
+def _gnc(solve, residuals, initial: gtsam.Values, n_kf: int, n_dec: int, n_closures: int, cfg: PoseGraphConfig
+         ) -> tuple[gtsam.Values, np.ndarray, int]:
+    """GNC over the n_dec decode priors and the closures of a graph of n_kf nodes: solve(values, w_dec, w_clo)
+    is one weighted LM solution, residuals(xy) the squared residuals in s.d.s. Returns the solution, the weights
+    (n_dec + C,) and the rounds."""
+    values = solve(initial, np.ones(n_dec), np.ones(n_closures))
     r2 = np.concatenate(residuals(_points(values, n_kf)))
     chi2 = cfg.gnc_chi2
-    top = float(r2.max())
-    if top <= chi2:
+    top = float(r2.max()) if len(r2) else 0.0
+    if len(r2) == 0 or top <= chi2:
         return values, np.ones(len(r2)), 0
     mu = chi2 / max(2.0 * top - chi2, 1e-12) if cfg.gnc_loss == "tls" else max(2.0 * top / chi2, 1.0)
     w = np.ones(len(r2))
     rounds = 0
     for rounds in range(1, cfg.gnc_rounds + 1):
         w_new = gnc_weights(r2, mu, chi2, cfg.gnc_loss)
-        values = solve(values, w_new[:n_kf], w_new[n_kf:])
+        values = solve(values, w_new[:n_dec], w_new[n_dec:])
         r2 = np.concatenate(residuals(_points(values, n_kf)))
         settled = np.max(np.abs(w_new - w)) < 1e-4 and (cfg.gnc_loss == "gm" and mu <= 1.0 or cfg.gnc_loss == "tls"
                                                         and np.all((w_new < 1e-6) | (w_new > 1 - 1e-6)))
