@@ -288,8 +288,6 @@ def cmd_map(args: argparse.Namespace) -> int:
 
     _output_folder(args.out)
     if args.view_cells == "lfp":
-        if args.backend != "ratslam":
-            raise ValueError("--view-cells lfp runs the RatSLAM back end only; leave out --backend or pass --backend ratslam")
         return _map_novel(args)
     cfg = MapConfig(
         backend=args.backend,
@@ -359,7 +357,7 @@ def _map_novel(args: argparse.Namespace) -> int:
     if args.model is None or not args.model.exists():
         raise FileNotFoundError("--view-cells lfp needs --model, a decoder trained on another session (its odometry)")
     cfg = NovelConfig(familiarity=FamiliarityConfig(embedding=args.embedding, sequence_length=args.sequence_length),
-                      match=VectorMatch(threshold=args.similarity))
+                      match=VectorMatch(threshold=args.similarity), backend=args.backend)
     metrics = run_novel_map(args.session, args.model, args.out, cfg, progress=not args.quiet, odometry_path=args.odometry)
     print(format_novel(metrics))
     print(f"map written to {args.out / 'map.png'} (metrics: {args.out / 'metrics.json'})")

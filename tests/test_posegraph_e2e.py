@@ -55,13 +55,6 @@ def test_pose_graph_map_writes_every_output_and_beats_the_smoothers(pose_graph_r
     assert cv2.imread(str(out / "map.png")) is not None and cv2.imread(str(out / "report.png")) is not None
 
 
-def test_lfp_view_cells_refuse_the_pose_graph(pose_graph_run, tmp_path, capsys):
-    session = pose_graph_run.parent / "six.h5"
-    assert cli(["map", str(session), "--out", str(tmp_path / "o"), "--view-cells", "lfp", "--backend", "pose-graph",
-                "--quiet"]) == 2
-    assert "--view-cells lfp runs the RatSLAM back end only" in capsys.readouterr().err
-
-
 def test_batch_runs_the_pose_graph(tmp_path):
     from lap_session import lap_session
 

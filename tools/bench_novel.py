@@ -3,11 +3,12 @@
 Per seed s: session A = seed s, cells seed s, environment 0, the default figure-8 (with tracking); session B =
 seed s, cells seed s, environment 1, a plus maze; both `--minutes` long. The CNN trains on A for exactly
 `--epochs` epochs (the cpu preset's 500-step epochs) and the cortical odometry model is fitted on A
-(`odometry.train_odometry`); B is mapped from its LFP alone (`novel.map_novel`) with
-each `--embedding`. Times: generation, training (CNN and odometry model) and mapping per seed (2-core machine); a model already
+(`odometry.train_odometry`); B is mapped from its LFP alone (`novel.novel_inputs`, then `novel.map_inputs` per
+back end) with each `--embedding` and each `--backend` (RatSLAM; the pose graph: odometry-only graph, template
+closures gated and weighed by GNC, closure precision and recall of the closures it keeps). Times: generation, training (CNN and odometry model) and mapping per seed (2-core machine); a model already
 trained to the asked epochs is reused (training resumes from its last epoch).
 
-    python tools/bench_novel.py --seeds 1000 1001 1002 --out runs/bench_novel
+    python tools/bench_novel.py --seeds 1000 1001 1002 [--backend ratslam pose-graph] --out runs/bench_novel
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from scipy import stats
 from brainslam_ti.decoders.cnn.train import train_decoder
 from brainslam_ti.decoders.familiarity import FamiliarityConfig
 from brainslam_ti.pipelines.map import strict_json
-from brainslam_ti.pipelines.novel import NovelConfig, map_novel
+from brainslam_ti.pipelines.novel import NovelConfig, map_inputs, novel_inputs
 from brainslam_ti.decoders.odometry import train_odometry
 from synth.generate import main as generate
 
@@ -68,9 +69,15 @@ def interval(values: list[float]) -> tuple[float, float]:
     return float(v.mean()), float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
 
 
+def run_label(embedding: str, backend: str) -> str:
+    """The name of one embedding and back end's run in the results."""
+    return embedding if backend == "ratslam" else f"{embedding}, {backend}"
+
+
 def run_seed(seed: int, out: Path, minutes: float, epochs: int, embeddings: list[str], base: NovelConfig,
-             realism: float | None = None) -> dict:
-    """Generate A and B of one seed, train on A, map B with each embedding; metrics by embedding plus times."""
+             realism: float | None = None, backends: tuple[str, ...] = ("ratslam",)) -> dict:
+    """Generate A and B of one seed, train on A, map B with each embedding and back end; metrics by `run_label`
+    plus times."""
     out.mkdir(parents=True, exist_ok=True)
     maze = out / "plus.json"
     maze.write_text(json.dumps(PLUS))
@@ -89,7 +96,9 @@ def run_seed(seed: int, out: Path, minutes: float, epochs: int, embeddings: list
     runs = {}
     for name in embeddings:
         cfg = replace(base, familiarity=replace(base.familiarity, embedding=name))
-        runs[name], _, _ = map_novel(b, model, cfg, progress=False, odometry_path=out / f"A{seed}.odometry.npz")
+        inputs = novel_inputs(b, model, cfg, progress=False, odometry_path=out / f"A{seed}.odometry.npz")
+        for backend in backends:
+            runs[run_label(name, backend)], _ = map_inputs(inputs, replace(cfg, backend=backend), progress=False)
     # the CNN's training time as its checkpoint records it (a reused checkpoint costs nothing here)
     return {"runs": runs, "generate_s": t1 - t0, "train_s": float(ckpt["elapsed_s"]) + (t3 - t2)}
 
@@ -100,6 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--minutes", type=float, default=25.0, help="length of A and B (default %(default)s)")
     p.add_argument("--epochs", type=int, default=8, help="training epochs of 500 steps on A (default %(default)s: 4000 steps)")
     p.add_argument("--embedding", nargs="+", default=["cnn"], choices=("tc", "cnn", "bandpower"))
+    p.add_argument("--backend", nargs="+", default=["ratslam"], choices=("ratslam", "pose-graph"),
+                   help="SLAM back ends mapping the same inputs (default ratslam)")
     p.add_argument("--realism", type=float, default=None,
                    help="the generator's realism factor (default: the default difficulty's, realistic; 0: stationary)")
     p.add_argument("--out", type=Path, default=Path("runs/bench_novel"), help="sessions and models per seed (reused when there)")
@@ -111,12 +122,12 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     for seed in args.seeds:
         results[seed] = run_seed(seed, args.out / f"seed{seed}", args.minutes, args.epochs, args.embedding, NovelConfig(),
-                                 args.realism)
+                                 args.realism, tuple(args.backend))
         (args.out / "results.json").write_text(json.dumps(strict_json({str(k): v for k, v in results.items()}), indent=1))
         print(f"seed {seed}: generate {results[seed]['generate_s']:.0f} s, train {results[seed]['train_s']:.0f} s, "
               + ", ".join(f"{n} map {r['total_s']:.0f} s" for n, r in results[seed]["runs"].items()), flush=True)
     print(f"\nseeds {args.seeds}, {args.minutes:g}-min sessions, {args.epochs * 500} training steps on A; mean +- 95 % interval")
-    for name in args.embedding:
+    for name in [run_label(e, b) for e in args.embedding for b in args.backend]:
         print(f"\nembedding {name}")
         for label, path in ROWS.items():
             m, h = interval([_get(results[s]["runs"][name], path) for s in args.seeds])

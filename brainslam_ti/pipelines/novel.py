@@ -6,7 +6,9 @@ time-shifted control); what transfers is odometry: the decoded speed (speed cell
 change of the decoded travel direction (direction cells keep their relative tuning, with one offset per
 environment). The view cells match LFP familiarity templates (`familiarity`) by cosine similarity
 (`VectorViewCells`); the rest of RatSLAM is unchanged, without position priors and without closure offsets
-(there are no positions to measure them on).
+(there are no positions to measure them on). With the pose-graph back end (`backend`), the same templates propose
+closures at zero offset between keyframes of an odometry-only graph (no decode priors), gated against its iSAM2
+estimate and weighed by GNC (`slam.posegraph`).
 
 Inputs used from B: Data/LFP (and its sample rate, channel names). Never read by the mapping: Tracking/,
 Data/Pos, Data/Speed, Data/Direction*; Truth/ and the maze are read for scoring only.
@@ -44,6 +46,8 @@ NOVEL_SLAM = RatSLAMConfig(position_prior=0.0, decode_offsets=False, position_fu
 USED = ["Data/LFP", "the model trained on session A"]
 WITHHELD = ["Tracking/", "Data/Pos", "Data/Speed", "Data/Direction", "Data/DirectionDelta", "Data/Theta"]
 SCORING_ONLY = ["Truth/", "maze"]
+#: The pose graph for a novel maze: no decode priors (the stream's x, y are dead reckoning, not measurements).
+NOVEL_POSE_GRAPH = {"decode_priors": False}
 #: The least time (s) between two windows that count as a true revisit of a place in the aliasing stress.
 REVISIT_GAP_S = 10.0
 
@@ -58,7 +62,8 @@ class NovelConfig:
     the mean travel direction between the turn_window_s (s) before and after it; alias_mix, alias_seed: the
     template-aliasing stress (`familiarity.alias_places`: a mix in [0, 0.5]; 0 measures the pairing without
     changing anything; default None, off: it reads B's true positions, so it is for the stress bench only) and
-    the seed of its draws."""
+    the seed of its draws; backend: 'ratslam' or 'pose-graph' (`pipelines.map.BACKENDS`); posegraph: the pose
+    graph's overrides of NOVEL_POSE_GRAPH (its match threshold and recency are `match`'s)."""
 
     familiarity: FamiliarityConfig = FamiliarityConfig()
     match: VectorMatch = VectorMatch(threshold=0.6)
@@ -69,6 +74,12 @@ class NovelConfig:
     evaluation: EvalConfig = field(default_factory=EvalConfig)
     alias_mix: float | None = None
     alias_seed: int = 0
+    backend: str = "ratslam"
+    posegraph: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("ratslam", "pose-graph"):
+            raise ValueError(f"NovelConfig.backend must be 'ratslam' or 'pose-graph', got {self.backend!r}")
 
 
 def odometry_decodes(features: Features, pred: dict[str, np.ndarray]) -> Decodes:
@@ -198,8 +209,21 @@ def aliased(inputs: NovelInputs, mix: float, seed: int) -> tuple[np.ndarray, np.
     return vectors, paired, revisit, stats
 
 
+def _run_backend(decodes: Decodes, templates: np.ndarray, cfg: NovelConfig, progress: bool) -> dict[str, SlamResult]:
+    """The 'lfp' run (view cells on the templates (N, D)) and the 'odometry_only' run of cfg.backend."""
+    if cfg.backend == "pose-graph":
+        from ..slam.posegraph import PoseGraph, PoseGraphConfig
+
+        pg = PoseGraphConfig(**{**PoseGraphConfig().to_dict(), **NOVEL_POSE_GRAPH, "vector_match_cos": cfg.match.threshold,
+                                "closure_min_gap_s": cfg.match.min_age_s, **cfg.posegraph})
+        return {"lfp": PoseGraph(pg).run(decodes, vectors=templates).slam,
+                "odometry_only": PoseGraph(replace(pg, closures=False)).run(decodes).slam}
+    return {"lfp": RatSLAM(cfg.slam).run(decodes, progress=progress, templates=templates, vector_match=cfg.match),
+            "odometry_only": RatSLAM(replace(cfg.slam, loop_closure=False)).run(decodes, progress=progress)}
+
+
 def map_inputs(inputs: NovelInputs, cfg: NovelConfig = NovelConfig(), progress: bool = True) -> tuple[dict, dict[str, SlamResult]]:
-    """Run RatSLAM with LFP view cells ('lfp') and without loop closure ('odometry_only') on the inputs, and
+    """Run the back end (cfg.backend) with LFP view cells ('lfp') and without loop closure ('odometry_only') on the inputs, and
     score both with the baselines. The topology is counted on the map after its similarity fit to the truth, so
     the 10 cm merge is 10 cm of maze. With cfg.alias_mix set the view cells see aliased templates (`aliased`)."""
     if cfg.familiarity.embedding != inputs.info["embedding"]:
@@ -211,9 +235,8 @@ def map_inputs(inputs: NovelInputs, cfg: NovelConfig = NovelConfig(), progress: 
                                       else aliased(inputs, cfg.alias_mix, cfg.alias_seed))
     moving_speed = np.where(decodes.speed >= cfg.slam.still_speed_mps, decodes.speed, 0.0)
     templates = sequence_templates(vectors, travelled(decodes.t, moving_speed), fam.sequence_length, fam.sequence_spacing_m)
-    results = {"lfp": RatSLAM(cfg.slam).run(decodes, progress=progress, templates=templates, vector_match=cfg.match),
-               "odometry_only": RatSLAM(replace(cfg.slam, loop_closure=False)).run(decodes, progress=progress)}
-    metrics: dict = {**inputs.info, "view_cells": "lfp",
+    results = _run_backend(decodes, templates, cfg, progress)
+    metrics: dict = {**inputs.info, "view_cells": "lfp", "backend": cfg.backend,
                      "inputs": {"used": USED, "withheld": WITHHELD, "scoring_only": SCORING_ONLY},
                      "steps": len(decodes), "duration_s": float(decodes.t[-1] - decodes.t[0]), "config": asdict(cfg)}
     if alias is not None:
