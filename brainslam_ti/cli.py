@@ -137,6 +137,10 @@ def _add_backend_arg(p: argparse.ArgumentParser) -> None:
                    help="withhold the maze skeleton (the session's or --maze) from the back end and keep it for scoring "
                    "only: the pose graph maps without it and writes maze_estimate.json, a skeleton fitted to its final "
                    "map, scored against the true maze in metrics.json (RatSLAM never uses the skeleton)")
+    p.add_argument("--pg-statistics", choices=("fixed", "validation"), default="fixed",
+                   help="pose graph: its decode s.d. and odometry variance fixed (defaults tuned on the cnn-like oracle "
+                   "stream; default) or measured on the oracle's stream over the training split (--decoder oracle, "
+                   "--segment test)")
 
 
 def _add_noise_arg(p: argparse.ArgumentParser, default: str | None, default_help: str) -> None:
@@ -292,6 +296,7 @@ def cmd_map(args: argparse.Namespace) -> int:
     cfg = MapConfig(
         backend=args.backend,
         skeleton=args.skeleton,
+        pg_statistics=args.pg_statistics,
         decoder=args.decoder,
         oracle=OracleConfig(noise=parse_noise(args.oracle_noise), seed=args.seed),
         segment=args.segment,
@@ -413,7 +418,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     cfg = MapConfig(decoder=args.decoder, oracle=OracleConfig(noise=parse_noise(args.oracle_noise), seed=args.seed),
                     segment=args.segment, mode=args.mode, preset=args.preset, epochs=args.epochs,
                     train_minutes=_training_minutes(args, args.train_minutes), model=args.model, backend=args.backend,
-                    skeleton=args.skeleton)
+                    skeleton=args.skeleton, pg_statistics=args.pg_statistics)
     if args.model is not None and not args.model.exists():
         raise FileNotFoundError(f"model {args.model} does not exist")
     rows = run_batch(args.sessions, args.out, cfg, scheduler=args.scheduler, jobs=args.jobs, progress=not args.quiet,

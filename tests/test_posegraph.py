@@ -246,3 +246,27 @@ def test_without_decode_priors_the_graph_is_odometry_and_template_closures(strea
         return np.mean(np.linalg.norm(align(xy, ref, with_scale=False).apply(xy) - ref, axis=1))
 
     assert rigid_error(closed.slam.map_xy) < 0.6 * rigid_error(alone.slam.map_xy)
+
+
+def test_decode_statistics_recover_the_stream_they_are_measured_on():
+    """decode_statistics on a stream of known errors: white decode errors of 5 cm per axis with 5 % of steps
+    jumped 1 m away (the jumps must not count) and white speed noise of 5 cm/s along a known direction, whose
+    error summed over 1 s has a per-axis variance per second of speed_sd^2 dt / 2 (half along each axis on average)."""
+    from brainslam_ti.slam.posegraph import decode_statistics
+
+    t, _, direction, speed = figure8_walk(8, speed=0.3, rate_hz=1 / STEP_S)
+    # the true path is the true odometry's integral (the walk's corners are not), so only the speed noise errs
+    xy = np.cumsum((speed * STEP_S)[:, None] * np.c_[np.cos(direction), np.sin(direction)], axis=0)
+    rng = np.random.default_rng(3)
+    n = len(t)
+    err = rng.normal(0, 0.05, (n, 2))
+    jumped = rng.random(n) < 0.05
+    err[jumped] += 1.0
+    decodes = Decodes(t=t, x=xy[:, 0] + err[:, 0], y=xy[:, 1] + err[:, 1], speed=speed + rng.normal(0, 0.05, n),
+                      direction=direction, ref_x=xy[:, 0], ref_y=xy[:, 1], ref_speed=speed, ref_direction=direction)
+    stats = decode_statistics(decodes)
+    assert stats["decode_sd_m"] == pytest.approx(0.05, rel=0.1)
+    assert stats["odometry_var_m2ps"] == pytest.approx(0.05**2 * STEP_S / 2, rel=0.15)
+    assert stats["correlation_s"] < 2 * STEP_S  # white errors
+    with pytest.raises(ValueError, match="reference"):
+        decode_statistics(Decodes(t=t, x=xy[:, 0], y=xy[:, 1], speed=speed, direction=direction))

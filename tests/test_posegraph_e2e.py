@@ -126,3 +126,25 @@ def test_map_without_a_maze_estimates_one(tmp_path):
     vs = compare_mazes(Maze.from_json(out / "maze_estimate.json"), Maze.default())
     assert vs["junctions"] == 2 and vs["dead_ends"] == 0 and metrics["maze_estimate"]["junctions"] == 2
     assert vs["max_corridor_length_error"] is not None and vs["max_corridor_length_error"] < 0.05
+
+
+def test_pose_graph_statistics_from_the_training_split(pose_graph_run, tmp_path):
+    """--pg-statistics validation: the decode s.d. and odometry variance the pose graph uses are measured on
+    the oracle's stream over the training split, not the fixed defaults; other decoders are refused."""
+    from brainslam_ti.decoders.oracle import OracleConfig, oracle_stream
+    from brainslam_ti.pipelines.map import MapConfig
+    from brainslam_ti.recording.session import Session
+    from brainslam_ti.slam.posegraph import decode_statistics
+
+    session = pose_graph_run.parent / "six.h5"
+    out = tmp_path / "validation"
+    assert cli(["map", str(session), "--out", str(out), "--decoder", "oracle", "--backend", "pose-graph",
+                "--pg-statistics", "validation", "--quiet"]) == 0
+    stats = json.loads((out / "metrics.json").read_text())["posegraph_statistics"]
+    with Session.load(session) as s:
+        expected = decode_statistics(oracle_stream(s, OracleConfig(), stop_s=0.8 * s.duration_s))
+    assert stats["used"] == ["decode_sd_m", "odometry_var_m2ps"]
+    for key in ("decode_sd_m", "odometry_var_m2ps"):
+        assert stats[key] == pytest.approx(expected[key], rel=1e-12)
+    with pytest.raises(ValueError, match="oracle decoder"):
+        MapConfig(decoder="cnn", backend="pose-graph", pg_statistics="validation")

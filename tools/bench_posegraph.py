@@ -14,7 +14,9 @@ final map (offline) and the online pose (causal). Cost: ms per 0.125-s step of e
 stream, timed in the same run (RatSLAM full mode with its Taichi pose cells; the pose graph's online iSAM2
 pass plus its batch solution), and with --whole also over the whole session. The maze estimate `map --no-skeleton`
 writes (`pipelines.map.estimate_maze` on the no-skeleton pose graph's final map) is scored against the true maze
-(`recording.maze_fit.compare_mazes`). Synthetic data, not rats.
+(`recording.maze_fit.compare_mazes`). On the test segment the pose graphs are also run with the decode s.d. and
+odometry variance measured on the oracle's stream over the training split (`slam.posegraph.decode_statistics`,
+`map --pg-statistics validation`). Synthetic data, not rats.
 
     python tools/bench_posegraph.py [--seeds 5] [--first-seed 1000] [--minutes 25] [--whole]
         [--sessions /work/coord/sessions] [--out bench_posegraph]
@@ -41,12 +43,14 @@ from brainslam_ti.recording.maze_fit import MazeFitError, compare_mazes  # noqa:
 from brainslam_ti.recording.session import Session  # noqa: E402
 from brainslam_ti.runtime.atomic import atomic_path  # noqa: E402
 from brainslam_ti.slam.config import PRESETS  # noqa: E402
-from brainslam_ti.slam.posegraph import PoseGraph, PoseGraphConfig  # noqa: E402
+from brainslam_ti.slam.posegraph import MEASURED_STATISTICS, PoseGraph, PoseGraphConfig, decode_statistics  # noqa: E402
 from brainslam_ti.slam.ratslam import RatSLAM  # noqa: E402
 from synth.generate import main as generate  # noqa: E402
 
 #: Estimators of the report: name -> (label, causal online pose reported too).
 ROWS = {"pose_graph": "pose graph + skeleton", "pg_no_skeleton": "pose graph, no skeleton",
+        "pg_validation": "pose graph + skeleton, statistics from the training split",
+        "pg_no_skeleton_validation": "pose graph, no skeleton, statistics from the training split",
         "ratslam": "RatSLAM (full)", "rts_smoother": "RTS smoother", "rts_on_skeleton": "RTS smoother, projected onto the skeleton",
         "grid_hmm": "grid HMM", "skeleton_hmm": "skeleton HMM (map matching)",
         "kalman_filter": "Kalman filter", "kalman_on_skeleton": "Kalman filter, projected onto the skeleton",
@@ -56,6 +60,7 @@ ROWS = {"pose_graph": "pose graph + skeleton", "pg_no_skeleton": "pose graph, no
 BASELINES = {"pose_graph": (("rts_smoother", "rts_on_skeleton", "grid_hmm", "skeleton_hmm"),
                             ("kalman_filter", "kalman_on_skeleton", "decoded", "grid_hmm", "skeleton_hmm")),
              "pg_no_skeleton": (("rts_smoother", "grid_hmm"), ("kalman_filter", "decoded", "grid_hmm"))}
+BASELINES["pg_validation"], BASELINES["pg_no_skeleton_validation"] = BASELINES["pose_graph"], BASELINES["pg_no_skeleton"]
 
 
 def interval(values) -> tuple[float, float]:
@@ -87,8 +92,9 @@ def timed(run):
     return out, time.perf_counter() - t0
 
 
-def score_stream(decodes, maze) -> dict:
-    """Every estimator on one decode stream: {name: {'final': cm, 'online': cm}}, ms per step per back end."""
+def score_stream(decodes, maze, statistics: dict | None = None) -> dict:
+    """Every estimator on one decode stream: {name: {'final': cm, 'online': cm}}, ms per step per back end;
+    with statistics (`decode_statistics` of a validation stream) also the pose graphs that use them."""
     ref = np.c_[decodes.ref_x, decodes.ref_y]
     n = len(decodes)
     out: dict = {"steps": n}
@@ -109,6 +115,12 @@ def score_stream(decodes, maze) -> dict:
     out["ms_per_step"] = {"pose_graph": 1e3 * pg_s / n, "pose_graph_online": pg.timings["online_ms_per_step"],
                           "ratslam": 1e3 * rat_s / n}
     out["decode_rejected"] = float(np.mean(pg.decode_weight < 0.5))
+    if statistics is not None:
+        measured = {k: statistics[k] for k in MEASURED_STATISTICS}
+        for name, skeleton in (("pg_validation", True), ("pg_no_skeleton_validation", False)):
+            run = PoseGraph(PoseGraphConfig(skeleton=skeleton, **measured)).run(decodes, maze=maze).slam
+            out[name] = {"final": mae_cm(run.map_xy, ref), "online": mae_cm(run.map_xy_online, ref)}
+        out["statistics"] = statistics
     try:
         out["maze_estimate"] = compare_mazes(estimate_maze(plain.slam, decodes).maze, maze)
     except MazeFitError as err:
@@ -125,11 +137,12 @@ def run_seed(seed: int, args) -> dict:
     path = session_path(args.sessions, seed, args.minutes)
     with Session.load(path) as session:
         test = oracle_stream(session, OracleConfig(), start_s=0.8 * session.duration_s)
+        statistics = decode_statistics(oracle_stream(session, OracleConfig(), stop_s=0.8 * session.duration_s))
         whole = oracle_stream(session, OracleConfig()) if args.whole else None
         maze = session.maze
     if maze is None:
         raise SystemExit(f"{path}: the session has no maze skeleton; the bench compares the pose graph with and without it")
-    result = {"seed": seed, "test": score_stream(test, maze)}
+    result = {"seed": seed, "test": score_stream(test, maze, statistics)}
     if whole is not None:
         result["whole"] = score_stream(whole, maze)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -150,12 +163,16 @@ def report(part: str, runs: list[dict]) -> str:
              f"world-frame MAE (cm), mean ± 95 % interval over {len(runs)} seeds; {rows[0]['steps']} steps per seed",
              "", "| estimator | final map (offline) | online pose (causal) | per seed (final; online) |", "|---|---|---|---|"]
     for name, label in ROWS.items():
+        if name not in rows[0]:
+            continue
         cells = []
         for key in ("final", "online"):
             cells.append(fmt(interval([r[name][key] for r in rows])) if key in rows[0][name] else "-")
         per = "; ".join("/".join(f"{r[name][k]:.1f}" for k in ("final", "online") if k in r[name]) for r in rows)
         lines.append(f"| {label} | {cells[0]} | {cells[1]} | {per} |")
     for name, (offline, causal) in BASELINES.items():
+        if name not in rows[0]:
+            continue
         best_off = [min(r[b]["final"] for b in offline) for r in rows]
         best_causal = [min(r[b]["online"] for b in causal) for r in rows]
         ratio = [r[name]["final"] / b for r, b in zip(rows, best_off)]
@@ -172,6 +189,12 @@ def report(part: str, runs: list[dict]) -> str:
                  f"(its online iSAM2 pass {fmt(interval(ms['pose_graph_online']), 2)}), RatSLAM {fmt(interval(ms['ratslam']), 2)}; "
                  f"pose graph / RatSLAM = {fmt(interval(ratio), 3)}")
     lines.append(f"decode priors the pose graph rejected (GNC weight < 0.5): {fmt(interval([100 * r['decode_rejected'] for r in rows]))} %")
+    if "statistics" in rows[0]:
+        lines.append("statistics measured on the training split (decode s.d. cm; odometry variance cm^2/s; correlation time s, not "
+                     "used) per seed: " + "; ".join(f"{100 * r['statistics']['decode_sd_m']:.1f}, {1e4 * r['statistics']['odometry_var_m2ps']:.0f}, "
+                                                   f"{r['statistics']['correlation_s']:.1f}" for r in rows)
+                     + f" (fixed: {100 * PoseGraphConfig.decode_sd_m:.1f}, {1e4 * PoseGraphConfig.odometry_var_m2ps:.0f}, "
+                     f"{PoseGraphConfig.decode_correlation_s:.1f})")
     lines.append("\nmaze estimate (`map --no-skeleton`'s maze_estimate.json: fit_maze on the no-skeleton pose graph's final "
                  "map while moving) against the true maze, per seed: junctions fitted / true, dead ends fitted / true, "
                  "corridors fitted / true, largest corridor-length error (only when the corridor counts agree), "

@@ -35,6 +35,8 @@ from ..slam.ratslam import RatSLAM, SlamResult
 
 #: The SLAM back ends of `map`.
 BACKENDS = ("ratslam", "pose-graph")
+#: Where the pose graph's decode statistics come from (MapConfig.pg_statistics).
+PG_STATISTICS = ("fixed", "validation")
 
 
 @dataclass(frozen=True)
@@ -48,7 +50,10 @@ class MapConfig:
     compared: its main run; `mode` is then unused); posegraph: overrides for every pose-graph run's config;
     skeleton: give the maze skeleton (the session's or --maze) to the back end; False withholds it from the
     back end, which must then map without it (the pose graph also writes `maze_estimate.json`), while the
-    scoring still uses it (RatSLAM never uses the skeleton);
+    scoring still uses it (RatSLAM never uses the skeleton); pg_statistics: the pose graph's decode s.d. and
+    odometry variance, 'fixed' (PoseGraphConfig's defaults, tuned on the cnn-like oracle stream) or 'validation'
+    (`slam.posegraph.decode_statistics` of the oracle's stream over the training split, the part before the test
+    segment; oracle decoder and test segment only so far);
     device: torch device of the CNN's training and decoding (`brainslam_ti.decoders.cnn.device.DEVICES`); bayes: the
     spike decoder's parameters (decoder 'bayes': rate maps from the first bayes.train_fraction, no LFP needed)."""
 
@@ -68,6 +73,7 @@ class MapConfig:
     backend: str = "ratslam"
     posegraph: dict = field(default_factory=dict)
     skeleton: bool = True
+    pg_statistics: str = "fixed"
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -76,6 +82,12 @@ class MapConfig:
             raise ValueError(f"decoder must be 'cnn', 'oracle' or 'bayes', got {self.decoder!r}")
         if self.segment not in ("test", "all"):
             raise ValueError(f"segment must be 'test' or 'all', got {self.segment!r}")
+        if self.pg_statistics not in PG_STATISTICS:
+            raise ValueError(f"pg_statistics must be one of {', '.join(PG_STATISTICS)}, got {self.pg_statistics!r}")
+        if self.pg_statistics == "validation" and (self.decoder != "oracle" or self.segment != "test"):
+            raise ValueError("pg_statistics 'validation' measures the oracle's stream over the training split: it needs "
+                             "the oracle decoder and the test segment (the CNN's and the spike decoder's validation "
+                             "decodes are not kept)")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
 
@@ -217,6 +229,18 @@ def estimate_maze(result: SlamResult, decodes: Decodes, cfg: MazeFitConfig = MAP
     return fit_maze(result.map_xy[moving], cfg, name="maze_estimate")
 
 
+def validation_statistics(session: Session, cfg: MapConfig) -> dict | None:
+    """With cfg.pg_statistics 'validation': `decode_statistics` of the oracle's stream (cfg.oracle) over the
+    session's training split (before cfg.train_fraction of its duration), with 'used' (the ones that replace
+    the fixed values) and 'measured_on'; else None."""
+    if cfg.pg_statistics != "validation":
+        return None
+    from ..slam.posegraph import MEASURED_STATISTICS, decode_statistics
+
+    stats = decode_statistics(oracle_stream(session, cfg.oracle, stop_s=cfg.train_fraction * session.duration_s))
+    return {**stats, "used": list(MEASURED_STATISTICS), "measured_on": "the oracle stream over the training split"}
+
+
 def write_maze_estimate(path: Path, result: SlamResult, decodes: Decodes, true_maze: Maze | None) -> dict:
     """`estimate_maze` written to `path` in the maze JSON format with the fit's summary; returns that summary
     plus, with the true maze, 'vs_true': `compare_mazes` against it (junction and dead-end counts, corridor
@@ -250,12 +274,17 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
             t0 = time.perf_counter()
             decodes, source = get_decodes(session_path, session, cfg, out_dir, stage, progress)
             maze = session.maze
+            statistics = validation_statistics(session, cfg) if cfg.backend == "pose-graph" else None
         decode_s = time.perf_counter() - t0
+        if statistics is not None:
+            cfg = replace(cfg, posegraph={**{k: statistics[k] for k in statistics["used"]}, **cfg.posegraph})
         results, main, drawn = _run_backend(decodes, maze if cfg.skeleton else None, cfg, progress)
         metrics: dict = {"session": str(session_path), "source": source, "segment": cfg.segment,
                          "steps": len(decodes), "duration_s": float(decodes.t[-1] - decodes.t[0]),
                          "decode_s": decode_s, "backend": cfg.backend, "drawn_mode": drawn,
                          "skeleton_to_backend": bool(cfg.skeleton and maze is not None), "evaluation": asdict(cfg.evaluation)}
+        if statistics is not None:
+            metrics["posegraph_statistics"] = statistics
         result = results[drawn]
         if cfg.backend == "pose-graph" and not metrics["skeleton_to_backend"]:
             metrics["maze_estimate"] = write_maze_estimate(stage / "maze_estimate.json", result, decodes, maze)

@@ -48,6 +48,7 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 
 from ..decoders.decodes import Decodes
+from ..decoders.perturb import correlation_time
 from ..recording.maze import Maze
 from .experience_map import wrap_angle
 from .ratslam import SlamResult
@@ -620,6 +621,44 @@ def _slam_result(decodes: Decodes, s: _Stream, map_xy: np.ndarray, online: np.nd
         link_facing=wrap_angle(exp_theta[dst] - exp_theta[src]), link_time=decodes.t[kf.anchor[dst]] - decodes.t[kf.anchor[src]],
         link_count=np.ones(len(src), dtype=np.int64), vc_xy=template_xy[kf.anchor], vc_pose=zeros3.copy(),
         vc_step=kf.anchor.copy(), n_reseeds=0, n_loop_links=int(closures.kept.sum()), timings=timings, config=config)
+
+
+#: Span (s) over which `decode_statistics` measures the odometry's error.
+ODOMETRY_SPAN_S = 1.0
+#: Median absolute deviation -> s.d. of a normal variable.
+MAD_TO_SD = 1.4826
+#: The statistics of `decode_statistics` that replace the fixed defaults (`map --pg-statistics validation`).
+MEASURED_STATISTICS = ("decode_sd_m", "odometry_var_m2ps")
+
+
+def decode_statistics(decodes: Decodes, rest_speed_mps: float = PoseGraphConfig.rest_speed_mps) -> dict[str, float]:
+    """The decode statistics of the pose graph measured on a stream with a reference: a validation split (e.g.
+    the training part of the session), never the stream to be mapped. Returns
+      decode_sd_m        per-axis s.d. of the decode errors from their median absolute deviation, so that the
+                         decoder's jumps (GNC's business) do not count (m);
+      odometry_var_m2ps  per-axis variance of the error of the odometry (`odometry_steps`) summed over
+                         ODOMETRY_SPAN_S, per second (m^2/s);
+      correlation_s      the correlation time of the decode errors within 3 s.d. (`perturb.correlation_time`, s):
+                         reported, not used: on tuning seeds 1 and 3 the measured 3.1-3.5 s made the map 2.3-2.6 cm
+                         worse than the fixed, effective 1.0 s.
+    Steps with a non-finite reference are left out."""
+    if not decodes.has_reference:
+        raise ValueError("decode statistics need a stream with a reference (ref_x, ref_y): a validation split")
+    err = np.c_[decodes.x - decodes.ref_x, decodes.y - decodes.ref_y]
+    ok = np.all(np.isfinite(err), axis=1)
+    if ok.sum() < 10:
+        raise ValueError(f"decode statistics need at least 10 steps with a finite reference, got {int(ok.sum())}")
+    centred = err - np.median(err[ok], axis=0)
+    sd = float(MAD_TO_SD * np.median(np.abs(centred[ok])))
+    core = ok & np.all(np.abs(centred) < 3 * sd, axis=1)
+    dt = float(np.median(np.diff(decodes.t)))
+    lag = max(int(round(ODOMETRY_SPAN_S / dt)), 1)
+    odo = np.cumsum(odometry_steps(decodes, rest_speed_mps), axis=0)
+    ref = np.c_[decodes.ref_x, decodes.ref_y]
+    miss = (odo[lag:] - odo[:-lag]) - (ref[lag:] - ref[:-lag])
+    miss = miss[np.all(np.isfinite(miss), axis=1)]
+    return {"decode_sd_m": sd, "odometry_var_m2ps": float(np.mean(miss**2) / (lag * dt)),
+            "correlation_s": correlation_time(decodes.t, err, core) if sd > 0 else float("nan")}
 
 
 #: The pose-graph runs `map --backend pose-graph` makes, by name: the main one and its ablations
