@@ -122,7 +122,7 @@ def score_stream(decodes, maze, statistics: dict | None = None) -> dict:
             out[name] = {"final": mae_cm(run.map_xy, ref), "online": mae_cm(run.map_xy_online, ref)}
         out["statistics"] = statistics
     try:
-        out["maze_estimate"] = compare_mazes(estimate_maze(plain.slam, decodes).maze, maze)
+        out["maze_estimate"] = compare_mazes(estimate_maze(plain.slam, decodes, plain.inlier_steps()).maze, maze)
     except MazeFitError as err:
         out["maze_estimate"] = {"error": str(err)}
     return out
@@ -196,7 +196,7 @@ def report(part: str, runs: list[dict]) -> str:
                      + f" (fixed: {100 * PoseGraphConfig.decode_sd_m:.1f}, {1e4 * PoseGraphConfig.odometry_var_m2ps:.0f}, "
                      f"{PoseGraphConfig.decode_correlation_s:.1f})")
     lines.append("\nmaze estimate (`map --no-skeleton`'s maze_estimate.json: fit_maze on the no-skeleton pose graph's final "
-                 "map while moving) against the true maze, per seed: junctions fitted / true, dead ends fitted / true, "
+                 "map while moving, where it kept the decodes) against the true maze, per seed: junctions fitted / true, dead ends fitted / true, "
                  "corridors fitted / true, largest corridor-length error (only when the corridor counts agree), "
                  "track-length error, p90 distance true -> fitted and fitted -> true (cm)")
     for seed, r in zip(seeds, rows):

@@ -154,31 +154,41 @@ NO_MAZE_SKIPS = ("no maze skeleton (no maze attribute; pass --maze FILE.json): l
                  "report.png; oracle noise with jumps, aliasing or outliers (cnn-like has jumps) is refused")
 
 
-def _run_backend(decodes: Decodes, maze: Maze | None, cfg: MapConfig, progress: bool) -> tuple[dict[str, SlamResult], str, str]:
-    """Every run of the configured back end by name, the run compared with the baselines and the one drawn
-    (maze: the skeleton the back end may use, None when withheld)."""
+def _run_backend(decodes: Decodes, maze: Maze | None, cfg: MapConfig, progress: bool
+                 ) -> tuple[dict[str, SlamResult], str, str, np.ndarray | None]:
+    """Every run of the configured back end by name, the run compared with the baselines, the one drawn and,
+    for the pose graph, the steps of the drawn run whose decodes it kept (`PoseGraphResult.inlier_steps`; None
+    for RatSLAM). maze: the skeleton the back end may use, None when withheld."""
     if cfg.backend == "pose-graph":
         from ..slam.posegraph import POSE_GRAPH_MAIN, run_modes
 
-        return run_modes(decodes, maze, cfg.posegraph), POSE_GRAPH_MAIN, POSE_GRAPH_MAIN
+        runs = run_modes(decodes, maze, cfg.posegraph)
+        return ({name: r.slam for name, r in runs.items()}, POSE_GRAPH_MAIN, POSE_GRAPH_MAIN,
+                runs[POSE_GRAPH_MAIN].inlier_steps())
     results = {name: RatSLAM(replace(base, **cfg.slam)).run(decodes, progress=progress) for name, base in MODES.items()}
-    return results, "full", cfg.mode
+    return results, "full", cfg.mode, None
 
 
 #: fit_maze's parameters for a SLAM map's positions rather than a tracker's: the map's errors are some 20 cm, not
-#: 1 cm, so a coarser occupancy (2 cm pixels, 7 cm blur, 8 cm closing), longer spurs pruned (40 cm), nearer
-#: junctions merged (15 cm) and looser polylines and refinement (5 cm). Chosen on the no-skeleton pose graph's maps
-#: of tuning seeds 1, 3 (test 20 %) and 7 (a 6-min session); the tracker defaults found 6 to 32 junctions there.
-MAP_MAZE_FIT = MazeFitConfig(pixel_m=0.02, blur_m=0.07, min_fraction=0.2, close_m=0.08, spur_m=0.4, merge_m=0.15,
+#: 1 cm, so a coarser occupancy (2 cm pixels, 7 cm blur, 8 cm closing, track at 15 % of the median count),
+#: longer spurs pruned (40 cm), nearer junctions merged (15 cm) and looser polylines and refinement (5 cm).
+#: Chosen on the no-skeleton pose graph's maps of tuning seeds 1, 3 (test 20 %) and 7 (a 6-min session), on the
+#: steps whose decodes it kept: the junction count right on 3 of 3 (with the map's every moving step and 20 %: 1
+#: of 3; the tracker defaults found 6 to 32 junctions); seeds 1 and 3 keep one spurious dead end.
+MAP_MAZE_FIT = MazeFitConfig(pixel_m=0.02, blur_m=0.07, min_fraction=0.15, close_m=0.08, spur_m=0.4, merge_m=0.15,
                              rdp_tolerance_m=0.05, robust_scale_m=0.05, prior_scale_m=0.05)
 
 
-def estimate_maze(result: SlamResult, decodes: Decodes, cfg: MazeFitConfig = MAP_MAZE_FIT) -> MazeFit:
+def estimate_maze(result: SlamResult, decodes: Decodes, keep: np.ndarray | None = None,
+                  cfg: MazeFitConfig = MAP_MAZE_FIT) -> MazeFit:
     """A maze skeleton fitted (`recording.maze_fit.fit_maze`) to the final map's positions (m) while the decoded
-    speed is at least the back end's rest speed (config 'rest_speed_mps', else every step). Raises
-    MazeFitError when the map covers too little track."""
-    moving = decodes.speed >= result.config.get("rest_speed_mps", 0.0)
-    return fit_maze(result.map_xy[moving], cfg, name="maze_estimate")
+    speed is at least the back end's rest speed (config 'rest_speed_mps', else every step), at the steps of
+    keep (N,) bool if given (the pose graph's `inlier_steps`: where the map is not its odometry bridging a
+    rejected stretch of decodes). Raises MazeFitError when the map covers too little track."""
+    use = decodes.speed >= result.config.get("rest_speed_mps", 0.0)
+    if keep is not None:
+        use &= keep
+    return fit_maze(result.map_xy[use], cfg, name="maze_estimate")
 
 
 def validation_statistics(session: Session, cfg: MapConfig) -> dict | None:
@@ -193,13 +203,14 @@ def validation_statistics(session: Session, cfg: MapConfig) -> dict | None:
     return {**stats, "used": list(MEASURED_STATISTICS), "measured_on": "the oracle stream over the training split"}
 
 
-def write_maze_estimate(run: RunFolder, result: SlamResult, decodes: Decodes, true_maze: Maze | None) -> dict:
+def write_maze_estimate(run: RunFolder, result: SlamResult, decodes: Decodes, true_maze: Maze | None,
+                        keep: np.ndarray | None = None) -> dict:
     """`estimate_maze` staged in `run` as maze_estimate.json (the maze JSON format with the fit's summary); returns that summary
     plus, with the true maze, 'vs_true': `compare_mazes` against it (junction and dead-end counts, corridor
     lengths and their largest relative error, distances between the skeletons; the map is in the world frame,
     so no alignment). A map that covers too little track gives {'error': why} and no file."""
     try:
-        fit = estimate_maze(result, decodes)
+        fit = estimate_maze(result, decodes, keep)
     except MazeFitError as err:
         logging.getLogger(__name__).warning("no maze estimate: %s", err)
         return {"error": str(err)}
@@ -228,7 +239,7 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
         decode_s = time.perf_counter() - t0
         if statistics is not None:
             cfg = replace(cfg, posegraph={**{k: statistics[k] for k in statistics["used"]}, **cfg.posegraph})
-        results, main, drawn = _run_backend(decodes, maze if cfg.skeleton else None, cfg, progress)
+        results, main, drawn, inliers = _run_backend(decodes, maze if cfg.skeleton else None, cfg, progress)
         metrics: dict = {"session": str(session_path), "source": source, "segment": cfg.segment,
                          "steps": len(decodes), "duration_s": float(decodes.t[-1] - decodes.t[0]),
                          "decode_s": decode_s, "backend": cfg.backend, "drawn_mode": drawn,
@@ -237,7 +248,7 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
             metrics["posegraph_statistics"] = statistics
         result = results[drawn]
         if cfg.backend == "pose-graph" and not metrics["skeleton_to_backend"]:
-            metrics["maze_estimate"] = write_maze_estimate(run, result, decodes, maze)
+            metrics["maze_estimate"] = write_maze_estimate(run, result, decodes, maze, inliers)
         node_xy = result.node_xy
         links = (result.link_source, result.link_target)
         aligned = None

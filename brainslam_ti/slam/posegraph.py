@@ -203,6 +203,12 @@ class PoseGraphResult:
     decode_weight: np.ndarray
     timings: dict = field(default_factory=dict)
 
+    def inlier_steps(self, threshold: float = 0.5) -> np.ndarray:
+        """(N,) bool: the steps whose keyframe's decode prior kept a batch weight above threshold (GNC did not
+        reject it), and every step of a graph without decode priors."""
+        w = self.decode_weight[self.keyframes.of_step]
+        return np.isnan(w) | (w > threshold)
+
 
 def odometry_steps(decodes: Decodes, rest_speed_mps: float) -> np.ndarray:
     """(N, 2) decoded displacement into each step (m): speed * dt along the direction, 0 below rest_speed_mps
@@ -668,13 +674,13 @@ POSE_GRAPH_MODES = {POSE_GRAPH_MAIN: {}, "pg_no_skeleton": {"skeleton": False},
                     "pg_dec_closures": {"closures_from_decodes": True}}
 
 
-def run_modes(decodes: Decodes, maze: Maze | None, overrides: dict | None = None) -> dict[str, SlamResult]:
-    """Every run of POSE_GRAPH_MODES (overrides on top of each mode's config) as SlamResults by name; without a
-    maze, the no-skeleton ablation is the main run and is not repeated."""
+def run_modes(decodes: Decodes, maze: Maze | None, overrides: dict | None = None) -> dict[str, PoseGraphResult]:
+    """Every run of POSE_GRAPH_MODES (overrides on top of each mode's config) by name; without a maze, the
+    no-skeleton ablation is the main run and is not repeated."""
     results = {}
     for name, mode in POSE_GRAPH_MODES.items():
         if maze is None and mode.get("skeleton") is False:
             continue
         cfg = PoseGraphConfig(**{**PoseGraphConfig().to_dict(), **(overrides or {}), **mode})
-        results[name] = PoseGraph(cfg).run(decodes, maze=maze).slam
+        results[name] = PoseGraph(cfg).run(decodes, maze=maze)
     return results
