@@ -145,6 +145,22 @@ def _training_minutes(args: argparse.Namespace, given: float | None) -> float | 
     return args.default_minutes
 
 
+def _add_backend_arg(p: argparse.ArgumentParser) -> None:
+    """--backend: the SLAM back end of `map` and `batch` (brainslam_ti.pipelines.map.BACKENDS)."""
+    p.add_argument("--backend", choices=("ratslam", "pose-graph"), default="ratslam",
+                   help="SLAM back end: ratslam (pose cells, view cells, experience map; default) or pose-graph (gtsam: "
+                   "keyframes, robust decode priors, gated closures weighed by GNC, the maze skeleton as a soft factor; "
+                   "runs pose_graph and its ablations, draws pose_graph)")
+    p.add_argument("--no-skeleton", dest="skeleton", action="store_false",
+                   help="withhold the maze skeleton (the session's or --maze) from the back end and keep it for scoring "
+                   "only: the pose graph maps without it and writes maze_estimate.json, a skeleton fitted to its final "
+                   "map, scored against the true maze in metrics.json (RatSLAM never uses the skeleton)")
+    p.add_argument("--pg-statistics", choices=("fixed", "validation"), default="fixed",
+                   help="pose graph: its decode s.d. and odometry variance fixed (defaults tuned on the cnn-like oracle "
+                   "stream; default) or measured on the oracle's stream over the training split (--decoder oracle, "
+                   "--segment test)")
+
+
 def _add_noise_arg(p: argparse.ArgumentParser, default: str | None, default_help: str) -> None:
     """--oracle-noise: the error model of an oracle stream, in the syntax of `perturb.parse_noise`."""
     from .decoders.perturb import NOISE_KEYS, NOISE_MODELS
@@ -297,6 +313,9 @@ def cmd_map(args: argparse.Namespace) -> int:
     if args.view_cells == "lfp":
         return _map_novel(args)
     cfg = MapConfig(
+        backend=args.backend,
+        skeleton=args.skeleton,
+        pg_statistics=args.pg_statistics,
         decoder=args.decoder,
         oracle=OracleConfig(noise=parse_noise(args.oracle_noise), seed=args.seed),
         segment=args.segment,
@@ -376,7 +395,8 @@ def _map_novel(args: argparse.Namespace) -> int:
         raise FileNotFoundError("--view-cells lfp needs --model, a decoder trained on another session (its odometry)")
     familiarity = FamiliarityConfig(embedding=args.embedding, sequence_length=args.sequence_length,
                                     contrastive=ContrastiveConfig(seed=args.seed))
-    cfg = NovelConfig(familiarity=familiarity, match=VectorMatch(threshold=args.similarity), alias_seed=args.seed)
+    cfg = NovelConfig(familiarity=familiarity, match=VectorMatch(threshold=args.similarity), alias_seed=args.seed,
+                      backend=args.backend)
     with _open(args) as session:
         metrics = run_novel_map(session, args.model, args.out, cfg, progress=not args.quiet, odometry_path=args.odometry,
                                 device=args.device)
@@ -433,7 +453,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
     _output_folder(args.out)
     cfg = MapConfig(decoder=args.decoder, oracle=OracleConfig(noise=parse_noise(args.oracle_noise), seed=args.seed),
                     segment=args.segment, mode=args.mode, preset=args.preset, epochs=args.epochs,
-                    train_minutes=_training_minutes(args, args.train_minutes), model=args.model)
+                    train_minutes=_training_minutes(args, args.train_minutes), model=args.model, backend=args.backend,
+                    skeleton=args.skeleton, pg_statistics=args.pg_statistics)
     if args.model is not None and not args.model.exists():
         raise FileNotFoundError(f"model {args.model} does not exist")
     rows = run_batch(args.sessions, args.out, cfg, scheduler=args.scheduler, jobs=args.jobs, progress=not args.quiet,
@@ -597,6 +618,7 @@ def _add_map_command(sub) -> None:
     _add_noise_arg(p, "cnn-like", "default cnn-like")
     _add_bayes_args(p)
     _add_segment_arg(p, "map the test 20 %% (default, for either decoder) or the whole session (oracle; slow on long sessions)")
+    _add_backend_arg(p)
     _add_mode_arg(p, "SLAM mode drawn in map.png and report.png (default full); every mode is in metrics.json")
     _add_training_args(p, "--train-minutes", MAP_TRAIN_MINUTES)
     p.add_argument("--view-cells", choices=("decoded", "lfp"), default="decoded",
@@ -687,6 +709,7 @@ def _add_batch_command(sub) -> None:
     p.add_argument("--model", type=Path, default=None, help="one trained decoder checkpoint for every session (skips training)")
     _add_noise_arg(p, "cnn-like", "default cnn-like")
     _add_segment_arg(p, "stretch to map (default test, the last 20 %%)")
+    _add_backend_arg(p)
     _add_mode_arg(p, "SLAM mode drawn in each map.png (default full)")
     _add_training_args(p, "--train-minutes", MAP_TRAIN_MINUTES)
     _add_maze_arg(p, "one maze skeleton JSON for every session, instead of each session's maze attribute")

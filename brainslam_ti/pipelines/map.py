@@ -1,4 +1,5 @@
-"""`brainslam-ti map`: session -> decodes -> RatSLAM (every mode) -> metrics, maps and report in one folder.
+"""`brainslam-ti map`: session -> decodes -> SLAM (RatSLAM's every mode, or the pose graph and its ablations) ->
+metrics, maps and report in one folder.
 
 Nothing is half-written in the output folder: the run is written through `outputs.run_folder.RunFolder`.
 """
@@ -19,14 +20,21 @@ from ..evaluation.config import EvalConfig
 from ..evaluation.scoring import score_run
 from ..outputs.export import experience_map_json, write_map_exports
 from ..recording.maze import Maze
+from ..recording.maze_fit import MazeFit, MazeFitConfig, MazeFitError, compare_mazes, fit_maze
 from ..decoders.estimators import CnnDecoder, OracleDecoder
-from ..decoders.oracle import OracleConfig
+from ..decoders.oracle import OracleConfig, oracle_stream
 from ..decoders.perturb import format_noise
 from ..outputs.render import render_map, render_report
 from ..outputs.run_folder import RunFolder
 from ..recording.session import Session
 from ..slam.config import PRESETS as MODES
 from ..slam.ratslam import RatSLAM, SlamResult
+
+
+#: The SLAM back ends of `map`.
+BACKENDS = ("ratslam", "pose-graph")
+#: Where the pose graph's decode statistics come from (MapConfig.pg_statistics).
+PG_STATISTICS = ("fixed", "validation")
 
 
 @dataclass(frozen=True)
@@ -36,6 +44,14 @@ class MapConfig:
     scored on the same stretch) or 'all' (slow for the no_loop_closure ablation on long sessions: with priors
     on and a node per step, every step relaxes the whole graph); mode: the SLAM mode drawn in map.png (a name of `MODES`); preset: CNN preset;
     model: a trained model to use instead of training one; slam: overrides for every mode's RatSLAMConfig;
+    backend: 'ratslam' (every mode of `MODES`) or 'pose-graph' (`slam.posegraph.POSE_GRAPH_MODES`, drawn and
+    compared: its main run; `mode` is then unused); posegraph: overrides for every pose-graph run's config;
+    skeleton: give the maze skeleton (the session's or --maze) to the back end; False withholds it from the
+    back end, which must then map without it (the pose graph also writes `maze_estimate.json`), while the
+    scoring still uses it (RatSLAM never uses the skeleton); pg_statistics: the pose graph's decode s.d. and
+    odometry variance, 'fixed' (PoseGraphConfig's defaults, tuned on the cnn-like oracle stream) or 'validation'
+    (`slam.posegraph.decode_statistics` of the oracle's stream over the training split, the part before the test
+    segment; oracle decoder and test segment only so far);
     device: torch device of the CNN's training and decoding (`brainslam_ti.decoders.cnn.device.DEVICES`); bayes: the
     spike decoder's parameters (decoder 'bayes': rate maps from the first bayes.train_fraction, no LFP needed)."""
 
@@ -52,12 +68,24 @@ class MapConfig:
     evaluation: EvalConfig = EvalConfig()
     device: str = "cpu"
     bayes: BayesConfig = BayesConfig()
+    backend: str = "ratslam"
+    posegraph: dict = field(default_factory=dict)
+    skeleton: bool = True
+    pg_statistics: str = "fixed"
 
     def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
         if self.decoder not in DECODE_SOURCES:
             raise ValueError(f"decoder must be 'cnn', 'oracle' or 'bayes', got {self.decoder!r}")
         if self.segment not in ("test", "all"):
             raise ValueError(f"segment must be 'test' or 'all', got {self.segment!r}")
+        if self.pg_statistics not in PG_STATISTICS:
+            raise ValueError(f"pg_statistics must be one of {', '.join(PG_STATISTICS)}, got {self.pg_statistics!r}")
+        if self.pg_statistics == "validation" and (self.decoder != "oracle" or self.segment != "test"):
+            raise ValueError("pg_statistics 'validation' measures the oracle's stream over the training split: it needs "
+                             "the oracle decoder and the test segment (the CNN's and the spike decoder's validation "
+                             "decodes are not kept)")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
 
@@ -126,6 +154,73 @@ NO_MAZE_SKIPS = ("no maze skeleton (no maze attribute; pass --maze FILE.json): l
                  "report.png; oracle noise with jumps, aliasing or outliers (cnn-like has jumps) is refused")
 
 
+def _run_backend(decodes: Decodes, maze: Maze | None, cfg: MapConfig, progress: bool
+                 ) -> tuple[dict[str, SlamResult], str, str, np.ndarray | None]:
+    """Every run of the configured back end by name, the run compared with the baselines, the one drawn and,
+    for the pose graph, the steps of the drawn run whose decodes it kept (`PoseGraphResult.inlier_steps`; None
+    for RatSLAM). maze: the skeleton the back end may use, None when withheld."""
+    if cfg.backend == "pose-graph":
+        from ..slam.posegraph import POSE_GRAPH_MAIN, run_modes
+
+        runs = run_modes(decodes, maze, cfg.posegraph)
+        return ({name: r.slam for name, r in runs.items()}, POSE_GRAPH_MAIN, POSE_GRAPH_MAIN,
+                runs[POSE_GRAPH_MAIN].inlier_steps())
+    results = {name: RatSLAM(replace(base, **cfg.slam)).run(decodes, progress=progress) for name, base in MODES.items()}
+    return results, "full", cfg.mode, None
+
+
+#: fit_maze's parameters for a SLAM map's positions rather than a tracker's: the map's errors are some 20 cm, not
+#: 1 cm, so a coarser occupancy (2 cm pixels, 7 cm blur, 8 cm closing, track at 15 % of the median count),
+#: longer spurs pruned (40 cm), nearer junctions merged (15 cm) and looser polylines and refinement (5 cm).
+#: Chosen on the no-skeleton pose graph's maps of tuning seeds 1, 3 (test 20 %) and 7 (a 6-min session), on the
+#: steps whose decodes it kept: the junction count right on 3 of 3 (with the map's every moving step and 20 %: 1
+#: of 3; the tracker defaults found 6 to 32 junctions); seeds 1 and 3 keep one spurious dead end.
+MAP_MAZE_FIT = MazeFitConfig(pixel_m=0.02, blur_m=0.07, min_fraction=0.15, close_m=0.08, spur_m=0.4, merge_m=0.15,
+                             rdp_tolerance_m=0.05, robust_scale_m=0.05, prior_scale_m=0.05)
+
+
+def estimate_maze(result: SlamResult, decodes: Decodes, keep: np.ndarray | None = None,
+                  cfg: MazeFitConfig = MAP_MAZE_FIT) -> MazeFit:
+    """A maze skeleton fitted (`recording.maze_fit.fit_maze`) to the final map's positions (m) while the decoded
+    speed is at least the back end's rest speed (config 'rest_speed_mps', else every step), at the steps of
+    keep (N,) bool if given (the pose graph's `inlier_steps`: where the map is not its odometry bridging a
+    rejected stretch of decodes). Raises MazeFitError when the map covers too little track."""
+    use = decodes.speed >= result.config.get("rest_speed_mps", 0.0)
+    if keep is not None:
+        use &= keep
+    return fit_maze(result.map_xy[use], cfg, name="maze_estimate")
+
+
+def validation_statistics(session: Session, cfg: MapConfig) -> dict | None:
+    """With cfg.pg_statistics 'validation': `decode_statistics` of the oracle's stream (cfg.oracle) over the
+    session's training split (before cfg.train_fraction of its duration), with 'used' (the ones that replace
+    the fixed values) and 'measured_on'; else None."""
+    if cfg.pg_statistics != "validation":
+        return None
+    from ..slam.posegraph import MEASURED_STATISTICS, decode_statistics
+
+    stats = decode_statistics(oracle_stream(session, cfg.oracle, stop_s=cfg.train_fraction * session.duration_s))
+    return {**stats, "used": list(MEASURED_STATISTICS), "measured_on": "the oracle stream over the training split"}
+
+
+def write_maze_estimate(run: RunFolder, result: SlamResult, decodes: Decodes, true_maze: Maze | None,
+                        keep: np.ndarray | None = None) -> dict:
+    """`estimate_maze` staged in `run` as maze_estimate.json (the maze JSON format with the fit's summary); returns that summary
+    plus, with the true maze, 'vs_true': `compare_mazes` against it (junction and dead-end counts, corridor
+    lengths and their largest relative error, distances between the skeletons; the map is in the world frame,
+    so no alignment). A map that covers too little track gives {'error': why} and no file."""
+    try:
+        fit = estimate_maze(result, decodes, keep)
+    except MazeFitError as err:
+        logging.getLogger(__name__).warning("no maze estimate: %s", err)
+        return {"error": str(err)}
+    summary = fit.report()
+    run.json("maze_estimate.json", {**fit.maze.to_dict(), "fit": summary}, indent=1)
+    if true_maze is not None:
+        summary["vs_true"] = compare_mazes(fit.maze, true_maze)
+    return summary
+
+
 def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapConfig(), fs: float | None = None,
             metres_per_unit: float = 1.0, progress: bool = True, maze: Maze | None = None) -> dict:
     """Run the whole stack; returns the metrics dict also written to out_dir/metrics.json. maze: skeleton used
@@ -140,23 +235,28 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
             t0 = time.perf_counter()
             decodes, source = get_decodes(session_path, session, cfg, out_dir, stage, progress)
             maze = session.maze
+            statistics = validation_statistics(session, cfg) if cfg.backend == "pose-graph" else None
         decode_s = time.perf_counter() - t0
-        results = {}
-        for name, base in MODES.items():
-            slam_cfg = replace(base, **cfg.slam)
-            results[name] = RatSLAM(slam_cfg).run(decodes, progress=progress)
+        if statistics is not None:
+            cfg = replace(cfg, posegraph={**{k: statistics[k] for k in statistics["used"]}, **cfg.posegraph})
+        results, main, drawn, inliers = _run_backend(decodes, maze if cfg.skeleton else None, cfg, progress)
         metrics: dict = {"session": str(session_path), "source": source, "segment": cfg.segment,
                          "steps": len(decodes), "duration_s": float(decodes.t[-1] - decodes.t[0]),
-                         "decode_s": decode_s, "drawn_mode": cfg.mode, "evaluation": asdict(cfg.evaluation)}
-        result = results[cfg.mode]
+                         "decode_s": decode_s, "backend": cfg.backend, "drawn_mode": drawn,
+                         "skeleton_to_backend": bool(cfg.skeleton and maze is not None), "evaluation": asdict(cfg.evaluation)}
+        if statistics is not None:
+            metrics["posegraph_statistics"] = statistics
+        result = results[drawn]
+        if cfg.backend == "pose-graph" and not metrics["skeleton_to_backend"]:
+            metrics["maze_estimate"] = write_maze_estimate(run, result, decodes, maze, inliers)
         node_xy = result.node_xy
         links = (result.link_source, result.link_target)
         aligned = None
         if decodes.has_reference:
-            scores, baselines = score_run(results, decodes, maze, cfg.evaluation)
+            scores, baselines = score_run(results, decodes, maze, cfg.evaluation, main=main)
             metrics.update(scores)
             ref = np.c_[decodes.ref_x, decodes.ref_y]
-            fit = metrics["modes"][cfg.mode]["alignment"]  # the drawn mode's rigid fit, as scored
+            fit = metrics["modes"][drawn]["alignment"]  # the drawn mode's rigid fit, as scored
             rigid = Alignment(np.array(fit["rotation"]), np.array(fit["translation_m"]), 1.0)
             aligned = rigid.apply(result.map_xy)
             inverse_maze = None
@@ -165,22 +265,22 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
                 back = (maze.nodes - rigid.translation) @ rigid.rotation
                 inverse_maze = Maze(maze.name, back, maze.edges)
             render_map(stage / "map.png", rigid.apply(node_xy), *links, path_xy=aligned, maze=maze,
-                       title=f"{cfg.mode} map, aligned to truth")
+                       title=f"{drawn} map, aligned to truth")
             render_map(stage / "map_raw.png", node_xy, *links, path_xy=result.map_xy,
-                       maze=inverse_maze, title=f"{cfg.mode} map as built (skeleton drawn in the map frame)")
-            errors = {f"{cfg.mode} final map": result.map_xy, "RTS smoother": baselines["rts_smoother"],
-                      f"{cfg.mode} online": result.map_xy_online, "Kalman filter": baselines["kalman_filter"],
+                       maze=inverse_maze, title=f"{drawn} map as built (skeleton drawn in the map frame)")
+            errors = {f"{drawn} final map": result.map_xy, "RTS smoother": baselines["rts_smoother"],
+                      f"{drawn} online": result.map_xy_online, "Kalman filter": baselines["kalman_filter"],
                       "decoded": baselines["decoded"]}
             render_report(stage / "report.png", result.t, result.map_xy, ref,
                           {name: np.linalg.norm(xy - ref, axis=1) for name, xy in errors.items()},
                           (decodes.speed, decodes.ref_speed), (decodes.direction, decodes.ref_direction),
                           np.flatnonzero(result.revisit),
                           {name: m["place_recognition"] for name, m in metrics["modes"].items() if "place_recognition" in m}, maze=maze,
-                          title=f"{session_path.name}: {source['decoder']} decodes, {cfg.mode} SLAM (world frame)")
+                          title=f"{session_path.name}: {source['decoder']} decodes, {drawn} SLAM (world frame)")
         else:
             metrics["modes"] = {name: {"runtime_s": r.timings["total_s"]} for name, r in results.items()}
-            render_map(stage / "map.png", node_xy, *links, path_xy=result.map_xy, title=f"{cfg.mode} map")
-            render_map(stage / "map_raw.png", node_xy, *links, path_xy=result.map_xy, title=f"{cfg.mode} map")
+            render_map(stage / "map.png", node_xy, *links, path_xy=result.map_xy, title=f"{drawn} map")
+            render_map(stage / "map_raw.png", node_xy, *links, path_xy=result.map_xy, title=f"{drawn} map")
         write_run_files(run, result, decodes, aligned)
         run.json("metrics.json", metrics)
         run.commit()
