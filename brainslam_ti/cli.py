@@ -3,6 +3,9 @@
 Exit codes (`exit_code`): 0 success, 2 a usage error (bad option, missing or misplaced file), 3 bad data (a
 session, maze, model or cache file that cannot be used), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM or
 SIGHUP), 1 a bug (with its traceback).
+
+Before any work (`check_outputs`): no output (--out, --table, --log-file) may resolve to an input (the same path
+or inode, or an existing file inside an input folder), and each output's folder must be writable.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from pathlib import Path
 from . import __version__
 from .runtime import log
 from .runtime.atomic import Terminated, signals_as_exceptions
+from .runtime.paths import check_writable_folder, refuse_output_over_inputs
 from .recording.maze import Maze, MazeError
 from .recording.session import Session, SessionError
 from .slam.config import PRESETS as SLAM_MODES
@@ -694,15 +698,40 @@ def exit_code(exc: BaseException) -> int:
     return 1
 
 
+#: The options that name something a command writes; every other path option or argument is an input.
+OUTPUT_OPTIONS = {"out": "--out", "table": "--table", "log_file": "--log-file"}
+#: Names of the positional inputs in messages (options are named by their flag).
+INPUT_NAMES = {"session": "session", "sessions": "session", "nwb": "NWB file", "folder": "recording folder"}
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Before any work: no output of the command resolves to one of its inputs, and each output's folder can be
+    written (brainslam_ti.runtime.paths). --cache-dir is neither: the cache may live beside the session."""
+    inputs = []
+    for name, value in vars(args).items():
+        if name in OUTPUT_OPTIONS or name == "cache_dir":
+            continue
+        for path in value if isinstance(value, list) else [value]:
+            if isinstance(path, Path):
+                inputs.append((INPUT_NAMES.get(name, f"--{name.replace('_', '-')}"), path))
+    for name, flag in OUTPUT_OPTIONS.items():
+        out = getattr(args, name, None)
+        if out is not None:
+            refuse_output_over_inputs(out, inputs, flag)
+            check_writable_folder(out if out.is_dir() else out.parent, flag)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from .features.compute import CACHE_DIR_ENV
 
-    handlers = log.configure(args.verbose, args.log_file)
+    handlers: list = []
     cache_dir = getattr(args, "cache_dir", None)
     saved_cache_env = os.environ.get(CACHE_DIR_ENV)
     try:
+        check_outputs(args)
+        handlers = log.configure(args.verbose, args.log_file)
         if cache_dir is not None:
             os.environ[CACHE_DIR_ENV] = str(_output_folder(cache_dir, "--cache-dir"))
         with signals_as_exceptions():

@@ -41,6 +41,7 @@ import numpy as np
 from tqdm import tqdm
 
 from brainslam_ti.runtime.atomic import Terminated, signals_as_exceptions
+from brainslam_ti.runtime.paths import check_writable_folder, refuse_output_over_inputs
 from brainslam_ti.recording.maze import Maze, MazeError
 from brainslam_ti.decoders.spikes.ratemaps import window_pv_correlation
 from brainslam_ti.recording.session import Session, SessionError, SessionWriter
@@ -521,6 +522,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     started = time.perf_counter()
     try:
+        inputs = [(flag, Path(path)) for flag, path in (("--maze", args.maze), ("--trajectory", args.trajectory)) if path]
+        refuse_output_over_inputs(args.out, inputs)
+        check_writable_folder(Path(args.out).parent)
         maze = Maze.from_json(args.maze) if args.maze else None
         minutes = args.minutes
         if minutes is None:

@@ -148,7 +148,8 @@ def test_outputs_of_the_wrong_kind_are_usage_errors(tmp_path, capsys):
     (tmp_path / "folder").mkdir()
     code, err = run(capsys, "decode", path, "--model", path, "--out", str(tmp_path / "folder"))
     assert code == 2 and "--out" in err and "is a folder" in err
-    code, err = run(capsys, "map", path, "--out", path, "--decoder", "oracle")
+    (tmp_path / "file").write_text("")
+    code, err = run(capsys, "map", path, "--out", str(tmp_path / "file"), "--decoder", "oracle")
     assert code == 2 and "--out" in err and "is a file, not a folder" in err
     code, err = run(capsys, "info", str(tmp_path / "missing.h5"))
     assert code == 2 and "missing.h5 does not exist" in err

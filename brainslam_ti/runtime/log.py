@@ -20,8 +20,7 @@ def configure(verbosity: int = 0, log_file: str | Path | None = None) -> list[lo
     console.setFormatter(logging.Formatter("%(levelname)s: %(message)s"))
     handlers: list[logging.Handler] = [console]
     if log_file is not None:
-        Path(log_file).parent.mkdir(parents=True, exist_ok=True)
-        handler = logging.FileHandler(log_file, encoding="utf-8")
+        handler = _file_handler(Path(log_file))
         handler.setLevel(logging.DEBUG)
         handler.setFormatter(logging.Formatter(_FORMAT))
         handlers.append(handler)
@@ -31,6 +30,16 @@ def configure(verbosity: int = 0, log_file: str | Path | None = None) -> list[lo
         for h in handlers:
             logger.addHandler(h)
     return handlers
+
+
+def _file_handler(path: Path) -> logging.FileHandler:
+    """A handler appending to `path` (its folder created); ValueError naming --log-file when it cannot be opened
+    (a folder, a path under a file, no permission)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return logging.FileHandler(path, encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"--log-file {path}: cannot be opened for appending ({exc.strerror or exc})") from None
 
 
 def unconfigure(handlers: list[logging.Handler]) -> None:

@@ -1,0 +1,101 @@
+"""Issue 26's fault cases through the command line: an output over an input, unwritable outputs and log files,
+corrupt inputs named with the exit code of their kind (2 usage, 3 bad data), size guards, folder locks and
+signals. Each test failed before its fix."""
+
+import hashlib
+import os
+
+import numpy as np
+import pytest
+
+from brainslam_ti.cli import main
+from brainslam_ti.recording.session import Session
+
+
+def small_session(path):
+    return Session(lfp=np.zeros((100, 2), np.float32), fs=100.0).save(path)
+
+
+def digest(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    return code, capsys.readouterr().err
+
+
+# ---- defect 1: an output that resolves to an input ----------------------------------------------------
+def over_input_cases(tmp):
+    """(argv, the input that --out / --table / --log-file names) for every command that writes."""
+    s = tmp / "s.h5"
+    link = tmp / "link.h5"  # a hard link: another path, the same inode
+    m = tmp / "map"
+    rec = tmp / "R1"
+    return [
+        (["train", s, "--out", s], s),
+        (["train-odometry", s, "--out", link], s),
+        (["decode", s, "--model", tmp / "m.pt", "--out", s], s),
+        (["decode", s, "--model", tmp / "m.pt", "--out", tmp / "d.csv", "--table", tmp / "m.pt"], tmp / "m.pt"),
+        (["decode-bayes", s, "--out", link], s),
+        (["export-trajectory", s, "--out", s], s),
+        (["map", s, "--out", s, "--decoder", "oracle"], s),
+        (["stress", s, "--out", s], s),
+        (["batch", s, "--out", s], s),
+        (["import-nwb", tmp / "x.nwb", "--out", tmp / "x.nwb"], tmp / "x.nwb"),
+        (["export-nwb", s, "--map", m, "--out", s], s),
+        (["export-nwb", s, "--map", m, "--into", tmp / "x.nwb", "--out", tmp / "x.nwb"], tmp / "x.nwb"),
+        (["export-nwb", s, "--map", m, "--out", m / "decodes.csv"], m / "decodes.csv"),
+        (["import-neuralynx", rec, "--out", rec / "R1-VT1.zip"], rec / "R1-VT1.zip"),
+        (["info", s, "--log-file", link], s),
+    ]
+
+
+@pytest.mark.parametrize("case", range(15))
+def test_an_output_over_an_input_is_refused_before_any_work(tmp_path, capsys, case):
+    s = small_session(tmp_path / "s.h5")
+    os.link(s, tmp_path / "link.h5")
+    (tmp_path / "m.pt").write_bytes(b"a checkpoint")
+    (tmp_path / "x.nwb").write_bytes(b"an nwb file")
+    (tmp_path / "map").mkdir()
+    (tmp_path / "map" / "decodes.csv").write_text("t,x,y\n")
+    (tmp_path / "R1").mkdir()
+    (tmp_path / "R1" / "R1-VT1.zip").write_bytes(b"a video")
+    argv, victim = over_input_cases(tmp_path)[case]
+    before = {p: digest(p) for p in tmp_path.rglob("*") if p.is_file()}
+    code, err = run(capsys, *argv)
+    assert code == 2, err
+    assert "overwrite that input" in err or "would replace a file inside" in err
+    assert str(victim) in err or "link.h5" in err
+    assert {p: digest(p) for p in tmp_path.rglob("*") if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.rglob("*") if p.name.startswith(".")) == []
+
+
+def test_an_output_under_a_file_is_refused_before_any_work(tmp_path, capsys):
+    s = small_session(tmp_path / "s.h5")
+    (tmp_path / "file").write_text("")
+    code, err = run(capsys, "export-trajectory", s, "--out", tmp_path / "file" / "t.csv")
+    assert code == 2 and "--out" in err and "is a file, not a folder" in err
+
+
+# ---- defect 4: --log-file that cannot be opened -----------------------------------------------------------
+@pytest.mark.parametrize("where", ["folder", "under a file"])
+def test_an_unusable_log_file_is_a_usage_error(tmp_path, capsys, where):
+    s = small_session(tmp_path / "s.h5")
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "file").write_text("")
+    log_file = tmp_path / "folder" if where == "folder" else tmp_path / "file" / "run.log"
+    code, err = run(capsys, "info", s, "--log-file", log_file)
+    assert code == 2 and "--log-file" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("flag", ["--trajectory", "--maze"])
+def test_the_generator_refuses_an_output_over_its_inputs(tmp_path, capsys, flag):
+    from synth.generate import main as generate
+
+    source = tmp_path / "input"
+    source.write_text("t,x,y\n0,0,0\n1,0.1,0\n" if flag == "--trajectory" else
+                      '{"name": "l", "nodes": [[0, 0], [1, 0]], "edges": [[0, 1]]}')
+    before = digest(source)
+    assert generate(["--out", str(source), flag, str(source), "--quiet", "--minutes", "0.05"]) == 2
+    assert "overwrite that input" in capsys.readouterr().err and digest(source) == before
