@@ -675,8 +675,9 @@ def _bad_data_errors() -> tuple[type[BaseException], ...]:
     from .features.compute import FeatureError
     from .recording.neuralynx import NeuralynxError
     from .benches.stress import GridError
+    from .decoders.odometry import OdometryError
 
-    return SessionError, FeatureError, DecoderError, MazeError, GridError, NeuralynxError, BayesError
+    return SessionError, FeatureError, DecoderError, MazeError, GridError, NeuralynxError, BayesError, OdometryError
 
 
 #: Exceptions that are a usage error (exit 2): a bad option value or a missing / misplaced file.

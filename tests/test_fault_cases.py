@@ -99,3 +99,83 @@ def test_the_generator_refuses_an_output_over_its_inputs(tmp_path, capsys, flag)
     before = digest(source)
     assert generate(["--out", str(source), flag, str(source), "--quiet", "--minutes", "0.05"]) == 2
     assert "overwrite that input" in capsys.readouterr().err and digest(source) == before
+
+
+# ---- defects 5, 6, 12, 13: files validated where they are opened -----------------------------------------
+def test_a_byte_flipped_video_zip_is_bad_data_named(tmp_path):
+    import zipfile
+    from pathlib import Path
+
+    from brainslam_ti.recording.neuralynx import NLX_HEADER_BYTES, NVT_RECORD, NeuralynxError, read_nvt
+
+    with zipfile.ZipFile(Path(__file__).parents[1] / "data/R042/R042-2013-08-18-VT1.zip") as z, z.open("VT1.nvt") as f:
+        raw = f.read(NLX_HEADER_BYTES + 2000 * NVT_RECORD.itemsize)
+    zipped = tmp_path / "VT1.zip"
+    with zipfile.ZipFile(zipped, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("VT1.nvt", raw)
+    good = zipped.read_bytes()
+    for offset in range(100, len(good) - 200, 499):  # some flips break the deflate stream (zlib.error), some the CRC
+        flipped = bytearray(good)
+        flipped[offset:offset + 8] = bytes(b ^ 0xFF for b in flipped[offset:offset + 8])
+        zipped.write_bytes(bytes(flipped))
+        with pytest.raises(NeuralynxError, match="VT1.zip"):
+            read_nvt(zipped)
+
+
+def odometry_file(path, **arrays):
+    """An odometry .npz with a valid model's arrays, `arrays` replacing (None: leaving out) some."""
+    import json
+
+    content = {"mean": np.zeros(8), "sd": np.ones(8), "weights": np.zeros((8, 3)), "offset": np.zeros(3),
+               "meta": np.array(json.dumps({"channels": ["pfc0", "pc0"], "config": {"regions": ["pfc", "pc"],
+                                                                                   "block_frames": 4, "blocks": 2}}))}
+    content.update(arrays)
+    with open(path, "wb") as fh:
+        np.savez(fh, **{k: v for k, v in content.items() if v is not None})
+    return path
+
+
+@pytest.mark.parametrize("content, reason", [
+    (b"", "not an odometry model"),
+    (b"\x89PNG\r\n\x1a\n" + bytes(64), "not an odometry model"),
+    ({"meta": None}, "no meta in it"),
+    ({"weights": None}, "no weights in it"),
+    ({"mean": np.array([object()] * 8, dtype=object)}, "not an odometry model"),
+    ({"weights": np.zeros((8, 2))}, "are not (P,), (P,), (P, 3), (3,)"),
+    ({"sd": np.zeros(8)}, "non-positive sd"),
+    ({"mean": np.full(8, np.nan)}, "NaN or inf"),
+    ({"meta": np.array('{"channels": []}')}, "missing 'config'"),
+])
+def test_a_bad_odometry_file_is_refused_by_name(tmp_path, content, reason):
+    from brainslam_ti.decoders.odometry import OdometryError, OdometryModel
+
+    path = tmp_path / "odo.npz"
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        odometry_file(path, **content)
+    with pytest.raises(OdometryError) as exc:
+        OdometryModel.load(path)
+    assert str(path) in str(exc.value) and reason in str(exc.value)
+    model = OdometryModel.load(odometry_file(tmp_path / "good.npz"))  # the valid one loads
+    assert model.channels == ["pfc0", "pc0"] and model.weights.shape == (8, 3)
+
+
+def test_map_refuses_a_bad_odometry_file_before_decoding(tmp_path, capsys):
+    s = small_session(tmp_path / "s.h5")
+    (tmp_path / "m.pt").write_bytes(b"not read: the odometry file is checked first")
+    (tmp_path / "odo.npz").write_bytes(b"")
+    code, err = run(capsys, "map", s, "--view-cells", "lfp", "--model", tmp_path / "m.pt", "--odometry",
+                    tmp_path / "odo.npz", "--out", tmp_path / "map", "--quiet")
+    assert code == 3 and "odo.npz" in err and "not an odometry model" in err and "Traceback" not in err
+
+
+def test_a_saved_odometry_model_loads_back(tmp_path):
+    from brainslam_ti.decoders.odometry import OdometryConfig, OdometryModel
+
+    rng = np.random.default_rng(0)
+    model = OdometryModel(["pfc0"], rng.normal(size=6), rng.uniform(1, 2, 6), rng.normal(size=(6, 3)), rng.normal(size=3),
+                          OdometryConfig(block_frames=3, blocks=2))
+    back = OdometryModel.load(model.save(tmp_path / "odo.npz"))
+    assert back.channels == ["pfc0"] and back.config == model.config
+    np.testing.assert_array_equal(back.weights, model.weights)

@@ -23,6 +23,12 @@ from ..features.compute import Features, split_tail
 
 #: Ridge penalties tried (times the number of rows).
 ALPHAS = np.logspace(-4, 2, 13)
+#: The arrays of a saved model besides its JSON `meta`.
+ODOMETRY_ARRAYS = ("mean", "sd", "weights", "offset")
+
+
+class OdometryError(ValueError):
+    """An odometry model file that cannot be used (bad data); the message names the file."""
 
 
 @dataclass(frozen=True)
@@ -57,15 +63,60 @@ class OdometryModel:
 
     @classmethod
     def load(cls, path: str | Path) -> "OdometryModel":
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta"]))
+        """The model saved at `path`; FileNotFoundError when there is none, OdometryError naming the file when it
+        is not a train-odometry .npz (empty, another format, missing or malformed arrays or metadata)."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"odometry model {path} does not exist or is not a file")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if not hasattr(z, "files"):
+                    raise ValueError("one array, not an .npz archive")
+                missing = [k for k in ODOMETRY_ARRAYS + ("meta",) if k not in z.files]
+                if missing:
+                    raise ValueError(f"no {', '.join(missing)} in it")
+                arrays = {k: np.asarray(z[k], dtype=np.float64) for k in ODOMETRY_ARRAYS}
+                meta = json.loads(str(z["meta"]))
             cfg = meta["config"]
-            return cls(meta["channels"], z["mean"], z["sd"], z["weights"], z["offset"],
-                       OdometryConfig(tuple(cfg["regions"]), cfg["block_frames"], cfg["blocks"]))
+            model = cls(list(meta["channels"]), **arrays, config=OdometryConfig(
+                tuple(cfg["regions"]), int(cfg["block_frames"]), int(cfg["blocks"])))
+        except OdometryError:
+            raise
+        except (ValueError, TypeError, KeyError, EOFError, OSError) as exc:  # np.load and json report all of these
+            reason = f"missing {exc}" if isinstance(exc, KeyError) else str(exc) or type(exc).__name__
+            raise OdometryError(f"{path}: not an odometry model from train-odometry ({reason})") from None
+        model._check(path)
+        return model
+
+    def _check(self, path: Path) -> None:
+        """OdometryError naming `path` unless the arrays have the shapes and values `predict` needs."""
+        p = self.mean.shape[0] if self.mean.ndim == 1 else -1
+        problems = []
+        if not self.channels or not all(isinstance(c, str) for c in self.channels):
+            problems.append("channels must be a non-empty list of names")
+        if self.config.block_frames < 1 or self.config.blocks < 1:
+            problems.append("block_frames and blocks must be at least 1")
+        if p < 1 or self.sd.shape != (p,) or self.weights.shape != (p, 3) or self.offset.shape != (3,):
+            problems.append(f"shapes mean {self.mean.shape}, sd {self.sd.shape}, weights {self.weights.shape}, "
+                            f"offset {self.offset.shape} are not (P,), (P,), (P, 3), (3,)")
+        elif self.channels and p % (self.config.blocks * len(self.channels)):
+            problems.append(f"{p} inputs are not {self.config.blocks} blocks x bands x {len(self.channels)} channels")
+        elif not all(np.isfinite(a).all() for a in (self.mean, self.sd, self.weights, self.offset)) or (self.sd <= 0).any():
+            problems.append("NaN or inf values, or a non-positive sd")
+        if problems:
+            raise OdometryError(f"{path}: not a usable odometry model: {'; '.join(problems)}")
 
     def predict(self, features: Features) -> dict[str, np.ndarray]:
-        """speed (m/s, >= 0) and direction (rad in [0, 2 pi)), (N,) each, for every window of features."""
-        x = (odometry_inputs(features, self.channels, self.config) - self.mean) / self.sd
+        """speed (m/s, >= 0) and direction (rad in [0, 2 pi)), (N,) each, for every window of features;
+        OdometryError when the features lack the model's channels or bands."""
+        absent = [c for c in self.channels if c not in features.channel_names]
+        if absent:
+            raise OdometryError(f"the odometry model's channels {', '.join(absent)} are not in this session")
+        x = odometry_inputs(features, self.channels, self.config)
+        if x.shape[1] != len(self.mean):
+            raise OdometryError(f"the odometry model takes {len(self.mean)} inputs, this session's features give "
+                                f"{x.shape[1]} (other frequency bands?)")
+        x = (x - self.mean) / self.sd
         y = x @ self.weights + self.offset
         return {"speed": np.maximum(y[:, 0], 0.0), "direction": np.mod(np.arctan2(y[:, 2], y[:, 1]), 2 * np.pi)}
 

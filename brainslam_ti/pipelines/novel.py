@@ -154,9 +154,10 @@ def novel_inputs(session: Session | str | Path, model_path: str | Path, cfg: Nov
     from ..decoders.cnn.infer import load_for_decoding, predict
 
     t0 = time.perf_counter()
+    cortical = None if odometry_path is None else OdometryModel.load(odometry_path)  # refused before any work
     model, ckpt, features = load_for_decoding(session, model_path, progress)
     pred = predict(model, features, np.arange(len(features)), progress=progress)
-    odometry = pred if odometry_path is None else OdometryModel.load(odometry_path).predict(features)
+    odometry = pred if cortical is None else cortical.predict(features)
     fam = cfg.familiarity
     vectors = embedding(features, fam, cnn=cnn_vectors(model, features) if fam.embedding == "cnn" else None)
     maze = session.maze if isinstance(session, Session) else _maze_of(session)

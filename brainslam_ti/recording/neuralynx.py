@@ -23,6 +23,7 @@ from __future__ import annotations
 import re
 import time
 import zipfile
+import zlib
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -214,7 +215,7 @@ def read_nvt(path: str | Path, block_records: int = NVT_BLOCK_RECORDS) -> Video:
                 x.append(rec["x"].astype(np.float64))
                 y.append(rec["y"].astype(np.float64))
                 done += whole
-        except (zipfile.BadZipFile, EOFError, OSError) as exc:
+        except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as exc:
             raise NeuralynxError(f"{name}: cannot be read to its end ({exc}; truncated or corrupt zip?)") from exc
     if not t:
         raise NeuralynxError(f"{name}: holds no video records")
