@@ -48,6 +48,12 @@ _seed = _checked(int, "an integer", lambda v: 0 <= v < 2**32, "a seed must be an
 _count = _checked(int, "a whole number", lambda v: v >= 1, "must be at least 1")
 
 
+#: The longest --bayes-window (s): a causal window of minutes averages over whole laps, no longer a position.
+BAYES_MAX_WINDOW_S = 60.0
+_bayes_window = _checked(float, "a number", lambda v: math.isfinite(v) and 0 < v <= BAYES_MAX_WINDOW_S,
+                         f"must be a positive number of seconds up to {BAYES_MAX_WINDOW_S:g}")
+
+
 def _output_file(path: Path, flag: str = "--out") -> Path:
     """`path` unless it is an existing folder (ValueError naming the flag)."""
     if path.is_dir():
@@ -274,8 +280,9 @@ def _add_bayes_args(p: argparse.ArgumentParser) -> None:
     """--bayes-window and --continuity/--no-continuity of the spike decoder (brainslam_ti.decoders.spikes.bayes.BayesConfig)."""
     from .decoders.spikes.bayes import BayesConfig
 
-    p.add_argument("--bayes-window", type=_positive, default=BayesConfig.window_s, metavar="S",
-                   help="spike decoder: causal window of the flat-prior decoder in s (default %(default)s; with the "
+    p.add_argument("--bayes-window", type=_bayes_window, default=BayesConfig.window_s, metavar="S",
+                   help=f"spike decoder: causal window of the flat-prior decoder in s, at most {BAYES_MAX_WINDOW_S:g} "
+                   "(default %(default)s; with the "
                    "continuity prior each 0.125 s step's spikes enter the filter once and the prior carries the past)")
     p.add_argument("--continuity", action=argparse.BooleanOptionalAction, default=BayesConfig.continuity,
                    help="spike decoder: continuity prior along the maze graph (a causal forward filter, random walk "
@@ -287,9 +294,13 @@ def _add_bayes_args(p: argparse.ArgumentParser) -> None:
 
 
 def _bayes_config(args: argparse.Namespace):
-    from .decoders.spikes.bayes import BayesConfig
+    """The spike decoder's config; a --bayes-window it refuses is a usage error naming the option."""
+    from .decoders.spikes.bayes import BayesConfig, BayesError
 
-    return BayesConfig(window_s=args.bayes_window, continuity=args.continuity, running_only=args.runs_only)
+    try:
+        return BayesConfig(window_s=args.bayes_window, continuity=args.continuity, running_only=args.runs_only)
+    except BayesError as exc:
+        raise ValueError(f"--bayes-window {args.bayes_window:g}: {exc}") from None
 
 
 def cmd_decode_bayes(args: argparse.Namespace) -> int:
@@ -676,8 +687,11 @@ def _bad_data_errors() -> tuple[type[BaseException], ...]:
     from .recording.neuralynx import NeuralynxError
     from .benches.stress import GridError
     from .decoders.odometry import OdometryError
+    from .recording.nwb import NwbDataError
+    from .decoders.decodes import DecodesError
 
-    return SessionError, FeatureError, DecoderError, MazeError, GridError, NeuralynxError, BayesError, OdometryError
+    return (SessionError, FeatureError, DecoderError, MazeError, GridError, NeuralynxError, BayesError, OdometryError,
+            NwbDataError, DecodesError)
 
 
 #: Exceptions that are a usage error (exit 2): a bad option value or a missing / misplaced file.

@@ -179,3 +179,83 @@ def test_a_saved_odometry_model_loads_back(tmp_path):
     back = OdometryModel.load(model.save(tmp_path / "odo.npz"))
     assert back.channels == ["pfc0"] and back.config == model.config
     np.testing.assert_array_equal(back.weights, model.weights)
+
+
+def test_damaged_nwb_files_are_bad_data(tmp_path, capsys):
+    """Flipped bytes anywhere in an NWB file either go unnoticed (inside the data) or are bad data (exit 3),
+    never a usage error (2) or a traceback (1); nothing is written when refused."""
+    pytest.importorskip("pynwb")
+    from test_nwb import original_session, write_nwb
+
+    session, bits = original_session()
+    write_nwb(tmp_path / "rat.nwb", bits, session.tracking)
+    good = (tmp_path / "rat.nwb").read_bytes()
+    codes = set()
+    for offset in range(0, len(good), len(good) // 40):
+        flipped = bytearray(good)
+        flipped[offset:offset + 16] = bytes(b ^ 0xFF for b in flipped[offset:offset + 16])
+        (tmp_path / "bad.nwb").write_bytes(bytes(flipped))
+        out = tmp_path / f"s{offset}.h5"
+        code, err = run(capsys, "import-nwb", tmp_path / "bad.nwb", "--out", out)
+        codes.add(code)
+        assert code in (0, 3) and "Traceback" not in err, (offset, err)
+        assert code == 0 or ("bad.nwb" in err and not out.exists())
+    assert 3 in codes
+
+
+@pytest.mark.parametrize("window, fragment", [("1e-9", "--bayes-window 1e-09: BayesConfig.window_s"),
+                                              ("1e9", "argument --bayes-window: must be a positive number of seconds up to 60")])
+def test_a_bayes_window_out_of_range_is_a_usage_error(tmp_path, capsys, window, fragment):
+    s = small_session(tmp_path / "s.h5")
+    try:
+        code, err = run(capsys, "decode-bayes", s, "--out", tmp_path / "d.csv", "--bayes-window", window)
+    except SystemExit as exc:
+        code, err = exc.code, capsys.readouterr().err
+    assert code == 2 and fragment in err and not (tmp_path / "d.csv").exists()
+
+
+def test_train_odometry_without_cortical_channels_is_bad_data(tmp_path, capsys):
+    from test_decoder import _session
+
+    path = _session(fs=2000.0, channels=2, seconds=60.0).save(tmp_path / "hpc_only.h5")
+    code, err = run(capsys, "train-odometry", path, "--out", tmp_path / "odo.npz", "--quiet")
+    assert code == 3 and "hpc_only.h5: no channel of the regions ('pfc', 'pc')" in err
+    assert not (tmp_path / "odo.npz").exists()
+
+
+def test_a_feature_cache_with_nan_frames_is_rebuilt(tmp_path, caplog, monkeypatch):
+    import h5py
+
+    from brainslam_ti.features.compute import CACHE_DIR_ENV, FeatureConfig, compute_features
+    from test_decoder import _session
+
+    monkeypatch.delenv(CACHE_DIR_ENV, raising=False)
+    path = _session(fs=2000.0, channels=2, seconds=40.0).save(tmp_path / "rat.h5")
+    cfg = FeatureConfig.mindmap(average_samples=250, hop_samples=250, window_frames=8)
+    first = compute_features(path, cfg, progress=False)
+    (cache,) = tmp_path.glob("rat.h5.features-*.h5")
+    with h5py.File(cache, "a") as f:
+        f["frames"][3] = np.nan
+    with caplog.at_level("WARNING"):
+        again = compute_features(path, cfg, progress=False)
+    assert np.isfinite(again.frames).all()
+    np.testing.assert_array_equal(again.frames, first.frames)
+    assert "holds NaN or inf in frames" in caplog.text and str(cache) in caplog.text
+    with h5py.File(cache, "r") as f:  # written again, whole
+        assert np.isfinite(f["frames"][()]).all()
+
+
+@pytest.mark.parametrize("text, reason", [
+    ("", "lacks column(s)"),
+    ("t,x,y,speed,direction\n0,0,0,0,0\n0,1,1,0,0\n", "Decodes.t must be strictly increasing"),
+    ("t,x,y,speed,direction\n0,0,0,0,0\n1,abc,1,0,0\n", "Decodes.x contains NaN or inf"),
+])
+def test_a_bad_decodes_csv_is_bad_data_named(tmp_path, text, reason):
+    from brainslam_ti.cli import exit_code
+    from brainslam_ti.decoders.decodes import Decodes
+
+    (tmp_path / "decodes.csv").write_text(text)
+    with pytest.raises(ValueError) as exc:
+        Decodes.from_csv(tmp_path / "decodes.csv")
+    assert str(tmp_path / "decodes.csv") in str(exc.value) and reason in str(exc.value)
+    assert exit_code(exc.value) == 3

@@ -105,6 +105,7 @@ def test_timestamps_acquisition_and_selection(tmp_path):
     (["--lfp", "nope"], "--lfp 'nope' matches none"),
     (["--electrodes", "amygdala"], "'amygdala' names no region"),
     (["--electrodes", "40"], "row 40 is not recorded"),
+    (["--electrodes", "5-2"], "--electrodes '5-2': a range of rows runs from the lower to the higher, e.g. 2-5"),
     (["--position", "tail"], "--position 'tail' matches none"),
 ])
 def test_import_errors_name_the_option(tmp_path, capsys, args, message):
@@ -175,11 +176,11 @@ def test_export_reads_back(tmp_path):
 
 
 def test_unreadable_files_and_a_missing_pynwb(tmp_path, capsys, monkeypatch):
-    (tmp_path / "notes.nwb").write_text("not hdf5")
-    assert main(["import-nwb", str(tmp_path / "notes.nwb"), "--out", str(tmp_path / "s.h5")]) == 2
+    (tmp_path / "notes.nwb").write_text("not hdf5")  # bad data (3), as a truncated NWB file is
+    assert main(["import-nwb", str(tmp_path / "notes.nwb"), "--out", str(tmp_path / "s.h5")]) == 3
     assert "not an NWB file" in capsys.readouterr().err
     path = Session(lfp=np.zeros((10, 2), np.float32), fs=10.0).save(tmp_path / "session.h5")
-    assert main(["import-nwb", str(path), "--out", str(tmp_path / "s.h5")]) == 2
+    assert main(["import-nwb", str(path), "--out", str(tmp_path / "s.h5")]) == 3
     assert "is not a readable NWB file" in capsys.readouterr().err
     monkeypatch.setitem(sys.modules, "pynwb", None)
     assert main(["import-nwb", str(path), "--out", str(tmp_path / "s.h5")]) == 2

@@ -13,6 +13,10 @@ from ..runtime.atomic import atomic_path
 CSV_COLUMNS = ("t", "x", "y", "speed", "direction", "ref_x", "ref_y", "ref_speed", "ref_direction")
 
 
+class DecodesError(ValueError):
+    """A decodes CSV that cannot be read as a decode stream (bad data); the message names the file."""
+
+
 @dataclass
 class Decodes:
     """One decode per SLAM step, all arrays of shape (N,).
@@ -75,19 +79,23 @@ class Decodes:
 
     @classmethod
     def from_csv(cls, path: str | Path) -> "Decodes":
-        """Read a file written by `to_csv` (or any CSV with at least t, x, y, speed, direction columns)."""
+        """Read a file written by `to_csv` (or any CSV with at least t, x, y, speed, direction columns);
+        DecodesError naming the file when it is not one (missing columns, ragged rows, text, NaN, unordered t)."""
         path = Path(path)
-        with open(path) as f:
-            header = f.readline().strip().split(",")
-        missing = [c for c in CSV_COLUMNS[:5] if c not in header]
-        if missing:
-            raise ValueError(f"{path}: decodes CSV lacks column(s) {missing}")
-        table = np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2)
-        if table.shape[1] != len(header):
-            raise ValueError(f"{path}: rows have {table.shape[1]} fields, header has {len(header)}")
-        cols = {}
-        for name in CSV_COLUMNS:
-            if name in header:
-                col = table[:, header.index(name)]
-                cols[name] = None if name.startswith("ref_") and np.isnan(col).all() else col
-        return cls(**cols)
+        try:
+            with open(path, encoding="utf-8") as f:
+                header = f.readline().strip().split(",")
+            missing = [c for c in CSV_COLUMNS[:5] if c not in header]
+            if missing:
+                raise ValueError(f"decodes CSV lacks column(s) {missing}")
+            table = np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2)
+            if table.shape[1] != len(header):
+                raise ValueError(f"rows have {table.shape[1]} fields, header has {len(header)}")
+            cols = {}
+            for name in CSV_COLUMNS:
+                if name in header:
+                    col = table[:, header.index(name)]
+                    cols[name] = None if name.startswith("ref_") and np.isnan(col).all() else col
+            return cls(**cols)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise DecodesError(f"{path}: {exc}") from None

@@ -145,12 +145,12 @@ def fit_odometry(features: Features, regions: list[str], cfg: OdometryConfig = O
     """Fit on the moving training windows of a session with labels (session A); regions: each channel's region."""
     channels = region_channels(features.channel_names, regions, cfg.regions)
     if not channels:
-        raise ValueError(f"no channel of the regions {cfg.regions} in this session")
+        raise OdometryError(f"no channel of the regions {cfg.regions} in this session")
     lab = features.labels
     train = features.train_idx[features.moving[features.train_idx]]
     head, tail = split_tail(features, train, 0.1)
     if len(head) < 10 or len(tail) < 10:
-        raise ValueError("too few moving training windows to fit the odometry model")
+        raise OdometryError("too few moving training windows to fit the odometry model")
     x_all = odometry_inputs(features, channels, cfg)
     x = x_all[train]
     y = np.column_stack([lab.speed[train], np.cos(lab.direction[train]), np.sin(lab.direction[train])])
@@ -189,6 +189,9 @@ def train_odometry(session_path: str | Path, out_path: str | Path, model_path: s
         features = features.with_stats(*normalisation(ckpt))
     with Session.load(session_path, validate_values=False) as session:
         regions = list(session.regions)
-    model = fit_odometry(features, regions, cfg)
+    try:
+        model = fit_odometry(features, regions, cfg)
+    except OdometryError as exc:
+        raise OdometryError(f"{session_path}: {exc}") from None
     model.save(out_path)
     return model

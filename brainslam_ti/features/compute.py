@@ -458,12 +458,20 @@ def save_features(features: Features, path: str | Path) -> Path:
     return Path(path)
 
 
+#: Cached arrays that must be finite everywhere (labels hold NaN where invalid, by design).
+_FINITE = ("freqs", "frames", "t", "median", "mad")
+
+
 def load_features(path: str | Path) -> Features:
-    """Read a file written by `save_features`."""
+    """Read a file written by `save_features`; FeatureError naming the file when its version differs or an
+    array that is finite when built holds NaN or inf (a damaged cache)."""
     with h5py.File(path, "r") as f:
         if int(f.attrs.get("cache_version", -1)) != CACHE_VERSION:
             raise FeatureError(f"{path}: feature cache version {f.attrs.get('cache_version')} != {CACHE_VERSION}")
         arrays = {name: f[name][()] for name in _ARRAYS}
+        damaged = [name for name in _FINITE if not np.isfinite(arrays[name]).all()]
+        if damaged:
+            raise FeatureError(f"{path}: feature cache holds NaN or inf in {', '.join(damaged)} (damaged)")
         labels = Labels(**{name: f[f"labels/{name}"][()] for name in _LABELS})
         truth = {name: ds[()] for name, ds in f["truth"].items()} if "truth" in f else None
         return Features(
@@ -557,7 +565,8 @@ def _compute(session: Session, path: Path | None, cfg: FeatureConfig, cache: boo
                 features = load_features(target)
                 logging.getLogger(__name__).info("features from the cache %s", target)
                 return features
-            except (OSError, KeyError, FeatureError):
+            except (OSError, KeyError, FeatureError) as exc:
+                logging.getLogger(__name__).warning("feature cache %s not used, computing it again: %s", target, exc)
                 target.unlink(missing_ok=True)
     if validate:
         session.check_lfp_finite()

@@ -13,9 +13,10 @@ import math
 import re
 import shutil
 import uuid
+from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import h5py
 import numpy as np
@@ -46,7 +47,11 @@ HDF5_CHUNK_ROWS = 1 << 12
 
 
 class NwbError(ValueError):
-    """An NWB file or option that cannot be imported or exported; the message names the object."""
+    """An NWB option that cannot be used, or a missing file (a usage error); the message names the object."""
+
+
+class NwbDataError(NwbError):
+    """An NWB file (or a map run's CSV) whose content cannot be imported or exported (bad data)."""
 
 
 def _pynwb():
@@ -113,7 +118,7 @@ def _values(series, units: dict[str, float], what: str) -> np.ndarray:
     """Data of a SpatialSeries in SI (m or rad): data * conversion + offset, times the unit's SI factor."""
     unit = str(series.unit).strip().lower()
     if unit not in units:
-        raise NwbError(f"{what} '{series.name}' has unit {series.unit!r}; known units: {', '.join(units)}")
+        raise NwbDataError(f"{what} '{series.name}' has unit {series.unit!r}; known units: {', '.join(units)}")
     data = np.asarray(series.data[:], dtype=np.float64)
     return (data * series.conversion + getattr(series, "offset", 0.0)) * units[unit]
 
@@ -128,6 +133,8 @@ def _select(spec: str | None, locations: list[str], regions: list[str], rows: np
         span = re.fullmatch(r"(\d+)(?:-(\d+))?", item)
         if span:
             lo, hi = int(span[1]), int(span[2] or span[1])
+            if hi < lo:
+                raise NwbError(f"--electrodes {item!r}: a range of rows runs from the lower to the higher, e.g. {hi}-{lo}")
             for row in range(lo, hi + 1):
                 where = np.flatnonzero(rows == row)
                 if not len(where):
@@ -162,7 +169,7 @@ def _electrodes(series, cols_spec: str | None, nwb_path: Path) -> tuple[np.ndarr
         label = next((c for c in ("channel_name", "label") if c in columns), None)
         names = ([str(table[label].data[r]) for r in rows] if label else [f"{groups[r]}:{i}" for r, i in zip(rows, ids)])
     if len(rows) != n_cols:
-        raise NwbError(f"{nwb_path}: ElectricalSeries '{series.name}' has {n_cols} columns but {len(rows)} electrodes")
+        raise NwbDataError(f"{nwb_path}: ElectricalSeries '{series.name}' has {n_cols} columns but {len(rows)} electrodes")
     regions = [region_of(loc) for loc in locations]
     cols = _select(cols_spec, locations, regions, rows, nwb_path)
     return cols, [names[c] for c in cols], [regions[c] for c in cols], [locations[c] for c in cols]
@@ -190,7 +197,7 @@ def _behaviour(nwbfile, position: str | None, t0: float, nwb_path: Path) -> tupl
         path, spatial = picked
         xy = _values(spatial, LENGTH_UNITS, "SpatialSeries")
         if xy.ndim != 2 or xy.shape[1] < 2:
-            raise NwbError(f"{nwb_path}: SpatialSeries {path} needs x and y columns, got shape {xy.shape}")
+            raise NwbDataError(f"{nwb_path}: SpatialSeries {path} needs x and y columns, got shape {xy.shape}")
         tracking = Tracking(_times(spatial) - t0, xy[:, :2])
         attrs.update(nwb_position=path, position_reference_frame=str(spatial.reference_frame or ""))
     compass = _series_of(nwbfile, CompassDirection, (), "spatial_series")
@@ -217,7 +224,7 @@ def _units(nwbfile, t0: float, nwb_path: Path) -> Units | None:
         return None
     columns = table.colnames
     if "spike_times" not in columns:
-        raise NwbError(f"{nwb_path}: the Units table has no spike_times column")
+        raise NwbDataError(f"{nwb_path}: the Units table has no spike_times column")
     flat = np.asarray(table["spike_times"].target.data[:], dtype=np.float64)
     ends = np.asarray(table["spike_times"].data[:], dtype=np.int64)
     trains = [flat[a:b] - t0 for a, b in zip(np.r_[0, ends[:-1]], ends)]
@@ -228,7 +235,16 @@ def _units(nwbfile, t0: float, nwb_path: Path) -> Units | None:
     try:
         return Units.from_trains(trains, names, quality)
     except SessionError as exc:
-        raise NwbError(f"{nwb_path}: Units table: {exc}") from exc
+        raise NwbDataError(f"{nwb_path}: Units table: {exc}") from exc
+
+
+@contextmanager
+def _damaged(nwb_path: Path) -> Iterator[None]:
+    """NwbDataError for the KeyError h5py raises when an object or reference of a damaged file does not resolve."""
+    try:
+        yield
+    except KeyError as exc:
+        raise NwbDataError(f"{nwb_path}: damaged, an object in it cannot be opened ({exc})") from exc
 
 
 def import_nwb(nwb_path: str | Path, out: str | Path, lfp: str | None = None, position: str | None = None,
@@ -246,23 +262,27 @@ def import_nwb(nwb_path: str | Path, out: str | Path, lfp: str | None = None, po
     from pynwb.ecephys import LFP, ElectricalSeries
 
     nwb_path = _check_readable(Path(nwb_path))
-    with pynwb.NWBHDF5IO(str(nwb_path), "r") as io:
+    try:
+        io = pynwb.NWBHDF5IO(str(nwb_path), "r")
+    except Exception as exc:
+        raise NwbDataError(f"{nwb_path} is not a readable NWB file ({exc})") from exc
+    with io, _damaged(nwb_path):
         try:
             nwbfile = io.read()
         except Exception as exc:
-            raise NwbError(f"{nwb_path} is not a readable NWB file ({exc})") from exc
+            raise NwbDataError(f"{nwb_path} is not a readable NWB file ({exc})") from exc
         every = _series_of(nwbfile, LFP, ElectricalSeries, "electrical_series")
         preferred = {p: s for p, s in every.items() if p.startswith("processing/")} or every
         picked = _pick(every if lfp is not None else preferred, lfp, "ElectricalSeries", "--lfp", nwb_path)
         if picked is None:
             if nwbfile.units is None or len(nwbfile.units) == 0:
-                raise NwbError(f"{nwb_path} holds no ElectricalSeries (looked in acquisition and processing, e.g. "
+                raise NwbDataError(f"{nwb_path} holds no ElectricalSeries (looked in acquisition and processing, e.g. "
                                "processing/ecephys/LFP) and no Units table; nothing to import")
             return _import_units_only(nwbfile, nwb_path, out, position, maze)
         lfp_path, series = picked
         data = series.data
         if data.ndim != 2 or data.shape[0] < 2:
-            raise NwbError(f"{nwb_path}: ElectricalSeries {lfp_path} must be (samples, channels), got shape {data.shape}")
+            raise NwbDataError(f"{nwb_path}: ElectricalSeries {lfp_path} must be (samples, channels), got shape {data.shape}")
         cols, names, regions, locations = _electrodes(series, electrodes, nwb_path)
         scale = np.full(len(cols), 1e6 * series.conversion)  # to microvolts
         if getattr(series, "channel_conversion", None) is not None:
@@ -326,7 +346,7 @@ def _csv_columns(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]
     header = path.read_text().split("\n", 1)[0].strip().split(",")
     missing = [c for c in required if c not in header]
     if missing:
-        raise NwbError(f"{path} lacks column(s) {', '.join(missing)}")
+        raise NwbDataError(f"{path} lacks column(s) {', '.join(missing)}")
     table = np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2)
     return {name: table[:, i] for i, name in enumerate(header)}
 
@@ -336,7 +356,7 @@ def _check_readable(nwb_path: Path) -> Path:
     if not nwb_path.exists():
         raise NwbError(f"NWB file {nwb_path} does not exist")
     if not h5py.is_hdf5(nwb_path):
-        raise NwbError(f"{nwb_path} is not an NWB file (not HDF5)")
+        raise NwbDataError(f"{nwb_path} is not an NWB file (not HDF5)")
     return nwb_path
 
 
