@@ -56,6 +56,8 @@ from .recorded import recorded_behaviour
 from .tracking import LabLabels, TrackingConfig, track
 
 REGIONS = ("hpc", "pfc", "pc")
+#: Seeds are integers in [0, SEED_LIMIT): stored as file attributes, like brainslam-ti's --seed.
+SEED_LIMIT = 2**32
 _STREAM_BEHAVIOUR, _STREAM_TRACKING, _STREAM_CELLS, _STREAM_RIPPLES, _STREAM_LFP, _STREAM_CHUNK = range(1, 7)
 _STREAM_REMAP = 7  # of the cells seed: environments and days (cells.Setting)
 _STREAM_THETA_SCATTER, _STREAM_ELECTRODE = 20, 21  # realism > 0 only ([seed, id, chunk] per chunk)
@@ -134,10 +136,14 @@ class GeneratorConfig:
     trajectory: str | None = None
 
     def __post_init__(self) -> None:
-        if not self.minutes > 0:
-            raise ValueError(f"minutes must be positive, got {self.minutes}")
-        if not self.fs >= 1000:
-            raise ValueError(f"fs must be at least 1000 Hz (the LFP band reaches 475 Hz), got {self.fs}")
+        if not (np.isfinite(self.minutes) and self.minutes > 0):
+            raise ValueError(f"minutes must be positive and finite, got {self.minutes}")
+        if not (np.isfinite(self.fs) and self.fs >= 1000):
+            raise ValueError(f"fs must be at least 1000 Hz and finite (the LFP band reaches 475 Hz), got {self.fs}")
+        for name in ("seed", "cells_seed"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, (int, np.integer)) and 0 <= value < SEED_LIMIT):
+                raise ValueError(f"{name} must be an integer from 0 to 2**32 - 1 (stored in the file), got {value}")
         if self.difficulty not in DIFFICULTIES:
             raise ValueError(f"difficulty must be one of {sorted(DIFFICULTIES)}, got '{self.difficulty}'")
         unknown = [r for r in self.tetrodes if r not in REGIONS]
@@ -146,13 +152,14 @@ class GeneratorConfig:
         counts = list(self.tetrodes.values())
         if any(not isinstance(c, (int, np.integer)) or c < 0 for c in counts) or sum(counts) < 1:
             raise ValueError(f"tetrode counts must be integers >= 0 with at least one tetrode, got {self.tetrodes}")
-        if self.mains_hz < 0:
-            raise ValueError(f"mains_hz must be >= 0 (0 = off), got {self.mains_hz}")
+        if not (np.isfinite(self.mains_hz) and self.mains_hz >= 0):
+            raise ValueError(f"mains_hz must be a finite number >= 0 (0 = off), got {self.mains_hz}")
         if 3 * self.mains_hz >= self.fs / 2:
             raise ValueError(f"mains_hz {self.mains_hz:g}: its 3rd harmonic ({3 * self.mains_hz:g} Hz) must be below the "
                              f"Nyquist frequency fs / 2 = {self.fs / 2:g} Hz")
-        if not self.chunk_s >= self.lfp.filter_pad_s:
-            raise ValueError(f"chunk_s ({self.chunk_s}) must be at least lfp.filter_pad_s ({self.lfp.filter_pad_s})")
+        if not (np.isfinite(self.chunk_s) and self.chunk_s >= self.lfp.filter_pad_s):
+            raise ValueError(f"chunk_s ({self.chunk_s}) must be a finite number of at least lfp.filter_pad_s "
+                             f"({self.lfp.filter_pad_s})")
         if self.realism is not None and not (np.isfinite(self.realism) and self.realism >= 0):
             raise ValueError(f"realism must be a finite number >= 0 (0 = no non-stationary effects), got {self.realism}")
         self.setting()  # checks environment and day

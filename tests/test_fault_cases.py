@@ -259,3 +259,43 @@ def test_a_bad_decodes_csv_is_bad_data_named(tmp_path, text, reason):
         Decodes.from_csv(tmp_path / "decodes.csv")
     assert str(tmp_path / "decodes.csv") in str(exc.value) and reason in str(exc.value)
     assert exit_code(exc.value) == 3
+
+
+# ---- defects 7, 10, 15: written files checked before the rename; generator options ------------------------
+@pytest.mark.parametrize("edit, reason", [
+    (lambda rows: rows.__setitem__(2, "2,abc" + rows[2][rows[2].index(",", 2):]), "column t holds NaN, inf or text at row 2"),
+    (lambda rows: rows.__setitem__(slice(2, 4), rows[3:1:-1]), "t must be strictly increasing; row 3"),
+    (lambda rows: rows.__setitem__(3, rows[2]), "t must be strictly increasing; row 3"),
+])
+def test_export_nwb_refuses_an_unordered_or_nan_trajectory(tmp_path, capsys, edit, reason):
+    pytest.importorskip("pynwb")
+    from brainslam_ti.decoders.decodes import Decodes
+
+    s = small_session(tmp_path / "s.h5")
+    t = np.arange(0.125, 0.9, 0.125)
+    (tmp_path / "map").mkdir()
+    Decodes(t=t, x=t, y=t, speed=t, direction=t).to_csv(tmp_path / "map" / "decodes.csv")
+    rows = ["step,t,x,y,theta,online_x,online_y,aligned_x,aligned_y,ref_x,ref_y"]
+    rows += [f"{i},{v:.6f},{v},{v},0,{v},{v},,,," for i, v in enumerate(t)]
+    edit(rows)
+    (tmp_path / "map" / "trajectory.csv").write_text("\n".join(rows) + "\n")
+    code, err = run(capsys, "export-nwb", s, "--map", tmp_path / "map", "--out", tmp_path / "o.nwb", "--no-lfp")
+    assert code == 3 and "trajectory.csv" in err and reason in err, err
+    assert not (tmp_path / "o.nwb").exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--mains", "nan"], "mains_hz must be a finite number >= 0"),
+    (["--chunk-s", "inf"], "chunk_s (inf) must be a finite number"),
+    (["--seed", "12345678901234567890123"], "seed must be an integer from 0 to 2**32 - 1"),
+    (["--seed", "-1"], "seed must be an integer from 0 to 2**32 - 1"),
+    (["--cells-seed", str(2**32)], "cells_seed must be an integer from 0 to 2**32 - 1"),
+    (["--minutes", "inf"], "minutes must be positive and finite"),
+    (["--fs", "inf"], "fs must be at least 1000 Hz and finite"),
+])
+def test_the_generator_refuses_non_finite_and_huge_options(tmp_path, capsys, argv, message):
+    from synth.generate import main as generate
+
+    assert generate(["--out", str(tmp_path / "s.h5"), "--quiet", "--minutes", "0.05", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and not (tmp_path / "s.h5").exists()

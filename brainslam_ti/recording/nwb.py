@@ -351,6 +351,20 @@ def _csv_columns(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]
     return {name: table[:, i] for i, name in enumerate(header)}
 
 
+def _check_series(path: Path, columns: dict[str, np.ndarray], finite: tuple[str, ...]) -> None:
+    """NwbDataError naming `path` unless the `finite` columns hold numbers only and t strictly increases (an NWB
+    reader takes timestamps as sorted; a file with NaN or unordered ones is invalid)."""
+    for name in finite:
+        bad = np.flatnonzero(~np.isfinite(columns[name]))
+        if bad.size:
+            raise NwbDataError(f"{path}: column {name} holds NaN, inf or text at row {int(bad[0]) + 1}")
+    t = columns["t"]
+    step = np.flatnonzero(np.diff(t) <= 0)
+    if step.size:
+        i = int(step[0]) + 1
+        raise NwbDataError(f"{path}: t must be strictly increasing; row {i + 1} has t = {t[i]:g} s after {t[i - 1]:g} s")
+
+
 def _check_readable(nwb_path: Path) -> Path:
     """nwb_path, or NwbError unless it exists and is HDF5."""
     if not nwb_path.exists():
@@ -379,6 +393,7 @@ def export_nwb(session: Session, map_dir: str | Path, out: str | Path, lfp: bool
         raise NwbError(f"{map_dir / 'decodes.csv'} does not exist (written by brainslam-ti map)")
     decodes = Decodes.from_csv(map_dir / "decodes.csv")
     traj = _csv_columns(map_dir / "trajectory.csv", ("t", "x", "y", "theta", "online_x", "online_y"))
+    _check_series(map_dir / "trajectory.csv", traj, ("t", "x", "y", "theta", "online_x", "online_y"))
     t0 = float(session.attrs.get("nwb_start_time_s", 0.0))
     frame = "session frame of brainslam-ti: x east, y north, metres; angles counter-clockwise from +x"
 
