@@ -58,6 +58,10 @@ from .tracking import LabLabels, TrackingConfig, track
 REGIONS = ("hpc", "pfc", "pc")
 #: Seeds are integers in [0, SEED_LIMIT): stored as file attributes, like brainslam-ti's --seed.
 SEED_LIMIT = 2**32
+#: Size guards of the command line (`check_sizes`; --allow-large lifts them): the longest session (min; a
+#: recording day is a few hours) and the most LFP channels (one per tetrode; 4x the 32-tetrode drives in use).
+MAX_MINUTES = 240.0
+MAX_CHANNELS = 128
 _STREAM_BEHAVIOUR, _STREAM_TRACKING, _STREAM_CELLS, _STREAM_RIPPLES, _STREAM_LFP, _STREAM_CHUNK = range(1, 7)
 _STREAM_REMAP = 7  # of the cells seed: environments and days (cells.Setting)
 _STREAM_THETA_SCATTER, _STREAM_ELECTRODE = 20, 21  # realism > 0 only ([seed, id, chunk] per chunk)
@@ -521,6 +525,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="add mains interference at HZ (50 or 60) plus its 3rd harmonic; 0 = none (default %(default)s)")
     p.add_argument("--chunk-s", type=float, default=d.chunk_s, help="generation chunk length in seconds (default %(default)s)")
     p.add_argument("--plot", metavar="DIR", help="also write PNG figures (trajectory, LFP, spectra, rate maps, theta vs speed) to DIR")
+    p.add_argument("--allow-large", action="store_true",
+                   help=f"lift the size guards: sessions over {MAX_MINUTES:g} min (e.g. a --trajectory file with a "
+                   f"stray row far in time) and over {MAX_CHANNELS} channels are refused without it")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -541,6 +548,8 @@ def main(argv: list[str] | None = None) -> int:
                                  difficulty=args.difficulty, maze=maze, mains_hz=args.mains, chunk_s=args.chunk_s,
                                  realism=args.realism, trajectory=args.trajectory)
         check_outputs(config, Path(args.out), args.plot)
+        if not args.allow_large:
+            check_sizes(config)
         with signals_as_exceptions():
             path = write_session(config, args.out, progress=not args.quiet)
         with Session.load(path, validate_values=False) as session:
@@ -559,6 +568,25 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{exc}; no session written", file=sys.stderr)
         return 128 + exc.signum
     return 0
+
+
+def check_sizes(config: GeneratorConfig) -> None:
+    """ValueError naming the limit and --allow-large when the session would be longer than MAX_MINUTES (for a
+    --trajectory file, whose length it takes by default, with the file's largest gap: a stray row far in time)
+    or have more than MAX_CHANNELS channels."""
+    if config.minutes > MAX_MINUTES:
+        where = f"--minutes {config.minutes:g}"
+        if config.trajectory is not None:
+            t = read_trajectory_csv(config.trajectory).t
+            gap = int(np.argmax(np.diff(t)))
+            where += (f" (the length of {config.trajectory}; its largest gap is {t[gap + 1] - t[gap]:g} s, after "
+                      f"t = {t[gap]:g} s on line {gap + 2})")
+        raise ValueError(f"{where}: more than the limit of {MAX_MINUTES:g} min (synth.generate.MAX_MINUTES); pass "
+                         "--allow-large if so long a session is meant")
+    channels = sum(config.tetrodes.values())
+    if channels > MAX_CHANNELS:
+        raise ValueError(f"--tetrodes {config.tetrodes}: {channels} channels, more than the limit of {MAX_CHANNELS} "
+                         "(synth.generate.MAX_CHANNELS); pass --allow-large if so many are meant")
 
 
 def check_outputs(config: GeneratorConfig, out: Path, plot: str | None) -> None:

@@ -299,3 +299,73 @@ def test_the_generator_refuses_non_finite_and_huge_options(tmp_path, capsys, arg
     assert generate(["--out", str(tmp_path / "s.h5"), "--quiet", "--minutes", "0.05", *argv]) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err and not (tmp_path / "s.h5").exists()
+
+
+# ---- defects 9, 11: size guards computed from the inputs ------------------------------------------------
+def test_the_generator_guards_session_length_and_channels(tmp_path, capsys, monkeypatch):
+    import synth.generate as gen
+
+    traj = tmp_path / "path.csv"
+    t = np.arange(0, 60, 0.04)
+    rows = [f"{v:.2f},{0.5 + 0.3 * np.cos(v / 5):.4f},{0.5 + 0.3 * np.sin(v / 5):.4f}" for v in t]
+    traj.write_text("t,x,y\n" + "\n".join(rows + ["100000,0.5,0.5"]) + "\n")  # one stray row at t = 1e5 s
+    assert gen.main(["--out", str(tmp_path / "s.h5"), "--trajectory", str(traj), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "more than the limit of 240 min" in err and "--allow-large" in err
+    assert f"largest gap is {100000 - 59.96:g} s, after t = 59.96 s on line {len(t) + 1}" in err
+    assert gen.main(["--out", str(tmp_path / "s.h5"), "--tetrodes", "hpc=100000", "--minutes", "0.05", "--quiet"]) == 2
+    assert "100000 channels, more than the limit of 128" in capsys.readouterr().err
+    assert not (tmp_path / "s.h5").exists()
+
+    class Generating(Exception):
+        pass
+
+    def generating(*args, **kwargs):
+        raise Generating
+
+    monkeypatch.setattr(gen, "write_session", generating)  # --allow-large lifts the guards
+    monkeypatch.setattr(gen, "MAX_CHANNELS", 2)
+    argv = ["--out", str(tmp_path / "s.h5"), "--tetrodes", "hpc=3", "--minutes", "0.05", "--quiet"]
+    assert gen.main(argv) == 2 and "3 channels, more than the limit of 2" in capsys.readouterr().err
+    with pytest.raises(Generating):
+        gen.main([*argv, "--allow-large"])
+
+
+def test_a_maze_wider_than_the_limit_is_refused_by_name(tmp_path, capsys):
+    from brainslam_ti.recording.maze import Maze, MazeError
+
+    with pytest.raises(MazeError, match=r"maze 'far' spans 1e\+09 m, more than the limit of 100 m"):
+        Maze("far", np.array([[0.0, 0.0], [1e9, 0.0], [1e9, 1.0]]), np.array([[0, 1], [1, 2]]))
+    Maze("hall", np.array([[0.0, 0.0], [40.0, 0.0]]), np.array([[0, 1]]))  # a 40 m linear track is fine
+    maze = tmp_path / "far.json"
+    maze.write_text('{"name": "far", "nodes": [[0, 0], [1e9, 0]], "edges": [[0, 1]]}')
+    code, err = run(capsys, "map", small_session(tmp_path / "s.h5"), "--maze", maze, "--out", tmp_path / "map",
+                    "--decoder", "oracle", "--quiet")
+    assert code == 3 and "spans 1e+09 m" in err and not (tmp_path / "map" / "metrics.json").exists()
+    from synth.generate import main as generate
+
+    assert generate(["--out", str(tmp_path / "g.h5"), "--maze", str(maze), "--minutes", "0.05", "--quiet"]) == 2
+    assert "spans 1e+09 m" in capsys.readouterr().err and not (tmp_path / "g.h5").exists()
+
+
+def test_a_stress_pose_grid_over_the_limit_is_refused(tmp_path, capsys):
+    from brainslam_ti.benches.stress import GridError, read_grid
+
+    with pytest.raises(GridError, match=r"sweep 'big': grid takes a whole number of pose cells >= 3, got 20000 \(at most 500"):
+        read_grid('[[sweep]]\nname = "big"\ngrid = [21, 20000]\n')
+    assert len(read_grid('[[sweep]]\nname = "ok"\ngrid = [21, 500]\n').sweeps) == 1
+    grid = tmp_path / "grid.toml"
+    grid.write_text('[[sweep]]\nname = "big"\ngrid = [20000]\n')
+    code, err = run(capsys, "stress", small_session(tmp_path / "s.h5"), "--grid", grid, "--out", tmp_path / "out")
+    assert code == 3 and "20000" in err and not (tmp_path / "out").exists()
+
+
+def test_a_sequence_length_over_the_limit_is_a_usage_error(tmp_path, capsys):
+    from brainslam_ti.decoders.familiarity import FamiliarityConfig
+
+    assert FamiliarityConfig(sequence_length=201).sequence_length == 201  # 10 m at 5 cm
+    (tmp_path / "m.pt").write_bytes(b"never read")
+    code, err = run(capsys, "map", small_session(tmp_path / "s.h5"), "--view-cells", "lfp", "--model", tmp_path / "m.pt",
+                    "--sequence-length", "100000000", "--out", tmp_path / "map")
+    assert code == 2 and "--sequence-length" in err and "more than the limit of 10 m" in err
+    assert not (tmp_path / "map").exists()

@@ -36,6 +36,9 @@ from ..runtime.scheduler import open_scheduler
 #: SLAM axes of a grid (besides every Perturbation field): relax (bool), loop_closure (bool),
 #: match_distance_m (m), grid (pose cells per x/y axis).
 SLAM_AXES = ("relax", "loop_closure", "match_distance_m", "grid")
+#: The largest `grid` value (pose cells per side): its activity and kernels take grid^2 x 36 heading layers
+#: float64 arrays per run and worker (500: 72 MB each; the paper's grid is 21).
+MAX_POSE_GRID = 500
 PERTURBATION_AXES = FIELDS
 #: Metric columns of results.csv (cm unless stated): the SLAM run's online and final trajectories, its map, and
 #: every baseline of the same perturbed stream, as `evaluate.flat_row` names them.
@@ -139,8 +142,9 @@ def _check_value(where: str, axis: str, v) -> None:
         if not isinstance(v, bool):
             raise GridError(f"{where}: {axis} takes true or false, got {v!r}")
     elif axis == "grid":
-        if not (isinstance(v, int) and not isinstance(v, bool) and v >= 3):
-            raise GridError(f"{where}: grid takes a whole number of pose cells >= 3, got {v!r}")
+        if not (isinstance(v, int) and not isinstance(v, bool) and 3 <= v <= MAX_POSE_GRID):
+            raise GridError(f"{where}: grid takes a whole number of pose cells >= 3, got {v!r} (at most "
+                            f"{MAX_POSE_GRID}, MAX_POSE_GRID)")
     elif not _is_number(v):
         raise GridError(f"{where}: {axis} takes a finite number, got {v!r}")
     elif axis == "match_distance_m" and v <= 0:

@@ -28,6 +28,8 @@ from .contrastive import ContrastiveConfig, fit_time_contrastive
 from ..features.compute import Features
 
 EMBEDDINGS = ("tc", "cnn", "bandpower")
+#: The longest template sequence (m of track): longer than a lap of a lab maze, and its templates grow with it.
+MAX_SEQUENCE_SPAN_M = 10.0
 
 
 @dataclass(frozen=True)
@@ -50,6 +52,11 @@ class FamiliarityConfig:
             raise ValueError(f"embedding must be one of {EMBEDDINGS}, got {self.embedding!r}")
         if self.recent_frames < 1 or self.sequence_length < 1 or self.sequence_spacing_m <= 0:
             raise ValueError("recent_frames and sequence_length must be >= 1 and sequence_spacing_m > 0")
+        span = (self.sequence_length - 1) * self.sequence_spacing_m
+        if span > MAX_SEQUENCE_SPAN_M:
+            raise ValueError(f"sequence_length (--sequence-length) {self.sequence_length} points "
+                             f"{self.sequence_spacing_m:g} m apart span {span:g} m of track, more than the limit of "
+                             f"{MAX_SEQUENCE_SPAN_M:g} m (familiarity.MAX_SEQUENCE_SPAN_M)")
 
 
 def standardise(x: np.ndarray) -> np.ndarray:

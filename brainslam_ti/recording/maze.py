@@ -19,6 +19,9 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 DIRECTION_NAMES = ("east", "north", "west", "south")
 #: Tolerance of a cardinal direction class (the paper's +-10 degrees), rad.
 DIRECTION_TOLERANCE = np.deg2rad(10.0)
+#: The widest maze accepted (m, either side of its bounding box): rodent tracks and arenas span a few metres, the
+#: longest linear tracks tens; a wider one is in the wrong unit, and would size bins and samples from it.
+MAX_EXTENT_M = 100.0
 
 _PROJECT_CHUNK = 65536
 
@@ -59,6 +62,10 @@ class Maze:
             raise MazeError(f"maze '{self.name}': nodes must be a list of at least two [x, y] pairs, got shape {nodes.shape}")
         if not np.all(np.isfinite(nodes)):
             raise MazeError(f"maze '{self.name}': node coordinates must be finite numbers")
+        extent = float(np.max(np.ptp(nodes, axis=0)))
+        if extent > MAX_EXTENT_M:
+            raise MazeError(f"maze '{self.name}' spans {extent:g} m, more than the limit of {MAX_EXTENT_M:g} m "
+                            "(brainslam_ti.recording.maze.MAX_EXTENT_M); node coordinates are in metres")
         if edges.ndim != 2 or edges.shape[1] != 2 or len(edges) < 1:
             raise MazeError(f"maze '{self.name}': edges must be a list of at least one [i, j] pair, got shape {edges.shape}")
         if not np.issubdtype(edges.dtype, np.integer):
