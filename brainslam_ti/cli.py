@@ -221,7 +221,7 @@ def cmd_train_odometry(args: argparse.Namespace) -> int:
 
 
 def cmd_decode(args: argparse.Namespace) -> int:
-    from .decoders.cnn.infer import decode_and_score
+    from .pipelines.decode import decode_and_score
     from .decoders.table import format_table
 
     if not args.model.exists():
@@ -247,7 +247,7 @@ def _report_decodes(out, table_text: str | None, reference: str) -> int:
 
 
 def cmd_map(args: argparse.Namespace) -> int:
-    from .evaluation.trajectory import format_metrics
+    from .evaluation.scoring import format_metrics
     from .pipelines.map import MapConfig, run_map
     from .decoders.oracle import OracleConfig
     from .decoders.perturb import parse_noise
@@ -407,7 +407,7 @@ def cmd_import_neuralynx(args: argparse.Namespace) -> int:
 
 
 def cmd_export_nwb(args: argparse.Namespace) -> int:
-    from .recording.nwb import export_nwb
+    from .outputs.nwb import export_nwb
 
     with _open(args) as session:
         path = export_nwb(session, args.map, args.out, lfp=not args.no_lfp, into=args.into)
