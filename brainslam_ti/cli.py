@@ -5,12 +5,14 @@ session, maze, model or cache file that cannot be used), 130 interrupted (Ctrl-C
 SIGHUP), 1 a bug (with its traceback).
 
 Before any work (`check_outputs`): no output (--out, --table, --log-file) may resolve to an input (the same path
-or inode, or an existing file inside an input folder), and each output's folder must be writable.
+or inode, or an existing file inside an input folder), and each output's folder must be writable; map, stress and
+batch hold a lock on their --out folder while they run, so a second run on that folder is refused (exit 2).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -21,6 +23,7 @@ from pathlib import Path
 from . import __version__
 from .runtime import log
 from .runtime.atomic import Terminated, signals_as_exceptions
+from .runtime.lock import folder_lock
 from .runtime.paths import check_writable_folder, refuse_output_over_inputs
 from .recording.maze import Maze, MazeError
 from .recording.session import Session, SessionError
@@ -736,6 +739,17 @@ def check_outputs(args: argparse.Namespace) -> None:
             check_writable_folder(out if out.is_dir() else out.parent, flag)
 
 
+#: Commands that write many files into an --out folder, and resume there: one run at a time per folder.
+LOCKED_COMMANDS = ("map", "stress", "batch")
+
+
+def _output_lock(args: argparse.Namespace):
+    """The lock of the --out folder for the commands of LOCKED_COMMANDS (brainslam_ti.runtime.lock), else none."""
+    if args.command in LOCKED_COMMANDS:
+        return folder_lock(args.out, args.command)
+    return contextlib.nullcontext()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -749,7 +763,7 @@ def main(argv: list[str] | None = None) -> int:
         handlers = log.configure(args.verbose, args.log_file)
         if cache_dir is not None:
             os.environ[CACHE_DIR_ENV] = str(_output_folder(cache_dir, "--cache-dir"))
-        with signals_as_exceptions():
+        with signals_as_exceptions(), _output_lock(args):
             return int(args.func(args) or 0)
     except (Exception, KeyboardInterrupt, Terminated) as exc:  # every one becomes a message and an exit code
         code = exit_code(exc)

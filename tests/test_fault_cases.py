@@ -369,3 +369,30 @@ def test_a_sequence_length_over_the_limit_is_a_usage_error(tmp_path, capsys):
                     "--sequence-length", "100000000", "--out", tmp_path / "map")
     assert code == 2 and "--sequence-length" in err and "more than the limit of 10 m" in err
     assert not (tmp_path / "map").exists()
+
+
+# ---- defect 8: one writer per output folder ----------------------------------------------------------------
+@pytest.mark.parametrize("command", ["map", "stress", "batch"])
+def test_a_second_run_on_a_busy_output_folder_is_refused_by_name(tmp_path, capsys, command):
+    import subprocess
+    import sys
+
+    s = small_session(tmp_path / "s.h5")
+    out = tmp_path / "out"
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom brainslam_ti.runtime.lock import folder_lock\n"
+                               f"with folder_lock({str(out)!r}, 'stress'):\n    print('held', flush=True)\n    time.sleep(60)"],
+                              stdout=subprocess.PIPE, text=True, cwd=os.getcwd())
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        code, err = run(capsys, command, s, "--out", out, *(["--decoder", "oracle"] if command != "stress" else []))
+        assert code == 2 and f"--out {out} is being written by another run (pid {holder.pid}: brainslam-ti stress" in err
+        assert not out.exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    from brainslam_ti.runtime.lock import folder_lock, lock_path
+
+    assert lock_path(out).exists()  # left by the killed holder, whose lock the system dropped: taken over
+    with folder_lock(out, "map"):
+        assert lock_path(out).exists()
+    assert not lock_path(out).exists()
