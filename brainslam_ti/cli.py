@@ -19,15 +19,17 @@ import os
 import sys
 import traceback
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from . import __version__
 from .runtime import log
-from .runtime.atomic import Terminated, signals_as_exceptions
+from .runtime.atomic import Terminated, check_interrupted, signals_as_exceptions
 from .runtime.lock import folder_lock
 from .runtime.paths import check_writable_folder, refuse_output_over_inputs
-from .recording.maze import Maze, MazeError
-from .recording.session import Session, SessionError
-from .slam.config import PRESETS as SLAM_MODES
+
+if TYPE_CHECKING:  # imported where used: the signal handlers are installed before any heavy import
+    from .recording.maze import Maze
+    from .recording.session import Session
 
 
 def _checked(convert, kind: str, ok, requirement: str):
@@ -105,6 +107,8 @@ def _add_maze_arg(p: argparse.ArgumentParser, help_text: str) -> None:
 
 
 def _maze(args: argparse.Namespace) -> Maze | None:
+    from .recording.maze import Maze
+
     if args.maze is not None and not args.maze.exists():
         raise FileNotFoundError(f"--maze {args.maze} does not exist")
     return Maze.from_json(args.maze) if args.maze is not None else None
@@ -160,6 +164,8 @@ def _add_scheduler_args(p: argparse.ArgumentParser) -> None:
 
 
 def _open(args: argparse.Namespace) -> Session:
+    from .recording.session import Session
+
     if not args.session.exists():
         raise FileNotFoundError(f"session file {args.session} does not exist")
     return Session.load(args.session, fs=args.fs, metres_per_unit=args.metres_per_unit, maze=_maze(args))
@@ -429,6 +435,8 @@ def cmd_export_trajectory(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .slam.config import PRESETS as SLAM_MODES
+
     parser = argparse.ArgumentParser(
         prog="brainslam-ti",
         description="SLAM on rat LFP: wavelet CNN decoding of position, speed and direction, and a RatSLAM back end.",
@@ -692,6 +700,8 @@ def _bad_data_errors() -> tuple[type[BaseException], ...]:
     from .decoders.odometry import OdometryError
     from .recording.nwb import NwbDataError
     from .decoders.decodes import DecodesError
+    from .recording.maze import MazeError
+    from .recording.session import SessionError
 
     return (SessionError, FeatureError, DecoderError, MazeError, GridError, NeuralynxError, BayesError, OdometryError,
             NwbDataError, DecodesError)
@@ -751,8 +761,18 @@ def _output_lock(args: argparse.Namespace):
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Run a command; returns its exit code (module docstring). The signal handlers come first, before the
+    parser's imports (torch, scipy: a second), so a signal at any point after the start ends the run by code."""
+    try:
+        with signals_as_exceptions():
+            return _run(build_parser().parse_args(argv))
+    except (KeyboardInterrupt, Terminated) as exc:  # while the parser was being built
+        code = exit_code(exc)
+        print(f"brainslam-ti: {'interrupted' if code == 130 else exc}", file=sys.stderr)
+        return code
+
+
+def _run(args: argparse.Namespace) -> int:
     from .features.compute import CACHE_DIR_ENV
 
     handlers: list = []
@@ -763,8 +783,10 @@ def main(argv: list[str] | None = None) -> int:
         handlers = log.configure(args.verbose, args.log_file)
         if cache_dir is not None:
             os.environ[CACHE_DIR_ENV] = str(_output_folder(cache_dir, "--cache-dir"))
-        with signals_as_exceptions(), _output_lock(args):
-            return int(args.func(args) or 0)
+        with _output_lock(args):
+            code = int(args.func(args) or 0)
+            check_interrupted()  # a signal whose exception a library swallowed is no success
+            return code
     except (Exception, KeyboardInterrupt, Terminated) as exc:  # every one becomes a message and an exit code
         code = exit_code(exc)
         if code == 1:

@@ -396,3 +396,142 @@ def test_a_second_run_on_a_busy_output_folder_is_refused_by_name(tmp_path, capsy
     with folder_lock(out, "map"):
         assert lock_path(out).exists()
     assert not lock_path(out).exists()
+
+
+# ---- defects 2, 3, 14: signals -----------------------------------------------------------------------------
+def _catches(pid, signum):
+    """Whether process pid has a handler for signum (Linux: the SigCgt mask of /proc/PID/status)."""
+    from pathlib import Path
+
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (signum - 1) & 1)
+    return False
+
+
+def _wait_for(condition, what, timeout_s=120.0):
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.005)
+
+
+@pytest.fixture(scope="module")
+def map_session(tmp_path_factory):
+    """40 s of a circling rat with ground truth and a square maze: `map --decoder oracle` runs in seconds."""
+    from brainslam_ti.recording.maze import Maze
+    from brainslam_ti.recording.session import Tracking
+
+    n, fs = 8000, 200.0
+    t = np.arange(n) / fs
+    xy = np.c_[0.5 + 0.4 * np.cos(t / 3), 0.5 + 0.4 * np.sin(t / 3)]
+    truth = {"pos": xy, "speed": np.full(n, 0.4 / 3), "direction": t / 3 + np.pi / 2}
+    maze = Maze("square", np.array([[0.1, 0.1], [0.9, 0.1], [0.9, 0.9], [0.1, 0.9]]), np.array([[0, 1], [1, 2], [2, 3], [3, 0]]))
+    path = tmp_path_factory.mktemp("signals") / "s.h5"
+    return Session(lfp=np.zeros((n, 2), np.float32), fs=fs, tracking=Tracking(t[::8], xy[::8]), truth=truth, maze=maze).save(path)
+
+
+def _loaded(pid, library):
+    """Whether process pid has mapped a shared library whose path contains `library` (Linux: /proc/PID/maps)."""
+    from pathlib import Path
+
+    return library in Path(f"/proc/{pid}/maps").read_text()
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="watches the process through /proc")
+@pytest.mark.parametrize("point", ["numpy loading", "decodes staged", "maps rendering"])
+@pytest.mark.parametrize("signame, code", [("SIGTERM", 143), ("SIGINT", 130)])
+def test_a_signal_at_any_point_of_map_ends_it_with_its_code_and_no_output(tmp_path, map_session, point, signame, code):
+    """SIGTERM / SIGINT while the first heavy library loads (numpy, imported by the parser), when the staging
+    folder's decodes.csv appears and when its map.png appears: exit 143 / 130, nothing in the output folder, no
+    staging folder, temporary or lock file; a rerun then succeeds."""
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "brainslam_ti.cli", "map", str(map_session), "--out", str(out), "--decoder", "oracle",
+            "--oracle-noise", "white", "--quiet"]
+    env = {**os.environ, "TI_SKIP_VERSION_CHECK": "ON"}
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        if point == "numpy loading":
+            _wait_for(lambda: _loaded(proc.pid, "_multiarray_umath"), "numpy")
+        else:
+            staged = {"decodes staged": "decodes.csv", "maps rendering": "map.png"}[point]
+            _wait_for(lambda: list(out.glob(f".staging-*/{staged}")) or proc.poll() is not None, staged)
+        os.kill(proc.pid, getattr(signal, signame))
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == code, stderr
+    assert "map written" not in stdout and "Traceback" not in stderr
+    assert ("interrupted" if code == 130 else "terminated by SIGTERM") in stderr
+    assert not out.exists() or list(out.iterdir()) == []
+    assert [p.name for p in tmp_path.iterdir() if p.name != "out"] == []  # no lock or temporary file beside it
+    if point == "decodes staged":
+        done = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=300)
+        assert done.returncode == 0 and (out / "metrics.json").exists() and "map written" in done.stdout
+
+
+def _swallowing(function, signum):
+    """`function`, made to receive `signum` while it runs inside a library-style bare `except` that swallows the
+    handler's exception (what a lazily imported library did to `map`, and a weakref callback to NWB I/O)."""
+    import signal
+
+    def wrapped(*args, **kwargs):
+        try:
+            os.kill(os.getpid(), signum)
+        except BaseException:  # noqa: B036 - the fault being injected
+            pass
+        return function(*args, **kwargs)
+
+    return wrapped
+
+
+@pytest.mark.parametrize("signame, code", [("SIGTERM", 143), ("SIGINT", 130)])
+def test_a_swallowed_signal_still_stops_map_before_its_output(tmp_path, capsys, monkeypatch, map_session, signame, code):
+    import signal
+
+    from brainslam_ti.pipelines import map as pipeline
+
+    monkeypatch.setattr(pipeline, "render_map", _swallowing(pipeline.render_map, getattr(signal, signame)))
+    out = tmp_path / "out"
+    result = main(["map", str(map_session), "--out", str(out), "--decoder", "oracle", "--oracle-noise", "white", "--quiet"])
+    printed = capsys.readouterr()
+    assert result == code and "map written" not in printed.out
+    assert list(out.iterdir()) == [] and [p.name for p in tmp_path.iterdir()] == ["out"]
+
+
+@pytest.mark.parametrize("signame, code", [("SIGTERM", 143), ("SIGINT", 130)])
+def test_a_swallowed_signal_stops_nwb_import_and_export_before_the_rename(tmp_path, capsys, monkeypatch, signame, code):
+    pytest.importorskip("pynwb")
+    import signal
+
+    from brainslam_ti.decoders.decodes import Decodes
+    from brainslam_ti.outputs import nwb as export
+    from brainslam_ti.recording.session import SessionWriter
+    from test_nwb import original_session, write_nwb
+
+    session, bits = original_session()
+    write_nwb(tmp_path / "rat.nwb", bits, session.tracking)
+    signum = getattr(signal, signame)
+    with monkeypatch.context() as patch:
+        patch.setattr(SessionWriter, "write_lfp", _swallowing(SessionWriter.write_lfp, signum))
+        assert main(["import-nwb", str(tmp_path / "rat.nwb"), "--out", str(tmp_path / "s.h5")]) == code
+    assert "session written" not in capsys.readouterr().out and sorted(p.name for p in tmp_path.iterdir()) == ["rat.nwb"]
+    assert main(["import-nwb", str(tmp_path / "rat.nwb"), "--out", str(tmp_path / "s.h5")]) == 0  # the clean rerun
+    t = np.arange(0.125, 2.0, 0.125)
+    (tmp_path / "map").mkdir()
+    Decodes(t=t, x=t, y=t, speed=t, direction=t).to_csv(tmp_path / "map" / "decodes.csv")
+    rows = [f"{i},{v:.6f},{v},{v},0,{v},{v},,,," for i, v in enumerate(t)]
+    (tmp_path / "map" / "trajectory.csv").write_text("step,t,x,y,theta,online_x,online_y,aligned_x,aligned_y,ref_x,ref_y\n"
+                                                     + "\n".join(rows) + "\n")
+    argv = ["export-nwb", str(tmp_path / "s.h5"), "--map", str(tmp_path / "map"), "--out", str(tmp_path / "o.nwb")]
+    with monkeypatch.context() as patch:
+        patch.setattr(export, "_check_series", _swallowing(export._check_series, signum))
+        assert main(argv) == code
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["map", "rat.nwb", "s.h5"]
+    assert main(argv) == 0 and (tmp_path / "o.nwb").exists()

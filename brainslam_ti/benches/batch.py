@@ -15,7 +15,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from ..runtime.atomic import atomic_path
+from ..runtime.atomic import atomic_path, check_interrupted
 from ..evaluation.scoring import flat_columns, flat_row
 from ..pipelines.map import MapConfig, run_map
 from ..recording.maze import Maze
@@ -119,6 +119,7 @@ def run_batch(sessions: list[str | Path], out_dir: str | Path, cfg: MapConfig = 
         with open_scheduler(scheduler, jobs) as sched, \
                 tqdm(total=len(folders), initial=len(folders) - len(todo), desc="batch", unit="session", disable=not progress) as bar:
             for session, error in sched.map(_map_one, todo):
+                check_interrupted()
                 if error is not None:
                     failed.append(f"{session}: {error}")
                     logging.getLogger(__name__).warning("%s failed: %s", session, error)

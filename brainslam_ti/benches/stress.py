@@ -27,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..decoders.decodes import Decodes
+from ..runtime.atomic import check_interrupted
 from ..evaluation.config import EvalConfig
 from ..evaluation.scoring import flat_columns, flat_row, score_run
 from ..recording.maze import Maze
@@ -337,6 +338,7 @@ class Results:
             if f.tell() == 0:
                 writer.writeheader()
             for row in scheduler.map(run_cell, todo):
+                check_interrupted()
                 if (row["key"], row["repeat"]) in self.done:
                     continue
                 writer.writerow(row)

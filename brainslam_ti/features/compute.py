@@ -37,7 +37,7 @@ import platformdirs
 from scipy.ndimage import binary_dilation, gaussian_filter1d
 from tqdm import tqdm
 
-from ..runtime.atomic import atomic_path
+from ..runtime.atomic import atomic_path, check_interrupted
 from ..recording.maze import Maze, direction_class, travel_direction_speed
 from ..recording.session import Session, Tracking
 from .wavelets import auto_chunk_samples, band_frequencies, chunk_bounds, log_power_frames, wavelet_pad_samples
@@ -506,6 +506,7 @@ def build_features(session: Session, cfg: FeatureConfig, progress: bool = True, 
     bounds = chunk_bounds(n, chunk, a_len)
     bar = tqdm(total=len(bounds), desc=f"wavelet features ({cfg.name})", unit="chunk", disable=not progress, leave=False)
     for k0, block in log_power_frames(session.lfp, fs, freqs, a_len, cfg.common_average_reference, chunk):
+        check_interrupted()
         keep = used[k0 : k0 + len(block)]
         frames[compact[k0 : k0 + len(block)][keep]] = block[keep]
         bar.update(1)

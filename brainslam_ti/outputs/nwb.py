@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from ..runtime.atomic import atomic_path
+from ..runtime.atomic import atomic_path, check_interrupted
 from ..decoders.decodes import Decodes
 from ..recording.nwb import CHUNK_ROWS, NwbDataError, NwbError, check_readable, require_pynwb
 from ..recording.session import Session
@@ -30,6 +30,7 @@ def _row_blocks(array: Any, shift: float = 0.0):
 
     class RowBlocks(GenericDataChunkIterator):
         def _get_data(self, selection: tuple) -> np.ndarray:
+            check_interrupted()  # hdmf writes the series in one call: its blocks are the safe points
             return np.asarray(array[selection[0]])[(slice(None),) + tuple(selection[1:])] + shift
 
         def _get_maxshape(self) -> tuple:

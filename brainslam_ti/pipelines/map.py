@@ -19,6 +19,7 @@ import numpy as np
 
 from ..decoders.spikes.bayes import BayesConfig
 from ..decoders.decodes import Decodes
+from ..runtime.atomic import check_interrupted
 from ..geometry import Alignment
 from ..evaluation.config import EvalConfig
 from ..evaluation.scoring import score_run
@@ -190,10 +191,12 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
                 logging.getLogger(__name__).warning("%s: %s", session_path, NO_MAZE_SKIPS)
             t0 = time.perf_counter()
             decodes, source = get_decodes(session_path, session, cfg, out_dir, stage, progress)
+            check_interrupted()
             maze = session.maze
         decode_s = time.perf_counter() - t0
         results = {}
         for name, base in MODES.items():
+            check_interrupted()
             slam_cfg = replace(base, **cfg.slam)
             results[name] = RatSLAM(slam_cfg).run(decodes, progress=progress)
         metrics: dict = {"session": str(session_path), "source": source, "segment": cfg.segment,
@@ -237,6 +240,7 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
                    _trajectory_rows(result, decodes, aligned))
         write_map_exports(stage, result, decodes)
         (stage / "metrics.json").write_text(json.dumps(strict_json(metrics), indent=2, allow_nan=False))
+        check_interrupted()  # the last point before the output appears
         for item in stage.iterdir():
             os.replace(item, out_dir / item.name)
         return metrics

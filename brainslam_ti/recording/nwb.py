@@ -18,6 +18,7 @@ from typing import Any, Iterator
 import h5py
 import numpy as np
 
+from ..runtime.atomic import check_interrupted
 from .maze import Maze
 from .session import Session, SessionError, SessionWriter, Tracking, Units, check_increasing
 
@@ -289,6 +290,7 @@ def import_nwb(nwb_path: str | Path, out: str | Path, lfp: str | None = None, po
         n = data.shape[0]
         with SessionWriter(out, n, fs, names, regions, maze, attrs, tracking, _units(nwbfile, t0, nwb_path)) as writer:
             for start in range(0, n, chunk_rows):
+                check_interrupted()
                 block = np.asarray(data[start : start + chunk_rows])[:, cols].astype(np.float64)
                 writer.write_lfp(start, block * scale + offset_uv)
                 rows = {}

@@ -38,7 +38,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from ..runtime.atomic import default_mode
+from ..runtime.atomic import check_interrupted, default_mode
 from .maze import Maze, MazeError
 
 FORMAT_NAME = "brainslam-ti-session"
@@ -663,6 +663,7 @@ class SessionWriter:
             if self._written != self.n_samples:
                 raise SessionError(f"only {self._written} of {self.n_samples} LFP rows were written")
             self._file.close()
+            check_interrupted()
             os.replace(self._tmp, self.path)
         except BaseException:
             self.abort()

@@ -1,5 +1,11 @@
 """Atomic file writes: produce a file under a temporary name beside its target, rename it into place at the end;
-SIGTERM turned into an exception so that the temporary files are removed on that exit path too."""
+SIGTERM turned into an exception so that the temporary files are removed on that exit path too.
+
+A signal's exception can be lost: raised inside a library call that swallows exceptions (a bare `except`, a
+weakref callback). So the signal is also recorded, and `check_interrupted` raises it again at safe points (the
+long loops, every atomic rename, the end of a command): an interrupted run never completes a write nor reports
+success.
+"""
 
 from __future__ import annotations
 
@@ -23,6 +29,7 @@ def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[Path]:
     os.chmod(tmp, default_mode())  # mkstemp makes 0600; give the file the permissions of a normal open()
     try:
         yield Path(tmp)
+        check_interrupted()
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -45,20 +52,42 @@ class Terminated(BaseException):
         self.signum = signum
 
 
+#: Signals received inside `signals_as_exceptions` blocks, first first (cleared when the outermost block ends).
+_RECEIVED: list[int] = []
+_DEPTH = [0]
+
+
+def _exception(signum: int) -> BaseException:
+    return KeyboardInterrupt() if signum == signal.SIGINT else Terminated(signum)
+
+
+def check_interrupted() -> None:
+    """Raise again the first signal received within `signals_as_exceptions` (KeyboardInterrupt for SIGINT,
+    else Terminated), in case the exception its handler raised was swallowed; a safe point of a long loop."""
+    if _RECEIVED:
+        raise _exception(_RECEIVED[0])
+
+
 @contextmanager
 def signals_as_exceptions() -> Iterator[None]:
     """Within the block, SIGTERM and SIGHUP raise `Terminated` in the main thread (Python's default for them
-    is to die at once, leaving temporary files behind); the previous handlers are restored afterwards. Outside
-    the main thread (where Python allows no handlers) the block runs unchanged."""
+    is to die at once, leaving temporary files behind) and SIGINT KeyboardInterrupt, each recorded for
+    `check_interrupted`; the previous handlers are restored afterwards. Outside the main thread (where Python
+    allows no handlers) the block runs unchanged."""
     def handler(signum, frame):
-        raise Terminated(signum)
+        _RECEIVED.append(signum)
+        raise _exception(signum)
 
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT)}
+    _DEPTH[0] += 1
     try:
         yield
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+        _DEPTH[0] -= 1
+        if not _DEPTH[0]:
+            _RECEIVED.clear()

@@ -16,6 +16,7 @@ an existing cluster, whose workers are sized by whoever started them).
 from __future__ import annotations
 
 import os
+import signal
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
 from multiprocessing import get_context
@@ -43,6 +44,7 @@ _SHARED: dict = {}
 
 
 def _init_process(shared: dict, threads: int) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the caller stops the pool
     os.environ["TI_CPU_MAX_NUM_THREADS"] = str(threads)
     _SHARED.update(shared)
 
@@ -68,7 +70,11 @@ class ProcessScheduler:
             for fut in futures:
                 fut.cancel()
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
+        """Wait for the running tasks, or with abort (the caller was interrupted) end the workers at once."""
+        if abort:
+            for process in list((getattr(self._pool, "_processes", None) or {}).values()):  # no public accessor
+                process.terminate()
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
@@ -131,7 +137,7 @@ class DaskScheduler:
         finally:
             self._client.cancel(futures)
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
         self._client.close()
         if self._cluster is not None:
             self._cluster.close()
@@ -152,5 +158,7 @@ def open_scheduler(spec: str = "processes", workers: int | None = None, shared: 
         sched = DaskScheduler(spec, workers, shared, timeout_s)
     try:
         yield sched
-    finally:
-        sched.close()
+    except BaseException:
+        sched.close(abort=True)
+        raise
+    sched.close()

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ...runtime.atomic import check_interrupted
 from ...runtime.cpus import usable_cpus
 from ...features.compute import FeatureConfig, Features, compute_features, split_tail
 from ...recording.session import Session
@@ -309,6 +310,7 @@ def fit(
             sums = torch.zeros(3, device=target)
             n_steps = 0
             while n_steps < train_cfg.steps_per_epoch and step < total_steps:
+                check_interrupted()
                 if cosine:
                     lr = cosine_lr(train_cfg, max(step / total_steps, (elapsed + time.perf_counter() - started) / budget_s))
                     for group in optimiser.param_groups:
