@@ -535,3 +535,50 @@ def test_a_swallowed_signal_stops_nwb_import_and_export_before_the_rename(tmp_pa
         assert main(argv) == code
     assert sorted(p.name for p in tmp_path.iterdir()) == ["map", "rat.nwb", "s.h5"]
     assert main(argv) == 0 and (tmp_path / "o.nwb").exists()
+
+
+def _children(pid):
+    """Process ids of pid's children (Linux: /proc/PID/task/PID/children)."""
+    from pathlib import Path
+
+    return Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+
+
+@pytest.mark.skipif(not os.path.exists(f"/proc/{os.getpid()}/task/{os.getpid()}/children"), reason="watches /proc")
+def test_ctrl_c_on_stress_is_quiet_in_the_workers_and_the_rerun_resumes(tmp_path, map_session):
+    """Ctrl-C reaches every process of the terminal's group: the workers must not print tracebacks; the caller
+    exits 130 with the finished rows kept, and the rerun does only the rest."""
+    import csv
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    grid = tmp_path / "grid.toml"
+    grid.write_text('repeats = 1\n[baseline]\nnoise = "white"\n[[sweep]]\nname = "pos"\npos_noise_m = [0.0, 0.1]\n')
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "brainslam_ti.cli", "stress", str(map_session), "--grid", str(grid), "--out", str(out),
+            "--jobs", "5", "--quiet"]  # more workers than the 4 runs: some idle, as at the end of every sweep
+    env = {**os.environ, "TI_SKIP_VERSION_CHECK": "ON"}
+
+    def rows():
+        try:
+            return len(list(csv.DictReader(open(out / "results.csv"))))
+        except FileNotFoundError:
+            return 0
+
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)  # its own group, as a terminal's foreground job
+    try:
+        _wait_for(lambda: len(_children(proc.pid)) >= 5 or proc.poll() is not None, "the workers")
+        time.sleep(1.0)  # starting up or idle, none done
+        os.killpg(proc.pid, signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL) if proc.poll() is None else None
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr and "interrupted" in stderr
+    assert rows() < 4 and not list(out.glob(".*")) and [p.name for p in tmp_path.iterdir()] == ["grid.toml", "out"]
+    done = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert rows() == 4  # the two baselines and two cells, each once

@@ -44,13 +44,27 @@ _SHARED: dict = {}
 
 
 def _init_process(shared: dict, threads: int) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the caller stops the pool
     os.environ["TI_CPU_MAX_NUM_THREADS"] = str(threads)
     _SHARED.update(shared)
 
 
 def _call_with_shared(fn: Callable, task: tuple) -> Any:
     return fn(*task, **_SHARED)
+
+
+@contextmanager
+def _sigint_blocked() -> Iterator[None]:
+    """SIGINT blocked in this thread for the block, so processes started in it inherit it blocked: Ctrl-C reaches
+    the terminal's whole process group, and the workers stay quiet (no KeyboardInterrupt tracebacks, at any
+    point of their start-up) while the caller, which gets it once the block ends, stops the pool."""
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 class ProcessScheduler:
@@ -62,7 +76,8 @@ class ProcessScheduler:
                                          initargs=(shared, threads))
 
     def map(self, fn: Callable, tasks: Iterable[tuple]) -> Iterator[Any]:
-        futures = [self._pool.submit(_call_with_shared, fn, task) for task in tasks]
+        with _sigint_blocked():  # the pool starts its workers here
+            futures = [self._pool.submit(_call_with_shared, fn, task) for task in tasks]
         try:
             for fut in as_completed(futures):
                 yield fut.result()
