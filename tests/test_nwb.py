@@ -167,9 +167,10 @@ def test_export_reads_back(tmp_path):
         assert lfp.conversion == 1e-6 and lfp.unit == "volts"
         assert lfp.starting_time == START_S and lfp.rate == FS
         assert list(f.electrodes["location"].data[:]) == ["hpc", "hpc", "hpc", "pfc", "pfc", "pc", "V1"]
-    # and the export imports again
-    nwb.import_nwb(out, tmp_path / "again.h5", position="tracking")
+    # and the export imports again: its tracking, not the decodes or SLAM poses beside it, and no head direction
+    nwb.import_nwb(out, tmp_path / "again.h5")
     with Session.load(tmp_path / "again.h5") as s:
+        assert s.attrs["nwb_position"] == "processing/behavior/Position/tracking" and "nwb_head_direction" not in s.attrs
         assert s.channel_names == [f"{g}:{i}" for i, g in enumerate(GROUPS)] and s.regions[:3] == ["hpc"] * 3
         np.testing.assert_allclose(s.lfp[:], lfp_uv, rtol=1e-6)
         np.testing.assert_allclose(s.tracking.xy, session.tracking.xy, atol=1e-12)

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..runtime.atomic import atomic_path, check_interrupted
 from ..decoders.decodes import Decodes
-from ..recording.nwb import CHUNK_ROWS, NwbDataError, NwbError, check_readable, require_pynwb
+from ..recording.nwb import CHUNK_ROWS, EXPORT_MODULE, NwbDataError, NwbError, check_readable, require_pynwb
 from ..recording.session import Session
 
 #: Rows per HDF5 chunk of an exported series (divides CHUNK_ROWS): 4,096 x 128 channels is 2 MiB.
@@ -94,9 +94,9 @@ def export_nwb(session: Session, map_dir: str | Path, out: str | Path, lfp: bool
     frame = "session frame of brainslam-ti: x east, y north, metres; angles counter-clockwise from +x"
 
     def add_module(nwbfile) -> None:
-        if "brainslam" in nwbfile.processing:
+        if EXPORT_MODULE in nwbfile.processing:
             raise NwbError(f"{into} already has a processing module 'brainslam' (an earlier export); copy the original")
-        module = nwbfile.create_processing_module("brainslam", f"brainslam-ti decodes and SLAM trajectory from {map_dir}")
+        module = nwbfile.create_processing_module(EXPORT_MODULE, f"brainslam-ti decodes and SLAM trajectory from {map_dir}")
 
         def spatial(name: str, t: np.ndarray, values: np.ndarray, unit: str, description: str) -> SpatialSeries:
             return SpatialSeries(name=name, data=values, timestamps=t + t0, reference_frame=frame, unit=unit, description=description)

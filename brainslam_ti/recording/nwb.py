@@ -23,6 +23,9 @@ from ..runtime.atomic import check_interrupted
 from .maze import Maze
 from .session import Session, SessionError, SessionWriter, Tracking, Units, check_increasing
 
+#: The processing module export-nwb adds (brainslam_ti.outputs.nwb): decodes and SLAM poses, which import-nwb
+#: does not take for the rat's tracking or head direction unless --position names one.
+EXPORT_MODULE = "brainslam"
 #: Region of a brain location: short names matched as whole words, long ones as word beginnings.
 REGION_WORDS = {
     "hpc": ("hpc", "ca1", "ca2", "ca3", "dg", "dentate", "hippocamp", "subicul"),
@@ -180,13 +183,19 @@ def _lfp_timing(series, name: str) -> tuple[float, float]:
     return float(head[0]), float(1.0 / np.median(np.diff(head)))
 
 
+def _recorded(series: dict[str, Any]) -> dict[str, Any]:
+    """The series not in an export's EXPORT_MODULE (decodes and SLAM poses, not the rat's tracking), by path."""
+    return {p: s for p, s in series.items() if not p.startswith(f"processing/{EXPORT_MODULE}/")}
+
+
 def _behaviour(nwbfile, position: str | None, t0: float, nwb_path: Path) -> tuple[Tracking | None, tuple | None, dict]:
     """Tracking from the Position SpatialSeries, (t s, unwrapped rad) of the first CompassDirection's finite
     frames, and attributes naming them; times on the session clock (NWB time - t0)."""
     from pynwb.behavior import CompassDirection, Position, SpatialSeries
 
     tracking, heading, attrs = None, None, {}
-    picked = _pick(_series_of(nwbfile, Position, SpatialSeries, "spatial_series"), position, "position SpatialSeries",
+    positions = _series_of(nwbfile, Position, SpatialSeries, "spatial_series")
+    picked = _pick(positions if position is not None else _recorded(positions), position, "position SpatialSeries",
                    "--position", nwb_path)
     if picked is not None:
         path, spatial = picked
@@ -195,7 +204,7 @@ def _behaviour(nwbfile, position: str | None, t0: float, nwb_path: Path) -> tupl
             raise NwbDataError(f"{nwb_path}: SpatialSeries {path} needs x and y columns, got shape {xy.shape}")
         tracking = Tracking(_times(spatial) - t0, xy[:, :2])
         attrs.update(nwb_position=path, position_reference_frame=str(spatial.reference_frame or ""))
-    compass = _series_of(nwbfile, CompassDirection, (), "spatial_series")
+    compass = _recorded(_series_of(nwbfile, CompassDirection, (), "spatial_series"))
     if compass:
         path, series = next(iter(compass.items()))
         angle = _values(series, ANGLE_UNITS, "CompassDirection series").reshape(len(series.data), -1)[:, 0]
