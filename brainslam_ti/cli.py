@@ -751,7 +751,7 @@ def check_outputs(args: argparse.Namespace) -> None:
     for name, flag in OUTPUT_OPTIONS.items():
         out = getattr(args, name, None)
         if out is not None:
-            refuse_output_over_inputs(out, inputs, flag)
+            refuse_output_over_inputs(out, inputs, flag, replaces=name != "log_file")  # a log is appended to
             check_writable_folder(out if out.is_dir() else out.parent, flag)
 
 

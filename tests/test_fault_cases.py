@@ -71,6 +71,18 @@ def test_an_output_over_an_input_is_refused_before_any_work(tmp_path, capsys, ca
     assert sorted(p.name for p in tmp_path.rglob("*") if p.name.startswith(".")) == []
 
 
+def test_a_log_file_may_be_appended_to_inside_an_input_folder(tmp_path, capsys):
+    s = small_session(tmp_path / "s.h5")
+    (tmp_path / "map").mkdir()
+    log_file = tmp_path / "map" / "run.log"
+    log_file.write_text("earlier run\n")
+    code, err = run(capsys, "export-nwb", s, "--map", tmp_path / "map", "--out", tmp_path / "o.nwb", "--log-file", log_file)
+    assert "decodes.csv does not exist" in err and "would replace" not in err  # got past the output rule
+    assert log_file.read_text().startswith("earlier run\n")  # appended to, not replaced
+    code, err = run(capsys, "info", s, "--log-file", s)  # but never into an input itself
+    assert code == 2 and "overwrite that input" in err
+
+
 def test_an_output_under_a_file_is_refused_before_any_work(tmp_path, capsys):
     s = small_session(tmp_path / "s.h5")
     (tmp_path / "file").write_text("")

@@ -22,17 +22,19 @@ def _same(a: Path, b: Path) -> bool:
         return a.resolve() == b.resolve()
 
 
-def refuse_output_over_inputs(out: str | Path, inputs: Iterable[tuple[str, str | Path]], flag: str = "--out") -> None:
+def refuse_output_over_inputs(out: str | Path, inputs: Iterable[tuple[str, str | Path]], flag: str = "--out",
+                              replaces: bool = True) -> None:
     """OutputError when output `out` (given as `flag`) is one of `inputs` ((name, path) pairs, e.g. ('session', p)):
-    the same path or the same inode. An existing `out` inside an input folder is refused too: writing it would
-    replace a file of that input (a recording folder, a map run's folder)."""
+    the same path or the same inode. With `replaces` (an output written anew, not appended to), an existing `out`
+    inside an input folder is refused too: writing it would replace a file of that input (a recording folder, a
+    map run's folder)."""
     out = Path(out)
     for name, path in inputs:
         path = Path(path)
         if _same(out, path):
             raise OutputError(f"{flag} {out} is the {name} {path}: writing it would overwrite that input; give "
                               "another name")
-        if path.is_dir() and out.exists() and not out.is_dir() and path.resolve() in out.resolve().parents:
+        if replaces and path.is_dir() and out.exists() and not out.is_dir() and path.resolve() in out.resolve().parents:
             raise OutputError(f"{flag} {out} would replace a file inside the {name} folder {path}; give a name "
                               "outside it (or move that file away first)")
 
