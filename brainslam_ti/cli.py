@@ -752,7 +752,7 @@ def check_outputs(args: argparse.Namespace) -> None:
         out = getattr(args, name, None)
         if out is not None:
             refuse_output_over_inputs(out, inputs, flag, replaces=name != "log_file")  # a log is appended to
-            check_writable_folder(out if out.is_dir() else out.parent, flag)
+            check_writable_folder(out if out.is_dir() else out.parent, flag, out)
 
 
 #: Commands that write many files into an --out folder, and resume there: one run at a time per folder.

@@ -538,7 +538,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         inputs = [(flag, Path(path)) for flag, path in (("--maze", args.maze), ("--trajectory", args.trajectory)) if path]
         refuse_output_over_inputs(args.out, inputs)
-        check_writable_folder(Path(args.out).parent)
+        check_writable_folder(Path(args.out).parent, "--out", args.out)
         maze = Maze.from_json(args.maze) if args.maze else None
         minutes = args.minutes
         if minutes is None:

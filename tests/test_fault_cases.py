@@ -98,7 +98,7 @@ def test_an_unusable_log_file_is_a_usage_error(tmp_path, capsys, where):
     (tmp_path / "file").write_text("")
     log_file = tmp_path / "folder" if where == "folder" else tmp_path / "file" / "run.log"
     code, err = run(capsys, "info", s, "--log-file", log_file)
-    assert code == 2 and "--log-file" in err and "Traceback" not in err
+    assert code == 2 and f"--log-file {log_file}" in err and "Traceback" not in err
 
 
 @pytest.mark.parametrize("flag", ["--trajectory", "--maze"])
@@ -346,7 +346,7 @@ def test_the_generator_guards_session_length_and_channels(tmp_path, capsys, monk
 def test_a_maze_wider_than_the_limit_is_refused_by_name(tmp_path, capsys):
     from brainslam_ti.recording.maze import Maze, MazeError
 
-    with pytest.raises(MazeError, match=r"maze 'far' spans 1e\+09 m, more than the limit of 100 m"):
+    with pytest.raises(MazeError, match=r"maze 'far' spans 1e\+09 m, more than the limit of 1000 m"):
         Maze("far", np.array([[0.0, 0.0], [1e9, 0.0], [1e9, 1.0]]), np.array([[0, 1], [1, 2]]))
     Maze("hall", np.array([[0.0, 0.0], [40.0, 0.0]]), np.array([[0, 1]]))  # a 40 m linear track is fine
     maze = tmp_path / "far.json"

@@ -22,8 +22,9 @@ DIRECTION_NAMES = ("east", "north", "west", "south")
 #: Tolerance of a cardinal direction class (the paper's +-10 degrees), rad.
 DIRECTION_TOLERANCE = np.deg2rad(10.0)
 #: The widest maze accepted (m, either side of its bounding box): rodent tracks and arenas span a few metres, the
-#: longest linear tracks tens; a wider one is in the wrong unit, and would size bins and samples from it.
-MAX_EXTENT_M = 100.0
+#: longest linear tracks tens; a maze a kilometre wide is in the wrong unit (mm, or a typo), and the samples and
+#: bins sized from its track (synth's path, map's skeleton points) would not fit in memory.
+MAX_EXTENT_M = 1000.0
 
 _PROJECT_CHUNK = 65536
 

@@ -39,19 +39,21 @@ def refuse_output_over_inputs(out: str | Path, inputs: Iterable[tuple[str, str |
                               "outside it (or move that file away first)")
 
 
-def check_writable_folder(path: str | Path, flag: str = "--out") -> Path:
+def check_writable_folder(path: str | Path, flag: str = "--out", given: str | Path | None = None) -> Path:
     """The nearest existing folder at or above `path` (where a file or folder `path` would be created), after
-    checking that it is a folder this process can create files in; OutputError naming `flag` otherwise."""
+    checking that it is a folder this process can create files in; OutputError naming `flag` and `given` (the
+    output as given, default `path`) otherwise."""
     path = Path(path)
+    given = path if given is None else given
     for p in (path, *path.parents):
         if not p.exists():
             continue
         if not p.is_dir():
-            raise OutputError(f"{flag} {path}: {p} is a file, not a folder, so nothing can be written there")
+            raise OutputError(f"{flag} {given}: {p} is a file, not a folder, so nothing can be written there")
         try:
             with tempfile.TemporaryFile(dir=p):
                 pass
         except OSError as exc:
-            raise OutputError(f"{flag} {path}: the folder {p} cannot be written ({exc.strerror or exc})") from None
+            raise OutputError(f"{flag} {given}: the folder {p} cannot be written ({exc.strerror or exc})") from None
         return p
-    raise OutputError(f"{flag} {path}: no existing folder above it")  # unreachable for a relative path (cwd)
+    raise OutputError(f"{flag} {given}: no existing folder above it")  # unreachable for a relative path (cwd)
