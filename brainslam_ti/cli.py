@@ -3,24 +3,33 @@
 Exit codes (`exit_code`): 0 success, 2 a usage error (bad option, missing or misplaced file), 3 bad data (a
 session, maze, model or cache file that cannot be used), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM or
 SIGHUP), 1 a bug (with its traceback).
+
+Before any work (`check_outputs`): no output (--out, --table, --log-file) may resolve to an input (the same path
+or inode, or an existing file inside an input folder), and each output's folder must be writable; map, stress and
+batch hold a lock on their --out folder while they run, so a second run on that folder is refused (exit 2).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
 import sys
 import traceback
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from . import __version__
 from .runtime import log
-from .runtime.atomic import Terminated, atomic_path, signals_as_exceptions
-from .recording.maze import Maze, MazeError
-from .recording.session import Session, SessionError
-from .slam.config import PRESETS as SLAM_MODES
+from .runtime.atomic import Terminated, atomic_path, check_interrupted, signals_as_exceptions
+from .runtime.lock import folder_lock
+from .runtime.paths import check_writable_folder, refuse_output_over_inputs
+
+if TYPE_CHECKING:  # imported where used: the signal handlers are installed before any heavy import
+    from .recording.maze import Maze
+    from .recording.session import Session
 
 
 def _checked(convert, kind: str, ok, requirement: str):
@@ -43,6 +52,12 @@ _positive = _checked(float, "a number", lambda v: math.isfinite(v) and v > 0, "m
 _non_negative = _checked(float, "a number", lambda v: math.isfinite(v) and v >= 0, "must be a finite number >= 0")
 _seed = _checked(int, "an integer", lambda v: 0 <= v < 2**32, "a seed must be an integer from 0 to 2**32 - 1")
 _count = _checked(int, "a whole number", lambda v: v >= 1, "must be at least 1")
+
+
+#: The longest --bayes-window (s): a causal window of minutes averages over whole laps, no longer a position.
+BAYES_MAX_WINDOW_S = 60.0
+_bayes_window = _checked(float, "a number", lambda v: math.isfinite(v) and 0 < v <= BAYES_MAX_WINDOW_S,
+                         f"must be a positive number of seconds up to {BAYES_MAX_WINDOW_S:g}")
 
 
 def _output_file(path: Path, flag: str = "--out") -> Path:
@@ -93,6 +108,8 @@ def _add_maze_arg(p: argparse.ArgumentParser, help_text: str) -> None:
 
 
 def _maze(args: argparse.Namespace) -> Maze | None:
+    from .recording.maze import Maze
+
     if args.maze is not None and not args.maze.exists():
         raise FileNotFoundError(f"--maze {args.maze} does not exist")
     return Maze.from_json(args.maze) if args.maze is not None else None
@@ -118,6 +135,8 @@ def _add_table_arg(p: argparse.ArgumentParser) -> None:
 
 def _add_mode_arg(p: argparse.ArgumentParser, help_text: str) -> None:
     """--mode: the SLAM mode drawn (a name of the slam presets, default full)."""
+    from .slam.config import PRESETS as SLAM_MODES
+
     p.add_argument("--mode", choices=tuple(SLAM_MODES), default="full", help=help_text)
 
 
@@ -182,6 +201,8 @@ def _add_scheduler_args(p: argparse.ArgumentParser) -> None:
 
 
 def _open(args: argparse.Namespace) -> Session:
+    from .recording.session import Session
+
     if not args.session.exists():
         raise FileNotFoundError(f"session file {args.session} does not exist")
     return Session.load(args.session, fs=args.fs, metres_per_unit=args.metres_per_unit, maze=_maze(args))
@@ -351,8 +372,9 @@ def _add_bayes_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--test-runs", type=_count, default=0, metavar="K",
                    help="hold out the last K run intervals (the runs_s attribute: import-neuralynx, or NWB epochs) "
                    "instead, so a long rest at the end is not the test")
-    p.add_argument("--bayes-window", type=_positive, default=BayesConfig.window_s, metavar="S",
-                   help="spike decoder: causal window of the flat-prior decoder in s (default %(default)s; with the "
+    p.add_argument("--bayes-window", type=_bayes_window, default=BayesConfig.window_s, metavar="S",
+                   help=f"spike decoder: causal window of the flat-prior decoder in s, at most {BAYES_MAX_WINDOW_S:g} "
+                   "(default %(default)s; with the "
                    "continuity prior each 0.125 s step's spikes enter the filter once and the prior carries the past)")
     p.add_argument("--continuity", action=argparse.BooleanOptionalAction, default=BayesConfig.continuity,
                    help="spike decoder: continuity prior along the maze graph (a causal forward filter, random walk "
@@ -364,14 +386,18 @@ def _add_bayes_args(p: argparse.ArgumentParser) -> None:
 
 
 def _bayes_config(args: argparse.Namespace):
-    from .decoders.spikes.bayes import BayesConfig
+    """The spike decoder's config; a --bayes-window it refuses is a usage error naming the option."""
+    from .decoders.spikes.bayes import BayesConfig, BayesError
 
     if args.test_runs and (args.test_from is not None or args.test_to is not None):
         raise ValueError("hold out either the last K runs (--test-runs) or a time span (--test-from / --test-to), not both")
     if args.test_from is not None and args.test_to is not None and args.test_to <= args.test_from:
         raise ValueError(f"--test-to ({args.test_to:g} s) must be after --test-from ({args.test_from:g} s)")
-    return BayesConfig(window_s=args.bayes_window, continuity=args.continuity, running_only=args.runs_only,
-                       units=args.units, test_from_s=args.test_from, test_to_s=args.test_to, test_runs=args.test_runs)
+    try:
+        return BayesConfig(window_s=args.bayes_window, continuity=args.continuity, running_only=args.runs_only,
+                           units=args.units, test_from_s=args.test_from, test_to_s=args.test_to, test_runs=args.test_runs)
+    except BayesError as exc:
+        raise ValueError(f"--bayes-window {args.bayes_window:g}: {exc}") from None
 
 
 def cmd_decode_bayes(args: argparse.Namespace) -> int:
@@ -833,8 +859,14 @@ def _bad_data_errors() -> tuple[type[BaseException], ...]:
     from .features.compute import FeatureError
     from .recording.neuralynx import NeuralynxError
     from .benches.stress import GridError
+    from .decoders.odometry import OdometryError
+    from .recording.nwb import NwbDataError
+    from .decoders.decodes import DecodesError
+    from .recording.maze import MazeError
+    from .recording.session import SessionError
 
-    return SessionError, FeatureError, DecoderError, MazeError, GridError, NeuralynxError, BayesError
+    return (SessionError, FeatureError, DecoderError, MazeError, GridError, NeuralynxError, BayesError, OdometryError,
+            NwbDataError, DecodesError)
 
 
 #: Exceptions that are a usage error (exit 2): a bad option value or a missing / misplaced file.
@@ -856,19 +888,67 @@ def exit_code(exc: BaseException) -> int:
     return 1
 
 
+#: The options that name something a command writes; every other path option or argument is an input.
+OUTPUT_OPTIONS = {"out": "--out", "table": "--table", "plot": "--plot", "log_file": "--log-file"}
+#: Names of the positional inputs in messages (options are named by their flag).
+INPUT_NAMES = {"session": "session", "sessions": "session", "nwb": "NWB file", "folder": "recording folder"}
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Before any work: no output of the command resolves to one of its inputs, and each output's folder can be
+    written (brainslam_ti.runtime.paths). --cache-dir is neither: the cache may live beside the session."""
+    inputs = []
+    for name, value in vars(args).items():
+        if name in OUTPUT_OPTIONS or name == "cache_dir":
+            continue
+        for path in value if isinstance(value, list) else [value]:
+            if isinstance(path, Path):
+                inputs.append((INPUT_NAMES.get(name, f"--{name.replace('_', '-')}"), path))
+    for name, flag in OUTPUT_OPTIONS.items():
+        out = getattr(args, name, None)
+        if out is not None:
+            refuse_output_over_inputs(out, inputs, flag, replaces=name != "log_file")  # a log is appended to
+            check_writable_folder(out if out.is_dir() else out.parent, flag, out)
+
+
+#: Commands that write many files into an --out folder, and resume there: one run at a time per folder.
+LOCKED_COMMANDS = ("map", "stress", "batch")
+
+
+def _output_lock(args: argparse.Namespace):
+    """The lock of the --out folder for the commands of LOCKED_COMMANDS (brainslam_ti.runtime.lock), else none."""
+    if args.command in LOCKED_COMMANDS:
+        return folder_lock(args.out, args.command)
+    return contextlib.nullcontext()
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Run a command; returns its exit code (module docstring). The signal handlers come first, before the
+    parser's imports (torch, scipy: a second), so a signal at any point after the start ends the run by code."""
+    try:
+        with signals_as_exceptions():
+            return _run(build_parser().parse_args(argv))
+    except (KeyboardInterrupt, Terminated) as exc:  # while the parser was being built
+        code = exit_code(exc)
+        print(f"brainslam-ti: {'interrupted' if code == 130 else exc}", file=sys.stderr)
+        return code
+
+
+def _run(args: argparse.Namespace) -> int:
     from .features.compute import CACHE_DIR_ENV
 
-    handlers = log.configure(args.verbose, args.log_file)
+    handlers: list = []
     cache_dir = getattr(args, "cache_dir", None)
     saved_cache_env = os.environ.get(CACHE_DIR_ENV)
     try:
+        check_outputs(args)
+        handlers = log.configure(args.verbose, args.log_file)
         if cache_dir is not None:
             os.environ[CACHE_DIR_ENV] = str(_output_folder(cache_dir, "--cache-dir"))
-        with signals_as_exceptions():
-            return int(args.func(args) or 0)
+        with _output_lock(args):
+            code = int(args.func(args) or 0)
+            check_interrupted()  # a signal whose exception a library swallowed is no success
+            return code
     except (Exception, KeyboardInterrupt, Terminated) as exc:  # every one becomes a message and an exit code
         code = exit_code(exc)
         if code == 1:

@@ -42,6 +42,7 @@ import numpy as np
 from tqdm import tqdm
 
 from brainslam_ti.runtime.atomic import Terminated, signals_as_exceptions
+from brainslam_ti.runtime.paths import check_writable_folder, refuse_output_over_inputs
 from brainslam_ti.recording.maze import Maze, MazeError
 from brainslam_ti.decoders.spikes.ratemaps import window_pv_correlation
 from brainslam_ti.recording.session import Session, SessionError, SessionWriter
@@ -56,6 +57,12 @@ from .recorded import recorded_behaviour
 from .tracking import LabLabels, TrackingConfig, track
 
 REGIONS = ("hpc", "pfc", "pc")
+#: Seeds are integers in [0, SEED_LIMIT): stored as file attributes, like brainslam-ti's --seed.
+SEED_LIMIT = 2**32
+#: Size guards of the command line (`check_sizes`; --allow-large lifts them): the longest session (min; a
+#: recording day is a few hours) and the most LFP channels (one per tetrode; 4x the 32-tetrode drives in use).
+MAX_MINUTES = 240.0
+MAX_CHANNELS = 128
 _STREAM_BEHAVIOUR, _STREAM_TRACKING, _STREAM_CELLS, _STREAM_RIPPLES, _STREAM_LFP, _STREAM_CHUNK = range(1, 7)
 _STREAM_REMAP = 7  # of the cells seed: environments and days (cells.Setting)
 _STREAM_THETA_SCATTER, _STREAM_ELECTRODE = 20, 21  # realism > 0 only ([seed, id, chunk] per chunk)
@@ -134,10 +141,14 @@ class GeneratorConfig:
     trajectory: str | None = None
 
     def __post_init__(self) -> None:
-        if not self.minutes > 0:
-            raise ValueError(f"minutes must be positive, got {self.minutes}")
-        if not self.fs >= 1000:
-            raise ValueError(f"fs must be at least 1000 Hz (the LFP band reaches 475 Hz), got {self.fs}")
+        if not (np.isfinite(self.minutes) and self.minutes > 0):
+            raise ValueError(f"minutes must be positive and finite, got {self.minutes}")
+        if not (np.isfinite(self.fs) and self.fs >= 1000):
+            raise ValueError(f"fs must be at least 1000 Hz and finite (the LFP band reaches 475 Hz), got {self.fs}")
+        for name in ("seed", "cells_seed"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, (int, np.integer)) and 0 <= value < SEED_LIMIT):
+                raise ValueError(f"{name} must be an integer from 0 to 2**32 - 1 (stored in the file), got {value}")
         if self.difficulty not in DIFFICULTIES:
             raise ValueError(f"difficulty must be one of {sorted(DIFFICULTIES)}, got '{self.difficulty}'")
         unknown = [r for r in self.tetrodes if r not in REGIONS]
@@ -146,13 +157,14 @@ class GeneratorConfig:
         counts = list(self.tetrodes.values())
         if any(not isinstance(c, (int, np.integer)) or c < 0 for c in counts) or sum(counts) < 1:
             raise ValueError(f"tetrode counts must be integers >= 0 with at least one tetrode, got {self.tetrodes}")
-        if self.mains_hz < 0:
-            raise ValueError(f"mains_hz must be >= 0 (0 = off), got {self.mains_hz}")
+        if not (np.isfinite(self.mains_hz) and self.mains_hz >= 0):
+            raise ValueError(f"mains_hz must be a finite number >= 0 (0 = off), got {self.mains_hz}")
         if 3 * self.mains_hz >= self.fs / 2:
             raise ValueError(f"mains_hz {self.mains_hz:g}: its 3rd harmonic ({3 * self.mains_hz:g} Hz) must be below the "
                              f"Nyquist frequency fs / 2 = {self.fs / 2:g} Hz")
-        if not self.chunk_s >= self.lfp.filter_pad_s:
-            raise ValueError(f"chunk_s ({self.chunk_s}) must be at least lfp.filter_pad_s ({self.lfp.filter_pad_s})")
+        if not (np.isfinite(self.chunk_s) and self.chunk_s >= self.lfp.filter_pad_s):
+            raise ValueError(f"chunk_s ({self.chunk_s}) must be a finite number of at least lfp.filter_pad_s "
+                             f"({self.lfp.filter_pad_s})")
         if self.realism is not None and not (np.isfinite(self.realism) and self.realism >= 0):
             raise ValueError(f"realism must be a finite number >= 0 (0 = no non-stationary effects), got {self.realism}")
         self.setting()  # checks environment and day
@@ -514,6 +526,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="add mains interference at HZ (50 or 60) plus its 3rd harmonic; 0 = none (default %(default)s)")
     p.add_argument("--chunk-s", type=float, default=d.chunk_s, help="generation chunk length in seconds (default %(default)s)")
     p.add_argument("--plot", metavar="DIR", help="also write PNG figures (trajectory, LFP, spectra, rate maps, theta vs speed) to DIR")
+    p.add_argument("--allow-large", action="store_true",
+                   help=f"lift the size guards: sessions over {MAX_MINUTES:g} min (e.g. a --trajectory file with a "
+                   f"stray row far in time) and over {MAX_CHANNELS} channels are refused without it")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -522,6 +537,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     started = time.perf_counter()
     try:
+        inputs = [(flag, Path(path)) for flag, path in (("--maze", args.maze), ("--trajectory", args.trajectory)) if path]
+        refuse_output_over_inputs(args.out, inputs)
+        check_writable_folder(Path(args.out).parent, "--out", args.out)
         maze = Maze.from_json(args.maze) if args.maze else None
         minutes = args.minutes
         if minutes is None:
@@ -531,6 +549,8 @@ def main(argv: list[str] | None = None) -> int:
                                  difficulty=args.difficulty, maze=maze, mains_hz=args.mains, chunk_s=args.chunk_s,
                                  realism=args.realism, trajectory=args.trajectory)
         check_outputs(config, Path(args.out), args.plot)
+        if not args.allow_large:
+            check_sizes(config)
         with signals_as_exceptions():
             path = write_session(config, args.out, progress=not args.quiet)
         with Session.load(path, validate_values=False) as session:
@@ -549,6 +569,25 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{exc}; no session written", file=sys.stderr)
         return 128 + exc.signum
     return 0
+
+
+def check_sizes(config: GeneratorConfig) -> None:
+    """ValueError naming the limit and --allow-large when the session would be longer than MAX_MINUTES (for a
+    --trajectory file, whose length it takes by default, with the file's largest gap: a stray row far in time)
+    or have more than MAX_CHANNELS channels."""
+    if config.minutes > MAX_MINUTES:
+        where = f"--minutes {config.minutes:g}"
+        if config.trajectory is not None:
+            t = read_trajectory_csv(config.trajectory).t
+            gap = int(np.argmax(np.diff(t)))
+            where += (f" (the length of {config.trajectory}; its largest gap is {t[gap + 1] - t[gap]:g} s, after "
+                      f"t = {t[gap]:g} s on line {gap + 2})")
+        raise ValueError(f"{where}: more than the limit of {MAX_MINUTES:g} min (synth.generate.MAX_MINUTES); pass "
+                         "--allow-large if so long a session is meant")
+    channels = sum(config.tetrodes.values())
+    if channels > MAX_CHANNELS:
+        raise ValueError(f"--tetrodes {config.tetrodes}: {channels} channels, more than the limit of {MAX_CHANNELS} "
+                         "(synth.generate.MAX_CHANNELS); pass --allow-large if so many are meant")
 
 
 def check_outputs(config: GeneratorConfig, out: Path, plot: str | None) -> None:

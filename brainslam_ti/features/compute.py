@@ -38,7 +38,7 @@ from scipy.ndimage import binary_dilation, gaussian_filter1d
 from tqdm import tqdm
 
 from ..geometry import direction_of
-from ..runtime.atomic import atomic_path
+from ..runtime.atomic import atomic_path, check_interrupted
 from ..recording.maze import Maze, direction_class, travel_direction_speed
 from ..recording.session import Session, Tracking
 from .wavelets import auto_chunk_samples, band_frequencies, chunk_bounds, log_power_frames, wavelet_pad_samples
@@ -459,12 +459,20 @@ def save_features(features: Features, path: str | Path) -> Path:
     return Path(path)
 
 
+#: Cached arrays that must be finite everywhere (labels hold NaN where invalid, by design).
+_FINITE = ("freqs", "frames", "t", "median", "mad")
+
+
 def load_features(path: str | Path) -> Features:
-    """Read a file written by `save_features`."""
+    """Read a file written by `save_features`; FeatureError naming the file when its version differs or an
+    array that is finite when built holds NaN or inf (a damaged cache)."""
     with h5py.File(path, "r") as f:
         if int(f.attrs.get("cache_version", -1)) != CACHE_VERSION:
             raise FeatureError(f"{path}: feature cache version {f.attrs.get('cache_version')} != {CACHE_VERSION}")
         arrays = {name: f[name][()] for name in _ARRAYS}
+        damaged = [name for name in _FINITE if not np.isfinite(arrays[name]).all()]
+        if damaged:
+            raise FeatureError(f"{path}: feature cache holds NaN or inf in {', '.join(damaged)} (damaged)")
         labels = Labels(**{name: f[f"labels/{name}"][()] for name in _LABELS})
         truth = {name: ds[()] for name, ds in f["truth"].items()} if "truth" in f else None
         return Features(
@@ -499,6 +507,7 @@ def build_features(session: Session, cfg: FeatureConfig, progress: bool = True, 
     bounds = chunk_bounds(n, chunk, a_len)
     bar = tqdm(total=len(bounds), desc=f"wavelet features ({cfg.name})", unit="chunk", disable=not progress, leave=False)
     for k0, block in log_power_frames(session.lfp, fs, freqs, a_len, cfg.common_average_reference, chunk):
+        check_interrupted()
         keep = used[k0 : k0 + len(block)]
         frames[compact[k0 : k0 + len(block)][keep]] = block[keep]
         bar.update(1)
@@ -558,7 +567,8 @@ def _compute(session: Session, path: Path | None, cfg: FeatureConfig, cache: boo
                 features = load_features(target)
                 logging.getLogger(__name__).info("features from the cache %s", target)
                 return features
-            except (OSError, KeyError, FeatureError):
+            except (OSError, KeyError, FeatureError) as exc:
+                logging.getLogger(__name__).warning("feature cache %s not used, computing it again: %s", target, exc)
                 target.unlink(missing_ok=True)
     if validate:
         session.check_lfp_finite()

@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from ..runtime.atomic import atomic_path
+from ..runtime.atomic import atomic_path, check_interrupted
 from ..decoders.decodes import Decodes
-from ..recording.nwb import CHUNK_ROWS, NwbError, check_readable, require_pynwb
+from ..recording.nwb import CHUNK_ROWS, EXPORT_MODULE, NwbDataError, NwbError, check_readable, require_pynwb
 from ..recording.session import Session
 
 #: Rows per HDF5 chunk of an exported series (divides CHUNK_ROWS): 4,096 x 128 channels is 2 MiB.
@@ -30,6 +30,7 @@ def _row_blocks(array: Any, shift: float = 0.0):
 
     class RowBlocks(GenericDataChunkIterator):
         def _get_data(self, selection: tuple) -> np.ndarray:
+            check_interrupted()  # hdmf writes the series in one call: its blocks are the safe points
             return np.asarray(array[selection[0]])[(slice(None),) + tuple(selection[1:])] + shift
 
         def _get_maxshape(self) -> tuple:
@@ -50,9 +51,23 @@ def _csv_columns(path: Path, required: tuple[str, ...]) -> dict[str, np.ndarray]
     header = path.read_text().split("\n", 1)[0].strip().split(",")
     missing = [c for c in required if c not in header]
     if missing:
-        raise NwbError(f"{path} lacks column(s) {', '.join(missing)}")
+        raise NwbDataError(f"{path} lacks column(s) {', '.join(missing)}")
     table = np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2)
     return {name: table[:, i] for i, name in enumerate(header)}
+
+
+def _check_series(path: Path, columns: dict[str, np.ndarray], finite: tuple[str, ...]) -> None:
+    """NwbDataError naming `path` unless the `finite` columns hold numbers only and t strictly increases (an NWB
+    reader takes timestamps as sorted; a file with NaN or unordered ones is invalid)."""
+    for name in finite:
+        bad = np.flatnonzero(~np.isfinite(columns[name]))
+        if bad.size:
+            raise NwbDataError(f"{path}: column {name} holds NaN, inf or text at row {int(bad[0]) + 1}")
+    t = columns["t"]
+    step = np.flatnonzero(np.diff(t) <= 0)
+    if step.size:
+        i = int(step[0]) + 1
+        raise NwbDataError(f"{path}: t must be strictly increasing; row {i + 1} has t = {t[i]:g} s after {t[i - 1]:g} s")
 
 
 def _session_nwbfile(pynwb, session: Session, t0: float, frame: str, lfp: bool):
@@ -113,13 +128,14 @@ def export_nwb(session: Session, map_dir: str | Path, out: str | Path, lfp: bool
         raise NwbError(f"{map_dir / 'decodes.csv'} does not exist (written by brainslam-ti map)")
     decodes = Decodes.from_csv(map_dir / "decodes.csv")
     traj = _csv_columns(map_dir / "trajectory.csv", ("t", "x", "y", "theta", "online_x", "online_y"))
+    _check_series(map_dir / "trajectory.csv", traj, ("t", "x", "y", "theta", "online_x", "online_y"))
     t0 = float(session.attrs.get("nwb_start_time_s", 0.0))
     frame = "session frame of brainslam-ti: x east, y north, metres; angles counter-clockwise from +x"
 
     def add_module(nwbfile) -> None:
-        if "brainslam" in nwbfile.processing:
+        if EXPORT_MODULE in nwbfile.processing:
             raise NwbError(f"{into} already has a processing module 'brainslam' (an earlier export); copy the original")
-        module = nwbfile.create_processing_module("brainslam", f"brainslam-ti decodes and SLAM trajectory from {map_dir}")
+        module = nwbfile.create_processing_module(EXPORT_MODULE, f"brainslam-ti decodes and SLAM trajectory from {map_dir}")
 
         def spatial(name: str, t: np.ndarray, values: np.ndarray, unit: str, description: str) -> SpatialSeries:
             return SpatialSeries(name=name, data=values, timestamps=t + t0, reference_frame=frame, unit=unit, description=description)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..runtime.atomic import atomic_path
+from ..runtime.atomic import atomic_path, check_interrupted
 
 #: Name prefix of the staging folders inside an output folder: .staging-<pid>-<random>.
 STAGING_PREFIX = ".staging-"
@@ -107,6 +107,7 @@ class RunFolder:
         return self.stage / name
 
     def commit(self) -> None:
-        """Move every staged file into the output folder."""
+        """Move every staged file into the output folder (not after a signal: `check_interrupted`)."""
+        check_interrupted()  # the last point before the output appears
         for item in self.stage.iterdir():
             os.replace(item, self.out_dir / item.name)

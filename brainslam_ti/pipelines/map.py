@@ -15,6 +15,7 @@ import numpy as np
 
 from ..decoders.spikes.bayes import BayesConfig
 from ..decoders.decodes import Decodes
+from ..runtime.atomic import check_interrupted
 from ..geometry import Alignment
 from ..evaluation.config import EvalConfig
 from ..evaluation.scoring import score_run
@@ -165,7 +166,10 @@ def _run_backend(decodes: Decodes, maze: Maze | None, cfg: MapConfig, progress: 
         runs = run_modes(decodes, maze, cfg.posegraph)
         return ({name: r.slam for name, r in runs.items()}, POSE_GRAPH_MAIN, POSE_GRAPH_MAIN,
                 runs[POSE_GRAPH_MAIN].inlier_steps())
-    results = {name: RatSLAM(replace(base, **cfg.slam)).run(decodes, progress=progress) for name, base in MODES.items()}
+    results = {}
+    for name, base in MODES.items():
+        check_interrupted()
+        results[name] = RatSLAM(replace(base, **cfg.slam)).run(decodes, progress=progress)
     return results, "full", cfg.mode, None
 
 
@@ -234,6 +238,7 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
                 logging.getLogger(__name__).warning("%s: %s", session_path, NO_MAZE_SKIPS)
             t0 = time.perf_counter()
             decodes, source = get_decodes(session_path, session, cfg, out_dir, stage, progress)
+            check_interrupted()
             maze = session.maze
             statistics = validation_statistics(session, cfg) if cfg.backend == "pose-graph" else None
         decode_s = time.perf_counter() - t0

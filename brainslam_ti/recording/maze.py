@@ -21,6 +21,10 @@ from ..geometry import angle_error, direction_of
 DIRECTION_NAMES = ("east", "north", "west", "south")
 #: Tolerance of a cardinal direction class (the paper's +-10 degrees), rad.
 DIRECTION_TOLERANCE = np.deg2rad(10.0)
+#: The widest maze accepted (m, either side of its bounding box): rodent tracks and arenas span a few metres, the
+#: longest linear tracks tens; a maze a kilometre wide is in the wrong unit (mm, or a typo), and the samples and
+#: bins sized from its track (synth's path, map's skeleton points) would not fit in memory.
+MAX_EXTENT_M = 1000.0
 
 _PROJECT_CHUNK = 65536
 
@@ -61,6 +65,10 @@ class Maze:
             raise MazeError(f"maze '{self.name}': nodes must be a list of at least two [x, y] pairs, got shape {nodes.shape}")
         if not np.all(np.isfinite(nodes)):
             raise MazeError(f"maze '{self.name}': node coordinates must be finite numbers")
+        extent = float(np.max(np.ptp(nodes, axis=0)))
+        if extent > MAX_EXTENT_M:
+            raise MazeError(f"maze '{self.name}' spans {extent:g} m, more than the limit of {MAX_EXTENT_M:g} m "
+                            "(brainslam_ti.recording.maze.MAX_EXTENT_M); node coordinates are in metres")
         if edges.ndim != 2 or edges.shape[1] != 2 or len(edges) < 1:
             raise MazeError(f"maze '{self.name}': edges must be a list of at least one [i, j] pair, got shape {edges.shape}")
         if not np.issubdtype(edges.dtype, np.integer):

@@ -11,17 +11,22 @@ from __future__ import annotations
 
 import math
 import re
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import h5py
 import numpy as np
 
 from ..geometry import phase_angle
+from ..runtime.atomic import check_interrupted
 from .maze import Maze
 from .session import Session, SessionError, SessionWriter, Tracking, Units, check_increasing
 from .tracking_checks import TrackingChecks, checked_tracking
 
+#: The processing module export-nwb adds (brainslam_ti.outputs.nwb): decodes and SLAM poses, which import-nwb
+#: does not take for the rat's tracking or head direction unless --position names one.
+EXPORT_MODULE = "brainslam"
 #: Region of a brain location: short names matched as whole words, long ones as word beginnings.
 REGION_WORDS = {
     "hpc": ("hpc", "ca1", "ca2", "ca3", "dg", "dentate", "hippocamp", "subicul"),
@@ -41,7 +46,11 @@ CHUNK_ROWS = 1 << 16
 
 
 class NwbError(ValueError):
-    """An NWB file or option that cannot be imported or exported; the message names the object."""
+    """An NWB option that cannot be used, or a missing file (a usage error); the message names the object."""
+
+
+class NwbDataError(NwbError):
+    """An NWB file (or a map run's CSV) whose content cannot be imported or exported (bad data)."""
 
 
 def require_pynwb():
@@ -108,7 +117,7 @@ def _values(series, units: dict[str, float], what: str) -> np.ndarray:
     """Data of a SpatialSeries in SI (m or rad): data * conversion + offset, times the unit's SI factor."""
     unit = str(series.unit).strip().lower()
     if unit not in units:
-        raise NwbError(f"{what} '{series.name}' has unit {series.unit!r}; known units: {', '.join(units)}")
+        raise NwbDataError(f"{what} '{series.name}' has unit {series.unit!r}; known units: {', '.join(units)}")
     data = np.asarray(series.data[:], dtype=np.float64)
     return (data * series.conversion + getattr(series, "offset", 0.0)) * units[unit]
 
@@ -123,6 +132,8 @@ def _select(spec: str | None, locations: list[str], regions: list[str], rows: np
         span = re.fullmatch(r"(\d+)(?:-(\d+))?", item)
         if span:
             lo, hi = int(span[1]), int(span[2] or span[1])
+            if hi < lo:
+                raise NwbError(f"--electrodes {item!r}: a range of rows runs from the lower to the higher, e.g. {hi}-{lo}")
             for row in range(lo, hi + 1):
                 where = np.flatnonzero(rows == row)
                 if not len(where):
@@ -157,7 +168,7 @@ def _electrodes(series, cols_spec: str | None, nwb_path: Path) -> tuple[np.ndarr
         label = next((c for c in ("channel_name", "label") if c in columns), None)
         names = ([str(table[label].data[r]) for r in rows] if label else [f"{groups[r]}:{i}" for r, i in zip(rows, ids)])
     if len(rows) != n_cols:
-        raise NwbError(f"{nwb_path}: ElectricalSeries '{series.name}' has {n_cols} columns but {len(rows)} electrodes")
+        raise NwbDataError(f"{nwb_path}: ElectricalSeries '{series.name}' has {n_cols} columns but {len(rows)} electrodes")
     regions = [region_of(loc) for loc in locations]
     cols = _select(cols_spec, locations, regions, rows, nwb_path)
     return cols, [names[c] for c in cols], [regions[c] for c in cols], [locations[c] for c in cols]
@@ -171,6 +182,11 @@ def _lfp_timing(series, name: str) -> tuple[float, float]:
     check_increasing(timestamps, f"{name}/timestamps")
     head = np.asarray(timestamps[: min(len(timestamps), 100_000)], dtype=np.float64)
     return float(head[0]), float(1.0 / np.median(np.diff(head)))
+
+
+def _recorded(series: dict[str, Any]) -> dict[str, Any]:
+    """The series not in an export's EXPORT_MODULE (decodes and SLAM poses, not the rat's tracking), by path."""
+    return {p: s for p, s in series.items() if not p.startswith(f"processing/{EXPORT_MODULE}/")}
 
 
 def _positions(spatial, path: str, metres_per_unit: float | None, nwb_path: Path) -> np.ndarray:
@@ -189,15 +205,18 @@ def _positions(spatial, path: str, metres_per_unit: float | None, nwb_path: Path
         data = np.asarray(spatial.data[:], dtype=np.float64)
         xy = (data * spatial.conversion + getattr(spatial, "offset", 0.0)) * metres_per_unit
     if xy.ndim != 2 or xy.shape[1] < 2:
-        raise NwbError(f"{nwb_path}: SpatialSeries {path} needs x and y columns, got shape {xy.shape}")
+        raise NwbDataError(f"{nwb_path}: SpatialSeries {path} needs x and y columns, got shape {xy.shape}")
     return xy[:, :2]
 
 
-def _position_series(nwbfile) -> dict[str, Any]:
-    """The file's Position SpatialSeries by path."""
+def _pick_position(nwbfile, position: str | None, nwb_path: Path) -> tuple[str, Any] | None:
+    """(path, SpatialSeries) of the rat's Position series, or None: `position` picks among several; an export's
+    own series are left out unless named."""
     from pynwb.behavior import Position, SpatialSeries
 
-    return _series_of(nwbfile, Position, SpatialSeries, "spatial_series")
+    positions = _series_of(nwbfile, Position, SpatialSeries, "spatial_series")
+    return _pick(positions if position is not None else _recorded(positions), position, "position SpatialSeries",
+                 "--position", nwb_path)
 
 
 def _behaviour(nwbfile, position: str | None, t0: float, nwb_path: Path, maze: Maze | None = None,
@@ -208,16 +227,16 @@ def _behaviour(nwbfile, position: str | None, t0: float, nwb_path: Path, maze: M
     from pynwb.behavior import CompassDirection
 
     tracking, heading, attrs = None, None, {}
-    picked = _pick(_position_series(nwbfile), position, "position SpatialSeries", "--position", nwb_path)
+    picked = _pick_position(nwbfile, position, nwb_path)
     if picked is not None:
         path, spatial = picked
         xy = _positions(spatial, path, metres_per_unit, nwb_path)
         try:
             tracking, counts = checked_tracking(_times(spatial) - t0, xy, f"{nwb_path}: SpatialSeries {path}", maze, checks)
         except SessionError as exc:
-            raise NwbError(str(exc)) from exc
+            raise NwbDataError(str(exc)) from exc
         attrs.update(nwb_position=path, position_reference_frame=str(spatial.reference_frame or ""), **counts)
-    compass = _series_of(nwbfile, CompassDirection, (), "spatial_series")
+    compass = _recorded(_series_of(nwbfile, CompassDirection, (), "spatial_series"))
     if compass:
         path, series = next(iter(compass.items()))
         angle = _values(series, ANGLE_UNITS, "CompassDirection series").reshape(len(series.data), -1)[:, 0]
@@ -284,7 +303,7 @@ def _units(nwbfile, t0: float, nwb_path: Path) -> Units | None:
         return None
     columns = table.colnames
     if "spike_times" not in columns:
-        raise NwbError(f"{nwb_path}: the Units table has no spike_times column")
+        raise NwbDataError(f"{nwb_path}: the Units table has no spike_times column")
     flat = np.asarray(table["spike_times"].target.data[:], dtype=np.float64)
     ends = np.asarray(table["spike_times"].data[:], dtype=np.int64)
     trains = [flat[a:b] - t0 for a, b in zip(np.r_[0, ends[:-1]], ends)]
@@ -295,7 +314,16 @@ def _units(nwbfile, t0: float, nwb_path: Path) -> Units | None:
     try:
         return Units.from_trains(trains, names, quality)
     except SessionError as exc:
-        raise NwbError(f"{nwb_path}: Units table: {exc}") from exc
+        raise NwbDataError(f"{nwb_path}: Units table: {exc}") from exc
+
+
+@contextmanager
+def _damaged(nwb_path: Path) -> Iterator[None]:
+    """NwbDataError for the KeyError h5py raises when an object or reference of a damaged file does not resolve."""
+    try:
+        yield
+    except KeyError as exc:
+        raise NwbDataError(f"{nwb_path}: damaged, an object in it cannot be opened ({exc})") from exc
 
 
 def import_nwb(nwb_path: str | Path, out: str | Path, lfp: str | None = None, position: str | None = None,
@@ -319,23 +347,27 @@ def import_nwb(nwb_path: str | Path, out: str | Path, lfp: str | None = None, po
     from pynwb.ecephys import LFP, ElectricalSeries
 
     nwb_path = check_readable(Path(nwb_path))
-    with pynwb.NWBHDF5IO(str(nwb_path), "r") as io:
+    try:
+        io = pynwb.NWBHDF5IO(str(nwb_path), "r")
+    except Exception as exc:
+        raise NwbDataError(f"{nwb_path} is not a readable NWB file ({exc})") from exc
+    with io, _damaged(nwb_path):
         try:
             nwbfile = io.read()
         except Exception as exc:
-            raise NwbError(f"{nwb_path} is not a readable NWB file ({exc})") from exc
+            raise NwbDataError(f"{nwb_path} is not a readable NWB file ({exc})") from exc
         every = _series_of(nwbfile, LFP, ElectricalSeries, "electrical_series")
         preferred = {p: s for p, s in every.items() if p.startswith("processing/")} or every
         picked = _pick(every if lfp is not None else preferred, lfp, "ElectricalSeries", "--lfp", nwb_path)
         if picked is None:
             if nwbfile.units is None or len(nwbfile.units) == 0:
-                raise NwbError(f"{nwb_path} holds no ElectricalSeries (looked in acquisition and processing, e.g. "
+                raise NwbDataError(f"{nwb_path} holds no ElectricalSeries (looked in acquisition and processing, e.g. "
                                "processing/ecephys/LFP) and no Units table; nothing to import")
             return _import_units_only(nwbfile, nwb_path, out, position, maze, metres_per_unit, checks)
         lfp_path, series = picked
         data = series.data
         if data.ndim != 2 or data.shape[0] < 2:
-            raise NwbError(f"{nwb_path}: ElectricalSeries {lfp_path} must be (samples, channels), got shape {data.shape}")
+            raise NwbDataError(f"{nwb_path}: ElectricalSeries {lfp_path} must be (samples, channels), got shape {data.shape}")
         cols, names, regions, locations = _electrodes(series, electrodes, nwb_path)
         scale = np.full(len(cols), 1e6 * series.conversion)  # to microvolts
         if getattr(series, "channel_conversion", None) is not None:
@@ -350,6 +382,7 @@ def import_nwb(nwb_path: str | Path, out: str | Path, lfp: str | None = None, po
         n = data.shape[0]
         with SessionWriter(out, n, fs, names, regions, maze, attrs, tracking, _units(nwbfile, t0, nwb_path)) as writer:
             for start in range(0, n, chunk_rows):
+                check_interrupted()
                 block = np.asarray(data[start : start + chunk_rows])[:, cols].astype(np.float64)
                 writer.write_lfp(start, block * scale + offset_uv)
                 rows = {}
@@ -369,7 +402,7 @@ def _import_units_only(nwbfile, nwb_path: Path, out: str | Path, position: str |
     starts at the earliest tracking frame, spike or interval (the NWB clock may start hours earlier)."""
     nwb_units = _units(nwbfile, 0.0, nwb_path)
     starts = [float(nwb_units.times_s.min())] if nwb_units is not None and nwb_units.n_spikes else []
-    picked = _pick(_position_series(nwbfile), position, "position SpatialSeries", "--position", nwb_path)
+    picked = _pick_position(nwbfile, position, nwb_path)
     if picked is not None and len(picked[1].data):
         starts.append(float(_times(picked[1])[0]))
     starts += [float(np.min(table["start_time"].data[:])) for table in _interval_tables(nwbfile).values()]
@@ -388,5 +421,5 @@ def check_readable(nwb_path: Path) -> Path:
     if not nwb_path.exists():
         raise NwbError(f"NWB file {nwb_path} does not exist")
     if not h5py.is_hdf5(nwb_path):
-        raise NwbError(f"{nwb_path} is not an NWB file (not HDF5)")
+        raise NwbDataError(f"{nwb_path} is not an NWB file (not HDF5)")
     return nwb_path

@@ -16,6 +16,7 @@ an existing cluster, whose workers are sized by whoever started them).
 from __future__ import annotations
 
 import os
+import signal
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from contextlib import contextmanager
 from multiprocessing import get_context
@@ -51,6 +52,21 @@ def _call_with_shared(fn: Callable, task: tuple) -> Any:
     return fn(*task, **_SHARED)
 
 
+@contextmanager
+def _sigint_blocked() -> Iterator[None]:
+    """SIGINT blocked in this thread for the block, so processes started in it inherit it blocked: Ctrl-C reaches
+    the terminal's whole process group, and the workers stay quiet (no KeyboardInterrupt tracebacks, at any
+    point of their start-up) while the caller, which gets it once the block ends, stops the pool."""
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
 class ProcessScheduler:
     """A spawned process pool of `workers` processes, started on the first task."""
 
@@ -60,7 +76,8 @@ class ProcessScheduler:
                                          initargs=(shared, threads))
 
     def map(self, fn: Callable, tasks: Iterable[tuple]) -> Iterator[Any]:
-        futures = [self._pool.submit(_call_with_shared, fn, task) for task in tasks]
+        with _sigint_blocked():  # the pool starts its workers here
+            futures = [self._pool.submit(_call_with_shared, fn, task) for task in tasks]
         try:
             for fut in as_completed(futures):
                 yield fut.result()
@@ -68,7 +85,11 @@ class ProcessScheduler:
             for fut in futures:
                 fut.cancel()
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
+        """Wait for the running tasks, or with abort (the caller was interrupted) end the workers at once."""
+        if abort:
+            for process in list((getattr(self._pool, "_processes", None) or {}).values()):  # no public accessor
+                process.terminate()
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
@@ -131,7 +152,7 @@ class DaskScheduler:
         finally:
             self._client.cancel(futures)
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
         self._client.close()
         if self._cluster is not None:
             self._cluster.close()
@@ -152,5 +173,7 @@ def open_scheduler(spec: str = "processes", workers: int | None = None, shared: 
         sched = DaskScheduler(spec, workers, shared, timeout_s)
     try:
         yield sched
-    finally:
-        sched.close()
+    except BaseException:
+        sched.close(abort=True)
+        raise
+    sched.close()
