@@ -38,7 +38,9 @@ def test_output_shapes_and_physical_predictions(preset):
     pos, speed, vec = model(x)
     assert pos.shape == (3, 2) and speed.shape == (3,) and vec.shape == (3, 2)
     out = model.predict(x)
-    assert set(out) == {"x", "y", "speed", "direction"}
+    assert set(out) == {"x", "y", "speed", "direction", "x_sd", "y_sd"}
+    logvar = model.outputs(x)["logvar"].detach()
+    np.testing.assert_allclose(out["y_sd"], np.exp(0.5 * logvar[:, 1].numpy()) * 0.4, rtol=1e-5)
     assert all(v.shape == (3,) for v in out.values())
     assert torch.all(out["speed"] >= 0)
     assert torch.all((out["direction"] >= 0) & (out["direction"] < 2 * np.pi))
@@ -425,9 +427,14 @@ def generated(tmp_path_factory):
     ckpt = fit(feats, tmp / "m.pt", model_cfg, cfg, epochs=4, seed=0, progress=False, threads=ONE)
     torch.manual_seed(0)
     untrained = Decoder(model_cfg, feats.window_shape, TargetScale(**ckpt["target_scale"]))
-    before = evaluate_loss(untrained, TrainingData(feats, untrained), val, cfg)["total"]
+    before = _head_losses(evaluate_loss(untrained, TrainingData(feats, untrained), val, cfg))
     control = train_shifted_control(feats, ckpt, tmp / "control.pt", progress=False, threads=ONE)
     return feats, before, ckpt, control
+
+
+def _head_losses(losses, prefix=""):
+    """The position, direction and speed losses of a validation or history record (not the s.d. head's NLL)."""
+    return sum(losses[f"{prefix}{k}"] for k in ("position", "direction", "speed"))
 
 
 def _table(feats, idx, ckpt, control):
@@ -439,8 +446,8 @@ def test_tiny_training_on_a_generated_session_lowers_the_loss_and_beats_the_time
     leave 600 steps a weaker speed decode (0.76 of the control's error when written, direction 0.62, location
     0.57), so speed has a looser bound."""
     feats, before, ckpt, control = generated
-    assert ckpt["best_val"] < 0.7 * before
-    train_loss = [h["train_position"] + h["train_direction"] + h["train_speed"] for h in ckpt["history"]]
+    assert min(_head_losses(h, "val_") for h in ckpt["history"]) < 0.7 * before
+    train_loss = [_head_losses(h, "train_") for h in ckpt["history"]]
     assert train_loss[-1] < 0.7 * train_loss[0]
     assert control["step"] == 600
     table = _table(feats, feats.test_idx, ckpt, control)

@@ -82,7 +82,7 @@ def train_shifted_control(
     ckpt = fit(
         shift_training_labels(features, shift),
         out_path,
-        ModelConfig(**reference["model_config"]),
+        ModelConfig.from_dict(reference["model_config"]),
         TrainConfig(**reference["train_config"]),
         minutes=None,
         seed=seed,

@@ -11,6 +11,8 @@ from ..runtime.atomic import atomic_path
 
 #: CSV columns (units: s, m, m, m/s, rad; ref_* empty when absent).
 CSV_COLUMNS = ("t", "x", "y", "speed", "direction", "ref_x", "ref_y", "ref_speed", "ref_direction")
+#: Optional CSV columns, written only by a decoder that predicts them: the position s.d. per axis (m).
+SD_COLUMNS = ("x_sd", "y_sd")
 
 
 @dataclass
@@ -20,6 +22,7 @@ class Decodes:
     t: window-end time (s); x, y: decoded position (m); speed: decoded speed (m/s);
     direction: decoded travel direction (rad, 0 = +x, counter-clockwise).
     ref_*: the reference (ground truth or projected tracking) at the same times, or None.
+    x_sd, y_sd: the decoder's predicted s.d. (m, > 0) of the x and y error, or None.
     """
 
     t: np.ndarray
@@ -31,10 +34,12 @@ class Decodes:
     ref_y: np.ndarray | None = None
     ref_speed: np.ndarray | None = None
     ref_direction: np.ndarray | None = None
+    x_sd: np.ndarray | None = None
+    y_sd: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.t)
-        for name in ("x", "y", "speed", "direction", "ref_x", "ref_y", "ref_speed", "ref_direction"):
+        for name in CSV_COLUMNS[1:] + SD_COLUMNS:
             value = getattr(self, name)
             if value is None:
                 continue
@@ -48,6 +53,14 @@ class Decodes:
                 raise ValueError(f"Decodes.{name} contains NaN or inf")
         if n > 1 and np.any(np.diff(self.t) <= 0):
             raise ValueError("Decodes.t must be strictly increasing")
+        if (self.x_sd is None) != (self.y_sd is None):
+            raise ValueError("Decodes.x_sd and Decodes.y_sd come together")
+        if self.x_sd is not None and not (np.all(self.x_sd > 0) and np.all(self.y_sd > 0)):
+            raise ValueError("Decodes.x_sd and Decodes.y_sd must be positive (and not NaN)")
+
+    @property
+    def has_sd(self) -> bool:
+        return self.x_sd is not None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -62,13 +75,14 @@ class Decodes:
         return Decodes(**{k: (None if v is None else v[sl]) for k, v in self.__dict__.items()})
 
     def to_csv(self, path: str | Path) -> Path:
-        """Write one row per step (columns CSV_COLUMNS; SI units) atomically."""
+        """Write one row per step (columns CSV_COLUMNS, then SD_COLUMNS if present; SI units) atomically."""
         path = Path(path)
-        cols = [getattr(self, c) for c in CSV_COLUMNS]
+        names = CSV_COLUMNS + (SD_COLUMNS if self.has_sd else ())
+        cols = [getattr(self, c) for c in names]
         present = [c is not None for c in cols]
         table = np.column_stack([c if c is not None else np.full(len(self), np.nan) for c in cols])
         with atomic_path(path) as tmp, open(tmp, "w") as f:
-            f.write(",".join(CSV_COLUMNS) + "\n")
+            f.write(",".join(names) + "\n")
             for row in table:
                 f.write(",".join(f"{v:.6f}" if p else "" for v, p in zip(row, present)) + "\n")
         return path
@@ -86,8 +100,8 @@ class Decodes:
         if table.shape[1] != len(header):
             raise ValueError(f"{path}: rows have {table.shape[1]} fields, header has {len(header)}")
         cols = {}
-        for name in CSV_COLUMNS:
+        for name in CSV_COLUMNS + SD_COLUMNS:
             if name in header:
                 col = table[:, header.index(name)]
-                cols[name] = None if name.startswith("ref_") and np.isnan(col).all() else col
+                cols[name] = None if name not in CSV_COLUMNS[:5] and np.isnan(col).all() else col
         return cls(**cols)

@@ -181,7 +181,7 @@ def normalisation(ckpt: dict) -> tuple[np.ndarray, np.ndarray]:
 def build_model(ckpt: dict, weights: str = "best_state") -> Decoder:
     """The decoder stored in a checkpoint, with its best (default) or last ('state') weights, in eval mode."""
     scale = TargetScale(**ckpt["target_scale"])
-    model = Decoder(ModelConfig(**ckpt["model_config"]), tuple(ckpt["window_shape"]), scale)
+    model = Decoder(ModelConfig.from_dict(ckpt["model_config"]), tuple(ckpt["window_shape"]), scale)
     model.load_state_dict(ckpt[weights])
     return model.eval()
 
@@ -205,7 +205,7 @@ def check_compatible(ckpt: dict, features: Features) -> None:
 def check_resumable(ckpt: dict, features: Features, model_cfg: ModelConfig, path: Path) -> None:
     """DecoderError unless training of `model_cfg` on `features` may go on from the checkpoint at path."""
     why = None
-    if ckpt["model_config"] != model_cfg.to_dict():
+    if ModelConfig.from_dict(ckpt["model_config"]) != model_cfg:
         why = f"it is a '{ckpt['model_config']['name']}' model, not '{model_cfg.name}'"
     elif ckpt["fingerprint"] != features.fingerprint():
         why = "its feature parameters, channels or sample rate differ"

@@ -31,10 +31,12 @@ def window_indices(features: Features, segment: str) -> np.ndarray:
 
 @torch.no_grad()
 def predict(model: Decoder, features: Features, idx: np.ndarray, batch: int = 256, progress: bool = False) -> dict[str, np.ndarray]:
-    """Physical decodes (x, y, speed, direction; (len(idx),) float64 each) of windows idx, on the model's device."""
+    """Physical decodes (x, y, speed, direction and, from a model with the s.d. head, x_sd, y_sd; (len(idx),)
+    float64 each) of windows idx, on the model's device."""
     model.eval()
     device = next(model.parameters()).device
-    parts: dict[str, list[np.ndarray]] = {"x": [], "y": [], "speed": [], "direction": []}
+    keys = ["x", "y", "speed", "direction"] + (["x_sd", "y_sd"] if model.cfg.sd_head else [])
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     for start in tqdm(range(0, len(idx), batch), desc="decode", unit="batch", disable=not progress, leave=False):
         out = model.predict(torch.from_numpy(features.windows(idx[start : start + batch])).to(device))
         for k in parts:
@@ -47,7 +49,8 @@ def as_decodes(features: Features, idx: np.ndarray, pred: dict[str, np.ndarray])
     lab = features.labels
     has_ref = bool(lab.valid.any())
     ref = {f"ref_{k}": (getattr(lab, k)[idx] if has_ref else None) for k in ("x", "y", "speed", "direction")}
-    return Decodes(t=features.t[idx], x=pred["x"], y=pred["y"], speed=pred["speed"], direction=pred["direction"], **ref)
+    sd = {k: pred.get(k) for k in ("x_sd", "y_sd")}
+    return Decodes(t=features.t[idx], x=pred["x"], y=pred["y"], speed=pred["speed"], direction=pred["direction"], **ref, **sd)
 
 
 def load_for_decoding(session: Session | str | Path, model_path: str | Path, progress: bool = True,

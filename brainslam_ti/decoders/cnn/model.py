@@ -5,7 +5,10 @@ time and (1, 2) over frequency) with weights shared across electrodes; then `mix
 (frequency, electrode) with weights shared across time (kernel (1, 3), stride (1, 2)) that merge electrodes
 until at most two electrode columns remain, each of which has seen half or more of the electrodes, so every
 electrode reaches the output; then two fully connected layers per head. Targets are standardised inside the
-model (the statistics are buffers, saved with the weights).
+model (the statistics are buffers, saved with the weights). With `sd_head`, a fourth head predicts the log
+variance of the position error per axis from the trunk's features (trained with a Gaussian negative
+log-likelihood, see `brainslam_ti.decoders.cnn.train.losses`; its gradient stops at the trunk, so the
+decodes are those of a model without it), so every decode carries a position s.d.
 """
 
 from __future__ import annotations
@@ -29,7 +32,8 @@ def choose_preset(presets: dict, name: str, kind: str):
 @dataclass(frozen=True)
 class ModelConfig:
     """conv_filters: filters of the electrode-shared layers; conv_layers: their number; mix_filters and
-    mix_layers: the time-shared layers that merge electrodes; head_units: hidden units of each head."""
+    mix_layers: the time-shared layers that merge electrodes; head_units: hidden units of each head; sd_head:
+    add the head of the position error's per-axis log variance (standardised units)."""
 
     name: str = "cpu"
     conv_filters: int = 16
@@ -37,6 +41,12 @@ class ModelConfig:
     mix_filters: int = 32
     mix_layers: int = 3
     head_units: int = 256
+    sd_head: bool = True
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        """The config stored in a checkpoint; one written before the s.d. head existed has none."""
+        return cls(**{"sd_head": False, **d})
 
     @classmethod
     def paper(cls) -> "ModelConfig":
@@ -84,6 +94,7 @@ class Decoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.window_shape = tuple(int(v) for v in window_shape)
+        self.memory_format = torch.contiguous_format
         layers: list[nn.Module] = []
         channels = 1
         for i in range(cfg.conv_layers):
@@ -106,6 +117,9 @@ class Decoder(nn.Module):
         self.position = head(2)
         self.speed = head(1)
         self.direction = head(2)
+        self.position_logvar = head(2) if cfg.sd_head else None
+        if cfg.sd_head:  # calibration factors of the predicted s.d. per axis (set after training)
+            self.register_buffer("sd_scale", torch.ones(2))
         self.register_buffer("pos_mean", torch.tensor(scale.pos_mean, dtype=torch.float32))
         self.register_buffer("pos_scale", torch.tensor(scale.pos_scale, dtype=torch.float32))
         self.register_buffer("speed_mean", torch.tensor(scale.speed_mean, dtype=torch.float32))
@@ -114,15 +128,29 @@ class Decoder(nn.Module):
     def _trunk(self, x: torch.Tensor) -> torch.Tensor:
         b, t, f, c = x.shape
         z = x.permute(0, 3, 1, 2).reshape(b * c, 1, t, f)  # electrodes share the weights
-        z = self.shared(z)
+        z = self.shared(z.contiguous(memory_format=self.memory_format))
         k, t2, f2 = z.shape[1:]
         z = z.reshape(b, c, k, t2, f2).permute(0, 3, 2, 4, 1).reshape(b * t2, k, f2, c)  # time shares the weights
-        z = self.mix(z)
+        z = self.mix(z.contiguous(memory_format=self.memory_format))
         return z.reshape(b, -1)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def use_channels_last(self, on: bool = True) -> "Decoder":
+        """Run the convolutions on channels-last tensors (the same values; faster with oneDNN on some CPUs)."""
+        self.memory_format = torch.channels_last if on else torch.contiguous_format
+        return self.to(memory_format=self.memory_format)
+
+    def outputs(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Standardised heads of a (B, T, F, C) batch: pos (B, 2), speed (B,), vec (B, 2) direction vector and,
+        with the s.d. head, logvar (B, 2) log variance of the position error per axis."""
         z = self._trunk(x)
-        return self.position(z), self.speed(z).squeeze(1), self.direction(z)
+        out = {"pos": self.position(z), "speed": self.speed(z).squeeze(1), "vec": self.direction(z)}
+        if self.position_logvar is not None:
+            out["logvar"] = self.position_logvar(z.detach())  # reads the trunk's features, never trains them
+        return out
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        out = self.outputs(x)
+        return out["pos"], out["speed"], out["vec"]
 
     @torch.no_grad()
     def embed(self, x: torch.Tensor) -> torch.Tensor:
@@ -137,12 +165,18 @@ class Decoder(nn.Module):
 
     @torch.no_grad()
     def predict(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Physical decodes of a (B, T, F, C) batch: x, y (m), speed (m/s, >= 0), direction (rad in [0, 2 pi))."""
-        pos, speed, vec = self(x)
-        pos = pos * self.pos_scale + self.pos_mean
-        return {
+        """Physical decodes of a (B, T, F, C) batch: x, y (m), speed (m/s, >= 0), direction (rad in [0, 2 pi))
+        and, with the s.d. head, x_sd, y_sd (m): the predicted s.d. times the calibration factors `sd_scale`."""
+        out = self.outputs(x)
+        pos = out["pos"] * self.pos_scale + self.pos_mean
+        vec = out["vec"]
+        pred = {
             "x": pos[:, 0],
             "y": pos[:, 1],
-            "speed": torch.clamp(speed * self.speed_scale + self.speed_mean, min=0.0),
+            "speed": torch.clamp(out["speed"] * self.speed_scale + self.speed_mean, min=0.0),
             "direction": torch.remainder(torch.atan2(vec[:, 1], vec[:, 0]), 2 * math.pi),
         }
+        if "logvar" in out:
+            sd = torch.exp(0.5 * out["logvar"]) * self.pos_scale * self.sd_scale
+            pred.update(x_sd=sd[:, 0], y_sd=sd[:, 1])
+        return pred

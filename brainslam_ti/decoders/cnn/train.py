@@ -38,8 +38,17 @@ DEFAULT_EPOCHS = {"cpu": 32, "paper": 1000}
 
 
 LR_SCHEDULES = ("plateau", "cosine")
-#: The per-head losses, in the order `losses` returns them.
-LOSS_NAMES = ("position", "direction", "speed")
+#: The per-head losses, in the order `losses` returns them (sd: the s.d. head's negative log-likelihood, 0
+#: for a model without one).
+LOSS_NAMES = ("position", "direction", "speed", "sd")
+#: Frames a dropout augmentation flattens at most (0.3 s of flat line is at most 3 frames of 0.125 s).
+DROPOUT_MAX_FRAMES = 3
+#: Frames an artefact augmentation covers at most (2-s chewing bouts: 16 frames of 0.125 s).
+ARTEFACT_MAX_FRAMES = 16
+#: Range (nats) of an injected artefact's power above the band's median power, before channel coupling.
+ARTEFACT_LOG_POWER = (0.0, 4.0)
+#: Range of a channel's coupling (amplitude factor) to an injected artefact.
+ARTEFACT_COUPLING = (0.5, 1.5)
 
 
 @dataclass(frozen=True)
@@ -48,7 +57,11 @@ class TrainConfig:
     input_noise_sd: s.d. of Gaussian noise added to the normalised input while training; val_fraction:
     trailing fraction of the training windows used for validation; val_max_windows: validation windows
     scored per epoch (evenly spaced); w_position, w_direction, w_speed: loss weights (Euclidean distance
-    in position-scale units, cyclic MAE in rad, MAE in speed-scale units); lr_schedule: 'plateau' (reduce
+    in position-scale units, cyclic MAE in rad, MAE in speed-scale units); w_sd: weight of the s.d. head's
+    Gaussian negative log-likelihood (models with `ModelConfig.sd_head`); gain_jitter_sd, dropout_p,
+    artefact_p: the realistic-effect augmentations (`augment`; 0 = off); channels_last, bf16: run the
+    convolutions channels-last / under bfloat16 autocast (speed only; bf16 rounds activations to 8 bits of
+    mantissa); lr_schedule: 'plateau' (reduce
     by plateau_factor after plateau_patience epochs without a better validation loss) or 'cosine' (fall from
     lr to min_lr along a half cosine of the run's progress: the larger of the fraction of steps done and the
     fraction of the time budget used, so a time-limited run ends annealed); min_lr: floor (both schedules)."""
@@ -66,10 +79,19 @@ class TrainConfig:
     plateau_factor: float = 0.2
     plateau_patience: int = 3
     min_lr: float = 1e-6
+    w_sd: float = 1.0
+    gain_jitter_sd: float = 0.0
+    dropout_p: float = 0.0
+    artefact_p: float = 0.0
+    channels_last: bool = False
+    bf16: bool = False
 
     def __post_init__(self) -> None:
         if self.steps_per_epoch < 1 or self.batch_size < 1:
             raise ValueError(f"steps_per_epoch and batch_size must be >= 1, got {self.steps_per_epoch} and {self.batch_size}")
+        if self.channels_last and self.bf16:
+            raise ValueError("channels_last and bf16 together train non-deterministically on the CPU (oneDNN, torch 2.13): "
+                             "choose one")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got '{self.lr_schedule}'")
 
@@ -166,6 +188,7 @@ class TrainingData:
             "moving": torch.as_tensor(features.moving),
         }
         self.targets = {k: v.to(device) for k, v in self.targets.items()}
+        self.mad = torch.as_tensor(features.mad, dtype=torch.float32)
 
     def windows(self, idx: np.ndarray) -> torch.Tensor:
         """(len(idx), T, F, C) float32 normalised windows."""
@@ -186,17 +209,76 @@ def make_optimiser(model: Decoder, cfg: TrainConfig) -> torch.optim.Adam:
     return torch.optim.Adam(model.parameters(), lr=cfg.lr, amsgrad=True, fused=fused_adam_supported(device) or None)
 
 
-def augment(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.Tensor:
-    """Training input (B, T, F, C) with Gaussian noise of s.d. cfg.input_noise_sd added (drawn on the CPU from
-    `gen`, so a seed gives the same noise on every device)."""
+def augment(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator, mad: torch.Tensor | None = None) -> torch.Tensor:
+    """Training input (B, T, F, C) of normalised log power with the configured augmentations, each drawn on the
+    CPU from `gen` (a seed gives the same draws on every device), in this order:
+
+    - Gaussian noise of s.d. input_noise_sd;
+    - gain jitter: each (window, channel) gets an amplitude gain exp(g), g ~ N(0, gain_jitter_sd), i.e. log power
+      + 2 g, constant over the window's frames and bands (the electrode gain drift);
+    - dropout: each (window, channel) with probability dropout_p has 1 to DROPOUT_MAX_FRAMES consecutive frames
+      partly flat-lined: power times (1 - u), u ~ U(0, 1) (at least 1e-3 of it kept);
+    - artefact: each window with probability artefact_p gets broadband power on all channels over 1 to
+      ARTEFACT_MAX_FRAMES consecutive frames: power + exp(a) times the band's median power, a ~
+      U(ARTEFACT_LOG_POWER) plus 2 ln of a per-channel coupling ~ U(ARTEFACT_COUPLING) (chewing, movement).
+
+    mad: (F, C) MAD of the log power (the normalisation's scale: a change of d nats is d / mad normalised
+    units); needed for the last three. The draws of an augmentation that is off are skipped, so turning one on
+    leaves the earlier ones' draws unchanged.
+    """
     if cfg.input_noise_sd > 0:
         x = x + (cfg.input_noise_sd * torch.randn(x.shape, generator=gen)).to(x.device)
+    if cfg.gain_jitter_sd <= 0 and cfg.dropout_p <= 0 and cfg.artefact_p <= 0:
+        return x
+    if mad is None:
+        raise ValueError("gain jitter, dropout and artefact augmentations need the MAD of the log power")
+    b, t, _, c = x.shape
+    mad = mad.to(x.device)
+    frames = torch.arange(t)
+    if cfg.gain_jitter_sd > 0:
+        g = cfg.gain_jitter_sd * torch.randn((b, 1, 1, c), generator=gen)
+        x = x + (2.0 * g).to(x.device) / mad
+    if cfg.dropout_p > 0:
+        hit = torch.rand((b, c), generator=gen) < cfg.dropout_p
+        length = torch.randint(1, DROPOUT_MAX_FRAMES + 1, (b, c), generator=gen)
+        start = (torch.rand((b, c), generator=gen) * (t - length + 1)).long()
+        keep = (1.0 - torch.rand((b, 1, 1, c), generator=gen)).clamp(min=1e-3)
+        span = (frames[None, :, None] >= start[:, None, :]) & (frames[None, :, None] < (start + length)[:, None, :]) & hit[:, None, :]
+        x = x + torch.where(span[:, :, None, :], torch.log(keep), 0.0).to(x.device) / mad
+    if cfg.artefact_p > 0:
+        hit = torch.rand(b, generator=gen) < cfg.artefact_p
+        length = torch.randint(1, ARTEFACT_MAX_FRAMES + 1, (b,), generator=gen)
+        start = (torch.rand(b, generator=gen) * (t - length + 1)).long()
+        lo, hi = ARTEFACT_LOG_POWER
+        level = lo + (hi - lo) * torch.rand((b, 1, 1, 1), generator=gen)
+        lo, hi = ARTEFACT_COUPLING
+        coupling = lo + (hi - lo) * torch.rand((b, 1, 1, c), generator=gen)
+        a = (level + 2.0 * torch.log(coupling)).to(x.device)
+        span = ((frames[None, :] >= start[:, None]) & (frames[None, :] < (start + length)[:, None]) & hit[:, None]).to(x.device)
+        x = torch.where(span[:, :, None, None], torch.logaddexp(x * mad, a) / mad, x)
     return x
 
 
-def losses(model: Decoder, x: torch.Tensor, target: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Per-head mean losses: Euclidean position, cyclic MAE of direction (moving windows only), speed MAE."""
-    pos, speed, vec = model(x)
+#: Bounds of the s.d. head's log variance (standardised units) inside the likelihood, for stability.
+LOGVAR_RANGE = (-12.0, 8.0)
+
+
+def gaussian_nll(err: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """Mean over the batch of the negative log-likelihood of (B, D) errors under independent zero-mean Gaussians
+    of log variance logvar (B, D): sum over d of 0.5 (ln 2 pi + logvar + err^2 / exp(logvar))."""
+    logvar = logvar.clamp(*LOGVAR_RANGE)
+    return (0.5 * (math.log(2 * math.pi) + logvar + err.square() * torch.exp(-logvar))).sum(dim=1).mean()
+
+
+def losses(model: Decoder, x: torch.Tensor, target: dict[str, torch.Tensor], bf16: bool = False) -> dict[str, torch.Tensor]:
+    """Per-head mean losses: Euclidean position, cyclic MAE of direction (moving windows only), speed MAE, and the
+    s.d. head's Gaussian NLL of the (detached) position error, so the likelihood sets the s.d. and leaves the
+    position to its own loss (0 without the head). bf16: run the model under CPU/CUDA bfloat16 autocast (the
+    losses in float32)."""
+    with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=bf16):
+        out = model.outputs(x)
+    out = {k: v.float() for k, v in out.items()}
+    pos, speed, vec = out["pos"], out["speed"], out["vec"]
     angle = torch.atan2(vec[:, 1], vec[:, 0])
     err = torch.remainder(angle - target["direction"] + math.pi, 2 * math.pi) - math.pi
     moving = target["moving"].float()
@@ -204,24 +286,27 @@ def losses(model: Decoder, x: torch.Tensor, target: dict[str, torch.Tensor]) -> 
         "position": torch.linalg.vector_norm(pos - target["pos"], dim=1).mean(),
         "direction": (err.abs() * moving).sum() / moving.sum().clamp(min=1.0),
         "speed": (speed - target["speed"]).abs().mean(),
+        "sd": gaussian_nll((pos - target["pos"]).detach(), out["logvar"]) if "logvar" in out else pos.new_zeros(()),
     }
 
 
-def total_loss(cfg: TrainConfig, parts: dict):
-    """The weighted sum of the per-head losses (tensors or floats)."""
-    return cfg.w_position * parts["position"] + cfg.w_direction * parts["direction"] + cfg.w_speed * parts["speed"]
+def total_loss(cfg: TrainConfig, parts: dict, sd: bool = True):
+    """The weighted sum of the per-head losses (tensors or floats); without the s.d. head's unless `sd`."""
+    decode = cfg.w_position * parts["position"] + cfg.w_direction * parts["direction"] + cfg.w_speed * parts["speed"]
+    return decode + cfg.w_sd * parts["sd"] if sd else decode
 
 
 @torch.inference_mode()
 def evaluate_loss(model: Decoder, data: TrainingData, idx: np.ndarray, cfg: TrainConfig, batch: int = 256) -> dict[str, float]:
-    """Mean losses over windows idx (no input noise), weighted by batch size."""
+    """Mean losses over windows idx (no input noise; bf16 as cfg says), weighted by batch size; 'total' leaves
+    out the s.d. head's NLL, so the best weights and the plateau schedule follow the decodes alone."""
     model.eval()
-    sums = torch.zeros(3, device=data.device)
+    sums = torch.zeros(len(LOSS_NAMES), device=data.device)
     for start in range(0, len(idx), batch):
         part = idx[start : start + batch]
-        sums += torch.stack(list(losses(model, data.windows(part), data.targets_at(part)).values())) * len(part)
+        sums += torch.stack(list(losses(model, data.windows(part), data.targets_at(part), cfg.bf16).values())) * len(part)
     out = dict(zip(LOSS_NAMES, (sums / len(idx)).tolist()))
-    out["total"] = total_loss(cfg, out)
+    out["total"] = total_loss(cfg, out, sd=False)
     return out
 
 
@@ -233,6 +318,107 @@ def check_length(epochs: int | None, minutes: float | None, steps: int | None) -
             raise ValueError(f"{name} must be at least 1, got {value}: no model would be written")
     if minutes is not None and not minutes > 0:
         raise ValueError(f"the training time must be more than 0 minutes, got {minutes:g}: no model would be written")
+
+
+class Trainer:
+    """A training run in progress: model, optimiser, schedule, random generators, the data on the device and the
+    checkpoint dict (`ckpt`, brought up to date after every epoch; `fit` writes it).
+
+    A new run (ckpt None) seeds everything from `seed`; a resumed one (a loaded checkpoint) takes its training
+    config, last weights, optimiser, schedule and generators from it. `epoch()` trains up to steps_per_epoch
+    steps (fewer at total_steps or once budget_s of training time is spent) and validates; `done` says when
+    the run is over.
+    """
+
+    def __init__(self, features: Features, model_cfg: ModelConfig, train_cfg: TrainConfig, total_steps: int,
+                 seed: int = 0, budget_s: float = math.inf, device: torch.device = torch.device("cpu"),
+                 ckpt: dict | None = None) -> None:
+        if ckpt is not None:
+            train_cfg = TrainConfig(**ckpt["train_config"])
+            ckpt["train_config"] = train_cfg.to_dict()  # an older checkpoint gains the newer fields' defaults
+        self.cfg, self.total_steps, self.budget_s, self.device = train_cfg, int(total_steps), budget_s, device
+        self.fit_idx, val_idx = split_validation(features, train_cfg.val_fraction)
+        if len(val_idx) > train_cfg.val_max_windows:
+            val_idx = val_idx[np.linspace(0, len(val_idx) - 1, train_cfg.val_max_windows).round().astype(np.int64)]
+        self.val_idx = val_idx
+        if ckpt is not None:
+            self.model = build_model(ckpt, "state")
+            self.rng = np.random.default_rng()
+            self.rng.bit_generator.state = ckpt["numpy_rng"]
+            self.noise_gen = torch.Generator().set_state(ckpt["torch_rng"])
+        else:
+            lab = features.labels
+            scale = TargetScale.fit(lab.x[self.fit_idx], lab.y[self.fit_idx], lab.speed[self.fit_idx])
+            torch.manual_seed(seed)
+            self.model = Decoder(model_cfg, features.window_shape, scale)
+            ckpt = new_checkpoint(features, model_cfg, train_cfg, scale, seed)
+            self.rng = np.random.default_rng(seed)
+            self.noise_gen = torch.Generator().manual_seed(seed)
+        self.ckpt = ckpt
+        self.model.use_channels_last(train_cfg.channels_last).to(device)
+        self.data = TrainingData(features, self.model, device=device)
+        self.optimiser = make_optimiser(self.model, train_cfg)
+        self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            self.optimiser, factor=train_cfg.plateau_factor, patience=train_cfg.plateau_patience, min_lr=train_cfg.min_lr
+        )
+        if "optimiser" in ckpt:
+            self.optimiser.load_state_dict(ckpt["optimiser"])
+            self.scheduler.load_state_dict(ckpt["scheduler"])
+        self.step, self.elapsed = int(ckpt["step"]), float(ckpt["elapsed_s"])
+
+    @property
+    def done(self) -> bool:
+        return self.step >= self.total_steps or self.elapsed >= self.budget_s
+
+    def epoch(self, on_step=None) -> dict:
+        """Train one epoch and validate; returns its history record (also appended to ckpt['history']).
+        on_step(step, mean training losses so far): called after every step (a progress bar)."""
+        cfg, model = self.cfg, self.model
+        cosine = cfg.lr_schedule == "cosine"
+        model.train()
+        started = time.perf_counter()
+        sums = torch.zeros(len(LOSS_NAMES), device=self.device)
+        n_steps = 0
+        while n_steps < cfg.steps_per_epoch and self.step < self.total_steps:
+            if cosine:
+                progress = max(self.step / self.total_steps, (self.elapsed + time.perf_counter() - started) / self.budget_s)
+                for group in self.optimiser.param_groups:
+                    group["lr"] = cosine_lr(cfg, progress)
+            idx = np.sort(self.rng.choice(self.fit_idx, size=cfg.batch_size))
+            x = augment(self.data.windows(idx), cfg, self.noise_gen, self.data.mad)
+            parts = losses(model, x, self.data.targets_at(idx), cfg.bf16)
+            self.optimiser.zero_grad()
+            total_loss(cfg, parts).backward()
+            self.optimiser.step()
+            sums += torch.stack(list(parts.values())).detach()
+            self.step += 1
+            n_steps += 1
+            if on_step is not None:
+                on_step(self.step, sums / n_steps)
+            if self.elapsed + time.perf_counter() - started >= self.budget_s:
+                break
+        val = evaluate_loss(model, self.data, self.val_idx, cfg)
+        if not cosine:
+            self.scheduler.step(val["total"])
+        self.elapsed += time.perf_counter() - started
+        epoch = math.ceil(self.step / cfg.steps_per_epoch)
+        record = {"epoch": epoch, "step": self.step, "elapsed_s": self.elapsed, "lr": self.optimiser.param_groups[0]["lr"]}
+        record.update({f"train_{k}": v for k, v in zip(LOSS_NAMES, (sums / max(n_steps, 1)).tolist())})
+        record.update({f"val_{k}": v for k, v in val.items()})
+        ckpt = self.ckpt
+        ckpt["history"].append(record)
+        if val["total"] < ckpt["best_val"]:
+            ckpt.update(best_val=val["total"], best_epoch=epoch, best_state=_cpu(model.state_dict(), copy=True))
+        ckpt.update(
+            step=self.step,
+            elapsed_s=self.elapsed,
+            state=_cpu(model.state_dict()),
+            optimiser=_cpu(self.optimiser.state_dict()),
+            scheduler=self.scheduler.state_dict(),
+            numpy_rng=self.rng.bit_generator.state,
+            torch_rng=self.noise_gen.get_state(),
+        )
+        return record
 
 
 def fit(
@@ -255,7 +441,8 @@ def fit(
     whichever comes first; without `minutes` the step count is exact. The last epoch is cut short at `steps`.
     Ctrl-C keeps the last epoch's checkpoint. threads: torch threads (default: `default_threads()`; results
     are reproducible for a fixed seed and thread count). device: a name of `device.DEVICES` (default cpu; the
-    checkpoint is written with CPU tensors either way). Returns the final checkpoint dict. ValueError for a
+    checkpoint is written with CPU tensors either way). With the s.d. head, the finished run's s.d. is
+    calibrated on the validation windows (`calibrate_sd`). Returns the final checkpoint dict. ValueError for a
     length that allows no step (`check_length`). On Ctrl-C, logs whether out_path holds a resumable state.
     """
     if (epochs is None) == (steps is None):
@@ -266,92 +453,30 @@ def fit(
     out_path.parent.mkdir(parents=True, exist_ok=True)
     set_threads(threads)
     budget_s = math.inf if minutes is None else 60.0 * float(minutes)
-    resume = out_path.exists()
-    if resume:
+    ckpt = None
+    if out_path.exists():
         ckpt = load_checkpoint(out_path)
         check_resumable(ckpt, features, model_cfg, out_path)
-        train_cfg = TrainConfig(**ckpt["train_config"])
-        ckpt["train_config"] = train_cfg.to_dict()  # an older checkpoint gains the newer fields' defaults
-    fit_idx, val_idx = split_validation(features, train_cfg.val_fraction)
-    if len(val_idx) > train_cfg.val_max_windows:
-        val_idx = val_idx[np.linspace(0, len(val_idx) - 1, train_cfg.val_max_windows).round().astype(np.int64)]
-    if resume:
-        model = build_model(ckpt, "state")
-        rng = np.random.default_rng()
-        rng.bit_generator.state = ckpt["numpy_rng"]
-        noise_gen = torch.Generator().set_state(ckpt["torch_rng"])
-    else:
-        lab = features.labels
-        scale = TargetScale.fit(lab.x[fit_idx], lab.y[fit_idx], lab.speed[fit_idx])
-        torch.manual_seed(seed)
-        model = Decoder(model_cfg, features.window_shape, scale)
-        ckpt = new_checkpoint(features, model_cfg, train_cfg, scale, seed)
-        rng = np.random.default_rng(seed)
-        noise_gen = torch.Generator().manual_seed(seed)
-    model.to(target)
-    data = TrainingData(features, model, device=target)
-    optimiser = make_optimiser(model, train_cfg)
-    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
-        optimiser, factor=train_cfg.plateau_factor, patience=train_cfg.plateau_patience, min_lr=train_cfg.min_lr
-    )
-    if "optimiser" in ckpt:
-        optimiser.load_state_dict(ckpt["optimiser"])
-        scheduler.load_state_dict(ckpt["scheduler"])
+    cfg = train_cfg if ckpt is None else TrainConfig(**ckpt["train_config"])
+    total_steps = int(steps) if steps is not None else int(epochs) * cfg.steps_per_epoch
+    run = Trainer(features, model_cfg, train_cfg, total_steps, seed, budget_s, target, ckpt)
+    bar = tqdm(total=total_steps, initial=min(run.step, total_steps), desc=f"train {model_cfg.name}", unit="step", disable=not progress)
 
-    total_steps = int(steps) if steps is not None else int(epochs) * train_cfg.steps_per_epoch
-    cosine = train_cfg.lr_schedule == "cosine"
-    step, elapsed = int(ckpt["step"]), float(ckpt["elapsed_s"])
-    bar = tqdm(total=total_steps, initial=min(step, total_steps), desc=f"train {model_cfg.name}", unit="step", disable=not progress)
+    def on_step(step: int, mean: torch.Tensor) -> None:
+        bar.update(1)
+        if step % 25 == 0:
+            bar.set_postfix(dict(zip(LOSS_NAMES, (f"{v:.3f}" for v in mean.tolist()))))
+
     try:
-        while step < total_steps and elapsed < budget_s:
-            model.train()
-            started = time.perf_counter()
-            sums = torch.zeros(3, device=target)
-            n_steps = 0
-            while n_steps < train_cfg.steps_per_epoch and step < total_steps:
-                if cosine:
-                    lr = cosine_lr(train_cfg, max(step / total_steps, (elapsed + time.perf_counter() - started) / budget_s))
-                    for group in optimiser.param_groups:
-                        group["lr"] = lr
-                idx = np.sort(rng.choice(fit_idx, size=train_cfg.batch_size))
-                x = data.windows(idx)
-                x = augment(x, train_cfg, noise_gen)
-                parts = losses(model, x, data.targets_at(idx))
-                optimiser.zero_grad()
-                total_loss(train_cfg, parts).backward()
-                optimiser.step()
-                sums += torch.stack(list(parts.values())).detach()
-                step += 1
-                n_steps += 1
-                bar.update(1)
-                if n_steps % 25 == 0:
-                    bar.set_postfix(dict(zip(LOSS_NAMES, (f"{v:.3f}" for v in (sums / n_steps).tolist()))))
-                if elapsed + time.perf_counter() - started >= budget_s:
-                    break
-            val = evaluate_loss(model, data, val_idx, train_cfg)
-            if not cosine:
-                scheduler.step(val["total"])
-            elapsed += time.perf_counter() - started
-            epoch = math.ceil(step / train_cfg.steps_per_epoch)
-            record = {"epoch": epoch, "step": step, "elapsed_s": elapsed, "lr": optimiser.param_groups[0]["lr"]}
-            record.update({f"train_{k}": v for k, v in zip(LOSS_NAMES, (sums / max(n_steps, 1)).tolist())})
-            record.update({f"val_{k}": v for k, v in val.items()})
-            ckpt["history"].append(record)
-            if val["total"] < ckpt["best_val"]:
-                ckpt.update(best_val=val["total"], best_epoch=epoch, best_state=_cpu(model.state_dict(), copy=True))
-            ckpt.update(
-                step=step,
-                elapsed_s=elapsed,
-                state=_cpu(model.state_dict()),
-                optimiser=_cpu(optimiser.state_dict()),
-                scheduler=scheduler.state_dict(),
-                numpy_rng=rng.bit_generator.state,
-                torch_rng=noise_gen.get_state(),
-            )
+        while not run.done:
+            record = run.epoch(on_step if progress else None)
+            ckpt = run.ckpt
+            if run.done and "sd_scale" in ckpt["best_state"]:
+                ckpt["best_state"]["sd_scale"] = torch.tensor(calibrate_sd(ckpt, features, run.val_idx))
             save_checkpoint(out_path, ckpt)
-            log.info("epoch %d (step %d, %.0f s): validation loss %.3f (best %.3f, epoch %d), lr %.1e",
-                     epoch, step, elapsed, val["total"], ckpt["best_val"], ckpt["best_epoch"], record["lr"])
-            bar.set_postfix({"val": f"{val['total']:.3f}", "best": f"{ckpt['best_val']:.3f}", "lr": f"{record['lr']:.1e}"})
+            log.info("epoch %d (step %d, %.0f s): validation loss %.3f (best %.3f, epoch %d), lr %.1e", record["epoch"],
+                     record["step"], record["elapsed_s"], record["val_total"], ckpt["best_val"], ckpt["best_epoch"], record["lr"])
+            bar.set_postfix({"val": f"{record['val_total']:.3f}", "best": f"{ckpt['best_val']:.3f}", "lr": f"{record['lr']:.1e}"})
     except KeyboardInterrupt:
         bar.close()
         if out_path.exists():
@@ -361,7 +486,28 @@ def fit(
             log.warning("training interrupted before its first epoch ended: no model was written to %s", out_path)
         raise
     bar.close()
-    return ckpt
+    return run.ckpt
+
+
+#: Fraction of the validation errors, per axis, that the calibrated s.d. covers (that of a Gaussian's 1 s.d.).
+SD_COVERAGE = math.erf(1 / math.sqrt(2))
+
+
+def calibrate_sd(ckpt: dict, features: Features, idx: np.ndarray, batch: int = 256) -> list[float]:
+    """Per-axis factors [kx, ky] for the s.d. head of a checkpoint's best weights: on windows idx (with valid
+    labels), the SD_COVERAGE quantile of |error| / the head's uncalibrated s.d., so that k times that s.d.
+    covers that fraction of the errors (a quantile, not the r.m.s. ratio: decode errors have heavy tails)."""
+    model = build_model(ckpt)
+    model.sd_scale.fill_(1.0)
+    lab = features.labels
+    z = {"x": [], "y": []}
+    with torch.no_grad():
+        for start in range(0, len(idx), batch):
+            part = idx[start : start + batch]
+            pred = model.predict(torch.from_numpy(features.windows(part)))
+            for k in z:
+                z[k].append(np.abs(pred[k].numpy() - getattr(lab, k)[part]) / pred[f"{k}_sd"].numpy())
+    return [float(np.quantile(np.concatenate(v), SD_COVERAGE)) for v in z.values()]
 
 
 def _cpu(obj, copy: bool = False):

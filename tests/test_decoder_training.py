@@ -1,0 +1,195 @@
+"""CNN decoder training options (issue 24): the s.d. head and its likelihood, the realistic-effect
+augmentations, channels-last and bf16 paths, determinism for a fixed seed. Nothing here times a run or asserts
+an effect size from a short training run."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+from test_decoder import FAST, ONE, SCALE, TINY, tiny_run
+
+from brainslam_ti.decoders.cnn.model import Decoder, ModelConfig
+from brainslam_ti.decoders.cnn.train import (ARTEFACT_MAX_FRAMES, DROPOUT_MAX_FRAMES, LOGVAR_RANGE, SD_COVERAGE,
+                                             TrainConfig, augment, calibrate_sd, fit, gaussian_nll, losses)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    return tiny_run(tmp_path_factory.mktemp("train"), epochs=3)
+
+
+def test_gaussian_nll_equals_the_numpy_formula():
+    rng = np.random.default_rng(0)
+    err, logvar = rng.normal(size=(7, 2)), rng.normal(size=(7, 2))
+    want = np.mean(np.sum(0.5 * np.log(2 * np.pi * np.exp(logvar)) + err ** 2 / (2 * np.exp(logvar)), axis=1))
+    got = gaussian_nll(torch.tensor(err), torch.tensor(logvar))
+    assert float(got) == pytest.approx(want, rel=1e-12)
+    # minimised over a constant log variance at the mean squared error
+    grid = torch.linspace(-3, 3, 601)
+    best = grid[int(torch.argmin(torch.stack([gaussian_nll(torch.tensor(err), torch.full((7, 2), float(v))) for v in grid])))]
+    assert float(best) == pytest.approx(math.log(np.mean(err ** 2)), abs=0.01)
+    assert LOGVAR_RANGE[0] < -10 and LOGVAR_RANGE[1] > 5
+
+
+def test_the_sd_head_leaves_the_decodes_unchanged(run, tmp_path):
+    """Its gradient stops at the trunk and it is left out of the validation total: the other weights and the
+    best epoch equal those of a model without it."""
+    _, _, feats, _ = run
+    with_sd = fit(feats, tmp_path / "a.pt", TINY, FAST, epochs=2, seed=3, progress=False, threads=ONE)
+    without = fit(feats, tmp_path / "b.pt", dataclasses.replace(TINY, sd_head=False), FAST, epochs=2, seed=3,
+                  progress=False, threads=ONE)
+    assert set(with_sd["state"]) - set(without["state"]) == {"sd_scale"} | {k for k in with_sd["state"] if k.startswith("position_logvar.")}
+    for k, v in without["state"].items():
+        torch.testing.assert_close(with_sd["state"][k], v, rtol=0, atol=0)
+    assert with_sd["best_epoch"] == without["best_epoch"]
+    assert [h["val_total"] for h in with_sd["history"]] == [h["val_total"] for h in without["history"]]
+
+
+def test_sd_calibration_covers_the_configured_fraction_of_validation_errors(run):
+    _, _, feats, ckpt = run
+    from brainslam_ti.decoders.cnn.checkpoint import build_model
+    from brainslam_ti.decoders.cnn.infer import predict
+    from brainslam_ti.decoders.cnn.train import split_validation
+
+    _, val = split_validation(feats, FAST.val_fraction)
+    val = val[np.linspace(0, len(val) - 1, min(len(val), FAST.val_max_windows)).round().astype(np.int64)]
+    k = ckpt["best_state"]["sd_scale"].numpy()
+    assert np.all(k > 0)
+    pred = predict(build_model(ckpt), feats, val)
+    # y only: the test rat runs along x = const, so its x errors are float32 rounding, full of ties
+    inside = np.abs(pred["y"] - feats.labels.y[val]) <= pred["y_sd"] * (1 + 1e-6)
+    assert inside.mean() == pytest.approx(SD_COVERAGE, abs=1.5 / len(val))
+    np.testing.assert_allclose(calibrate_sd(ckpt, feats, val), k, rtol=1e-6)
+
+
+def test_an_old_model_without_the_sd_head_still_loads_and_decodes(run):
+    from brainslam_ti.decoders.cnn.checkpoint import build_model
+
+    _, _, feats, _ = run
+    torch.manual_seed(0)
+    old = Decoder(dataclasses.replace(TINY, sd_head=False), feats.window_shape, SCALE)
+    cfg = old.cfg.to_dict()
+    del cfg["sd_head"]
+    ckpt = {"model_config": cfg, "window_shape": list(feats.window_shape), "target_scale": dataclasses.asdict(SCALE),
+            "best_state": old.state_dict()}
+    assert set(build_model(ckpt).predict(torch.zeros(2, *feats.window_shape))) == {"x", "y", "speed", "direction"}
+    assert ModelConfig.from_dict(cfg).sd_head is False
+
+
+# ---- augmentations ----------------------------------------------------------------------------------
+SHAPE = (64, 32, 6, 5)  # B, T, F, C
+
+
+def _mad():
+    return torch.linspace(0.3, 0.9, SHAPE[2] * SHAPE[3]).reshape(SHAPE[2], SHAPE[3])
+
+
+def _augmented(**kw):
+    x = torch.randn(SHAPE, generator=torch.Generator().manual_seed(1))
+    cfg = TrainConfig(input_noise_sd=0.0, **kw)
+    return x, augment(x, cfg, torch.Generator().manual_seed(2), _mad())
+
+
+def test_gain_jitter_adds_twice_a_log_gain_per_window_and_channel_in_nats():
+    x, y = _augmented(gain_jitter_sd=0.2)
+    nats = (y - x) * _mad()  # the change in log power
+    assert torch.allclose(nats, nats[:, :1, :1, :].expand_as(nats), atol=1e-5)  # constant over frames and bands
+    log_gain = nats[:, 0, 0, :] / 2
+    assert float(log_gain.std()) == pytest.approx(0.2, rel=0.15)
+    assert abs(float(log_gain.mean())) < 0.05
+
+
+def test_dropout_lowers_a_short_span_of_single_channels_and_nothing_else():
+    x, y = _augmented(dropout_p=0.3)
+    d = (y - x) * _mad()
+    changed = (d.abs() > 1e-6)
+    assert torch.all(d <= 1e-6)  # power only lost
+    assert torch.all(d >= math.log(1e-3) - 1e-4)
+    per_frame = changed.any(dim=2)  # (B, T, C)
+    assert torch.equal(per_frame[:, :, None, :].expand_as(changed), changed)  # all bands of a hit frame
+    frames_hit = per_frame.sum(dim=1)
+    assert int(frames_hit.max()) <= DROPOUT_MAX_FRAMES
+    hit = frames_hit > 0
+    assert 0.2 < float(hit.float().mean()) < 0.4
+    for b, c in zip(*torch.nonzero(hit, as_tuple=True)):  # one contiguous span
+        rows = torch.nonzero(per_frame[b, :, c]).flatten()
+        assert int(rows[-1] - rows[0]) + 1 == len(rows)
+    ratio = d / d[:, :, :1, :].clamp(max=-1e-9)  # the same power factor in every band of a frame
+    assert torch.allclose(torch.where(changed, ratio, 1.0), torch.ones_like(ratio), atol=1e-4)
+
+
+def test_artefact_adds_broadband_power_to_all_channels_over_one_span():
+    x, y = _augmented(artefact_p=0.5)
+    d = (y - x) * _mad()
+    assert torch.all(d >= -1e-5)  # power only added
+    per_frame = (d.abs() > 1e-6).any(dim=(2, 3))  # (B, T)
+    hit = per_frame.any(dim=1)
+    assert 0.3 < float(hit.float().mean()) < 0.7
+    for b in torch.nonzero(hit).flatten():
+        rows = torch.nonzero(per_frame[b]).flatten()
+        assert int(rows[-1] - rows[0]) + 1 == len(rows) <= ARTEFACT_MAX_FRAMES
+        span = d[b, rows]
+        assert torch.all(span > 0)  # every band and channel of the span
+    # power added, not log power: log(P + A) with the same A where it dominates is ~ flat across bands
+    assert torch.equal(y[~hit], x[~hit])
+
+
+def test_augmentations_off_leave_the_noise_draws_of_the_old_recipe():
+    x = torch.randn(SHAPE)
+    old = augment(x, TrainConfig(input_noise_sd=2.0), torch.Generator().manual_seed(4))
+    new = augment(x, TrainConfig(input_noise_sd=2.0, gain_jitter_sd=0.2), torch.Generator().manual_seed(4), _mad())
+    noise = old - x
+    nats = (new - x - noise) * _mad()
+    assert torch.allclose(nats, nats[:, :1, :1, :].expand_as(nats), atol=1e-4)
+    with pytest.raises(ValueError, match="MAD"):
+        augment(x, TrainConfig(dropout_p=0.1), torch.Generator())
+
+
+# ---- speed paths ------------------------------------------------------------------------------------
+def _batch(cfg=ModelConfig.cpu()):
+    torch.manual_seed(0)
+    model = Decoder(cfg, (64, 18, 16), SCALE)
+    x = torch.randn(4, 64, 18, 16, generator=torch.Generator().manual_seed(5))
+    target = {"pos": torch.zeros(4, 2), "speed": torch.zeros(4), "direction": torch.ones(4), "moving": torch.ones(4, dtype=torch.bool)}
+    return model, x, target
+
+
+def test_channels_last_gives_the_same_outputs_and_gradients():
+    model, x, target = _batch()
+    ref = model.outputs(x)
+    sum(losses(model, x, target).values()).backward()
+    grads = {k: p.grad.clone() for k, p in model.named_parameters()}
+    model.zero_grad()
+    model.use_channels_last()
+    out = model.outputs(x)
+    for k in ref:
+        torch.testing.assert_close(out[k], ref[k], rtol=1e-5, atol=1e-5)
+    sum(losses(model, x, target).values()).backward()
+    for k, p in model.named_parameters():
+        torch.testing.assert_close(p.grad, grads[k], rtol=1e-4, atol=1e-5)
+
+
+def test_bf16_autocast_agrees_with_float32_within_bf16_rounding():
+    model, x, target = _batch()
+    fp32 = losses(model, x, target)
+    bf16 = losses(model, x, target, bf16=True)
+    for k in ("position", "direction", "speed"):
+        assert bf16[k].item() == pytest.approx(fp32[k].item(), rel=0.03), k
+        assert bf16[k].dtype == torch.float32
+
+
+@pytest.mark.parametrize("kw", [{}, {"bf16": True}, {"channels_last": True, "gain_jitter_sd": 0.2, "dropout_p": 0.1, "artefact_p": 0.1}])
+def test_a_fixed_seed_gives_identical_weights_twice(run, tmp_path, kw):
+    _, _, feats, _ = run
+    cfg = dataclasses.replace(FAST, **kw)
+    a = fit(feats, tmp_path / "a.pt", TINY, cfg, epochs=1, seed=9, progress=False, threads=ONE)
+    b = fit(feats, tmp_path / "b.pt", TINY, cfg, epochs=1, seed=9, progress=False, threads=ONE)
+    for k, v in a["state"].items():
+        torch.testing.assert_close(b["state"][k], v, rtol=0, atol=0)
+
+
+def test_channels_last_with_bf16_is_refused():
+    with pytest.raises(ValueError, match="non-deterministically"):
+        TrainConfig(channels_last=True, bf16=True)
