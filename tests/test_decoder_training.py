@@ -193,3 +193,36 @@ def test_a_fixed_seed_gives_identical_weights_twice(run, tmp_path, kw):
 def test_channels_last_with_bf16_is_refused():
     with pytest.raises(ValueError, match="non-deterministically"):
         TrainConfig(channels_last=True, bf16=True)
+
+
+def test_sd_coverage_counts_errors_within_one_and_two_sd_and_the_csv_keeps_the_sd(tmp_path):
+    from brainslam_ti.decoders.decodes import Decodes
+    from brainslam_ti.decoders.table import errors, format_table
+
+    n = 8
+    err = np.array([0.05, -0.15, 0.25, 0.0, 0.3, -0.05, 0.12, 0.5])  # m, with s.d. 0.1: |z| 0.5 1.5 2.5 0 3 0.5 1.2 5
+    d = Decodes(t=np.arange(n, dtype=float), x=1 + err, y=np.ones(n), speed=np.zeros(n), direction=np.zeros(n),
+                ref_x=np.ones(n), ref_y=np.ones(n), ref_speed=np.zeros(n), ref_direction=np.zeros(n),
+                x_sd=np.full(n, 0.1), y_sd=np.full(n, 0.2))
+    cov = errors(d)["sd_coverage"]
+    assert cov["x"]["within_1sd"] == 3 / 8 and cov["x"]["within_2sd"] == 5 / 8
+    assert cov["y"]["within_1sd"] == 1.0 and cov["y"]["median_sd_cm"] == pytest.approx(20.0)
+    assert "within 1 / 2 predicted s.d." in format_table({"cnn": {**errors(d)}, "paper": {"location_mae_cm": [1], "direction_mae_deg": [1], "speed_mae_cm_s": [1]}})
+    back = Decodes.from_csv(d.to_csv(tmp_path / "d.csv"))
+    np.testing.assert_allclose(back.x_sd, d.x_sd)
+    np.testing.assert_allclose(back.y_sd, d.y_sd)
+    assert "x_sd" not in open(Decodes(t=d.t, x=d.x, y=d.y, speed=d.speed, direction=d.direction).to_csv(tmp_path / "e.csv")).readline()
+    with pytest.raises(ValueError, match="positive"):
+        Decodes(t=d.t, x=d.x, y=d.y, speed=d.speed, direction=d.direction, x_sd=np.zeros(n), y_sd=d.y_sd)
+
+
+def test_time_pool_averages_consecutive_frames_ending_at_the_last():
+    torch.manual_seed(0)
+    pooled = Decoder(dataclasses.replace(ModelConfig.cpu(), time_pool=4), (66, 18, 3), SCALE)
+    torch.manual_seed(0)
+    plain = Decoder(ModelConfig.cpu(), (16, 18, 3), SCALE)
+    x = torch.randn(2, 66, 18, 3)
+    means = x[:, 2:].reshape(2, 16, 4, 18, 3).mean(dim=2)  # the first 2 frames left out
+    torch.testing.assert_close(pooled.outputs(x)["pos"], plain.outputs(means)["pos"], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="time_pool"):
+        ModelConfig(time_pool=0)

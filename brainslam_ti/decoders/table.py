@@ -36,7 +36,8 @@ def errors(decodes: Decodes, min_speed: float = 0.05) -> dict:
     """MAEs of a decode stream against its reference, over steps whose reference is finite.
 
     location_mae_cm (mean Euclidean distance), location_median_cm, direction_mae_deg (moving steps only),
-    direction_mae_deg_by_class (per reference cardinal class), speed_mae_cm_s, n_scored, n_moving.
+    direction_mae_deg_by_class (per reference cardinal class), speed_mae_cm_s, n_scored, n_moving; for decodes
+    with a position s.d., sd_coverage (`sd_coverage`).
     """
     if not decodes.has_reference or decodes.ref_speed is None or decodes.ref_direction is None:
         raise ValueError("the decodes carry no reference to score against")
@@ -48,7 +49,7 @@ def errors(decodes: Decodes, min_speed: float = 0.05) -> dict:
     derr = np.degrees(angle_error(decodes.direction, decodes.ref_direction))
     classes = moving_classes(decodes.ref_direction, moving)
     by_class = {name: (float(derr[classes == k].mean()) if np.any(classes == k) else None) for k, name in enumerate(DIRECTION_NAMES)}
-    return {
+    out = {
         "location_mae_cm": float(100 * dist.mean()),
         "location_median_cm": float(100 * np.median(dist)),
         "direction_mae_deg": float(derr[moving].mean()) if moving.any() else None,
@@ -57,6 +58,21 @@ def errors(decodes: Decodes, min_speed: float = 0.05) -> dict:
         "n_scored": int(ok.sum()),
         "n_moving": int(moving.sum()),
     }
+    if decodes.has_sd:
+        out["sd_coverage"] = sd_coverage(decodes, ok)
+    return out
+
+
+def sd_coverage(decodes: Decodes, keep: np.ndarray) -> dict:
+    """Calibration of the predicted s.d. over the steps `keep`: per axis, the fraction of steps whose error lies
+    within 1 and within 2 predicted s.d. (a calibrated Gaussian: 0.683 and 0.954), and the median s.d. (cm)."""
+    out = {}
+    for axis in ("x", "y"):
+        err = np.abs(getattr(decodes, axis) - getattr(decodes, f"ref_{axis}"))[keep]
+        sd = getattr(decodes, f"{axis}_sd")[keep]
+        out[axis] = {"within_1sd": float(np.mean(err <= sd)), "within_2sd": float(np.mean(err <= 2 * sd)),
+                     "median_sd_cm": float(100 * np.median(sd))}
+    return out
 
 
 def band_power_summary(features: Features, idx: np.ndarray, blocks: int = RIDGE_BLOCKS) -> np.ndarray:
@@ -148,4 +164,8 @@ def format_table(table: dict) -> str:
         f"{'paper (3 rats)':<26}{min(p['location_mae_cm']):>7.2f} - {max(p['location_mae_cm']):<6.2f}"
         f"{min(p['direction_mae_deg']):>10.1f} - {max(p['direction_mae_deg']):<6.1f}{min(p['speed_mae_cm_s']):>7.2f} - {max(p['speed_mae_cm_s']):<6.2f}"
     )
+    cov = table.get("cnn", {}).get("sd_coverage")
+    if cov:
+        lines.append("CNN errors within 1 / 2 predicted s.d. (Gaussian 0.68 / 0.95): "
+                     + ", ".join(f"{a} {cov[a]['within_1sd']:.2f} / {cov[a]['within_2sd']:.2f}" for a in ("x", "y")))
     return "\n".join(lines)

@@ -33,7 +33,8 @@ def choose_preset(presets: dict, name: str, kind: str):
 class ModelConfig:
     """conv_filters: filters of the electrode-shared layers; conv_layers: their number; mix_filters and
     mix_layers: the time-shared layers that merge electrodes; head_units: hidden units of each head; sd_head:
-    add the head of the position error's per-axis log variance (standardised units)."""
+    add the head of the position error's per-axis log variance (standardised units); time_pool: frames averaged
+    into one before the first convolution (1 = none; a cheaper trunk: its cost scales with the frames)."""
 
     name: str = "cpu"
     conv_filters: int = 16
@@ -42,6 +43,11 @@ class ModelConfig:
     mix_layers: int = 3
     head_units: int = 256
     sd_head: bool = True
+    time_pool: int = 1
+
+    def __post_init__(self) -> None:
+        if self.time_pool < 1:
+            raise ValueError(f"time_pool must be >= 1, got {self.time_pool}")
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
@@ -126,6 +132,10 @@ class Decoder(nn.Module):
         self.register_buffer("speed_scale", torch.tensor(scale.speed_scale, dtype=torch.float32))
 
     def _trunk(self, x: torch.Tensor) -> torch.Tensor:
+        if self.cfg.time_pool > 1:  # mean of time_pool consecutive frames, the last frame kept in the last group
+            b, t, f, c = x.shape
+            keep = t - t % self.cfg.time_pool
+            x = x[:, t - keep :].reshape(b, keep // self.cfg.time_pool, self.cfg.time_pool, f, c).mean(dim=2)
         b, t, f, c = x.shape
         z = x.permute(0, 3, 1, 2).reshape(b * c, 1, t, f)  # electrodes share the weights
         z = self.shared(z.contiguous(memory_format=self.memory_format))

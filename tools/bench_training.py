@@ -1,0 +1,167 @@
+"""Benchmark: CNN training recipes side by side in one process: location error against steps and wall time.
+
+    .venv/bin/python tools/bench_training.py --session S.h5 [--recipes today:4000,new:1500] [--threads 1]
+        [--seed 0] [--json out.json]
+
+Each recipe (`RECIPES`: a model config and a training config) trains its own model on the session's training
+part for its fixed number of steps (name:steps), with its own cosine schedule over those steps. The runs take
+turns epoch by epoch (`Trainer.epoch`: steps then validation), so a load that comes and goes on a shared
+machine falls on all of them alike; only the epochs' own time (steps and validation) is counted as wall time.
+After every epoch the current weights decode the session's test part (the last 20 %, never trained or
+validated on; not counted), giving the location MAE (cm) against steps and against wall time.
+
+Printed per recipe: each evaluation (steps, s, MAE cm), the mean time per step, the final MAE, and for every
+recipe after the first, the time it first reached the first recipe's final MAE (linear between evaluations;
+intermediate points of a cosine run are not annealed, so this is conservative) and the ratio of the first
+recipe's time to it, with the ratio of mean step times. With an s.d. head, the fraction of test errors within 1
+and 2 predicted s.d. per axis (x, y) of the final model.
+Tune on seeds < 100; report held-out seeds >= 1000.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+
+import numpy as np
+import torch
+
+from brainslam_ti.decoders.cnn.infer import predict
+from brainslam_ti.decoders.cnn.model import ModelConfig
+from brainslam_ti.decoders.cnn.train import Trainer, TrainConfig, calibrate_sd, set_threads
+from brainslam_ti.features.compute import FeatureConfig, compute_features
+from brainslam_ti.runtime.atomic import atomic_path
+
+#: The cpu recipe before issue 24 (TrainConfig.cpu() of 484fe62, no s.d. head): the reference.
+TODAY = (dataclasses.replace(ModelConfig.cpu(), sd_head=False),
+         TrainConfig(steps_per_epoch=500, val_max_windows=512, lr_schedule="cosine", input_noise_sd=2.0))
+
+
+def _new(**kw) -> tuple[ModelConfig, TrainConfig]:
+    return ModelConfig.cpu(), dataclasses.replace(TrainConfig.cpu(), **kw)
+
+
+def _today(**kw) -> tuple[ModelConfig, TrainConfig]:
+    return TODAY[0], dataclasses.replace(TODAY[1], **kw)
+
+
+#: Recipes by name: (model config, training config). 'new' is today's cpu preset (`TrainConfig.cpu`).
+RECIPES = {
+    "today": lambda: TODAY,
+    "new": _new,
+    "cl": lambda: _today(channels_last=True),
+    "bf16": lambda: _today(bf16=True),
+    "cl_b16": lambda: _today(channels_last=True, batch_size=16, lr=7e-4 * math.sqrt(2)),
+    "cl_b16_lr2": lambda: _today(channels_last=True, batch_size=16, lr=2e-3),
+    "cl_lr2": lambda: _today(channels_last=True, lr=1.4e-3),
+    "cl_pool2": lambda: (dataclasses.replace(TODAY[0], time_pool=2), dataclasses.replace(TODAY[1], channels_last=True)),
+    "cl_pool4": lambda: (dataclasses.replace(TODAY[0], time_pool=4), dataclasses.replace(TODAY[1], channels_last=True)),
+    "cl_gain": lambda: _today(channels_last=True, gain_jitter_sd=0.2),
+    "cl_drop": lambda: _today(channels_last=True, dropout_p=0.1),
+    "cl_art": lambda: _today(channels_last=True, artefact_p=0.1),
+    "cl_all": lambda: _today(channels_last=True, gain_jitter_sd=0.2, dropout_p=0.1, artefact_p=0.1),
+}
+
+
+def location_mae_cm(trainer: Trainer, features, idx: np.ndarray) -> float:
+    """Mean Euclidean error (cm) of the trainer's current weights on windows idx with valid labels."""
+    idx = idx[features.labels.valid[idx]]
+    pred = predict(trainer.model, features, idx)
+    return float(100 * np.mean(np.hypot(pred["x"] - features.labels.x[idx], pred["y"] - features.labels.y[idx])))
+
+
+def coverage(trainer: Trainer, features, idx: np.ndarray) -> dict:
+    """Fractions of test errors within 1 and 2 calibrated s.d. per axis (calibration on the validation split,
+    of the current weights: `calibrate_sd`)."""
+    ckpt = {**trainer.ckpt, "best_state": {k: v.clone() for k, v in trainer.model.state_dict().items()}}
+    k = calibrate_sd(ckpt, features, trainer.val_idx)
+    idx = idx[features.labels.valid[idx]]
+    pred = predict(trainer.model, features, idx)
+    out = {"sd_scale": k}
+    for axis, scale in zip(("x", "y"), k):
+        z = np.abs(pred[axis] - getattr(features.labels, axis)[idx]) / (pred[f"{axis}_sd"] * scale)
+        out[axis] = {"within_1sd": float(np.mean(z <= 1)), "within_2sd": float(np.mean(z <= 2))}
+    return out
+
+
+def time_to_reach(curve: list[dict], target: float) -> float | None:
+    """Wall time (s) at which a curve of {'elapsed_s', 'mae_cm'} first reaches target, linear between points."""
+    prev_t, prev_e = 0.0, math.inf
+    for p in curve:
+        if p["mae_cm"] <= target:
+            if not math.isfinite(prev_e):
+                return p["elapsed_s"]
+            return prev_t + (p["elapsed_s"] - prev_t) * (prev_e - target) / (prev_e - p["mae_cm"])
+        prev_t, prev_e = p["elapsed_s"], p["mae_cm"]
+    return None
+
+
+def parse_recipes(text: str) -> list[tuple[str, int]]:
+    out = []
+    for item in text.split(","):
+        name, _, steps = item.partition(":")
+        if name not in RECIPES or not steps.isdigit() or int(steps) < 1:
+            raise SystemExit(f"bench_training: bad recipe '{item}' (name:steps, names {', '.join(RECIPES)})")
+        out.append((name, int(steps)))
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--session", required=True, help="session file (.h5)")
+    ap.add_argument("--recipes", default="today:4000,new:1500", help="name:steps,... (the first is the reference)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", help="write the curves here")
+    args = ap.parse_args()
+    recipes = parse_recipes(args.recipes)
+    set_threads(args.threads)
+    features = compute_features(args.session, FeatureConfig.preset("mindmap"), progress=False)
+    runs = {}
+    for name, steps in recipes:
+        model_cfg, train_cfg = RECIPES[name]()
+        runs[name] = {"trainer": Trainer(features, model_cfg, train_cfg, steps, seed=args.seed), "curve": []}
+    while any(not r["trainer"].done for r in runs.values()):
+        for name, r in runs.items():
+            t = r["trainer"]
+            if t.done:
+                continue
+            t.epoch()
+            r["curve"].append({"step": t.step, "elapsed_s": t.elapsed, "mae_cm": location_mae_cm(t, features, features.test_idx)})
+            print(f"{name:>12} step {t.step:6d}  {t.elapsed:7.1f} s  test location MAE {r['curve'][-1]['mae_cm']:6.1f} cm", flush=True)
+    ref_name = recipes[0][0]
+    ref = runs[ref_name]
+    ref_final = ref["curve"][-1]
+    ref_step_s = ref_final["elapsed_s"] / ref_final["step"]
+    report = {"session": args.session, "seed": args.seed, "threads": args.threads, "recipes": {}}
+    print(f"\nsession {args.session}, seed {args.seed}, {args.threads} thread(s); reference '{ref_name}'")
+    for name, r in runs.items():
+        t, final = r["trainer"], r["curve"][-1]
+        step_s = final["elapsed_s"] / final["step"]
+        row = {"steps": final["step"], "elapsed_s": final["elapsed_s"], "step_ms": 1e3 * step_s,
+               "batch_size": t.cfg.batch_size, "final_mae_cm": final["mae_cm"], "curve": r["curve"],
+               "step_time_ratio": ref_step_s / step_s}
+        line = (f"{name:>12}: {final['step']} steps of batch {t.cfg.batch_size}, {final['elapsed_s']:.0f} s "
+                f"({1e3 * step_s:.1f} ms/step, step-time ratio {ref_step_s / step_s:.2f}), final MAE {final['mae_cm']:.1f} cm")
+        if name != ref_name:
+            reach = time_to_reach(r["curve"], ref_final["mae_cm"])
+            row["time_to_reference_mae_s"] = reach
+            row["time_ratio_to_equal_mae"] = None if reach is None else ref_final["elapsed_s"] / reach
+            line += (f"; reached {ref_final['mae_cm']:.1f} cm after {reach:.0f} s: {ref_final['elapsed_s'] / reach:.2f}x faster"
+                     if reach is not None else f"; never reached {ref_final['mae_cm']:.1f} cm")
+        if t.model.position_logvar is not None:
+            row["coverage"] = cov = coverage(t, features, features.test_idx)
+            line += "; within 1 / 2 s.d. " + ", ".join(f"{a} {cov[a]['within_1sd']:.2f} / {cov[a]['within_2sd']:.2f}" for a in ("x", "y"))
+        report["recipes"][name] = row
+        print(line)
+    if args.json:
+        with atomic_path(args.json) as tmp:
+            tmp.write_text(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
