@@ -220,6 +220,8 @@ def test_decode_and_score_writes_decodes_table_and_plots(trained, tmp_path):
     np.testing.assert_allclose(back.ref_y, feats.labels.y, atol=1e-6)
     assert {"cnn", "ridge"} <= set(table) and "time_shifted" not in table  # the control runs only when asked for
     assert table["cnn"]["n_scored"] == feats.labels.valid[feats.test_idx].sum() > 0.9 * len(feats.test_idx)
+    assert back.has_sd and np.all(back.x_sd > 0)  # the s.d. head's column
+    assert set(table["cnn"]["sd_coverage"]) == {"x", "y"} and "sd_coverage" not in table["ridge"]
     assert (tmp_path / "d.table.json").exists()
     assert (tmp_path / "d.directions.png").stat().st_size > 1000 and (tmp_path / "d.positions.png").stat().st_size > 1000
     test_only = decode(path, model_path, segment="test", progress=False)

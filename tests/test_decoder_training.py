@@ -226,3 +226,31 @@ def test_time_pool_averages_consecutive_frames_ending_at_the_last():
     torch.testing.assert_close(pooled.outputs(x)["pos"], plain.outputs(means)["pos"], rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="time_pool"):
         ModelConfig(time_pool=0)
+
+
+def _bench_training():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import bench_training
+
+    return bench_training
+
+
+def test_bench_training_time_to_reach_interpolates_between_evaluations():
+    reach = _bench_training().time_to_reach
+    curve = [{"elapsed_s": 10.0, "mae_cm": 50.0}, {"elapsed_s": 20.0, "mae_cm": 30.0}, {"elapsed_s": 30.0, "mae_cm": 35.0}]
+    assert reach(curve, 40.0) == pytest.approx(15.0)
+    assert reach(curve, 60.0) == 10.0 and reach(curve, 30.0) == 20.0 and reach(curve, 29.0) is None
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--session", "{tmp}/none.h5"], "no such file"),
+    (["--session", "{tmp}/none.h5", "--recipes", "today:10,nope:5"], "--recipes"),
+    (["--session", "{tmp}/none.h5", "--recipes", "today:0"], "--recipes"),
+])
+def test_bench_training_refuses_bad_arguments_by_name(tmp_path, capsys, argv, fragment):
+    with pytest.raises(SystemExit) as exc:
+        _bench_training().main([a.replace("{tmp}", str(tmp_path)) for a in argv])
+    assert exc.value.code == 2 and fragment in capsys.readouterr().err

@@ -25,6 +25,7 @@ import dataclasses
 import json
 import math
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -99,25 +100,32 @@ def time_to_reach(curve: list[dict], target: float) -> float | None:
     return None
 
 
-def parse_recipes(text: str) -> list[tuple[str, int]]:
+def parse_recipes(text: str) -> list[tuple[str, int]] | None:
+    """[(name, steps)] of 'name:steps,...', or None if an item is not a known recipe with at least one step."""
     out = []
     for item in text.split(","):
         name, _, steps = item.partition(":")
         if name not in RECIPES or not steps.isdigit() or int(steps) < 1:
-            raise SystemExit(f"bench_training: bad recipe '{item}' (name:steps, names {', '.join(RECIPES)})")
+            return None
         out.append((name, int(steps)))
     return out
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--session", required=True, help="session file (.h5)")
     ap.add_argument("--recipes", default="today:4000,new:1500", help="name:steps,... (the first is the reference)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write the curves here")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     recipes = parse_recipes(args.recipes)
+    if recipes is None or len({n for n, _ in recipes}) != len(recipes):
+        ap.error(f"--recipes {args.recipes}: give distinct name:steps items (steps >= 1; names {', '.join(RECIPES)})")
+    if not Path(args.session).is_file():
+        ap.error(f"--session {args.session}: no such file")
+    if args.threads < 1:
+        ap.error(f"--threads must be >= 1, got {args.threads}")
     set_threads(args.threads)
     features = compute_features(args.session, FeatureConfig.preset("mindmap"), progress=False)
     runs = {}
