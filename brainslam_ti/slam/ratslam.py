@@ -27,9 +27,8 @@ from ..runtime.atomic import atomic_path
 from ..decoders.decodes import Decodes
 from .config import RatSLAMConfig
 from ..geometry import wrap_angle
-from .experience_map import ExperienceMap
 from .front_end import front_end
-from .posecells import make_pose_cells
+from .online import FrontStep, SlamStep
 from .viewcells import VectorMatch, VectorViewCells, ViewCells
 
 
@@ -164,9 +163,7 @@ class RatSLAM:
             vcells = VectorViewCells(cfg, vector_match, unit.shape[1])
         t = decodes.t
         front_s = time.perf_counter() - t_all
-        pc = make_pose_cells(cfg, start=(cfg.nx // 2, cfg.ny // 2, front.heading[0] / (2 * np.pi / cfg.ntheta)))
-        emap = ExperienceMap(cfg, pc.shape, facing=pc.theta_rad, origin=(x[0], y[0]))
-
+        stepper = None
         pc_centre = np.zeros((n, 3))
         experience = np.zeros(n, dtype=np.int64)
         online = np.zeros((n, 3))
@@ -176,43 +173,23 @@ class RatSLAM:
         injected = np.zeros(n, dtype=bool)
         closure = np.full(n, -1, dtype=np.int64)
         revisit = np.zeros(n, dtype=bool)
-        spent = dict.fromkeys(("view_cells_s", "pose_cells_s", "experience_map_s", "relaxation_s"), 0.0)
-        spent["front_end_s"] = front_s
-        relax_loops = cfg.relax_loops
 
         for i in tqdm(range(n), desc="RatSLAM", unit="step", disable=not progress, mininterval=0.5):
-            t0 = time.perf_counter()
-            vrot = float(wrap_angle(heading[i] - pc.theta_rad))
-            if vector_match is None:
-                match = vcells.observe(tx[i], ty[i], pc.centre, i, t[i])
-            else:
-                match = vcells.observe_template(unit[i], pc.centre, i, t[i])
-            t1 = time.perf_counter()
-            inject = None
-            if match.energy > 0:
-                inject = pc.cell_of((*match.pose[:2], pc.centre[2]) if cfg.inject_current_heading else match.pose)
-            centre = pc.step(vtrans[i] / cfg.cell_size_m, vrot, inject, match.energy)
-            t2 = time.perf_counter()
-            emap.on_odometry(vtrans[i], vrot)
-            emap.update(match.cell, centre, i, t[i], (tx[i], ty[i]), heading[i])
-            emap.observe((x[i], y[i]))
-            t3 = time.perf_counter()
-            emap.relax(relax_loops)
-            t4 = time.perf_counter()
-            spent["view_cells_s"] += t1 - t0
-            spent["pose_cells_s"] += t2 - t1
-            spent["experience_map_s"] += t3 - t2
-            spent["relaxation_s"] += t4 - t3
-            pc_centre[i] = centre
-            experience[i] = emap.current
-            online[i] = emap.pose()
-            local[i] = emap.local_offset()
-            view_cell[i] = match.cell
-            created[i] = match.created
-            injected[i] = inject is not None
-            revisit[i] = match.revisit
-            if not match.created:
-                closure[i] = match.created_step
+            step = FrontStep(vtrans[i], heading[i], x[i], y[i], front.odometry_gain[i])
+            if stepper is None:
+                stepper = SlamStep(cfg, step, vcells)
+            out = stepper.step(i, t[i], step, tx[i], ty[i], None if vector_match is None else unit[i])
+            pc_centre[i] = out.centre
+            experience[i] = out.experience
+            online[i] = out.online
+            local[i] = out.local
+            view_cell[i] = out.view_cell
+            created[i] = out.created
+            injected[i] = out.injected
+            revisit[i] = out.revisit
+            closure[i] = out.closure
+        pc, emap = stepper.pc, stepper.emap
+        spent = {"front_end_s": front_s, **stepper.spent}
 
         t5 = time.perf_counter()
         if cfg.relax_loops > 0:
