@@ -55,22 +55,25 @@ class IncrementalFrames:
     """Log wavelet power frames (natural log, float32, (k, F, C)) of a stream of (n, C) LFP chunks (uV).
 
     average_samples (A): samples averaged into a frame; car: subtract the across-channel mean per sample
-    first. `push` returns the frames completed by a chunk, `finish` the ones that the zero padding after the
-    last sample completes. `next_frame` is the index of the next frame to come.
+    first; group_frames: frames computed together (one SLAM step's worth: hop / A), so that the numbers do not
+    depend on how the samples were chunked. `push` returns the frames completed by a chunk, `finish` the ones
+    that the zero padding after the last sample completes. `next_frame` is the index of the next frame to come.
     """
 
-    def __init__(self, fs: float, freqs: np.ndarray, n_channels: int, average_samples: int, car: bool = False) -> None:
+    def __init__(self, fs: float, freqs: np.ndarray, n_channels: int, average_samples: int, car: bool = False,
+                 group_frames: int = 1) -> None:
         self.fs = float(fs)
         self.freqs = np.asarray(freqs, dtype=np.float64)
         self.n_channels = int(n_channels)
         self.average = int(average_samples)
         self.car = bool(car)
+        self.group = max(1, int(group_frames))
         self.reach = wavelet_pad_samples(self.freqs, self.fs)
         self.filters = band_filters(self.freqs, self.fs)
         if max(len(f.taps) - 1 - f.lead for f in self.filters) > self.reach or max(f.lead for f in self.filters) > self.reach:
             raise AssertionError("a band filter reaches beyond the offline transform's padding")
         self._spectra: dict[int, list[tuple[int, np.ndarray]]] = {}
-        self._buf = np.zeros((2 * self.reach + 4 * self.average + 1024, self.n_channels), dtype=np.float32)
+        self._buf = np.zeros((2 * self.reach + 4 * self.group * self.average + 1024, self.n_channels), dtype=np.float32)
         self._base = -self.reach  # global index of _buf[0]; the signal is zero before sample 0
         self._filled = self.reach
         self.next_frame = 0
@@ -118,14 +121,22 @@ class IncrementalFrames:
         self._filled += len(x)
 
     def _ready(self, samples: int) -> np.ndarray:
-        """Compute every frame whose samples and reach are in the buffer (frames end at or before `samples`)."""
+        """Compute, a group at a time, every frame whose samples and reach are in the buffer (frames end at or
+        before `samples`); after `finish`, the last group may be shorter."""
         have = self._base + self._filled
         last = min(samples // self.average, (have - self.reach) // self.average)  # exclusive
-        if last <= self.next_frame:
+        out = []
+        while self.next_frame < last:
+            stop = self.next_frame + self.group
+            if stop > last:
+                if not self._finished:
+                    break
+                stop = last
+            out.append(self._frames(self.next_frame, stop))
+            self.next_frame = stop
+        if not out:
             return np.zeros((0, len(self.freqs), self.n_channels), dtype=np.float32)
-        out = self._frames(self.next_frame, last)
-        self.next_frame = last
-        return out
+        return np.concatenate(out)
 
     def _band_spectra(self, m: int) -> list[tuple[int, np.ndarray]]:
         """Per band, the FFT length and the filter's spectrum for outputs of m consecutive samples."""

@@ -1,0 +1,323 @@
+"""`brainslam-ti stream`: LFP in, pose out, one SLAM step per hop (0.125 s with the mindmap features).
+
+Per chunk received: the fault monitor checks and repairs it (`recording.faults`), the new wavelet frames are
+computed (`features.incremental`), and for every window end the chunk completes, the CNN decodes the newest
+window (`decoders.cnn.online`), the online front end and the RatSLAM back end take one step
+(`slam.online`), and the sink gets one row. The numbers are those of `map` on the same file and model: the
+frames equal the offline ones to float32 rounding (then rounded to float16, as the feature cache stores them), the
+front end and back end are the same computation. A window ending at sample e is decoded once sample e + reach
+has arrived (the wavelet transform is not causal, `wavelets.wavelet_pad_samples`): `decode_delay_s` in the summary.
+
+Latency: compute latency is the time from a chunk's reception to the pose row written (per step; a chunk that
+completes several windows times each from its reception); end-to-end latency, for a source with a live clock
+(LSL), from the newest sample's timestamp. A step is late when its compute latency exceeds the step period at the
+source's pace (hop / fs / speed; real time for live sources and as-fast-as-possible replay). Latencies go into a
+fixed log-spaced histogram, so the summary's quantiles (within 0.5 %) take no memory that grows with the stream.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..decoders.cnn.checkpoint import DecoderError, load_checkpoint
+from ..decoders.cnn.online import WindowDecoder
+from ..features.compute import FeatureConfig
+from ..features.incremental import IncrementalFrames
+from ..outputs.sinks import open_sink
+from ..recording.faults import FaultConfig, FaultMonitor, SourceStopped
+from ..recording.sources import EndOfStream, open_source
+from ..runtime.atomic import Terminated, atomic_path
+from ..slam.config import PRESETS
+from ..slam.online import OnlineFrontEnd, SlamStep
+from ..slam.viewcells import ViewCells
+from .map import strict_json
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """mode: SLAM mode (`slam.config.PRESETS`); slam: overrides of its RatSLAMConfig; speed: replay pace (x real
+    time; None = as fast as possible); stop_after_s: wall seconds without a chunk after which the source counts as
+    stopped (SourceStopped); max_seconds: stop cleanly after this much stream time (s; None = until the source
+    ends); status_interval_s: seconds between live lines on stderr (0 = none); threads: torch threads (None:
+    `train.default_threads`); faults: what counts as a fault (`recording.faults.FaultConfig`)."""
+
+    mode: str = "full"
+    slam: dict = field(default_factory=dict)
+    speed: float | None = None
+    stop_after_s: float = 5.0
+    max_seconds: float | None = None
+    status_interval_s: float = 2.0
+    threads: int | None = None
+    faults: FaultConfig = FaultConfig()
+
+    def __post_init__(self) -> None:
+        if self.mode not in PRESETS:
+            raise ValueError(f"mode must be one of {', '.join(PRESETS)}, got {self.mode!r}")
+        if self.stop_after_s <= 0:
+            raise ValueError(f"stop_after_s must be > 0, got {self.stop_after_s}")
+
+
+class LatencyStats:
+    """Count, mean, max and quantiles of latencies (s) from a histogram of 0.5 %-wide log bins, 1 us to 1000 s."""
+
+    EDGES = np.geomspace(1e-6, 1e3, int(math.ceil(math.log(1e9) / math.log(1.005))) + 1)
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(len(self.EDGES) + 1, dtype=np.int64)
+        self.n = 0
+        self.total = 0.0
+        self.max = 0.0
+
+    def add(self, seconds: float) -> None:
+        self.counts[np.searchsorted(self.EDGES, seconds)] += 1
+        self.n += 1
+        self.total += seconds
+        self.max = max(self.max, seconds)
+
+    def quantile(self, q: float) -> float:
+        """The q-quantile (s): the geometric centre of the bin holding it (within the histogram's range)."""
+        if self.n == 0:
+            return float("nan")
+        k = int(np.searchsorted(np.cumsum(self.counts), q * self.n, side="left"))
+        lo = self.EDGES[max(k - 1, 0)]
+        hi = self.EDGES[min(k, len(self.EDGES) - 1)]
+        return float(min(math.sqrt(lo * hi), self.max))
+
+    def summary_ms(self) -> dict:
+        if self.n == 0:
+            return {"count": 0, "p50": None, "p99": None, "max": None, "mean": None}
+        return {"count": self.n, "p50": 1e3 * self.quantile(0.5), "p99": 1e3 * self.quantile(0.99),
+                "max": 1e3 * self.max, "mean": 1e3 * self.total / self.n}
+
+
+class SampleClock:
+    """Times of the recent samples (global sample index -> s), kept only while they may still be asked for."""
+
+    def __init__(self) -> None:
+        self._parts: list[tuple[int, np.ndarray]] = []
+        self.samples = 0
+
+    def add(self, times: np.ndarray) -> None:
+        self._parts.append((self.samples, times))
+        self.samples += len(times)
+
+    def time_of(self, index: int) -> float:
+        """Time (s) of sample `index`; forgets the samples before it (indices are asked in increasing order)."""
+        while self._parts and self._parts[0][0] + len(self._parts[0][1]) <= index:
+            self._parts.pop(0)
+        start, times = self._parts[0]
+        return float(times[index - start])
+
+
+class StreamRun:
+    """The state of one stream: model, incremental frames, decoder, SLAM, faults, latencies (see the module doc).
+
+    source: a `recording.sources` source; sink: an `outputs.sinks` sink; ckpt: a loaded checkpoint."""
+
+    def __init__(self, ckpt: dict, source, sink, cfg: StreamConfig) -> None:
+        self.cfg = cfg
+        self.source, self.sink = source, sink
+        fingerprint = ckpt["fingerprint"]
+        self.features = FeatureConfig.from_dict(fingerprint["config"])
+        _check_source(fingerprint, source)
+        self.fs = float(source.fs)
+        freqs = np.asarray(fingerprint["freqs"], dtype=np.float64)
+        a, hop = self.features.average_samples, self.features.hop_samples
+        self.frames = IncrementalFrames(self.fs, freqs, source.n_channels, a, self.features.common_average_reference,
+                                        group_frames=hop // a)
+        self.decoder = WindowDecoder(ckpt, cfg.threads)
+        self.slam_cfg = replace(PRESETS[cfg.mode], **cfg.slam)
+        self.step_s = hop / self.fs
+        self.front = OnlineFrontEnd(self.slam_cfg, self.step_s)
+        self.vcells = ViewCells(self.slam_cfg)
+        self.back: SlamStep | None = None
+        self.first_end = -(-self.features.window_samples // hop) * hop
+        self.monitor = FaultMonitor(self.fs, source.channel_names, cfg.faults, getattr(source, "clock", None))
+        self.clock = SampleClock()
+        self.latency, self.e2e = LatencyStats(), LatencyStats()
+        self.deadline_s = self.step_s / (cfg.speed or 1.0)
+        self.steps = self.late = 0
+        self.started = time.perf_counter()
+        self.first_time: float | None = None
+        self.last_time: float | None = None
+        self._next_status = self.started + cfg.status_interval_s
+
+    # ---- one chunk ------------------------------------------------------------------------------------
+    def on_chunk(self, chunk) -> None:
+        samples, times = self.monitor.clean(chunk)
+        self.clock.add(times)
+        if self.first_time is None:
+            self.first_time = float(times[0])
+        self.last_time = float(times[-1])
+        self._on_frames(self.frames.push(samples), chunk.received, chunk.times[-1])
+
+    def finish(self) -> None:
+        """The frames the end of the source completes (the signal is zero after it, as offline)."""
+        self._on_frames(self.frames.finish(), time.perf_counter(), None)
+
+    def _on_frames(self, frames: np.ndarray, received: float, newest: float | None) -> None:
+        hop, a = self.features.hop_samples, self.features.average_samples
+        first = self.frames.next_frame - len(frames)
+        for k, frame in enumerate(frames, start=first):
+            self.decoder.add(frame)
+            end = (k + 1) * a
+            if end % hop == 0 and end >= self.first_end:
+                self._step(end, received, newest)
+
+    def _step(self, end: int, received: float, newest: float | None) -> None:
+        t = self.clock.time_of(end - 1)
+        d = self.decoder.decode()
+        front = self.front.step(t, d["x"], d["y"], d["speed"], d["direction"])
+        if self.back is None:
+            self.back = SlamStep(self.slam_cfg, front, self.vcells)
+        out = self.back.step(self.steps, t, front, front.x, front.y)
+        latency = time.perf_counter() - received
+        self.sink.write((self.steps, t, *out.online, d["x"], d["y"], d["speed"], d["direction"], out.experience,
+                         1e3 * latency))
+        self.latency.add(latency)
+        clock = getattr(self.source, "clock", None)
+        if clock is not None and newest is not None:
+            self.e2e.add(clock() - float(newest))
+        if latency > self.deadline_s:
+            self.late += 1
+        self.steps += 1
+
+    # ---- reporting ------------------------------------------------------------------------------------
+    def stream_seconds(self) -> float:
+        return 0.0 if self.first_time is None else self.last_time - self.first_time + 1.0 / self.fs
+
+    def status_line(self) -> str:
+        wall = time.perf_counter() - self.started
+        rtf = self.stream_seconds() / wall if wall > 0 else float("nan")
+        p99 = self.latency.quantile(0.99)
+        return (f"stream: {self.steps} steps, {rtf:.1f}x real time, compute p99 {1e3 * p99:.1f} ms, {self.late} late, "
+                f"{self.monitor.counts.total()} faults")
+
+    def maybe_status(self, out) -> None:
+        if self.cfg.status_interval_s > 0 and time.perf_counter() >= self._next_status:
+            print(self.status_line(), file=out, flush=True)
+            self._next_status = time.perf_counter() + self.cfg.status_interval_s
+
+    def summary(self, ended: str) -> dict:
+        wall = time.perf_counter() - self.started
+        emap = self.back.emap if self.back is not None else None
+        return {
+            "source": self.source.describe(), "sink": self.sink.describe(), "mode": self.cfg.mode,
+            "ended": ended, "steps": self.steps, "rows_written": self.sink.rows, "step_s": self.step_s,
+            "stream_s": self.stream_seconds(), "wall_s": wall,
+            "real_time_factor": self.stream_seconds() / wall if wall > 0 else None,
+            "decode_delay_s": self.frames.reach / self.fs,
+            "deadline_ms": 1e3 * self.deadline_s, "steps_late": self.late,
+            "compute_latency_ms": self.latency.summary_ms(), "end_to_end_latency_ms": self.e2e.summary_ms(),
+            "faults": {**self.monitor.counts.to_dict(), "flat_channels": sorted(self.monitor.flat_channels)},
+            "state": {"view_cells": len(self.vcells), "experiences": 0 if emap is None else len(emap),
+                      "buffer_bytes": self.frames.buffer_bytes},
+            "config": {**asdict(self.cfg), "faults": asdict(self.cfg.faults)},
+        }
+
+
+def _check_source(fingerprint: dict, source) -> None:
+    """DecoderError when the source's rate or channels are not the model's."""
+    want = fingerprint["channel_names"]
+    if source.n_channels != len(want):
+        raise DecoderError(f"the model was trained on {len(want)} channels; the source has {source.n_channels}")
+    if not np.isclose(fingerprint["fs"], source.fs, rtol=1e-6):
+        raise DecoderError(f"the model was trained at {fingerprint['fs']:g} Hz; the source is sampled at {source.fs:g} Hz")
+    if source.channel_names != want and not all(n == f"ch{i:02d}" for i, n in enumerate(source.channel_names)):
+        raise DecoderError(f"the source's channel names differ from the model's ({source.channel_names[:3]} ... vs "
+                           f"{want[:3]} ...)")
+
+
+def run_stream(model_path: str | Path, source_spec: str, sink_spec: str, cfg: StreamConfig = StreamConfig(),
+               summary_path: str | Path | None = None, status_out=None, fs: float | None = None) -> dict:
+    """Stream `source_spec` ('replay:FILE' or 'lsl:NAME') through the model into `sink_spec` ('csv:FILE', 'stdout',
+    'lsl:NAME') until the source ends, cfg.max_seconds, an error or a signal. The summary (returned, printed on
+    stderr, written atomically to summary_path, default FILE.summary.json beside a csv sink) is written on every
+    exit path, with 'ended' saying which; the exception, if any, is raised after it."""
+    status_out = status_out or sys.stderr
+    ckpt = load_checkpoint(model_path)
+    hop = FeatureConfig.from_dict(ckpt["fingerprint"]["config"]).hop_samples
+    source = open_source(source_spec, hop, speed=cfg.speed, fs=fs)
+    try:
+        sink = open_sink(sink_spec, rate_hz=float(source.fs) / hop)
+        if summary_path is None and sink_spec.startswith("csv:"):
+            summary_path = Path(sink_spec[4:] + ".summary.json")
+        try:
+            run = StreamRun(ckpt, source, sink, cfg)
+        except BaseException:
+            sink.close()
+            raise
+        log.info("streaming %s -> %s", source.describe(), sink.describe())
+        ended = "error"
+        try:
+            ended = _loop(run, status_out)
+        except KeyboardInterrupt:
+            ended = "interrupted"
+            raise
+        except Terminated as exc:
+            ended = f"terminated ({exc})"
+            raise
+        except Exception as exc:
+            ended = f"error: {type(exc).__name__}: {exc}"
+            raise
+        finally:
+            sink.close()
+            summary = run.summary(ended)
+            if summary_path is not None:
+                with atomic_path(summary_path) as tmp:
+                    Path(tmp).write_text(json.dumps(strict_json(summary), indent=2, allow_nan=False))
+            print(format_summary(summary), file=status_out, flush=True)
+        return summary
+    finally:
+        source.close()
+
+
+def _loop(run: StreamRun, status_out) -> str:
+    cfg = run.cfg
+    waited_since = time.perf_counter()
+    while True:
+        try:
+            chunk = run.source.read(timeout=0.05)
+        except EndOfStream:
+            run.finish()
+            return "source ended"
+        if chunk is None:
+            idle = time.perf_counter() - waited_since
+            if idle > cfg.stop_after_s:
+                raise SourceStopped(f"the source delivered nothing for {idle:.1f} s (more than {cfg.stop_after_s:g} s)")
+            continue
+        waited_since = time.perf_counter()
+        run.on_chunk(chunk)
+        run.maybe_status(status_out)
+        if cfg.max_seconds is not None and run.stream_seconds() >= cfg.max_seconds:
+            return f"max_seconds ({cfg.max_seconds:g} s) reached"
+
+
+def format_summary(s: dict) -> str:
+    """The summary as a few lines of text."""
+    lat = s["compute_latency_ms"]
+
+    def ms(v):
+        return "-" if v is None else f"{v:.1f}"
+
+    lines = [f"stream ended ({s['ended']}): {s['steps']} steps over {s['stream_s']:.1f} s of signal in {s['wall_s']:.1f} s "
+             f"({s['real_time_factor'] or 0:.1f}x real time)",
+             f"  compute latency p50 {ms(lat['p50'])} ms, p99 {ms(lat['p99'])} ms, max {ms(lat['max'])} ms; "
+             f"{s['steps_late']} steps late (deadline {s['deadline_ms']:.0f} ms); decode delay {s['decode_delay_s']:.2f} s"]
+    if s["end_to_end_latency_ms"]["count"]:
+        e2e = s["end_to_end_latency_ms"]
+        lines.append(f"  end-to-end latency p50 {ms(e2e['p50'])} ms, p99 {ms(e2e['p99'])} ms, max {ms(e2e['max'])} ms")
+    f = s["faults"]
+    lines.append(f"  faults: {f['late_chunks']} late chunks, {f['gaps']} gaps ({f['missing_samples']} samples filled), "
+                 f"{f['nan_samples']} NaN samples, {f['flat_episodes']} flat-channel episodes")
+    return "\n".join(lines)
