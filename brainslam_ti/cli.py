@@ -410,6 +410,23 @@ def cmd_export_trajectory(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_stream(args: argparse.Namespace) -> int:
+    from .pipelines.stream import StreamConfig, emit_lsl, run_stream
+
+    if args.emit is not None:
+        if not args.emit.startswith("lsl:") or len(args.emit) == 4:
+            raise ValueError(f"--emit {args.emit!r}: give lsl:STREAM_NAME")
+        sent = emit_lsl(args.source, args.emit[4:], speed=args.speed, wait_s=args.wait, fs=args.fs)
+        print(f"emitted {sent['seconds']:.1f} s ({sent['samples']} samples) as LSL stream {args.emit[4:]!r}", file=sys.stderr)
+        return 0
+    if args.model is None:
+        raise ValueError("stream needs --model (or --emit lsl:NAME to publish the source instead)")
+    cfg = StreamConfig(mode=args.mode, speed=args.speed, stop_after_s=args.stop_after, max_seconds=args.max_seconds,
+                       status_interval_s=0.0 if args.quiet else args.status_interval, threads=args.threads)
+    run_stream(args.model, args.source, args.sink, cfg, summary_path=args.summary, fs=args.fs)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="brainslam-ti",
@@ -659,6 +676,39 @@ def build_parser() -> argparse.ArgumentParser:
                    "clock (default %(default)s)")
     p.add_argument("--minutes", type=_positive, default=None, help="minutes to export from --start-s (default: to the end)")
     p.set_defaults(func=cmd_export_trajectory)
+    p = sub.add_parser(
+        "stream",
+        help="online mode: LFP in (a replayed file or an LSL stream), pose out every step",
+        description="Decode and map as the LFP arrives: per 0.125 s step only the new wavelet frames, one CNN "
+        "forward on the newest window and one RatSLAM step; the online pose equals map's on the same file and model. "
+        "Each pose is written when the window's last sample plus the wavelet's reach (~2.8 s) has arrived. "
+        "A summary of compute latency (p50, p99, max, steps late) and faults is printed at exit and written to "
+        "--summary (default FILE.summary.json beside a csv sink). Ctrl-C or SIGTERM flush and close (exit 130 / 143); "
+        "a source that stops or a gap too long to bridge ends it with a named error (exit 3), what was written intact. "
+        "LSL needs the stream extra (pip install 'brainslam-ti[stream]') and reads its scope from LSLAPICFG (README: LSL).",
+    )
+    p.add_argument("--model", type=Path, default=None, help="decoder checkpoint from brainslam-ti train or map")
+    p.add_argument("--source", required=True, metavar="SOURCE",
+                   help="replay:SESSION.h5 (the file's LFP in 1-step chunks) or lsl:STREAM_NAME (an LSL inlet)")
+    p.add_argument("--sink", default="stdout", metavar="SINK",
+                   help="csv:FILE, stdout or lsl:NAME (an outlet of the pose rows) (default stdout)")
+    p.add_argument("--speed", type=_positive, default=None, metavar="X",
+                   help="replay at X times real time (default: as fast as possible)")
+    p.add_argument("--mode", choices=tuple(SLAM_MODES), default="full", help="SLAM mode (default full)")
+    p.add_argument("--summary", type=Path, default=None, metavar="FILE.json", help="where to write the summary JSON")
+    p.add_argument("--max-seconds", type=_positive, default=None, metavar="S", help="stop after S s of signal")
+    p.add_argument("--stop-after", type=_positive, default=5.0, metavar="S",
+                   help="a source silent for S s of wall time has stopped: end with an error (default %(default)s)")
+    p.add_argument("--status-interval", type=_positive, default=2.0, metavar="S",
+                   help="seconds between live status lines on stderr (default %(default)s)")
+    p.add_argument("--threads", type=_count, default=None, help="torch threads (default: usable CPUs less one)")
+    p.add_argument("--fs", type=_positive, default=None, help="sample rate (Hz) of a replayed file without one")
+    p.add_argument("--emit", default=None, metavar="lsl:NAME",
+                   help="test source: publish --source (a replay) as the LSL stream NAME instead of decoding")
+    p.add_argument("--wait", type=_positive, default=30.0, metavar="S",
+                   help="--emit: seconds to wait for an inlet before giving up (default %(default)s)")
+    p.add_argument("--quiet", action="store_true", help="no live status lines")
+    p.set_defaults(func=cmd_stream)
     for p in sub.choices.values():
         p.add_argument("-v", "--verbose", action="count", default=0, help="log more: -v info, -vv debug (default: warnings)")
         p.add_argument("--log-file", type=Path, default=None, metavar="FILE", help="also log everything (debug up) to FILE, appended")

@@ -1,17 +1,39 @@
 """Online mode (issue 27): incremental wavelet frames, the recursive front end, the per-step back end, and
 `brainslam-ti stream` against `map`'s online pose on the same file and model."""
 
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from brainslam_ti.cli import main as cli
+from brainslam_ti.decoders.cnn.checkpoint import load_checkpoint
+from brainslam_ti.decoders.cnn.infer import decode
+from brainslam_ti.decoders.cnn.train import fit
+from brainslam_ti.features.compute import compute_features
 from brainslam_ti.features.incremental import IncrementalFrames
 from brainslam_ti.features.wavelets import band_frequencies, log_power_frames
+from brainslam_ti.outputs.sinks import CsvSink
+from brainslam_ti.pipelines.stream import LatencyStats, StreamConfig, stream
+from brainslam_ti.recording.faults import FaultConfig, SourceGap, SourceStopped
+from brainslam_ti.recording.sources import Chunk, EndOfStream, ReplaySource
+from brainslam_ti.runtime.lsl import write_loopback_config
 from brainslam_ti.slam.config import PRESETS
 from brainslam_ti.slam.front_end import front_end
 from brainslam_ti.slam.online import OnlineFrontEnd
+from brainslam_ti.slam.ratslam import RatSLAM
 from brainslam_ti.slam.synthetic import figure8_walk, noisy_decodes
+from test_decoder import FAST, ONE, SMALL_MINDMAP, TINY, _session
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _lfp(n: int, channels: int, fs: float, seed: int = 0) -> np.ndarray:
@@ -63,3 +85,192 @@ def test_online_front_end_equals_the_vectorised_one(mode):
                     (online.step(*v) for v in zip(dec.t, dec.x, dec.y, dec.speed, dec.direction))])
     want = np.column_stack([ref.vtrans, ref.heading, ref.x, ref.y, ref.odometry_gain])
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_frames_do_not_depend_on_how_the_samples_were_chunked():
+    fs, average, group = 500.0, 25, 2
+    x = _lfp(int(12 * fs), 3, fs, seed=3)
+    freqs = band_frequencies(fs)
+    results = []
+    for sizes in ((1,), (50,), (7, 130, 3)):
+        inc = IncrementalFrames(fs, freqs, 3, average, group_frames=group)
+        parts, start, k = [], 0, 0
+        while start < len(x):
+            size = sizes[k % len(sizes)]
+            parts.append(inc.push(x[start : start + size]))
+            start, k = start + size, k + 1
+        parts.append(inc.finish())
+        results.append(np.concatenate(parts))
+    for other in results[1:]:
+        np.testing.assert_array_equal(other, results[0])
+
+
+def test_latency_quantiles_are_within_half_a_percent_of_numpy():
+    rng = np.random.default_rng(4)
+    values = rng.lognormal(np.log(5e-3), 0.6, 5000)
+    stats = LatencyStats()
+    for v in values:
+        stats.add(float(v))
+    for q in (0.5, 0.99):
+        assert stats.quantile(q) == pytest.approx(np.quantile(values, q), rel=6e-3)
+    assert stats.max == values.max() and stats.n == len(values)
+
+
+# ---- the stream against map, on a tiny session and a tiny model ---------------------------------------
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A 60 s, 3-channel, 500 Hz session file and a tiny model trained on it for two short epochs."""
+    tmp = tmp_path_factory.mktemp("stream")
+    path = tmp / "a.h5"
+    _session().save(path)
+    feats = compute_features(path, SMALL_MINDMAP, progress=False)
+    fit(feats, tmp / "m.pt", TINY, FAST, epochs=2, seed=0, progress=False, threads=ONE)
+    return path, tmp / "m.pt"
+
+
+def _rows(path: Path) -> np.ndarray:
+    return np.genfromtxt(path, delimiter=",", names=True)
+
+
+def test_streamed_online_pose_equals_maps_online_pose(tiny, tmp_path):
+    session, model = tiny
+    out = tmp_path / "pose.csv"
+    assert cli(["stream", "--model", str(model), "--source", f"replay:{session}", "--sink", f"csv:{out}", "--quiet",
+                "--threads", "1"]) == 0
+    rows = _rows(out)
+    # map's online pose, by the library calls `map --segment all --model` makes, and by the command itself
+    decodes = decode(session, model, segment="all", progress=False)
+    slam = RatSLAM(PRESETS["full"]).run(decodes, progress=False)
+    assert len(rows) == len(decodes) > 1000
+    np.testing.assert_array_equal(rows["t"], decodes.t)
+    np.testing.assert_allclose(np.c_[rows["decoded_x"], rows["decoded_y"]], np.c_[decodes.x, decodes.y], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.c_[rows["x"], rows["y"]], slam.map_xy_online, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(rows["heading"], slam.map_theta_online, rtol=0, atol=1e-5)
+    mapped = tmp_path / "map"
+    assert cli(["map", str(session), "--out", str(mapped), "--model", str(model), "--segment", "all", "--quiet"]) == 0
+    trajectory = _rows(mapped / "trajectory.csv")  # written with 6 decimals
+    np.testing.assert_allclose(np.c_[rows["x"], rows["y"]], np.c_[trajectory["online_x"], trajectory["online_y"]],
+                               rtol=0, atol=1e-6)
+
+    summary = json.loads((tmp_path / "pose.csv.summary.json").read_text())
+    assert summary["ended"] == "source ended" and summary["steps"] == summary["rows_written"] == len(rows)
+    assert summary["compute_latency_ms"]["count"] == summary["steps"] - summary["flushed_steps"]
+    assert summary["flushed_steps"] == int(np.ceil(summary["decode_delay_s"] * 500 / 25))
+    assert summary["compute_latency_ms"]["p50"] <= summary["compute_latency_ms"]["p99"] <= summary["compute_latency_ms"]["max"]
+    assert np.nanmax(rows["latency_ms"]) == pytest.approx(summary["compute_latency_ms"]["max"], rel=1e-9)
+    assert not (tmp_path / "pose.csv.partial").exists()
+
+
+class ScriptedSource:
+    """A replay with faults put in: `edit(k, chunk)` may change chunk k, or return None to drop it; after
+    `stop_at` chunks the source goes silent (read returns None for ever)."""
+
+    def __init__(self, path, edit=None, stop_at=None):
+        self.replay = ReplaySource(path, chunk_samples=25)
+        self.fs, self.n_channels, self.channel_names = self.replay.fs, self.replay.n_channels, self.replay.channel_names
+        self.edit, self.stop_at, self.k = edit, stop_at, 0
+
+    def describe(self):
+        return "scripted"
+
+    def read(self, timeout):
+        if self.stop_at is not None and self.k >= self.stop_at:
+            time.sleep(timeout)
+            return None
+        chunk = self.replay.read(timeout)
+        self.k += 1
+        return chunk if self.edit is None else self.edit(self.k - 1, chunk)
+
+    def close(self):
+        self.replay.close()
+
+
+def test_faults_are_counted_and_the_stream_goes_on(tiny, tmp_path):
+    session, model = tiny
+
+    def edit(k, chunk):
+        if k == 100:
+            chunk.samples[3:8, 1] = np.nan
+        if 200 <= k < 230:  # channel 2 flat for 0.75 s
+            chunk.samples[:, 2] = 1.0
+        if k == 300:
+            chunk.due = chunk.received - 0.5
+        return None if k in (400, 401) else chunk  # 2 x 25 samples missing
+
+    source = ScriptedSource(session, edit)
+    summary = stream(load_checkpoint(model), source, CsvSink(tmp_path / "p.csv"), StreamConfig(status_interval_s=0, threads=1))
+    source.close()
+    f = summary["faults"]
+    assert (f["nan_samples"], f["flat_episodes"], f["flat_channels"], f["late_chunks"]) == (5, 1, ["ch02"], 1)
+    assert (f["gaps"], f["missing_samples"]) == (1, 50)
+    assert summary["ended"] == "source ended" and len(_rows(tmp_path / "p.csv")) == summary["steps"] > 1000
+
+
+def test_a_source_that_stops_ends_with_a_named_error_and_keeps_what_was_written(tiny, tmp_path):
+    session, model = tiny
+    source = ScriptedSource(session, stop_at=600)
+    out = tmp_path / "p.csv"
+    with pytest.raises(SourceStopped):
+        stream(load_checkpoint(model), source, CsvSink(out), StreamConfig(status_interval_s=0, stop_after_s=0.3, threads=1),
+               summary_path=tmp_path / "s.json")
+    source.close()
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["ended"].startswith("error: SourceStopped")
+    # 600 chunks of 25 samples: windows end every 25 samples from 200, each decoded reach (1384) samples later
+    assert len(_rows(out)) == summary["steps"] == (600 * 25 - 1384 - 200) // 25 + 1
+
+
+def test_a_gap_too_long_to_bridge_is_a_named_error(tiny, tmp_path):
+    session, model = tiny
+    source = ScriptedSource(session, edit=lambda k, c: None if 300 <= k < 330 else c)  # 1.5 s missing
+    with pytest.raises(SourceGap, match="1.500 s"):
+        stream(load_checkpoint(model), source, CsvSink(tmp_path / "p.csv"),
+               StreamConfig(status_interval_s=0, threads=1, faults=FaultConfig(max_gap_s=1.0)))
+    source.close()
+    assert (tmp_path / "p.csv").exists()
+
+
+def _cli(*args, env=None):
+    return [sys.executable, "-m", "brainslam_ti.cli", *args]
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_flushes_and_closes_the_sink(tiny, tmp_path, sig, code):
+    session, model = tiny
+    out = tmp_path / "p.csv"
+    proc = subprocess.Popen(_cli("stream", "--model", str(model), "--source", f"replay:{session}", "--sink", f"csv:{out}",
+                                 "--speed", "1", "--quiet", "--threads", "1"), cwd=REPO, stderr=subprocess.PIPE, text=True)
+    partial = out.with_name(out.name + ".partial")
+    deadline = time.time() + 120
+    while time.time() < deadline and not (partial.exists() and partial.read_text().count("\n") > 3):
+        time.sleep(0.2)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == code, err
+    rows = _rows(out)
+    summary = json.loads((tmp_path / "p.csv.summary.json").read_text())
+    assert len(rows) == summary["steps"] >= 3 and not partial.exists()
+    assert summary["ended"].startswith("interrupted" if code == 130 else "terminated")
+
+
+@pytest.mark.skipif(importlib.util.find_spec("pylsl") is None, reason="pylsl (the stream extra) is not installed")
+def test_lsl_round_trip_on_loopback_gives_the_replay_pose(tiny, tmp_path):
+    session, model = tiny
+    env = {**os.environ, "LSLAPICFG": str(write_loopback_config(tmp_path / "lsl_api.cfg"))}
+    name = f"brainslam-test-{os.getpid()}"
+    emitter = subprocess.Popen(_cli("stream", "--emit", f"lsl:{name}", "--source", f"replay:{session}", "--speed", "8",
+                                    "--wait", "60"), cwd=REPO, env=env, stderr=subprocess.PIPE, text=True)
+    out = tmp_path / "lsl.csv"
+    consumer = subprocess.run(_cli("stream", "--model", str(model), "--source", f"lsl:{name}", "--sink", f"csv:{out}",
+                                   "--quiet", "--threads", "1"), cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
+    _, emitted = emitter.communicate(timeout=60)
+    assert emitter.returncode == 0, emitted
+    assert consumer.returncode == 0, consumer.stderr
+    replayed = tmp_path / "replay.csv"
+    assert cli(["stream", "--model", str(model), "--source", f"replay:{session}", "--sink", f"csv:{replayed}",
+                "--quiet", "--threads", "1"]) == 0
+    lsl, ref = _rows(out), _rows(replayed)
+    assert len(lsl) == len(ref)
+    np.testing.assert_allclose(np.c_[lsl["x"], lsl["y"]], np.c_[ref["x"], ref["y"]], rtol=0, atol=1e-6)
+    summary = json.loads((tmp_path / "lsl.csv.summary.json").read_text())
+    assert summary["end_to_end_latency_ms"]["count"] > 0 and summary["faults"]["gaps"] == 0

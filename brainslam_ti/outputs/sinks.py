@@ -108,3 +108,31 @@ def open_sink(spec: str, rate_hz: float):
     if kind == "lsl" and target:
         return LslSink(target, rate_hz)
     raise ValueError(f"--sink {spec!r}: give csv:FILE, stdout or lsl:NAME")
+
+
+class LfpOutlet:
+    """An LSL outlet `name` of type 'EEG' carrying LFP: n channels (labels `channel_names`, uV) at fs (Hz),
+    float32 (the `--emit` test source)."""
+
+    def __init__(self, name: str, channel_names: list[str], fs: float) -> None:
+        pylsl = require_pylsl()
+        self._pylsl = pylsl
+        info = pylsl.StreamInfo(name, "EEG", len(channel_names), fs, "float32", f"brainslam-ti-emit-{name}")
+        channels = info.desc().append_child("channels")
+        for label in channel_names:
+            ch = channels.append_child("channel")
+            ch.append_child_value("label", label)
+            ch.append_child_value("unit", "microvolts")
+        self.name = name
+        self.outlet = pylsl.StreamOutlet(info)
+
+    def wait_for_consumer(self, timeout_s: float) -> bool:
+        """Whether an inlet connected within timeout_s (s)."""
+        return bool(self.outlet.wait_for_consumers(timeout_s))
+
+    def push(self, samples, timestamps) -> None:
+        """(n, C) samples stamped with their own times (s, on LSL's local clock)."""
+        self.outlet.push_chunk(samples.tolist(), timestamps.tolist())
+
+    def close(self) -> None:
+        self.outlet = None

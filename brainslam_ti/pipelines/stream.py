@@ -37,6 +37,7 @@ from ..recording.sources import EndOfStream, open_source
 from ..runtime.atomic import Terminated, atomic_path
 from ..slam.config import PRESETS
 from ..slam.online import OnlineFrontEnd, SlamStep
+from ..slam.posecells import make_pose_cells
 from ..slam.viewcells import ViewCells
 from .map import strict_json
 
@@ -146,11 +147,18 @@ class StreamRun:
         self.clock = SampleClock()
         self.latency, self.e2e = LatencyStats(), LatencyStats()
         self.deadline_s = self.step_s / (cfg.speed or 1.0)
-        self.steps = self.late = 0
+        self.steps = self.late = self.flushed = 0
+        self._warm_up()
         self.started = time.perf_counter()
         self.first_time: float | None = None
         self.last_time: float | None = None
         self._next_status = self.started + cfg.status_interval_s
+
+    def _warm_up(self) -> None:
+        """One forward and one pose-cell step on throwaway state, so the first real step does not pay for
+        torch's and Taichi's first-call set-up."""
+        self.decoder.decode()
+        make_pose_cells(self.slam_cfg).step(0.0, 0.0)
 
     # ---- one chunk ------------------------------------------------------------------------------------
     def on_chunk(self, chunk) -> None:
@@ -162,10 +170,11 @@ class StreamRun:
         self._on_frames(self.frames.push(samples), chunk.received, chunk.times[-1])
 
     def finish(self) -> None:
-        """The frames the end of the source completes (the signal is zero after it, as offline)."""
-        self._on_frames(self.frames.finish(), time.perf_counter(), None)
+        """The frames the end of the source completes (the signal is zero after it, as offline); their steps
+        (`flushed`) answer no chunk, so they enter no latency."""
+        self._on_frames(self.frames.finish(), None, None)
 
-    def _on_frames(self, frames: np.ndarray, received: float, newest: float | None) -> None:
+    def _on_frames(self, frames: np.ndarray, received: float | None, newest: float | None) -> None:
         hop, a = self.features.hop_samples, self.features.average_samples
         first = self.frames.next_frame - len(frames)
         for k, frame in enumerate(frames, start=first):
@@ -174,23 +183,26 @@ class StreamRun:
             if end % hop == 0 and end >= self.first_end:
                 self._step(end, received, newest)
 
-    def _step(self, end: int, received: float, newest: float | None) -> None:
+    def _step(self, end: int, received: float | None, newest: float | None) -> None:
         t = self.clock.time_of(end - 1)
         d = self.decoder.decode()
         front = self.front.step(t, d["x"], d["y"], d["speed"], d["direction"])
         if self.back is None:
             self.back = SlamStep(self.slam_cfg, front, self.vcells)
         out = self.back.step(self.steps, t, front, front.x, front.y)
-        latency = time.perf_counter() - received
+        latency = float("nan") if received is None else time.perf_counter() - received
         self.sink.write((self.steps, t, *out.online, d["x"], d["y"], d["speed"], d["direction"], out.experience,
                          1e3 * latency))
+        self.steps += 1
+        if received is None:
+            self.flushed += 1
+            return
         self.latency.add(latency)
         clock = getattr(self.source, "clock", None)
         if clock is not None and newest is not None:
             self.e2e.add(clock() - float(newest))
         if latency > self.deadline_s:
             self.late += 1
-        self.steps += 1
 
     # ---- reporting ------------------------------------------------------------------------------------
     def stream_seconds(self) -> float:
@@ -213,7 +225,7 @@ class StreamRun:
         emap = self.back.emap if self.back is not None else None
         return {
             "source": self.source.describe(), "sink": self.sink.describe(), "mode": self.cfg.mode,
-            "ended": ended, "steps": self.steps, "rows_written": self.sink.rows, "step_s": self.step_s,
+            "ended": ended, "steps": self.steps, "flushed_steps": self.flushed, "rows_written": self.sink.rows, "step_s": self.step_s,
             "stream_s": self.stream_seconds(), "wall_s": wall,
             "real_time_factor": self.stream_seconds() / wall if wall > 0 else None,
             "decode_delay_s": self.frames.reach / self.fs,
@@ -241,10 +253,7 @@ def _check_source(fingerprint: dict, source) -> None:
 def run_stream(model_path: str | Path, source_spec: str, sink_spec: str, cfg: StreamConfig = StreamConfig(),
                summary_path: str | Path | None = None, status_out=None, fs: float | None = None) -> dict:
     """Stream `source_spec` ('replay:FILE' or 'lsl:NAME') through the model into `sink_spec` ('csv:FILE', 'stdout',
-    'lsl:NAME') until the source ends, cfg.max_seconds, an error or a signal. The summary (returned, printed on
-    stderr, written atomically to summary_path, default FILE.summary.json beside a csv sink) is written on every
-    exit path, with 'ended' saying which; the exception, if any, is raised after it."""
-    status_out = status_out or sys.stderr
+    'lsl:NAME'); see `stream`. summary_path defaults to FILE.summary.json beside a csv sink."""
     ckpt = load_checkpoint(model_path)
     hop = FeatureConfig.from_dict(ckpt["fingerprint"]["config"]).hop_samples
     source = open_source(source_spec, hop, speed=cfg.speed, fs=fs)
@@ -252,34 +261,44 @@ def run_stream(model_path: str | Path, source_spec: str, sink_spec: str, cfg: St
         sink = open_sink(sink_spec, rate_hz=float(source.fs) / hop)
         if summary_path is None and sink_spec.startswith("csv:"):
             summary_path = Path(sink_spec[4:] + ".summary.json")
-        try:
-            run = StreamRun(ckpt, source, sink, cfg)
-        except BaseException:
-            sink.close()
-            raise
-        log.info("streaming %s -> %s", source.describe(), sink.describe())
-        ended = "error"
-        try:
-            ended = _loop(run, status_out)
-        except KeyboardInterrupt:
-            ended = "interrupted"
-            raise
-        except Terminated as exc:
-            ended = f"terminated ({exc})"
-            raise
-        except Exception as exc:
-            ended = f"error: {type(exc).__name__}: {exc}"
-            raise
-        finally:
-            sink.close()
-            summary = run.summary(ended)
-            if summary_path is not None:
-                with atomic_path(summary_path) as tmp:
-                    Path(tmp).write_text(json.dumps(strict_json(summary), indent=2, allow_nan=False))
-            print(format_summary(summary), file=status_out, flush=True)
-        return summary
+        return stream(ckpt, source, sink, cfg, summary_path, status_out)
     finally:
         source.close()
+
+
+def stream(ckpt: dict, source, sink, cfg: StreamConfig = StreamConfig(), summary_path: str | Path | None = None,
+           status_out=None) -> dict:
+    """Run a source through a loaded checkpoint into a sink until the source ends, cfg.max_seconds, an error or a
+    signal. The sink is closed and the summary (returned, printed on status_out (default stderr), written
+    atomically to summary_path when given) is produced on every exit path, its 'ended' saying which; the
+    exception, if any, is raised after it."""
+    status_out = status_out or sys.stderr
+    try:
+        run = StreamRun(ckpt, source, sink, cfg)
+    except BaseException:
+        sink.close()
+        raise
+    log.info("streaming %s -> %s", source.describe(), sink.describe())
+    ended = "error"
+    try:
+        ended = _loop(run, status_out)
+    except KeyboardInterrupt:
+        ended = "interrupted"
+        raise
+    except Terminated as exc:
+        ended = f"terminated ({exc})"
+        raise
+    except Exception as exc:
+        ended = f"error: {type(exc).__name__}: {exc}"
+        raise
+    finally:
+        sink.close()
+        summary = run.summary(ended)
+        if summary_path is not None:
+            with atomic_path(summary_path) as tmp:
+                Path(tmp).write_text(json.dumps(strict_json(summary), indent=2, allow_nan=False))
+        print(format_summary(summary), file=status_out, flush=True)
+    return summary
 
 
 def _loop(run: StreamRun, status_out) -> str:
@@ -321,3 +340,43 @@ def format_summary(s: dict) -> str:
     lines.append(f"  faults: {f['late_chunks']} late chunks, {f['gaps']} gaps ({f['missing_samples']} samples filled), "
                  f"{f['nan_samples']} NaN samples, {f['flat_episodes']} flat-channel episodes")
     return "\n".join(lines)
+
+
+def emit_lsl(source_spec: str, name: str, speed: float | None = 1.0, wait_s: float = 30.0, linger_s: float = 2.0,
+             fs: float | None = None) -> dict:
+    """Publish a replay source's LFP as the LSL stream `name` (the test source of `stream --emit`): waits up to
+    wait_s for an inlet, then sends 1/16-s chunks at `speed` x real time (None: as fast as possible), each sample
+    stamped with its session time shifted onto LSL's clock; keeps the outlet open linger_s after the last chunk.
+    Returns {'samples', 'seconds'}."""
+    from ..outputs.sinks import LfpOutlet
+    from ..runtime.lsl import require_pylsl
+
+    pylsl = require_pylsl()
+    if not source_spec.startswith("replay:"):
+        raise ValueError(f"--emit publishes a replay:SESSION.h5 source, got --source {source_spec!r}")
+    probe = open_source(source_spec, 1, speed=None, fs=fs)
+    rate = probe.fs
+    probe.close()
+    source = open_source(source_spec, max(1, int(round(rate / 16))), speed=speed, fs=fs)
+    outlet = LfpOutlet(name, source.channel_names, source.fs)
+    sent = 0
+    try:
+        if not outlet.wait_for_consumer(wait_s):
+            raise SourceStopped(f"no LSL inlet connected to {name!r} within {wait_s:g} s")
+        offset = None
+        while True:
+            try:
+                chunk = source.read(timeout=0.05)
+            except EndOfStream:
+                break
+            if chunk is None:
+                continue
+            if offset is None:
+                offset = pylsl.local_clock() - float(chunk.times[0])
+            outlet.push(chunk.samples, chunk.times + offset)
+            sent += len(chunk.samples)
+        time.sleep(linger_s)
+    finally:
+        outlet.close()
+        source.close()
+    return {"samples": sent, "seconds": sent / source.fs}

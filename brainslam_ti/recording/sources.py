@@ -98,7 +98,9 @@ class LslSource:
 
     def __init__(self, name: str, resolve_timeout_s: float = 10.0) -> None:
         pylsl = require_pylsl()
-        self._pylsl = pylsl
+        from pylsl.util import LostError
+
+        self._lost = LostError
         found = pylsl.resolve_byprop("name", name, minimum=1, timeout=resolve_timeout_s)
         if not found:
             raise SourceError(f"no LSL stream named {name!r} found within {resolve_timeout_s:g} s (check the "
@@ -121,7 +123,7 @@ class LslSource:
     def read(self, timeout: float) -> Chunk | None:
         try:
             data, stamps = self.inlet.pull_chunk(timeout=timeout, max_samples=max(1, int(self.fs)))
-        except self._pylsl.LostError:
+        except self._lost:
             raise EndOfStream from None
         if not stamps:
             return None

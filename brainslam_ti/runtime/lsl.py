@@ -29,8 +29,8 @@ SessionID = brainslam-ti-loopback
 """
 
 
-class LslUnavailable(RuntimeError):
-    """pylsl (the `stream` extra) is not installed, or its liblsl cannot be loaded."""
+class LslUnavailable(ValueError):
+    """pylsl (the `stream` extra) is not installed, or its liblsl cannot be loaded (a usage error: exit 2)."""
 
 
 def require_pylsl():
