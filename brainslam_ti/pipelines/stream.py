@@ -163,9 +163,11 @@ class StreamRun:
     # ---- one chunk ------------------------------------------------------------------------------------
     def on_chunk(self, chunk) -> None:
         samples, times = self.monitor.clean(chunk)
-        self.clock.add(times)
         if self.first_time is None:
             self.first_time = float(times[0])
+        if getattr(self.source, "nominal_times", False):
+            times = self.first_time + np.arange(self.clock.samples, self.clock.samples + len(times)) / self.fs
+        self.clock.add(times)
         self.last_time = float(times[-1])
         self._on_frames(self.frames.push(samples), chunk.received, chunk.times[-1])
 

@@ -41,6 +41,7 @@ class ReplaySource:
     memory does not grow with the file."""
 
     clock: Callable[[], float] | None = None  # replayed times are not on a live clock
+    nominal_times = False  # the steps' times are the file's own
 
     def __init__(self, path: str | Path, chunk_samples: int, speed: float | None = None, fs: float | None = None) -> None:
         if speed is not None and not speed > 0:
@@ -93,8 +94,12 @@ class ReplaySource:
 
 class LslSource:
     """An LSL inlet on the stream named `name` (N channels at a nominal rate fs). Times are the LSL
-    timestamps with the clock offset to this machine applied; `clock` is LSL's local clock, for end-to-end
-    latency. A stream that disappears raises EndOfStream."""
+    timestamps with the clock offset to this machine applied (for gaps and lateness); `clock` is LSL's local
+    clock, for end-to-end latency; the steps are timed by the nominal rate from the first sample
+    (`nominal_times`), so timestamp jitter and clock-offset updates do not enter the odometry. A stream that
+    disappears raises EndOfStream."""
+
+    nominal_times = True
 
     def __init__(self, name: str, resolve_timeout_s: float = 10.0) -> None:
         pylsl = require_pylsl()
