@@ -4,7 +4,8 @@ The offline transform (`wavelets.log_power_frames`, PyWavelets' `cwt(method='fft
 the integrated wavelet and differences the result; that is one fixed FIR filter per band (the difference of the
 table `int_psi[j][::-1]`, times -sqrt(scale)). `IncrementalFrames` builds the same filters from the same table
 and applies them by FFT to only the samples a new frame needs (its own, widened by the band's half-support), so
-each new frame costs one short convolution per band, not a transform of the whole recording. The results equal
+each new frame costs one short convolution per band (a real FFT of the samples, two real inverse FFTs for the
+filter's real and imaginary parts), not a transform of the whole recording. The results equal
 the offline frames to float32 rounding (the two use FFTs of different lengths).
 
 Samples are held in a sliding buffer of the last 2 * reach + (a step) samples (reach: `wavelet_pad_samples`),
@@ -72,7 +73,7 @@ class IncrementalFrames:
         self.filters = band_filters(self.freqs, self.fs)
         if max(len(f.taps) - 1 - f.lead for f in self.filters) > self.reach or max(f.lead for f in self.filters) > self.reach:
             raise AssertionError("a band filter reaches beyond the offline transform's padding")
-        self._spectra: dict[int, list[tuple[int, np.ndarray]]] = {}
+        self._spectra: dict[int, list[tuple[int, np.ndarray, np.ndarray]]] = {}
         self._buf = np.zeros((2 * self.reach + 4 * self.group * self.average + 1024, self.n_channels), dtype=np.float32)
         self._base = -self.reach  # global index of _buf[0]; the signal is zero before sample 0
         self._filled = self.reach
@@ -83,7 +84,7 @@ class IncrementalFrames:
     @property
     def buffer_bytes(self) -> int:
         """Bytes held for samples and filter spectra (bounded: does not grow with the stream)."""
-        return self._buf.nbytes + sum(s.nbytes for v in self._spectra.values() for _, s in v)
+        return self._buf.nbytes + sum(r.nbytes + i.nbytes for v in self._spectra.values() for _, r, i in v)
 
     def push(self, samples: np.ndarray) -> np.ndarray:
         """Add (n, C) samples; returns the (k, F, C) float32 log power of the k >= 0 frames now complete."""
@@ -138,15 +139,16 @@ class IncrementalFrames:
             return np.zeros((0, len(self.freqs), self.n_channels), dtype=np.float32)
         return np.concatenate(out)
 
-    def _band_spectra(self, m: int) -> list[tuple[int, np.ndarray]]:
-        """Per band, the FFT length and the filter's spectrum for outputs of m consecutive samples."""
+    def _band_spectra(self, m: int) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """Per band, the FFT length and the real FFTs of the filter's real and imaginary parts, for outputs of
+        m consecutive samples (the signal is real: a real FFT of it, two real inverse FFTs per band)."""
         if m not in self._spectra:
             if len(self._spectra) > 4:
                 self._spectra.clear()
             entries = []
             for f in self.filters:
-                size = sfft.next_fast_len(m + len(f.taps) - 1)
-                entries.append((size, sfft.fft(f.taps, size)))
+                size = sfft.next_fast_len(m + len(f.taps) - 1, real=True)
+                entries.append((size, sfft.rfft(f.taps.real, size), sfft.rfft(f.taps.imag, size)))
             self._spectra[m] = entries
         return self._spectra[m]
 
@@ -155,12 +157,13 @@ class IncrementalFrames:
         a = k0 * self.average
         m = (k1 - k0) * self.average
         power = np.empty((len(self.filters), self.n_channels, m), dtype=np.float32)
-        for b, (f, (size, spectrum)) in enumerate(zip(self.filters, self._band_spectra(m))):
+        for b, (f, (size, real, imag)) in enumerate(zip(self.filters, self._band_spectra(m))):
             span = len(f.taps) - 1
             lo = a + f.lead - span - self._base
-            seg = self._buf[lo : lo + m + span].T  # (C, m + span)
-            coef = sfft.ifft(sfft.fft(seg, size, axis=-1) * spectrum, axis=-1)[:, span : span + m]
-            power[b] = coef.real**2 + coef.imag**2
+            spectrum = sfft.rfft(self._buf[lo : lo + m + span].T, size, axis=-1)  # (C, size // 2 + 1)
+            re = sfft.irfft(spectrum * real, size, axis=-1)[:, span : span + m]
+            im = sfft.irfft(spectrum * imag, size, axis=-1)[:, span : span + m]
+            power[b] = re * re + im * im
         frames = power.reshape(len(self.filters), self.n_channels, k1 - k0, self.average).mean(axis=-1)
         tiny = np.finfo(np.float32).tiny
         return np.log(np.maximum(frames.transpose(2, 0, 1), tiny))

@@ -1,0 +1,154 @@
+"""Online-mode benchmark (issue 27): compute latency per step and real-time factor of `brainslam-ti stream`.
+
+Replays a session file as fast as possible through the whole online path (fault checks, incremental wavelet
+frames, one cpu-preset CNN forward, one RatSLAM step, a CSV row) and reports, per channel count, the compute
+latency per 0.125 s step (p50, p99, max), the steps later than one step period, the real-time factor, and the
+resident memory at each minute of signal (flat memory: minute 5 against the last minute). 64 and 128 channels
+are the session's 16 channels repeated (each copy scaled, so no two are equal).
+
+The latency does not depend on the weights, so by default the model is the cpu preset untrained (seed 0), its
+normalisation taken from the first minute of the session's frames; --model uses a trained checkpoint instead (its
+channel count must match). Fixed lengths: --minutes of signal for 16 channels, --wide-minutes for 64 and 128.
+
+    nice -n 10 python tools/bench_stream.py --session SESSION.h5 [--minutes 25] [--wide-minutes 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from brainslam_ti.decoders.cnn.checkpoint import load_checkpoint
+from brainslam_ti.decoders.cnn.model import Decoder, ModelConfig, TargetScale
+from brainslam_ti.features.compute import FeatureConfig
+from brainslam_ti.features.incremental import IncrementalFrames
+from brainslam_ti.features.wavelets import band_frequencies
+from brainslam_ti.outputs.sinks import CsvSink
+from brainslam_ti.pipelines.stream import StreamConfig, stream
+from brainslam_ti.recording.sources import EndOfStream, ReplaySource
+
+
+def rss_mb() -> float:
+    """Resident memory of this process now (MB)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+class BenchSource:
+    """A replay of the first `seconds` of a session, its channels repeated `copies` times (copy k scaled by
+    1 + 0.01 k), recording the resident memory at each minute of signal."""
+
+    def __init__(self, path: Path, chunk_samples: int, seconds: float, copies: int) -> None:
+        self.replay = ReplaySource(path, chunk_samples)
+        self.fs = self.replay.fs
+        self.copies = copies
+        self.n_channels = self.replay.n_channels * copies
+        self.channel_names = [f"ch{i:02d}" for i in range(self.n_channels)]
+        self.limit = int(seconds * self.fs)
+        self.scale = np.repeat(1.0 + 0.01 * np.arange(copies), self.replay.n_channels).astype(np.float32)
+        self.rss: list[float] = []
+
+    def describe(self) -> str:
+        return f"{self.replay.describe()} x{self.copies}"
+
+    def read(self, timeout: float):
+        if self.replay.position >= self.limit:
+            raise EndOfStream
+        if self.replay.position >= len(self.rss) * 60 * self.fs:
+            self.rss.append(rss_mb())
+        chunk = self.replay.read(timeout)
+        if self.copies > 1:
+            chunk.samples = np.tile(chunk.samples, (1, self.copies)) * self.scale
+        return chunk
+
+    def close(self) -> None:
+        self.replay.close()
+
+
+def untrained_checkpoint(path: Path, n_channels: int, copies: int, preset: str = "cpu", seed: int = 0) -> dict:
+    """A checkpoint of the `preset` decoder with its initial weights (torch seed), for the mindmap features of
+    the session at `path` with its channels repeated `copies` times; median / MAD of the first 60 s of frames."""
+    import torch
+
+    cfg = FeatureConfig()
+    probe = BenchSource(path, cfg.hop_samples, 60.0, copies)
+    freqs = band_frequencies(probe.fs, cfg.f_min_hz, cfg.f_max_hz, cfg.bands_per_octave)
+    inc = IncrementalFrames(probe.fs, freqs, probe.n_channels, cfg.average_samples)
+    frames = []
+    try:
+        while True:
+            chunk = probe.read(1.0)
+            frames.append(inc.push(chunk.samples))
+    except EndOfStream:
+        probe.close()
+    x = np.concatenate(frames).astype(np.float16).astype(np.float32)
+    median = np.median(x, axis=0)
+    mad = np.median(np.abs(x - median), axis=0)
+    torch.manual_seed(seed)
+    window = (cfg.window_frames, len(freqs), probe.n_channels)
+    scale = TargetScale(pos_mean=(0.65, 0.85), pos_scale=0.5, speed_mean=0.2, speed_scale=0.2)
+    model = Decoder(ModelConfig.preset(preset), window, scale)
+    return {"fingerprint": {"fs": probe.fs, "channel_names": probe.channel_names, "freqs": [float(f) for f in freqs],
+                            "config": cfg.to_dict()},
+            "median": torch.from_numpy(median), "mad": torch.from_numpy(np.where(mad > 0, mad, 1.0).astype(np.float32)),
+            "window_shape": list(window), "target_scale": dataclasses.asdict(scale),
+            "model_config": ModelConfig.preset(preset).to_dict(), "best_state": model.state_dict()}
+
+
+def bench(path: Path, copies: int, minutes: float, ckpt: dict | None, threads: int) -> dict:
+    """One replay as fast as possible; the stream's summary plus memory and wall figures."""
+    source = BenchSource(path, FeatureConfig().hop_samples, 60.0 * minutes, copies)
+    ckpt = ckpt or untrained_checkpoint(path, source.n_channels, copies)
+    with tempfile.TemporaryDirectory() as tmp:
+        summary = stream(ckpt, source, CsvSink(Path(tmp) / "pose.csv"),
+                         StreamConfig(status_interval_s=30.0, threads=threads), status_out=sys.stderr)
+    source.close()
+    rss = source.rss
+    flat = {"rss_mb_by_minute": [round(v, 1) for v in rss]}
+    if len(rss) > 5:
+        flat["rss_change_min5_to_last"] = rss[-1] / rss[5] - 1.0
+    return {"channels": source.n_channels, "minutes": minutes, **summary, **flat,
+            "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--session", type=Path, required=True, help="a 16-channel 2 kHz session file")
+    p.add_argument("--model", type=Path, default=None, help="a trained checkpoint (default: the untrained cpu preset)")
+    p.add_argument("--minutes", type=float, default=25.0, help="minutes of signal at 16 channels (default 25)")
+    p.add_argument("--wide-minutes", type=float, default=2.0, help="minutes of signal at 64 and 128 channels (default 2)")
+    p.add_argument("--copies", default="1,4,8", help="channel multiples to run (default 1,4,8: 16, 64, 128 channels)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    args = p.parse_args(argv)
+    ckpt = load_checkpoint(args.model) if args.model else None
+    results = []
+    for copies in (int(c) for c in args.copies.split(",")):
+        minutes = args.minutes if copies == 1 else args.wide_minutes
+        r = bench(args.session, copies, minutes, ckpt if copies == 1 else None, args.threads)
+        results.append(r)
+        lat = r["compute_latency_ms"]
+        print(f"{r['channels']:4d} channels, {minutes:g} min: compute latency p50 {lat['p50']:.1f} ms, p99 "
+              f"{lat['p99']:.1f} ms, max {lat['max']:.1f} ms, {r['steps_late']} of {lat['count']} steps late "
+              f"(> {r['deadline_ms']:.0f} ms); {r['real_time_factor']:.1f}x real time; memory "
+              f"{r['rss_mb_by_minute'][min(5, len(r['rss_mb_by_minute']) - 1)]:.0f} MB at minute "
+              f"{min(5, len(r['rss_mb_by_minute']) - 1)}, {r['rss_mb_by_minute'][-1]:.0f} MB at the last"
+              + (f" ({100 * r['rss_change_min5_to_last']:+.1f} %)" if "rss_change_min5_to_last" in r else ""), flush=True)
+    print(f"load average during the run: {os.getloadavg()[0]:.1f} (1 min) on {os.cpu_count()} cores; "
+          f"{time.strftime('%Y-%m-%d %H:%M')}")
+    if args.out:
+        args.out.write_text(json.dumps(results, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
