@@ -24,7 +24,7 @@ from brainslam_ti.features.wavelets import band_frequencies, log_power_frames
 from brainslam_ti.outputs.sinks import CsvSink
 from brainslam_ti.pipelines.stream import LatencyStats, StreamConfig, stream
 from brainslam_ti.recording.faults import FaultConfig, SourceGap, SourceStopped
-from brainslam_ti.recording.sources import Chunk, EndOfStream, ReplaySource
+from brainslam_ti.recording.sources import ReplaySource
 from brainslam_ti.runtime.lsl import write_loopback_config
 from brainslam_ti.slam.config import PRESETS
 from brainslam_ti.slam.front_end import front_end
@@ -230,7 +230,7 @@ def test_a_gap_too_long_to_bridge_is_a_named_error(tiny, tmp_path):
     assert (tmp_path / "p.csv").exists()
 
 
-def _cli(*args, env=None):
+def _cli(*args):
     return [sys.executable, "-m", "brainslam_ti.cli", *args]
 
 
@@ -261,8 +261,10 @@ def test_lsl_round_trip_on_loopback_gives_the_replay_pose(tiny, tmp_path):
     emitter = subprocess.Popen(_cli("stream", "--emit", f"lsl:{name}", "--source", f"replay:{session}", "--speed", "8",
                                     "--wait", "60"), cwd=REPO, env=env, stderr=subprocess.PIPE, text=True)
     out = tmp_path / "lsl.csv"
+    # the consumer stops itself after 50 s of signal; the emitter then sees it leave and closes
     consumer = subprocess.run(_cli("stream", "--model", str(model), "--source", f"lsl:{name}", "--sink", f"csv:{out}",
-                                   "--quiet", "--threads", "1"), cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
+                                   "--max-seconds", "50", "--quiet", "--threads", "1"),
+                              cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
     _, emitted = emitter.communicate(timeout=60)
     assert emitter.returncode == 0, emitted
     assert consumer.returncode == 0, consumer.stderr
@@ -270,7 +272,44 @@ def test_lsl_round_trip_on_loopback_gives_the_replay_pose(tiny, tmp_path):
     assert cli(["stream", "--model", str(model), "--source", f"replay:{session}", "--sink", f"csv:{replayed}",
                 "--quiet", "--threads", "1"]) == 0
     lsl, ref = _rows(out), _rows(replayed)
-    assert len(lsl) == len(ref)
-    np.testing.assert_allclose(np.c_[lsl["x"], lsl["y"]], np.c_[ref["x"], ref["y"]], rtol=0, atol=1e-6)
+    # 50 s of signal, each window decoded 2.77 s after its end (LSL chunks may carry up to 1 s more)
+    assert int((50 - 2.768 - 0.4) / 0.05) + 1 <= len(lsl) <= int((51 - 2.768 - 0.4) / 0.05) + 1
+    np.testing.assert_allclose(np.c_[lsl["x"], lsl["y"]], np.c_[ref["x"], ref["y"]][: len(lsl)], rtol=0, atol=1e-6)
     summary = json.loads((tmp_path / "lsl.csv.summary.json").read_text())
     assert summary["end_to_end_latency_ms"]["count"] > 0 and summary["faults"]["gaps"] == 0
+
+
+def test_stdout_sink_and_max_seconds(tiny, capsys):
+    session, model = tiny
+    assert cli(["stream", "--model", str(model), "--source", f"replay:{session}", "--max-seconds", "20", "--quiet",
+                "--threads", "1"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("step,t,x,y,heading")
+    # windows end every 0.05 s from 0.4 s; one is decoded 2.768 s after its end; 20 s of signal arrived
+    assert len(lines) - 1 == int((20.0 - 2.768 - 0.4) / 0.05) + 1
+
+
+@pytest.mark.parametrize("args, code, message", [
+    (["--source", "replay"], 2, "replay:SESSION.h5"),
+    (["--source", "file:x.h5"], 2, "unknown kind"),
+    (["--source", "replay:missing.h5"], 2, "does not exist"),
+    (["--sink", "csv"], 2, "csv:FILE"),
+    (["--emit", "udp:x"], 2, "lsl:STREAM_NAME"),
+])
+def test_bad_stream_arguments_are_usage_errors(tiny, capsys, args, code, message):
+    session, model = tiny
+    base = {"--source": f"replay:{session}"}
+    argv = ["stream", "--model", str(model), "--quiet"]
+    given = dict(zip(args[::2], args[1::2]))
+    for flag, value in {**base, **given}.items():
+        argv += [flag, value]
+    assert cli(argv) == code
+    assert message in capsys.readouterr().err
+
+
+def test_a_model_for_other_channels_is_refused(tiny, tmp_path, capsys):
+    _, model = tiny
+    other = tmp_path / "four.h5"
+    _session(channels=4, seconds=20.0).save(other)
+    assert cli(["stream", "--model", str(model), "--source", f"replay:{other}", "--quiet"]) == 3
+    assert "3 channels" in capsys.readouterr().err

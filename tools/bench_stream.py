@@ -3,7 +3,9 @@
 Replays a session file as fast as possible through the whole online path (fault checks, incremental wavelet
 frames, one cpu-preset CNN forward, one RatSLAM step, a CSV row) and reports, per channel count, the compute
 latency per 0.125 s step (p50, p99, max), the steps later than one step period, the real-time factor, and the
-resident memory at each minute of signal (flat memory: minute 5 against the last minute). 64 and 128 channels
+resident memory at each minute of signal (flat memory: minute 5 against the last minute). On a shared machine
+the wall-clock latency includes waiting for a core; the CPU time per step (this thread's, chunk received to row
+written) is the latency on an idle core. 64 and 128 channels
 are the session's 16 channels repeated (each copy scaled, so no two are equal).
 
 The latency does not depend on the weights, so by default the model is the cpu preset untrained (seed 0), its
@@ -136,10 +138,12 @@ def main(argv: list[str] | None = None) -> int:
         minutes = args.minutes if copies == 1 else args.wide_minutes
         r = bench(args.session, copies, minutes, ckpt if copies == 1 else None, args.threads)
         results.append(r)
-        lat = r["compute_latency_ms"]
+        lat, cpu = r["compute_latency_ms"], r["compute_cpu_ms"]
         print(f"{r['channels']:4d} channels, {minutes:g} min: compute latency p50 {lat['p50']:.1f} ms, p99 "
               f"{lat['p99']:.1f} ms, max {lat['max']:.1f} ms, {r['steps_late']} of {lat['count']} steps late "
-              f"(> {r['deadline_ms']:.0f} ms); {r['real_time_factor']:.1f}x real time; memory "
+              f"(> {r['deadline_ms']:.0f} ms); {r['real_time_factor']:.1f}x real time; CPU time per step p50 "
+              f"{cpu['p50']:.1f} ms, p99 {cpu['p99']:.1f} ms, max {cpu['max']:.1f} ms "
+              f"({r['stream_s'] / (1e-3 * cpu['mean'] * cpu['count']):.1f}x real time on one idle core); memory "
               f"{r['rss_mb_by_minute'][min(5, len(r['rss_mb_by_minute']) - 1)]:.0f} MB at minute "
               f"{min(5, len(r['rss_mb_by_minute']) - 1)}, {r['rss_mb_by_minute'][-1]:.0f} MB at the last"
               + (f" ({100 * r['rss_change_min5_to_last']:+.1f} %)" if "rss_change_min5_to_last" in r else ""), flush=True)

@@ -130,6 +130,10 @@ class LfpOutlet:
         """Whether an inlet connected within timeout_s (s)."""
         return bool(self.outlet.wait_for_consumers(timeout_s))
 
+    def has_consumer(self) -> bool:
+        """Whether an inlet is connected now."""
+        return bool(self.outlet.have_consumers())
+
     def push(self, samples, timestamps) -> None:
         """(n, C) samples stamped with their own times (s, on LSL's local clock)."""
         self.outlet.push_chunk(samples.tolist(), timestamps.tolist())

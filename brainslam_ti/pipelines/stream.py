@@ -11,7 +11,8 @@ has arrived (the wavelet transform is not causal, `wavelets.wavelet_pad_samples`
 Latency: compute latency is the time from a chunk's reception to the pose row written (per step; a chunk that
 completes several windows times each from its reception); end-to-end latency, for a source with a live clock
 (LSL), from the newest sample's timestamp. A step is late when its compute latency exceeds the step period at the
-source's pace (hop / fs / speed; real time for live sources and as-fast-as-possible replay). Latencies go into a
+source's pace (hop / fs / speed; real time for live sources and as-fast-as-possible replay). `compute_cpu_ms` is the
+CPU time of the same span (this thread's), the latency on an otherwise idle core. Latencies go into a
 fixed log-spaced histogram, so the summary's quantiles (within 0.5 %) take no memory that grows with the stream.
 """
 
@@ -145,7 +146,8 @@ class StreamRun:
         self.first_end = -(-self.features.window_samples // hop) * hop
         self.monitor = FaultMonitor(self.fs, source.channel_names, cfg.faults, getattr(source, "clock", None))
         self.clock = SampleClock()
-        self.latency, self.e2e = LatencyStats(), LatencyStats()
+        self.latency, self.e2e, self.cpu = LatencyStats(), LatencyStats(), LatencyStats()
+        self._cpu_start = 0.0
         self.deadline_s = self.step_s / (cfg.speed or 1.0)
         self.steps = self.late = self.flushed = 0
         self._warm_up()
@@ -162,6 +164,7 @@ class StreamRun:
 
     # ---- one chunk ------------------------------------------------------------------------------------
     def on_chunk(self, chunk) -> None:
+        self._cpu_start = time.thread_time()
         samples, times = self.monitor.clean(chunk)
         if self.first_time is None:
             self.first_time = float(times[0])
@@ -200,6 +203,7 @@ class StreamRun:
             self.flushed += 1
             return
         self.latency.add(latency)
+        self.cpu.add(time.thread_time() - self._cpu_start)
         clock = getattr(self.source, "clock", None)
         if clock is not None and newest is not None:
             self.e2e.add(clock() - float(newest))
@@ -232,7 +236,8 @@ class StreamRun:
             "real_time_factor": self.stream_seconds() / wall if wall > 0 else None,
             "decode_delay_s": self.frames.reach / self.fs,
             "deadline_ms": 1e3 * self.deadline_s, "steps_late": self.late,
-            "compute_latency_ms": self.latency.summary_ms(), "end_to_end_latency_ms": self.e2e.summary_ms(),
+            "compute_latency_ms": self.latency.summary_ms(), "compute_cpu_ms": self.cpu.summary_ms(),
+            "end_to_end_latency_ms": self.e2e.summary_ms(),
             "faults": {**self.monitor.counts.to_dict(), "flat_channels": sorted(self.monitor.flat_channels)},
             "state": {"view_cells": len(self.vcells), "experiences": 0 if emap is None else len(emap),
                       "buffer_bytes": self.frames.buffer_bytes},
@@ -344,11 +349,12 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-def emit_lsl(source_spec: str, name: str, speed: float | None = 1.0, wait_s: float = 30.0, linger_s: float = 2.0,
+def emit_lsl(source_spec: str, name: str, speed: float | None = 1.0, wait_s: float = 30.0, linger_s: float = 30.0,
              fs: float | None = None) -> dict:
     """Publish a replay source's LFP as the LSL stream `name` (the test source of `stream --emit`): waits up to
     wait_s for an inlet, then sends 1/16-s chunks at `speed` x real time (None: as fast as possible), each sample
-    stamped with its session time shifted onto LSL's clock; keeps the outlet open linger_s after the last chunk.
+    stamped with its session time shifted onto LSL's clock; after the last chunk keeps the outlet open while an
+    inlet is connected, up to linger_s (an inlet loses what it has not pulled when its outlet closes).
     Returns {'samples', 'seconds'}."""
     from ..outputs.sinks import LfpOutlet
     from ..runtime.lsl import require_pylsl
@@ -377,7 +383,9 @@ def emit_lsl(source_spec: str, name: str, speed: float | None = 1.0, wait_s: flo
                 offset = pylsl.local_clock() - float(chunk.times[0])
             outlet.push(chunk.samples, chunk.times + offset)
             sent += len(chunk.samples)
-        time.sleep(linger_s)
+        until = time.perf_counter() + linger_s
+        while outlet.has_consumer() and time.perf_counter() < until:
+            time.sleep(0.1)
     finally:
         outlet.close()
         source.close()
