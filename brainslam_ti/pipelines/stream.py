@@ -18,7 +18,6 @@ fixed log-spaced histogram, so the summary's quantiles (within 0.5 %) take no me
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import sys
@@ -32,15 +31,15 @@ from ..decoders.cnn.checkpoint import DecoderError, load_checkpoint
 from ..decoders.cnn.online import WindowDecoder
 from ..features.compute import FeatureConfig
 from ..features.incremental import IncrementalFrames
+from ..outputs.run_folder import write_json
 from ..outputs.sinks import open_sink
 from ..recording.faults import FaultConfig, FaultMonitor, SourceStopped
 from ..recording.sources import EndOfStream, open_source
-from ..runtime.atomic import Terminated, atomic_path
+from ..runtime.atomic import Terminated
 from ..slam.config import PRESETS
 from ..slam.online import OnlineFrontEnd, SlamStep
 from ..slam.posecells import make_pose_cells
 from ..slam.viewcells import ViewCells
-from .map import strict_json
 
 log = logging.getLogger(__name__)
 
@@ -302,8 +301,7 @@ def stream(ckpt: dict, source, sink, cfg: StreamConfig = StreamConfig(), summary
         sink.close()
         summary = run.summary(ended)
         if summary_path is not None:
-            with atomic_path(summary_path) as tmp:
-                Path(tmp).write_text(json.dumps(strict_json(summary), indent=2, allow_nan=False))
+            write_json(summary, summary_path)
         print(format_summary(summary), file=status_out, flush=True)
     return summary
 

@@ -27,8 +27,9 @@ from ..runtime.atomic import atomic_path
 from ..decoders.decodes import Decodes
 from .config import RatSLAMConfig
 from ..geometry import wrap_angle
+from .experience_map import ExperienceMap
 from .front_end import front_end
-from .online import FrontStep, SlamStep
+from .online import FrontStep, SlamStep, SlamStepOutput
 from .viewcells import VectorMatch, VectorViewCells, ViewCells
 
 
@@ -123,6 +124,71 @@ def _to_json(d: dict) -> str:
     return json.dumps(d, sort_keys=True)
 
 
+def _checked_templates(n: int, templates: np.ndarray | None, vector_match: VectorMatch | None) -> np.ndarray | None:
+    """templates as float64, or ValueError unless they are a finite (n, 2) array ((n, D) with vector_match)."""
+    if n == 0:
+        raise ValueError("RatSLAM.run needs at least one decode")
+    if templates is not None:
+        templates = np.asarray(templates, dtype=np.float64)
+        width = templates.shape[1] if templates.ndim == 2 and vector_match is not None else 2
+        if templates.shape != (n, width) or not np.all(np.isfinite(templates)):
+            raise ValueError(f"templates must be a finite ({n}, {'D' if vector_match else 2}) array like the decodes, "
+                             f"got shape {templates.shape}")
+    elif vector_match is not None:
+        raise ValueError("vector_match needs vector templates")
+    return templates
+
+
+def _view_cells(cfg: RatSLAMConfig, front, templates: np.ndarray | None, vector_match: VectorMatch | None):
+    """(tx, ty, unit, view cells): the positions the view cells record (the front end's, or position templates),
+    the unit-length vector templates (None without vector_match) and the view cells that match them."""
+    if vector_match is None:
+        tx, ty = (front.x, front.y) if templates is None else templates.T
+        return tx, ty, None, ViewCells(cfg)
+    norm = np.linalg.norm(templates, axis=1, keepdims=True)
+    unit = (templates / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+    return front.x, front.y, unit, VectorViewCells(cfg, vector_match, unit.shape[1])
+
+
+class _Trace:
+    """What `RatSLAM.run` keeps of every step i: pose-cell centre, current experience, online pose and local
+    offset from the experience (x, y, theta), the view cell matched, whether it was new or injected energy, the
+    step that made it (-1 when new) and whether the step is a revisit."""
+
+    def __init__(self, n: int):
+        self.pc_centre = np.zeros((n, 3))
+        self.experience = np.zeros(n, dtype=np.int64)
+        self.online = np.zeros((n, 3))
+        self.local = np.zeros((n, 3))
+        self.view_cell = np.zeros(n, dtype=np.int64)
+        self.created = np.zeros(n, dtype=bool)
+        self.injected = np.zeros(n, dtype=bool)
+        self.closure = np.full(n, -1, dtype=np.int64)
+        self.revisit = np.zeros(n, dtype=bool)
+
+    def record(self, i: int, out: SlamStepOutput) -> None:
+        self.pc_centre[i] = out.centre
+        self.experience[i] = out.experience
+        self.online[i] = out.online
+        self.local[i] = out.local
+        self.view_cell[i] = out.view_cell
+        self.created[i] = out.created
+        self.injected[i] = out.injected
+        self.revisit[i] = out.revisit
+        self.closure[i] = out.closure
+
+
+def _final_poses(emap: ExperienceMap, experience: np.ndarray, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) m and (N,) rad: each step's pose in the relaxed map, its experience's pose composed with the step's
+    local offset (N, 3) from it."""
+    ex, ey, eth = emap.node_xy_theta()
+    th = eth[experience]
+    c, s = np.cos(th), np.sin(th)
+    map_xy = np.column_stack([ex[experience] + c * local[:, 0] - s * local[:, 1],
+                              ey[experience] + s * local[:, 0] + c * local[:, 1]])
+    return map_xy, wrap_angle(th + local[:, 2])
+
+
 class RatSLAM:
     """The RatSLAM back end; `run` is stateless between calls."""
 
@@ -139,55 +205,21 @@ class RatSLAM:
         With vector_match, templates are (N, D) vectors (normalised here to unit length) matched by cosine
         similarity (`VectorViewCells`); the closure offsets and template_xy are then the front-end positions."""
         n = len(decodes)
-        if n == 0:
-            raise ValueError("RatSLAM.run needs at least one decode")
-        if templates is not None:
-            templates = np.asarray(templates, dtype=np.float64)
-            width = templates.shape[1] if templates.ndim == 2 and vector_match is not None else 2
-            if templates.shape != (n, width) or not np.all(np.isfinite(templates)):
-                raise ValueError(f"templates must be a finite ({n}, {'D' if vector_match else 2}) array like the decodes, "
-                                 f"got shape {templates.shape}")
-        elif vector_match is not None:
-            raise ValueError("vector_match needs vector templates")
+        templates = _checked_templates(n, templates, vector_match)
         cfg = self.config
         t_all = time.perf_counter()
         front = front_end(decodes, cfg)
         vtrans, x, y, heading = front.vtrans, front.x, front.y, front.heading
-        if vector_match is None:
-            tx, ty = (x, y) if templates is None else templates.T
-            vcells = ViewCells(cfg)
-        else:
-            tx, ty = x, y
-            norm = np.linalg.norm(templates, axis=1, keepdims=True)
-            unit = (templates / np.where(norm > 0, norm, 1.0)).astype(np.float32)
-            vcells = VectorViewCells(cfg, vector_match, unit.shape[1])
+        tx, ty, unit, vcells = _view_cells(cfg, front, templates, vector_match)
         t = decodes.t
         front_s = time.perf_counter() - t_all
+        trace = _Trace(n)
         stepper = None
-        pc_centre = np.zeros((n, 3))
-        experience = np.zeros(n, dtype=np.int64)
-        online = np.zeros((n, 3))
-        local = np.zeros((n, 3))
-        view_cell = np.zeros(n, dtype=np.int64)
-        created = np.zeros(n, dtype=bool)
-        injected = np.zeros(n, dtype=bool)
-        closure = np.full(n, -1, dtype=np.int64)
-        revisit = np.zeros(n, dtype=bool)
-
         for i in tqdm(range(n), desc="RatSLAM", unit="step", disable=not progress, mininterval=0.5):
             step = FrontStep(vtrans[i], heading[i], x[i], y[i], front.odometry_gain[i])
             if stepper is None:
                 stepper = SlamStep(cfg, step, vcells)
-            out = stepper.step(i, t[i], step, tx[i], ty[i], None if vector_match is None else unit[i])
-            pc_centre[i] = out.centre
-            experience[i] = out.experience
-            online[i] = out.online
-            local[i] = out.local
-            view_cell[i] = out.view_cell
-            created[i] = out.created
-            injected[i] = out.injected
-            revisit[i] = out.revisit
-            closure[i] = out.closure
+            trace.record(i, stepper.step(i, t[i], step, tx[i], ty[i], None if unit is None else unit[i]))
         pc, emap = stepper.pc, stepper.emap
         spent = {"front_end_s": front_s, **stepper.spent}
 
@@ -195,21 +227,17 @@ class RatSLAM:
         if cfg.relax_loops > 0:
             emap.relax(cfg.final_relax_loops, only_if_changed=False)
         spent["relaxation_s"] += time.perf_counter() - t5
-        ex, ey, eth = emap.node_xy_theta()
-        th = eth[experience]
-        c, s = np.cos(th), np.sin(th)
-        map_xy = np.column_stack([ex[experience] + c * local[:, 0] - s * local[:, 1],
-                                  ey[experience] + s * local[:, 0] + c * local[:, 1]])
+        map_xy, map_theta = _final_poses(emap, trace.experience, trace.local)
         spent["total_s"] = time.perf_counter() - t_all
         spent["ms_per_step"] = 1e3 * spent["total_s"] / n
         return SlamResult(
-            t=decodes.t.copy(), pc_centre=pc_centre, experience=experience,
-            map_xy=map_xy, map_theta=wrap_angle(th + local[:, 2]),
-            map_xy_online=online[:, :2].copy(), map_theta_online=online[:, 2].copy(),
+            t=decodes.t.copy(), pc_centre=trace.pc_centre, experience=trace.experience,
+            map_xy=map_xy, map_theta=map_theta,
+            map_xy_online=trace.online[:, :2].copy(), map_theta_online=trace.online[:, 2].copy(),
             odometry_gain=front.odometry_gain, front_xy=np.column_stack([x, y]),
             template_xy=np.column_stack([tx, ty]),
-            view_cell=view_cell, vc_created=created, vc_injected=injected, loop_closure_step=closure,
-            revisit=revisit,
+            view_cell=trace.view_cell, vc_created=trace.created, vc_injected=trace.injected,
+            loop_closure_step=trace.closure, revisit=trace.revisit,
             **emap.arrays(),
             vc_xy=np.column_stack([tx, ty])[vcells.created_step], vc_pose=vcells.pose.copy(),
             vc_step=vcells.created_step.copy(), n_reseeds=int(pc.n_reseeds), n_loop_links=int(emap.loop_links),
