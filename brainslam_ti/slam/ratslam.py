@@ -29,7 +29,7 @@ from .config import RatSLAMConfig
 from ..geometry import wrap_angle
 from .experience_map import ExperienceMap
 from .front_end import front_end
-from .posecells import make_pose_cells
+from .online import FrontStep, SlamStep, SlamStepOutput
 from .viewcells import VectorMatch, VectorViewCells, ViewCells
 
 
@@ -166,17 +166,16 @@ class _Trace:
         self.closure = np.full(n, -1, dtype=np.int64)
         self.revisit = np.zeros(n, dtype=bool)
 
-    def record(self, i: int, centre, emap: ExperienceMap, match, injected: bool) -> None:
-        self.pc_centre[i] = centre
-        self.experience[i] = emap.current
-        self.online[i] = emap.pose()
-        self.local[i] = emap.local_offset()
-        self.view_cell[i] = match.cell
-        self.created[i] = match.created
-        self.injected[i] = injected
-        self.revisit[i] = match.revisit
-        if not match.created:
-            self.closure[i] = match.created_step
+    def record(self, i: int, out: SlamStepOutput) -> None:
+        self.pc_centre[i] = out.centre
+        self.experience[i] = out.experience
+        self.online[i] = out.online
+        self.local[i] = out.local
+        self.view_cell[i] = out.view_cell
+        self.created[i] = out.created
+        self.injected[i] = out.injected
+        self.revisit[i] = out.revisit
+        self.closure[i] = out.closure
 
 
 def _final_poses(emap: ExperienceMap, experience: np.ndarray, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -214,38 +213,15 @@ class RatSLAM:
         tx, ty, unit, vcells = _view_cells(cfg, front, templates, vector_match)
         t = decodes.t
         front_s = time.perf_counter() - t_all
-        pc = make_pose_cells(cfg, start=(cfg.nx // 2, cfg.ny // 2, front.heading[0] / (2 * np.pi / cfg.ntheta)))
-        emap = ExperienceMap(cfg, pc.shape, facing=pc.theta_rad, origin=(x[0], y[0]))
-
         trace = _Trace(n)
-        spent = dict.fromkeys(("view_cells_s", "pose_cells_s", "experience_map_s", "relaxation_s"), 0.0)
-        spent["front_end_s"] = front_s
-        relax_loops = cfg.relax_loops
-
+        stepper = None
         for i in tqdm(range(n), desc="RatSLAM", unit="step", disable=not progress, mininterval=0.5):
-            t0 = time.perf_counter()
-            vrot = float(wrap_angle(heading[i] - pc.theta_rad))
-            if vector_match is None:
-                match = vcells.observe(tx[i], ty[i], pc.centre, i, t[i])
-            else:
-                match = vcells.observe_template(unit[i], pc.centre, i, t[i])
-            t1 = time.perf_counter()
-            inject = None
-            if match.energy > 0:
-                inject = pc.cell_of((*match.pose[:2], pc.centre[2]) if cfg.inject_current_heading else match.pose)
-            centre = pc.step(vtrans[i] / cfg.cell_size_m, vrot, inject, match.energy)
-            t2 = time.perf_counter()
-            emap.on_odometry(vtrans[i], vrot)
-            emap.update(match.cell, centre, i, t[i], (tx[i], ty[i]), heading[i])
-            emap.observe((x[i], y[i]))
-            t3 = time.perf_counter()
-            emap.relax(relax_loops)
-            t4 = time.perf_counter()
-            spent["view_cells_s"] += t1 - t0
-            spent["pose_cells_s"] += t2 - t1
-            spent["experience_map_s"] += t3 - t2
-            spent["relaxation_s"] += t4 - t3
-            trace.record(i, centre, emap, match, inject is not None)
+            step = FrontStep(vtrans[i], heading[i], x[i], y[i], front.odometry_gain[i])
+            if stepper is None:
+                stepper = SlamStep(cfg, step, vcells)
+            trace.record(i, stepper.step(i, t[i], step, tx[i], ty[i], None if unit is None else unit[i]))
+        pc, emap = stepper.pc, stepper.emap
+        spent = {"front_end_s": front_s, **stepper.spent}
 
         t5 = time.perf_counter()
         if cfg.relax_loops > 0:
