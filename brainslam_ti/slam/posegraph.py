@@ -48,7 +48,7 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 
 from ..decoders.decodes import Decodes
-from ..decoders.perturb import correlation_time
+from ..decoders.error_fit import correlation_time
 from ..recording.maze import Maze
 from .experience_map import wrap_angle
 from .ratslam import SlamResult
@@ -644,7 +644,7 @@ def decode_statistics(decodes: Decodes, rest_speed_mps: float = PoseGraphConfig.
                          decoder's jumps (GNC's business) do not count (m);
       odometry_var_m2ps  per-axis variance of the error of the odometry (`odometry_steps`) summed over
                          ODOMETRY_SPAN_S, per second (m^2/s);
-      correlation_s      the correlation time of the decode errors within 3 s.d. (`perturb.correlation_time`, s):
+      correlation_s      the correlation time of the decode errors within 3 s.d. (`error_fit.correlation_time`, s):
                          reported, not used: on tuning seeds 1 and 3 the measured 3.1-3.5 s made the map 2.3-2.6 cm
                          worse than the fixed, effective 1.0 s.
     Steps with a non-finite reference are left out."""
