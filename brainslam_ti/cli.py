@@ -546,7 +546,8 @@ def cmd_stream(args: argparse.Namespace) -> int:
         raise ValueError("stream needs --model (or --emit lsl:NAME to publish the source instead)")
     cfg = StreamConfig(mode=args.mode, speed=args.speed, stop_after_s=args.stop_after, max_seconds=args.max_seconds,
                        status_interval_s=0.0 if args.quiet else args.status_interval, threads=args.threads)
-    run_stream(args.model, args.source, args.sink, cfg, summary_path=args.summary, fs=args.fs)
+    run_stream(args.model, args.source, args.sink, cfg, summary_path=args.summary, fs=args.fs,
+               report=lambda line: print(line, file=sys.stderr, flush=True))
     return 0
 
 

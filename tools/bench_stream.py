@@ -112,7 +112,8 @@ def bench(path: Path, copies: int, minutes: float, ckpt: dict | None, threads: i
     ckpt = ckpt or untrained_checkpoint(path, source.n_channels, copies)
     with tempfile.TemporaryDirectory() as tmp:
         summary = stream(ckpt, source, CsvSink(Path(tmp) / "pose.csv"),
-                         StreamConfig(status_interval_s=30.0, threads=threads), status_out=sys.stderr)
+                         StreamConfig(status_interval_s=30.0, threads=threads),
+                         report=lambda line: print(line, file=sys.stderr, flush=True))
     source.close()
     rss = source.rss
     flat = {"rss_mb_by_minute": [round(v, 1) for v in rss]}

@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import logging
 import math
-import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -220,9 +220,9 @@ class StreamRun:
         return (f"stream: {self.steps} steps, {rtf:.1f}x real time, compute p99 {1e3 * p99:.1f} ms, {self.late} late, "
                 f"{self.monitor.counts.total()} faults")
 
-    def maybe_status(self, out) -> None:
-        if self.cfg.status_interval_s > 0 and time.perf_counter() >= self._next_status:
-            print(self.status_line(), file=out, flush=True)
+    def maybe_status(self, report: Callable[[str], None] | None) -> None:
+        if report is not None and self.cfg.status_interval_s > 0 and time.perf_counter() >= self._next_status:
+            report(self.status_line())
             self._next_status = time.perf_counter() + self.cfg.status_interval_s
 
     def summary(self, ended: str) -> dict:
@@ -257,7 +257,8 @@ def _check_source(fingerprint: dict, source) -> None:
 
 
 def run_stream(model_path: str | Path, source_spec: str, sink_spec: str, cfg: StreamConfig = StreamConfig(),
-               summary_path: str | Path | None = None, status_out=None, fs: float | None = None) -> dict:
+               summary_path: str | Path | None = None, report: Callable[[str], None] | None = None,
+               fs: float | None = None) -> dict:
     """Stream `source_spec` ('replay:FILE' or 'lsl:NAME') through the model into `sink_spec` ('csv:FILE', 'stdout',
     'lsl:NAME'); see `stream`. summary_path defaults to FILE.summary.json beside a csv sink."""
     ckpt = load_checkpoint(model_path)
@@ -267,18 +268,18 @@ def run_stream(model_path: str | Path, source_spec: str, sink_spec: str, cfg: St
         sink = open_sink(sink_spec, rate_hz=float(source.fs) / hop)
         if summary_path is None and sink_spec.startswith("csv:"):
             summary_path = Path(sink_spec[4:] + ".summary.json")
-        return stream(ckpt, source, sink, cfg, summary_path, status_out)
+        return stream(ckpt, source, sink, cfg, summary_path, report)
     finally:
         source.close()
 
 
 def stream(ckpt: dict, source, sink, cfg: StreamConfig = StreamConfig(), summary_path: str | Path | None = None,
-           status_out=None) -> dict:
+           report: Callable[[str], None] | None = None) -> dict:
     """Run a source through a loaded checkpoint into a sink until the source ends, cfg.max_seconds, an error or a
-    signal. The sink is closed and the summary (returned, printed on status_out (default stderr), written
-    atomically to summary_path when given) is produced on every exit path, its 'ended' saying which; the
-    exception, if any, is raised after it."""
-    status_out = status_out or sys.stderr
+    signal. The sink is closed and the summary (returned, handed as text to `report` with the live status lines,
+    written atomically to summary_path when given) is produced on every exit path, its 'ended' saying which; the
+    exception, if any, is raised after it. report: where status lines go (the CLI prints them on stderr; None:
+    nowhere)."""
     try:
         run = StreamRun(ckpt, source, sink, cfg)
     except BaseException:
@@ -287,7 +288,7 @@ def stream(ckpt: dict, source, sink, cfg: StreamConfig = StreamConfig(), summary
     log.info("streaming %s -> %s", source.describe(), sink.describe())
     ended = "error"
     try:
-        ended = _loop(run, status_out)
+        ended = _loop(run, report)
     except KeyboardInterrupt:
         ended = "interrupted"
         raise
@@ -302,11 +303,12 @@ def stream(ckpt: dict, source, sink, cfg: StreamConfig = StreamConfig(), summary
         summary = run.summary(ended)
         if summary_path is not None:
             write_json(summary, summary_path)
-        print(format_summary(summary), file=status_out, flush=True)
+        if report is not None:
+            report(format_summary(summary))
     return summary
 
 
-def _loop(run: StreamRun, status_out) -> str:
+def _loop(run: StreamRun, report: Callable[[str], None] | None) -> str:
     cfg = run.cfg
     waited_since = time.perf_counter()
     while True:
@@ -322,7 +324,7 @@ def _loop(run: StreamRun, status_out) -> str:
             continue
         waited_since = time.perf_counter()
         run.on_chunk(chunk)
-        run.maybe_status(status_out)
+        run.maybe_status(report)
         if cfg.max_seconds is not None and run.stream_seconds() >= cfg.max_seconds:
             return f"max_seconds ({cfg.max_seconds:g} s) reached"
 
