@@ -18,7 +18,7 @@ from lap_session import lap_session
 DT = 0.125
 #: A tiny model with every part switched on strongly enough to matter.
 TINY = HmmConfig(cell_m=0.1, margin_m=0.0, reach_m=0.25, decode_sd_m=0.08, floor_weight=0.1, motion_sd_mps=0.3,
-                 speed_sd_frac=0.5, undirected_weight=0.3, jump_rate_hz=1.0, jump_duration_s=0.5, jump_spread_m=0.2, restart_prob=0.01)
+                 speed_sd_frac=0.5, jump_rate_hz=1.0, jump_duration_s=0.5, jump_spread_m=0.2, restart_prob=0.01)
 
 
 def random_stream(n, lo, hi, seed):
@@ -32,12 +32,10 @@ def gauss(d, sd):
 
 
 def step_moves(d, cfg):
-    """[(weight, move (N, 2) m, s.d. (N,) m)] of the directed and the undirected part of each step's motion."""
+    """The decoded move (N, 2) m and the diffusion s.d. (N,) m of each step."""
     dt = np.diff(d.t, prepend=d.t[0])
     u = (dt * d.speed)[:, None] * np.c_[np.cos(d.direction), np.sin(d.direction)]
-    sd = np.maximum(dt * np.sqrt(cfg.motion_sd_mps**2 + (cfg.speed_sd_frac * d.speed) ** 2), MIN_SD_CELLS * cfg.cell_m)
-    free = np.sqrt(sd**2 + (dt * d.speed) ** 2 / 2)
-    return [(1 - cfg.undirected_weight, u, sd), (cfg.undirected_weight, np.zeros_like(u), free)]
+    return u, np.maximum(dt * np.sqrt(cfg.motion_sd_mps**2 + (cfg.speed_sd_frac * d.speed) ** 2), MIN_SD_CELLS * cfg.cell_m)
 
 
 def dense_model(d, cfg, xy, position_kernel, jump_density):
@@ -87,20 +85,17 @@ def summaries(marginals, xy):
 
 
 def grid_reference(d, cfg, bounds):
-    """The grid model: the directed and undirected Gaussian kernels, each normalised per source over the grid."""
+    """The grid model: the Gaussian kernel of (displacement - decoded move), normalised per source over the grid."""
     xmin, ymin, xmax, ymax = bounds
     xs = np.arange(xmin, xmax + 1e-9, cfg.cell_m)
     ys = np.arange(ymin, ymax + 1e-9, cfg.cell_m)
     gx, gy = np.meshgrid(xs, ys)  # position index row-major over (y, x), as the module's (H, W) arrays
     xy = np.c_[gx.ravel(), gy.ravel()]
-    parts = step_moves(d, cfg)
+    u, sd = step_moves(d, cfg)
 
     def kernel(i):
-        out = 0
-        for weight, u, sd in parts:
-            g = gauss(np.linalg.norm(xy[:, None, :] - xy[None, :, :] - u[i], axis=2), sd[i])
-            out = out + weight * g / g.sum(axis=0, keepdims=True)  # normalised over the destinations of each source
-        return out
+        g = gauss(np.linalg.norm(xy[:, None, :] - xy[None, :, :] - u[i], axis=2), sd[i])
+        return g / g.sum(axis=0, keepdims=True)  # normalised over the destinations of each source
 
     return xy, kernel, 1.0 / (len(xy) * cfg.cell_m**2)
 
@@ -164,8 +159,8 @@ def test_track_states_and_distances_along_the_track():
 
 
 def test_skeleton_hmm_equals_dense_forward_backward():
-    """The T-maze's 9 states over 50 steps: the kernel mixes a Gaussian of (displacement - decoded move) and one
-    of the displacement alone over the states within reach_m along the track, each normalised per source."""
+    """The T-maze's 9 states over 50 steps: the kernel is a Gaussian of (displacement - decoded move) over the
+    states within reach_m along the track, normalised per source."""
     maze = t_maze()
     cfg = TINY
     states = track_states(maze, cfg.cell_m, cfg.reach_m)
@@ -173,14 +168,11 @@ def test_skeleton_hmm_equals_dense_forward_backward():
     reach = np.zeros((len(xy), len(xy)), dtype=bool)
     reach[states.target, states.source] = True  # [dest, source]
     d = random_stream(50, (0, -0.25), (0.45, 0.35), seed=3)
-    parts = step_moves(d, cfg)
+    u, sd = step_moves(d, cfg)
 
     def kernel(i):
-        out = 0
-        for weight, u, sd in parts:
-            w = np.where(reach, gauss(np.linalg.norm(xy[:, None, :] - xy[None, :, :] - u[i], axis=2), sd[i]), 0.0)
-            out = out + weight * w / w.sum(axis=0, keepdims=True)
-        return out
+        w = np.where(reach, gauss(np.linalg.norm(xy[:, None, :] - xy[None, :, :] - u[i], axis=2), sd[i]), 0.0)
+        return w / w.sum(axis=0, keepdims=True)
 
     alpha, post = dense_forward_backward(*dense_model(d, cfg, xy, kernel, 1.0 / (maze.length * cfg.jump_spread_m)))
     got = skeleton_hmm(d, maze, cfg)

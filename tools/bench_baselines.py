@@ -45,7 +45,7 @@ TRAIN_FRACTION = 0.8
 #: Candidate values of the --tune coordinate search, per HmmConfig field (the default is added to each).
 TUNE_GRID = {"decode_sd_m": (0.05, 0.07, 0.1, 0.14, 0.2, 0.3), "floor_weight": (0.005, 0.02, 0.1, 0.3),
              "motion_sd_mps": (0.02, 0.05, 0.1, 0.2), "speed_sd_frac": (0.1, 0.15, 0.2, 0.35, 0.5, 0.8, 1.2),
-             "undirected_weight": (0.0, 0.05, 0.2), "jump_rate_hz": (0.01, 0.03, 0.1),
+             "jump_rate_hz": (0.01, 0.03, 0.1),
              "jump_duration_s": (2.0, 4.0, 7.0, 14.0), "jump_spread_m": (0.1, 0.2, 0.3, 0.5, 1.0),
              "restart_prob": (1e-12, 1e-30, 1e-60, 1e-100)}
 

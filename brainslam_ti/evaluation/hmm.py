@@ -12,11 +12,8 @@ cell so that a move shorter than a cell is not lost to rounding. On the grid thi
 applied as two 1-D convolutions (one per axis; mass that would leave the grid is renormalised onto it). On the
 skeleton a state moves to the states at most reach_m away along the track, weighted by the same Gaussian of
 (their displacement - u) and renormalised over them, so only the move's component along the track counts and at
-a junction it picks the branch the decoded direction points into. The decoded direction is often wrong (by tens
-of degrees, most near turns), so a share undirected_weight of every step ignores it: a zero-mean Gaussian move of
-s.d. sqrt(sd^2 + |u|^2 / 2) per axis (the decoded distance in an unknown direction), mixed with the directed one
-(each normalised on its own). Without it an HMM on the wrong branch cannot follow a rat whose decoded velocity
-points along the right one.
+a junction it picks the branch the decoded direction points into. (Mixing in a share of moves that ignore the
+decoded direction, tried for the decoder's wrong directions near turns, made both HMMs worse on the tuning seeds.)
 Decoder regime: a two-state Markov chain independent of position, entered at jump_rate_hz and left after
 jump_duration_s on average (the decoder's persistent stretches on another arm). Normal: a decode is the position
 plus Gaussian noise of decode_sd_m per axis, mixed (weight floor_weight) with the flat density; jumped: every
@@ -27,8 +24,11 @@ Estimates: causal = the posterior mean given decodes 0..i (the forward filter, t
 the posterior mean given every decode (forward-backward, the offline baseline; forward messages kept every
 checkpoint_steps when all of them do not fit in memory_mb, and recomputed in between); jump_probability = the
 posterior probability of the jumped regime. Units: m, s, m/s, 1/s.
-The defaults were chosen on tuning seed 1 (the cnn-like oracle stream of a default 25-min session;
-tools/bench_baselines.py --tune); no held-out seed was used.
+The defaults were chosen on tuning seeds 1 and 3 only (the cnn-like oracle stream of default 25-min sessions) by
+the coordinate search of tools/bench_baselines.py --tune: two rounds on their test segments (the last 20 %) from
+first guesses, then rounds on the whole sessions (the grid: decode_sd_m, motion, speed s.d., jump_duration_s,
+restart_prob; the skeleton: every field). The objective is flat near the optimum (most single changes move the
+mean by < 0.5 cm), so the values are one good point, not sharp estimates; no held-out seed was used.
 """
 
 from __future__ import annotations
@@ -63,14 +63,13 @@ class HmmConfig:
     floor_weight: weight of the flat density in the normal regime's decode likelihood.
     motion_sd_mps, speed_sd_frac: diffusion of a step, dt * sqrt(motion_sd_mps^2 + (speed_sd_frac * speed)^2)
         (m/s; fraction of the decoded speed).
-    undirected_weight: share of each step's move that ignores the decoded direction (see the module doc).
     jump_rate_hz, jump_duration_s: entry rate (1/s) and mean length (s) of the jumped regime.
     jump_spread_m: skeleton HMM only: width of the band around the track a jumped decode spreads over (m).
     restart_prob: probability per step that the position is redrawn uniformly over the states: a numerical
         floor, far below the mass diffusion itself carries across the maze, that keeps every message positive
         (so the forward and backward messages always overlap; without it they can underflow to disjoint
-        supports). On tuning seed 1 1e-100 and 1e-200 give the same estimates; 1e-6 lets a 1-s run of
-        consistent jumped decodes relocalise the HMM.
+        supports). Larger values let a run of consistent jumped decodes relocalise the HMM: on the tuning
+        seeds' whole sessions 1e-60, 1e-30 and 1e-12 cost the grid HMM 1.5, 5.5 and 8 cm.
     memory_mb, checkpoint_steps: the forward messages are all kept for the backward pass when they fit in
         memory_mb (MiB), else one every checkpoint_steps steps, and those in between recomputed.
     """
@@ -81,8 +80,7 @@ class HmmConfig:
     decode_sd_m: float = 0.2
     floor_weight: float = 0.005
     motion_sd_mps: float = 0.02
-    speed_sd_frac: float = 0.2
-    undirected_weight: float = 0.0
+    speed_sd_frac: float = 0.1
     jump_rate_hz: float = 0.01
     jump_duration_s: float = 2.0
     jump_spread_m: float = 0.3
@@ -97,8 +95,6 @@ class HmmConfig:
         for name in ("margin_m", "motion_sd_mps", "speed_sd_frac", "jump_rate_hz", "memory_mb"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"HmmConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-        if not 0 <= self.undirected_weight <= 1:
-            raise ValueError(f"HmmConfig.undirected_weight must be in [0, 1], got {self.undirected_weight!r}")
         if not 0 <= self.restart_prob < 1:
             raise ValueError(f"HmmConfig.restart_prob must be in [0, 1), got {self.restart_prob!r}")
         if not 0 <= self.floor_weight < 1:
@@ -140,13 +136,12 @@ class _Model:
     shape: tuple[int, ...]
 
 
-def motion(decodes: Decodes, cfg: HmmConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Decoded move u (N, 2) m into each step (u[0] = 0), the diffusion s.d. (N,) m of the directed move and
-    the s.d. (N,) m of the undirected one."""
+def motion(decodes: Decodes, cfg: HmmConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Decoded move u (N, 2) m into each step (u[0] = 0) and the diffusion s.d. (N,) m of each step."""
     dt = np.diff(decodes.t, prepend=decodes.t[0])
     u = (decodes.speed * dt)[:, None] * np.column_stack([np.cos(decodes.direction), np.sin(decodes.direction)])
-    sd = np.maximum(dt * np.hypot(cfg.motion_sd_mps, cfg.speed_sd_frac * decodes.speed), MIN_SD_CELLS * cfg.cell_m)
-    return u, sd, np.sqrt(sd**2 + 0.5 * np.sum(u * u, axis=1))
+    sd = dt * np.hypot(cfg.motion_sd_mps, cfg.speed_sd_frac * decodes.speed)
+    return u, np.maximum(sd, MIN_SD_CELLS * cfg.cell_m)
 
 
 def regime_chain(t: np.ndarray, cfg: HmmConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -296,25 +291,23 @@ def grid_hmm(decodes: Decodes, cfg: HmmConfig = HmmConfig(),
     if bounds is None:
         bounds = (float(decodes.x.min()), float(decodes.y.min()), float(decodes.x.max()), float(decodes.y.max()))
     xs, ys = grid_axes(bounds, cfg)
-    u, sd, sd_free = (m / cfg.cell_m for m in motion(decodes, cfg))
-    w = cfg.undirected_weight
-    kernels: dict[int, list[tuple[float, AxisMove, AxisMove]]] = {}
+    u, sd = (m / cfg.cell_m for m in motion(decodes, cfg))
+    kernels: dict[int, tuple[AxisMove, AxisMove]] = {}
 
-    def moves(i: int) -> list[tuple[float, AxisMove, AxisMove]]:
-        """(weight, along y, along x) of the directed and the undirected move of step i (those of weight > 0);
-        the last step's are kept (the backward pass asks twice)."""
+    def moves(i: int) -> tuple[AxisMove, AxisMove]:
+        """(along y, along x) of step i; the last one is kept (the backward pass asks twice)."""
         if i not in kernels:
             kernels.clear()
-            parts = [(1 - w, u[i], sd[i]), (w, (0.0, 0.0), sd_free[i])]
-            kernels[i] = [(weight, AxisMove(len(ys), shift[1], s, axis=-2), AxisMove(len(xs), shift[0], s, axis=-1))
-                          for weight, shift, s in parts if weight > 0]
+            kernels[i] = AxisMove(len(ys), u[i, 1], sd[i], axis=-2), AxisMove(len(xs), u[i, 0], sd[i], axis=-1)
         return kernels[i]
 
     def predict(a: np.ndarray, i: int) -> np.ndarray:
-        return sum(weight * along_x.apply(along_y.apply(a)) for weight, along_y, along_x in moves(i))
+        along_y, along_x = moves(i)
+        return along_x.apply(along_y.apply(a))
 
     def adjoint(b: np.ndarray, i: int) -> np.ndarray:
-        return sum(weight * along_y.adjoint(along_x.adjoint(b)) for weight, along_y, along_x in moves(i))
+        along_y, along_x = moves(i)
+        return along_y.adjoint(along_x.adjoint(b))
 
     def likelihood(i: int) -> np.ndarray:
         gx = np.exp(-0.5 * ((xs - decodes.x[i]) / cfg.decode_sd_m) ** 2)
@@ -373,24 +366,20 @@ def skeleton_hmm(decodes: Decodes, maze: Maze, cfg: HmmConfig = HmmConfig()) -> 
     _check(decodes)
     states = track_states(maze, cfg.cell_m, cfg.reach_m)
     n_states = len(states.xy)
-    u, sd, sd_free = motion(decodes, cfg)
+    u, sd = motion(decodes, cfg)
     source, target = states.source, states.target
     disp = states.xy[target] - states.xy[source]
     half_sq = 0.5 * np.sum(disp * disp, axis=1)
     starts = np.searchsorted(source, np.arange(n_states))
     indptr = np.r_[starts, len(source)]
-
-    def normalised_per_source(log_w: np.ndarray) -> np.ndarray:
-        w = np.exp(log_w - np.maximum.reduceat(log_w, starts)[source])
-        return w / np.add.reduceat(w, starts)[source]
     kernels: dict[int, csc_matrix] = {}
 
     def transition(i: int):
         if i not in kernels:
-            # log of exp(-|d - u|^2 / (2 sd^2)) up to a term constant per source (|u|^2), and the undirected move's
-            directed = normalised_per_source((disp @ u[i] - half_sq) / sd[i] ** 2)
-            w = directed if cfg.undirected_weight == 0 else (
-                (1 - cfg.undirected_weight) * directed + cfg.undirected_weight * normalised_per_source(-half_sq / sd_free[i] ** 2))
+            # log of exp(-|d - u|^2 / (2 sd^2)) up to a term constant per source (|u|^2)
+            a = (disp @ u[i] - half_sq) / sd[i] ** 2
+            w = np.exp(a - np.maximum.reduceat(a, starts)[source])
+            w /= np.add.reduceat(w, starts)[source]
             kernels.clear()
             kernels[i] = csc_matrix((w, target, indptr), shape=(n_states, n_states))  # [target, source]
         return kernels[i]
