@@ -75,8 +75,8 @@ def _running(pid: int) -> bool:
 
 class RunFolder:
     """`with RunFolder(out_dir) as run:` write files under `run.stage` (or with `run.json`, `run.csv`), then
-    `run.commit()` moves them all into out_dir; leaving the block removes the staging folder either way, and the
-    output folder too when the run created it and nothing was committed (a folder that was there is left as it was)."""
+    `run.commit()` moves them all into out_dir; leaving the block removes the staging folder either way, and
+    out_dir too when this run created it and leaves it empty (a failed run leaves no empty folder behind)."""
 
     def __init__(self, out_dir: str | Path):
         self.out_dir = Path(out_dir)
