@@ -559,7 +559,6 @@ def _add_info_command(sub) -> None:
     p.set_defaults(func=cmd_info)
 
 
-
 def _add_fit_maze_command(sub) -> None:
     """The `fit-maze` subcommand."""
     p = sub.add_parser("fit-maze", help="fit a maze skeleton to a session's running positions",
@@ -663,7 +662,7 @@ def _add_map_command(sub) -> None:
     _add_bayes_args(p)
     _add_segment_arg(p, "map the test 20 %% (default, for either decoder) or the whole session (oracle; slow on long sessions)")
     _add_backend_arg(p)
-    _add_mode_arg(p, "SLAM mode drawn in map.png and report.png (default full); every mode is in metrics.json")
+    _add_mode_arg(p, "RatSLAM mode drawn in map.png and report.png (default full); every mode is in metrics.json")
     _add_training_args(p, "--train-minutes", MAP_TRAIN_MINUTES)
     p.add_argument("--view-cells", choices=("decoded", "lfp"), default="decoded",
                    help="decoded: view cells match decoded positions (default); lfp: a novel maze, mapped from LFP alone: "
@@ -753,8 +752,8 @@ def _add_batch_command(sub) -> None:
     p.add_argument("--model", type=Path, default=None, help="one trained decoder checkpoint for every session (skips training)")
     _add_noise_arg(p, "cnn-like", "default cnn-like")
     _add_segment_arg(p, "stretch to map (default test, the last 20 %%)")
-    _add_backend_arg(p)
     _add_mode_arg(p, "SLAM mode drawn in each map.png (default full)")
+    _add_backend_arg(p)
     _add_training_args(p, "--train-minutes", MAP_TRAIN_MINUTES)
     _add_maze_arg(p, "one maze skeleton JSON for every session, instead of each session's maze attribute")
     _add_scheduler_args(p)

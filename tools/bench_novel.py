@@ -3,9 +3,10 @@
 Per seed s: session A = seed s, cells seed s, environment 0, the default figure-8 (with tracking); session B =
 seed s, cells seed s, environment 1, a plus maze; both `--minutes` long. The CNN trains on A for exactly
 `--epochs` epochs (the cpu preset's 500-step epochs) and the cortical odometry model is fitted on A
-(`odometry.train_odometry`); B is mapped from its LFP alone (`pipelines.novel.novel_inputs`, then `pipelines.novel.map_inputs` per
-back end) with each `--embedding` and each `--backend` (RatSLAM; the pose graph: odometry-only graph, template
-closures gated and weighed by GNC, closure precision and recall of the closures it keeps). Times: generation, training (CNN and odometry model) and mapping per seed (2-core machine); a model already
+(`odometry.train_odometry`); B is mapped from its LFP alone (`pipelines.novel.novel_inputs`, then
+`pipelines.novel.map_inputs` per back end) with each `--embedding` and each `--backend` (RatSLAM; the pose graph:
+odometry-only graph, template closures gated and weighed by GNC, closure precision and recall of the closures it
+keeps). Times: generation, training (CNN and odometry model) and mapping per seed (2-core machine); a model already
 trained to the asked epochs is reused (training resumes from its last epoch).
 
     python tools/bench_novel.py --seeds 1000 1001 1002 [--backend ratslam pose-graph] --out runs/bench_novel
