@@ -359,7 +359,7 @@ def cmd_map(args: argparse.Namespace) -> int:
 
 def _add_bayes_args(p: argparse.ArgumentParser) -> None:
     """--bayes-window and --continuity/--no-continuity of the spike decoder (brainslam_ti.decoders.spikes.bayes.BayesConfig)."""
-    from .decoders.spikes.bayes import BayesConfig
+    from .decoders.spikes.config import BayesConfig
 
     p.add_argument("--units", default=BayesConfig.units, metavar="auto|all|LABEL,...",
                    help="sorted units to decode: auto (the 'good' ones when any unit is labelled good, else all: a file "
@@ -387,7 +387,7 @@ def _add_bayes_args(p: argparse.ArgumentParser) -> None:
 
 def _bayes_config(args: argparse.Namespace):
     """The spike decoder's config; a --bayes-window it refuses is a usage error naming the option."""
-    from .decoders.spikes.bayes import BayesConfig, BayesError
+    from .decoders.spikes.config import BayesConfig, BayesError
 
     if args.test_runs and (args.test_from is not None or args.test_to is not None):
         raise ValueError("hold out either the last K runs (--test-runs) or a time span (--test-from / --test-to), not both")
@@ -909,7 +909,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _bad_data_errors() -> tuple[type[BaseException], ...]:
-    from .decoders.spikes.bayes import BayesError
+    from .decoders.spikes.config import BayesError
     from .decoders.cnn.checkpoint import DecoderError
     from .features.compute import FeatureError
     from .recording.neuralynx import NeuralynxError
@@ -990,11 +990,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from .features.compute import CACHE_DIR_ENV
-
     handlers: list = []
     cache_dir = getattr(args, "cache_dir", None)
-    saved_cache_env = os.environ.get(CACHE_DIR_ENV)
+    if cache_dir is not None:  # imported only then: the features module costs light commands a second of start-up
+        from .features.compute import CACHE_DIR_ENV
+
+        saved_cache_env = os.environ.get(CACHE_DIR_ENV)
     try:
         check_outputs(args)
         handlers = log.configure(args.verbose, args.log_file)

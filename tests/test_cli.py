@@ -52,3 +52,15 @@ def test_info_on_a_session(tmp_path, capsys):
 def test_info_errors_are_readable(tmp_path, capsys):
     assert main(["info", str(tmp_path / "nope.h5")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_help_imports_no_heavy_library():
+    """`--help` starts without torch, taichi, OpenCV, SciPy's signal and ndimage, matplotlib, h5py or gtsam: the
+    parser reads its defaults from light config modules (start-up time itself: tools/bench_startup.py)."""
+    code = ("import sys, runpy; sys.argv = ['brainslam-ti', '--help']\n"
+            "try:\n    runpy.run_module('brainslam_ti.cli', run_name='__main__')\n"
+            "except SystemExit:\n    pass\n"
+            "heavy = ('torch', 'taichi', 'cv2', 'scipy.signal', 'scipy.ndimage', 'matplotlib', 'h5py', 'gtsam')\n"
+            "print(sorted(m for m in heavy if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"

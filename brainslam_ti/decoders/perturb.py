@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 
 from ..geometry import angle_error
 from .decodes import Decodes
-from ..recording.maze import Maze
+if TYPE_CHECKING:  # annotations only: the maze module's SciPy graph imports stay out of the CLI's start-up
+    from ..recording.maze import Maze
 
 #: The CNN's decode step (s): the default mindmap features' hop of 250 samples at 2 kHz. Its window is
 #: 64 such frames, 8 s.
@@ -318,6 +318,8 @@ def slow_bias(d: Decodes, amplitude_m: float, timescale_s: float, rng: np.random
     """Add a smooth bias per axis with s.d. amplitude_m varying over about timescale_s."""
     dt = float(np.median(np.diff(d.t))) if len(d) > 1 else 1.0
     sigma = max(timescale_s / dt, 1.0)
+    from scipy.ndimage import gaussian_filter1d  # here, not at the top: SciPy's ndimage costs the CLI a second
+
     out = {}
     for axis in ("x", "y"):
         walk = gaussian_filter1d(rng.normal(0, 1, len(d)), sigma, mode="reflect")

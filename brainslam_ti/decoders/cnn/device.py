@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
-import torch
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # torch is imported where a device is resolved: the CLI's parser needs only DEVICES
+    import torch
 
 #: Names accepted by `resolve_device`; cpu is the default (the tested one).
 DEVICES = ("auto", "cpu", "cuda", "mps")
 
 
 def _available(kind: str) -> bool:
+    import torch
+
     if kind == "cuda":
         return torch.cuda.is_available()
     if kind == "mps":
@@ -19,6 +24,8 @@ def _available(kind: str) -> bool:
 def resolve_device(name: str = "cpu") -> torch.device:
     """torch.device for a name of DEVICES: auto picks cuda, else mps, else cpu; ValueError (naming the device)
     when a named one is not available or the name is unknown."""
+    import torch
+
     if name not in DEVICES:
         raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {name!r}")
     if name == "auto":
