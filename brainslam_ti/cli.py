@@ -209,11 +209,12 @@ def _open(args: argparse.Namespace) -> Session:
 
 
 def cmd_fit_maze(args: argparse.Namespace) -> int:
-    from .outputs.render import render_map
+    from .outputs.render import RenderConfig, render_map
     from .recording.maze_fit import MazeFitConfig, fit_maze, running_positions
 
     with _open(args) as session:
         points = running_positions(session, args.min_speed)
+        picture = RenderConfig(y_down=bool(session.attrs.get("y_down", False)))
     fit = fit_maze(points, MazeFitConfig(), name=args.name or args.out.stem)
     report = fit.report()
     doc = {**fit.maze.to_dict(), "fit": {**report, "min_speed_m_s": args.min_speed, "session": str(args.session)}}
@@ -221,7 +222,7 @@ def cmd_fit_maze(args: argparse.Namespace) -> int:
         tmp.write_text(json.dumps(doc, indent=1) + "\n")
     if args.plot is not None:
         render_map(args.plot, fit.maze.nodes, fit.maze.edges[:, 0], fit.maze.edges[:, 1], path_xy=points,
-                   title=f"{args.out.name}: {report['junctions']} junctions, median {report['median_cm']} cm")
+                   title=f"{args.out.name}: {report['junctions']} junctions, median {report['median_cm']} cm", cfg=picture)
     print(f"{args.out}: {report['nodes']} nodes, {report['edges']} edges ({report['junctions']} junctions, "
           f"{report['dead_ends']} dead ends), {report['track_length_m']:.2f} m of track; {report['positions']} running "
           f"positions, median distance {report['median_cm']} cm, {100 * report['within_5cm']:.1f} % within 5 cm")

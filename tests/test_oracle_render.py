@@ -103,3 +103,17 @@ def test_report_of_a_stream_shorter_than_the_error_smoothing_window(tmp_path):
     render_report(out, t, xy, xy, {"full": err}, (np.full(10, 0.2), np.full(10, 0.2)), (np.zeros(10), np.zeros(10)),
                   np.array([], dtype=int), pr, Maze.default())
     assert cv2.imread(str(out)) is not None
+
+
+def test_render_map_draws_camera_axes_with_y_down(tmp_path):
+    """A node at y = 1 m is drawn above a path along y = 0 by default, below it with y_down (camera axes)."""
+    node, path = np.array([[0.25, 1.0]]), np.array([[0.0, 0.0], [0.5, 0.0]])
+    rows = {}
+    for y_down in (False, True):
+        image = render_map(tmp_path / f"{y_down}.png", node, np.array([], int), np.array([], int), path_xy=path,
+                           cfg=RenderConfig(y_down=y_down))
+        node_rows = np.argwhere((image[:, :, 2] > 150) & (image[:, :, 0] < 80))[:, 0]  # BGR (30, 30, 200)
+        path_rows = np.argwhere((image[:, :, 0] > 180) & (image[:, :, 2] < 100))[:, 0]  # BGR (230, 160, 60)
+        rows[y_down] = (np.median(node_rows), np.median(path_rows))
+    assert rows[False][0] < rows[False][1] - 300  # 1 m at 400 px/m: the node well above the path
+    assert rows[True][0] > rows[True][1] + 300  # and well below it in camera axes

@@ -21,7 +21,8 @@ _TEXT = (0, 0, 0)
 
 @dataclass(frozen=True)
 class RenderConfig:
-    """px_per_m: raster resolution (pixels per metre); margin_m: blank border (m); node_radius_px, line widths."""
+    """px_per_m: raster resolution (pixels per metre); margin_m: blank border (m); node_radius_px, line widths;
+    y_down: draw +y down the picture, for positions in camera axes (a session's `y_down` attribute; default +y up)."""
 
     px_per_m: float = 400.0
     margin_m: float = 0.15
@@ -29,6 +30,7 @@ class RenderConfig:
     link_px: int = 1
     path_px: int = 1
     skeleton_px: int = 14
+    y_down: bool = False
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
@@ -78,7 +80,7 @@ def render_map(
     def to_px(xy: np.ndarray) -> np.ndarray:
         px = np.empty((len(xy), 2))
         px[:, 0] = (xy[:, 0] - lo[0]) * scale
-        px[:, 1] = (hi[1] - xy[:, 1]) * scale
+        px[:, 1] = ((xy[:, 1] - lo[1]) if cfg.y_down else (hi[1] - xy[:, 1])) * scale
         return np.round(px * (1 << shift)).astype(np.int32)
 
     if maze is not None:
@@ -205,6 +207,7 @@ def render_report(
     place_recognition: dict[str, dict],
     maze: Maze | None = None,
     title: str = "",
+    y_down: bool = False,
 ) -> None:
     """A 2 x 3 matplotlib summary of one run, written atomically as PNG.
 
@@ -220,6 +223,8 @@ def render_report(
 
     fig, ax = plt.subplots(2, 3, figsize=(17, 9))
     _map_panel(ax[0, 0], map_xy, ref_xy, closure_steps, maze)
+    if y_down:  # camera axes: +y down, as the recording's own pictures
+        ax[0, 0].invert_yaxis()
     _error_panel(ax[0, 1], t, errors)
     _recognition_panel(ax[0, 2], place_recognition)
     _decode_panels(ax, t, errors, speed, direction)

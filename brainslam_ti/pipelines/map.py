@@ -25,7 +25,7 @@ from ..recording.maze_fit import MazeFit, MazeFitConfig, MazeFitError, compare_m
 from ..decoders.estimators import CnnDecoder, OracleDecoder
 from ..decoders.oracle import OracleConfig, oracle_stream
 from ..decoders.perturb import format_noise
-from ..outputs.render import render_map, render_report
+from ..outputs.render import RenderConfig, render_map, render_report
 from ..outputs.run_folder import RunFolder
 from ..recording.session import Session
 from ..slam.config import PRESETS as MODES
@@ -240,6 +240,7 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
             decodes, source = get_decodes(session_path, session, cfg, out_dir, stage, progress)
             check_interrupted()
             maze = session.maze
+            picture = RenderConfig(y_down=bool(session.attrs.get("y_down", False)))
             statistics = validation_statistics(session, cfg) if cfg.backend == "pose-graph" else None
         decode_s = time.perf_counter() - t0
         if statistics is not None:
@@ -270,9 +271,9 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
                 back = (maze.nodes - rigid.translation) @ rigid.rotation
                 inverse_maze = Maze(maze.name, back, maze.edges)
             render_map(stage / "map.png", rigid.apply(node_xy), *links, path_xy=aligned, maze=maze,
-                       title=f"{drawn} map, aligned to truth")
+                       title=f"{drawn} map, aligned to truth", cfg=picture)
             render_map(stage / "map_raw.png", node_xy, *links, path_xy=result.map_xy,
-                       maze=inverse_maze, title=f"{drawn} map as built (skeleton drawn in the map frame)")
+                       maze=inverse_maze, title=f"{drawn} map as built (skeleton drawn in the map frame)", cfg=picture)
             errors = {f"{drawn} final map": result.map_xy, "RTS smoother": baselines["rts_smoother"],
                       f"{drawn} online": result.map_xy_online, "Kalman filter": baselines["kalman_filter"],
                       "decoded": baselines["decoded"]}
@@ -281,11 +282,12 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
                           (decodes.speed, decodes.ref_speed), (decodes.direction, decodes.ref_direction),
                           np.flatnonzero(result.revisit),
                           {name: m["place_recognition"] for name, m in metrics["modes"].items() if "place_recognition" in m}, maze=maze,
-                          title=f"{session_path.name}: {source['decoder']} decodes, {drawn} SLAM (world frame)")
+                          title=f"{session_path.name}: {source['decoder']} decodes, {drawn} SLAM (world frame)",
+                          y_down=picture.y_down)
         else:
             metrics["modes"] = {name: {"runtime_s": r.timings["total_s"]} for name, r in results.items()}
-            render_map(stage / "map.png", node_xy, *links, path_xy=result.map_xy, title=f"{drawn} map")
-            render_map(stage / "map_raw.png", node_xy, *links, path_xy=result.map_xy, title=f"{drawn} map")
+            render_map(stage / "map.png", node_xy, *links, path_xy=result.map_xy, title=f"{drawn} map", cfg=picture)
+            render_map(stage / "map_raw.png", node_xy, *links, path_xy=result.map_xy, title=f"{drawn} map", cfg=picture)
         write_run_files(run, result, decodes, aligned)
         run.json("metrics.json", metrics)
         run.commit()

@@ -414,7 +414,7 @@ def to_session(rec: Recording, epoch: str = "task", quality: str = "good", maze:
     attrs = {
         "source": "neuralynx", "neuralynx_folder": rec.folder.name, "neuralynx_t0_s": start, "epoch": epoch,
         "unit_quality": quality, "video_fs_hz": float(v.header.get("SamplingFrequency", "nan")),
-        "cm_per_px": rec.cm_per_px.tolist(), "axes": "camera: x right, y down the image",
+        "cm_per_px": rec.cm_per_px.tolist(), "axes": "camera: x right, y down the image", "y_down": True,
         "trials_s": within(tr.trials), "trial_side": [s for s, k in zip(tr.side, in_epoch) if k],
         "runs_s": within(tr.runs) if len(tr.runs) else [], "rest_s": within(tr.rest),
         **{f"keys_{k}": rec.keys[k] for k in ("species", "behavior", "realTrackDims", "convFact", "task") if k in rec.keys},
