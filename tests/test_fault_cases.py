@@ -594,3 +594,20 @@ def test_ctrl_c_on_stress_is_quiet_in_the_workers_and_the_rerun_resumes(tmp_path
     done = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=600)
     assert done.returncode == 0, done.stderr
     assert rows() == 4  # the two baselines and two cells, each once
+
+
+def test_odometry_is_not_fitted_on_nan_features(tmp_path):
+    import dataclasses
+
+    from brainslam_ti.decoders.odometry import OdometryError, fit_odometry
+    from brainslam_ti.features.compute import FeatureConfig, compute_features
+    from test_decoder import _session
+
+    session = dataclasses.replace(_session(fs=2000.0, channels=2, seconds=40.0), regions=["hpc", "pfc"])
+    feats = compute_features(session, FeatureConfig.mindmap(average_samples=250, hop_samples=250, window_frames=8),
+                             cache=False, progress=False)
+    assert np.isfinite(fit_odometry(feats, ["hpc", "pfc"]).weights).all()
+    frames = feats.frames.copy()
+    frames[len(frames) // 4, :, 1] = np.nan  # one frame of the pfc channel in the training part
+    with pytest.raises(OdometryError, match="band power of channels .* holds NaN or inf"):
+        fit_odometry(dataclasses.replace(feats, frames=frames), ["hpc", "pfc"])

@@ -149,6 +149,8 @@ def fit_odometry(features: Features, regions: list[str], cfg: OdometryConfig = O
     if len(head) < 10 or len(tail) < 10:
         raise OdometryError("too few moving training windows to fit the odometry model")
     x = odometry_inputs(features, channels, cfg)[train]
+    if not np.isfinite(x).all():  # a fit on them would save an all-NaN model
+        raise OdometryError(f"the band power of channels {', '.join(channels)} holds NaN or inf (NaN in the LFP?)")
     y = np.column_stack([lab.speed[train], np.cos(lab.direction[train]), np.sin(lab.direction[train])])
     ridge = fit_ridge(x, y, np.isin(train, head), np.isin(train, tail), ALPHAS)
     return OdometryModel(channels, ridge.mean, ridge.sd, ridge.weights, ridge.offset, cfg)
