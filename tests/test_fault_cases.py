@@ -550,10 +550,16 @@ def test_a_swallowed_signal_stops_nwb_import_and_export_before_the_rename(tmp_pa
 
 
 def _children(pid):
-    """Process ids of pid's children (Linux: /proc/PID/task/PID/children)."""
+    """Process ids of pid's children, started by any of its threads (Linux: /proc/PID/task/*/children)."""
     from pathlib import Path
 
-    return Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    found = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            found += (task / "children").read_text().split()
+        except OSError:  # a thread that has just ended
+            pass
+    return found
 
 
 @pytest.mark.skipif(not os.path.exists(f"/proc/{os.getpid()}/task/{os.getpid()}/children"), reason="watches /proc")
