@@ -43,7 +43,7 @@ SLAM_AXES = ("relax", "loop_closure", "match_distance_m", "grid")
 MAX_POSE_GRID = 500
 PERTURBATION_AXES = FIELDS
 #: Metric columns of results.csv (cm unless stated): the SLAM run's online and final trajectories, its map, and
-#: every baseline of the same perturbed stream, as `evaluate.flat_row` names them.
+#: every baseline of the same perturbed stream, as `evaluation.scoring.flat_row` names them.
 METRIC_COLUMNS = tuple(flat_columns())
 
 DEFAULT_GRID = """
