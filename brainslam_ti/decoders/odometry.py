@@ -18,8 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .ridge import fit_ridge
+from ..features.band_power import band_power, trailing_blocks
+from ..geometry import direction_of
 from ..runtime.atomic import atomic_path
 from ..features.compute import Features, split_tail
+from ..recording.session import Session, opened
 
 #: Ridge penalties tried (times the number of rows).
 ALPHAS = np.logspace(-4, 2, 13)
@@ -67,7 +71,7 @@ class OdometryModel:
         """speed (m/s, >= 0) and direction (rad in [0, 2 pi)), (N,) each, for every window of features."""
         x = (odometry_inputs(features, self.channels, self.config) - self.mean) / self.sd
         y = x @ self.weights + self.offset
-        return {"speed": np.maximum(y[:, 0], 0.0), "direction": np.mod(np.arctan2(y[:, 2], y[:, 1]), 2 * np.pi)}
+        return {"speed": np.maximum(y[:, 0], 0.0), "direction": direction_of(y[:, 1], y[:, 2])}
 
 
 def region_channels(channel_names: list[str], regions: list[str], wanted: tuple[str, ...]) -> list[str]:
@@ -79,15 +83,8 @@ def odometry_inputs(features: Features, channels: list[str], cfg: OdometryConfig
     """(N, blocks * F * C') normalised log power of the named channels averaged over each block back from
     every window's end."""
     cols = [features.channel_names.index(c) for c in channels]
-    last = features.window_start + features.config.window_frames
-    parts = []
-    for b in range(cfg.blocks):
-        acc = np.zeros((len(features), len(features.freqs), len(cols)), dtype=np.float64)
-        for k in range(cfg.block_frames):
-            rows = np.clip(last - 1 - b * cfg.block_frames - k, 0, None)
-            acc += features.normalise(features.frames[rows])[:, :, cols]
-        parts.append((acc / cfg.block_frames).reshape(len(features), -1))
-    return np.concatenate(parts, axis=1)
+    blocks = trailing_blocks(features.config.window_frames, cfg.blocks, cfg.block_frames)
+    return band_power(features, np.arange(len(features)), blocks, cols, dtype=np.float64)
 
 
 def fit_odometry(features: Features, regions: list[str], cfg: OdometryConfig = OdometryConfig()) -> OdometryModel:
@@ -100,32 +97,19 @@ def fit_odometry(features: Features, regions: list[str], cfg: OdometryConfig = O
     head, tail = split_tail(features, train, 0.1)
     if len(head) < 10 or len(tail) < 10:
         raise ValueError("too few moving training windows to fit the odometry model")
-    x_all = odometry_inputs(features, channels, cfg)
-    x = x_all[train]
+    x = odometry_inputs(features, channels, cfg)[train]
     y = np.column_stack([lab.speed[train], np.cos(lab.direction[train]), np.sin(lab.direction[train])])
-    mean, sd = x.mean(axis=0), x.std(axis=0) + 1e-9
-    x = (x - mean) / sd
-    fit, val = np.isin(train, head), np.isin(train, tail)
-    y_fit_mean = y[fit].mean(axis=0)
-    errors = []
-    for a in ALPHAS:
-        w = np.linalg.solve(x[fit].T @ x[fit] + a * fit.sum() * np.eye(x.shape[1]), x[fit].T @ (y[fit] - y_fit_mean))
-        errors.append(((x[val] @ w + y_fit_mean - y[val]) ** 2).mean(axis=0))
-    best = np.argmin(np.array(errors), axis=0)
-    offset = y.mean(axis=0)
-    weights = np.column_stack([
-        np.linalg.solve(x.T @ x + ALPHAS[best[k]] * len(x) * np.eye(x.shape[1]), x.T @ (y[:, k] - offset[k]))
-        for k in range(3)])
-    return OdometryModel(channels, mean, sd, weights, offset, cfg)
+    ridge = fit_ridge(x, y, np.isin(train, head), np.isin(train, tail), ALPHAS)
+    return OdometryModel(channels, ridge.mean, ridge.sd, ridge.weights, ridge.offset, cfg)
 
 
-def train_odometry(session_path: str | Path, out_path: str | Path, model_path: str | Path | None = None,
+def train_odometry(session: Session | str | Path, out_path: str | Path, model_path: str | Path | None = None,
                    cfg: OdometryConfig = OdometryConfig(), progress: bool = True) -> OdometryModel:
-    """`brainslam-ti train-odometry`: fit the model on a session with labels and save it. With model_path (a
-    CNN checkpoint), the features use that checkpoint's parameters and normalisation, so one normalisation
-    serves both models on a later session."""
+    """`brainslam-ti train-odometry`: fit the model on a session with labels (an open Session, e.g. with --fs
+    and --maze as loaded, or a path, opened once) and save it. With model_path (a CNN checkpoint), the features
+    use that checkpoint's parameters and normalisation, so one normalisation serves both models on a later
+    session."""
     from ..features.compute import FeatureConfig, compute_features
-    from ..recording.session import Session
 
     config = None
     if model_path is not None:
@@ -133,11 +117,11 @@ def train_odometry(session_path: str | Path, out_path: str | Path, model_path: s
 
         ckpt = load_checkpoint(model_path)
         config = FeatureConfig.from_dict(ckpt["fingerprint"]["config"])
-    features = compute_features(session_path, config, cache=True, progress=progress)
+    with opened(session) as loaded:
+        features = compute_features(loaded, config, cache=True, progress=progress)
+        regions = list(loaded.regions)
     if model_path is not None:
         features = features.with_stats(*normalisation(ckpt))
-    with Session.load(session_path, validate_values=False) as session:
-        regions = list(session.regions)
     model = fit_odometry(features, regions, cfg)
     model.save(out_path)
     return model
