@@ -122,7 +122,7 @@ def bench(args) -> str:
     steps = ", ".join(str(s) for s in args.seeds)
     text = [f"Smoothers of the cnn-like oracle stream, default realistic {args.minutes:g}-min sessions of seeds {steps}; "
             "world-frame MAE (cm), mean ± 95 % t interval; synthetic data.",
-            table(f"test 20 %", args.seeds, results["test"]), table("whole", args.seeds, results["whole"]),
+            table("test 20 %", args.seeds, results["test"]), table("whole", args.seeds, results["whole"]),
             table("ms per step", args.seeds, results["ms per step"], digits=3) +
             "\n(process CPU time on the whole session, the offline and causal tracks computed together; "
             "skel. = uses the maze skeleton)"]
