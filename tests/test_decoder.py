@@ -415,7 +415,7 @@ GENERATED_FEATURES = FeatureConfig.mindmap(window_frames=16, average_samples=125
 
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory):
-    """600 steps of the cpu model on a 5-min realistic session (1 kHz, 2 s windows, seed 3, environment 0), and
+    """600 steps of the cpu model (without time pooling) on a 5-min realistic session (1 kHz, 2 s windows, seed 3, environment 0), and
     the same 600 steps on time-shifted labels (the default, least correlated shift): (features, before, model
     checkpoint, control checkpoint), `before` being the untrained model's validation loss."""
     generate = pytest.importorskip("synth.generate")
@@ -423,7 +423,7 @@ def generated(tmp_path_factory):
     session = generate.generate_session(generate.GeneratorConfig(minutes=5.0, seed=3, fs=1000.0), progress=False)
     feats = build_features(session, GENERATED_FEATURES, progress=False)
     cfg = TrainConfig(steps_per_epoch=150, val_max_windows=256)
-    model_cfg = ModelConfig.cpu()
+    model_cfg = dataclasses.replace(ModelConfig.cpu(), time_pool=1)  # the 2-s windows' 16 frames, unpooled, as written
     _, val = split_validation(feats, cfg.val_fraction)
     val = val[np.linspace(0, len(val) - 1, min(len(val), cfg.val_max_windows)).round().astype(np.int64)]
     ckpt = fit(feats, tmp / "m.pt", model_cfg, cfg, epochs=4, seed=0, progress=False, threads=ONE)

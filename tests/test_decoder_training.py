@@ -220,7 +220,7 @@ def test_time_pool_averages_consecutive_frames_ending_at_the_last():
     torch.manual_seed(0)
     pooled = Decoder(dataclasses.replace(ModelConfig.cpu(), time_pool=4), (66, 18, 3), SCALE)
     torch.manual_seed(0)
-    plain = Decoder(ModelConfig.cpu(), (16, 18, 3), SCALE)
+    plain = Decoder(dataclasses.replace(ModelConfig.cpu(), time_pool=1), (16, 18, 3), SCALE)
     x = torch.randn(2, 66, 18, 3)
     means = x[:, 2:].reshape(2, 16, 4, 18, 3).mean(dim=2)  # the first 2 frames left out
     torch.testing.assert_close(pooled.outputs(x)["pos"], plain.outputs(means)["pos"], rtol=1e-5, atol=1e-6)

@@ -37,7 +37,7 @@ from brainslam_ti.features.compute import FeatureConfig, compute_features
 from brainslam_ti.runtime.atomic import atomic_path
 
 #: The cpu recipe before issue 24 (TrainConfig.cpu() of 484fe62, no s.d. head): the reference.
-TODAY = (dataclasses.replace(ModelConfig.cpu(), sd_head=False),
+TODAY = (dataclasses.replace(ModelConfig.cpu(), sd_head=False, time_pool=1),
          TrainConfig(steps_per_epoch=500, val_max_windows=512, lr_schedule="cosine", input_noise_sd=2.0))
 
 
@@ -58,8 +58,8 @@ RECIPES = {
     "cl_b16": lambda: _today(channels_last=True, batch_size=16, lr=7e-4 * math.sqrt(2)),
     "cl_b16_lr2": lambda: _today(channels_last=True, batch_size=16, lr=2e-3),
     "cl_lr2": lambda: _today(channels_last=True, lr=1.4e-3),
-    "cl_pool2": lambda: (dataclasses.replace(TODAY[0], time_pool=2), dataclasses.replace(TODAY[1], channels_last=True)),
-    "cl_pool4": lambda: (dataclasses.replace(TODAY[0], time_pool=4), dataclasses.replace(TODAY[1], channels_last=True)),
+    "pool2_lr2": lambda: (dataclasses.replace(TODAY[0], time_pool=2), dataclasses.replace(TODAY[1], channels_last=True, lr=1.4e-3)),
+    "pool4_lr2": lambda: (dataclasses.replace(TODAY[0], time_pool=4), dataclasses.replace(TODAY[1], channels_last=True, lr=1.4e-3)),
     "cl_gain": lambda: _today(channels_last=True, gain_jitter_sd=0.2),
     "cl_drop": lambda: _today(channels_last=True, dropout_p=0.1),
     "cl_art": lambda: _today(channels_last=True, artefact_p=0.1),

@@ -102,7 +102,8 @@ class TrainConfig:
 
     @classmethod
     def cpu(cls) -> "TrainConfig":
-        """The paper recipe with cheaper validation, a cosine schedule and more input noise.
+        """The paper recipe with cheaper validation, a cosine schedule, more input noise, twice the learning rate,
+        electrode gain jitter and channels-last convolutions.
 
         Validation: scoring the ~950 validation windows of a 25-min session costs 2.4 ms of CPU each (2.3 s)
         beside 8 s for 250 cpu-preset steps, 22 % of a time budget; 512 windows every 500 steps cost 7 % (the
@@ -113,8 +114,18 @@ class TrainConfig:
         noise 1.0 4.28 / 12.4 / 2.55; cosine, noise 2.0 3.75 / 11.8 / 2.41; cosine, noise 3.0 4.49 / 12.1 /
         2.58. A per-window offset (s.d. 0.5, constant over the window's frames) on top of noise 2.0 did
         worse (4.07 / 12.1 / 2.46) and was dropped.
+
+        Issue 24, tools/bench_training.py on the realistic 6-min tuning session seed 7 (test MAE after 2,000
+        steps, all recipes of a row in one process, 1 thread, load average 9-14 on 2 cores): the recipe above
+        with lr 7e-4 31.0 cm; lr 1.4e-3 26.8 cm (reached 31.0 cm in 96 s against 408 s); batch 16 at lr 2e-3
+        24.7 cm after 1,000 steps but 1.5x the time per window-step pair gained nothing per window. With
+        channels-last at lr 7e-4: no augmentation 30.5 cm, gain jitter s.d. 0.2 28.1, dropouts (p 0.1) 36.6,
+        artefacts (p 0.1) 32.5, all three 26.9: gain jitter kept, dropouts and artefacts off. bf16 autocast:
+        no faster on this CPU (AMD EPYC, AVX-512 BF16) in fp32-eager comparison, and non-deterministic with
+        channels-last; torch.compile: compiling the step took over 5 min on the loaded VM, so off.
         """
-        return cls(steps_per_epoch=500, val_max_windows=512, lr_schedule="cosine", input_noise_sd=2.0)
+        return cls(steps_per_epoch=500, val_max_windows=512, lr_schedule="cosine", input_noise_sd=2.0, lr=1.4e-3,
+                   gain_jitter_sd=0.2, channels_last=True)
 
     @classmethod
     def preset(cls, name: str) -> "TrainConfig":
