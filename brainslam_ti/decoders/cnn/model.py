@@ -61,10 +61,8 @@ class ModelConfig:
 
     @classmethod
     def cpu(cls) -> "ModelConfig":
-        """Same depth, narrower (16 / 32 filters, 256-unit heads), pairs of frames averaged (0.25-s frames): trains
-        in minutes on 2 CPU cores. time_pool 2 halves a step's time (2,000 steps on tuning seed 7, 6 min,
-        tools/bench_training.py, 1 thread, loaded 2-core VM: 103 vs 158 ms per step, test MAE 26.9 vs 26.8 cm;
-        time_pool 4: 62 ms, 60.7 cm)."""
+        """Same depth, narrower (16 / 32 filters, 256-unit heads), pairs of frames averaged (time_pool 2: half a
+        step's time; docs/results.md, "Tuning record"): trains in minutes on 2 CPU cores."""
         return cls(name="cpu")
 
     @classmethod

@@ -102,28 +102,10 @@ class TrainConfig:
 
     @classmethod
     def cpu(cls) -> "TrainConfig":
-        """The paper recipe with cheaper validation, a cosine schedule, more input noise, twice the learning rate,
-        electrode gain jitter and channels-last convolutions.
-
-        Validation: scoring the ~950 validation windows of a 25-min session costs 2.4 ms of CPU each (2.3 s)
-        beside 8 s for 250 cpu-preset steps, 22 % of a time budget; 512 windows every 500 steps cost 7 % (the
-        windows are 1/8 s apart with 8 s of context, so neighbours carry almost the same information).
-        Measured on the validation split of the default realistic 25-min session (seed 0), 10 min on the
-        2-core VM (load average 1-2, 14-16k steps), location / direction / speed MAE: plateau LR with noise
-        1.0 4.79 cm / 11.5 deg / 2.59 cm/s (the plateau rule first cut the rate after 12.7k steps); cosine,
-        noise 1.0 4.28 / 12.4 / 2.55; cosine, noise 2.0 3.75 / 11.8 / 2.41; cosine, noise 3.0 4.49 / 12.1 /
-        2.58. A per-window offset (s.d. 0.5, constant over the window's frames) on top of noise 2.0 did
-        worse (4.07 / 12.1 / 2.46) and was dropped.
-
-        Issue 24, tools/bench_training.py on the realistic 6-min tuning session seed 7 (test MAE after 2,000
-        steps, all recipes of a row in one process, 1 thread, load average 9-14 on 2 cores): the recipe above
-        with lr 7e-4 31.0 cm; lr 1.4e-3 26.8 cm (reached 31.0 cm in 96 s against 408 s); batch 16 at lr 2e-3
-        24.7 cm after 1,000 steps but 1.5x the time per window-step pair gained nothing per window. With
-        channels-last at lr 7e-4: no augmentation 30.5 cm, gain jitter s.d. 0.2 28.1, dropouts (p 0.1) 36.6,
-        artefacts (p 0.1) 32.5, all three 26.9: gain jitter kept, dropouts and artefacts off. bf16 autocast:
-        no faster on this CPU (AMD EPYC, AVX-512 BF16) in fp32-eager comparison, and non-deterministic with
-        channels-last; torch.compile: compiling the step took over 5 min on the loaded VM, so off.
-        """
+        """The paper recipe with cheaper validation (at most 512 windows every 500 steps), a cosine learning-rate
+        schedule, input noise of s.d. 2.0 (in normalised log-power units), twice the paper's learning rate
+        (1.4e-3), electrode gain jitter of s.d. 0.2 (log amplitude) and channels-last convolutions. The
+        measurements behind it: docs/results.md ("Tuning record")."""
         return cls(steps_per_epoch=500, val_max_windows=512, lr_schedule="cosine", input_noise_sd=2.0, lr=1.4e-3,
                    gain_jitter_sd=0.2, channels_last=True)
 
@@ -368,13 +350,7 @@ class Trainer:
         self.ckpt = ckpt
         self.model.use_channels_last(train_cfg.channels_last).to(device)
         self.data = TrainingData(features, self.model, device=device)
-        self.optimiser = make_optimiser(self.model, train_cfg)
-        self.scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
-            self.optimiser, factor=train_cfg.plateau_factor, patience=train_cfg.plateau_patience, min_lr=train_cfg.min_lr
-        )
-        if "optimiser" in ckpt:
-            self.optimiser.load_state_dict(ckpt["optimiser"])
-            self.scheduler.load_state_dict(ckpt["scheduler"])
+        self.optimiser, self.scheduler = _optimisers(self.model, train_cfg, ckpt)
         self.step, self.elapsed = int(ckpt["step"]), float(ckpt["elapsed_s"])
 
     @property
@@ -490,11 +466,7 @@ def fit(
             bar.set_postfix({"val": f"{record['val_total']:.3f}", "best": f"{ckpt['best_val']:.3f}", "lr": f"{record['lr']:.1e}"})
     except KeyboardInterrupt:
         bar.close()
-        if out_path.exists():
-            log.warning("training interrupted; %s holds the state after step %d: rerun the same command to resume",
-                        out_path, load_checkpoint(out_path)["step"])
-        else:
-            log.warning("training interrupted before its first epoch ended: no model was written to %s", out_path)
+        _log_interrupted(out_path)
         raise
     bar.close()
     return run.ckpt
@@ -519,6 +491,27 @@ def calibrate_sd(ckpt: dict, features: Features, idx: np.ndarray, batch: int = 2
             for k in z:
                 z[k].append(np.abs(pred[k].numpy() - getattr(lab, k)[part]) / pred[f"{k}_sd"].numpy())
     return [float(np.quantile(np.concatenate(v), SD_COVERAGE)) for v in z.values()]
+
+
+def _optimisers(model: Decoder, train_cfg: TrainConfig, ckpt: dict):
+    """The optimiser and its plateau scheduler, in the state the checkpoint holds when it holds one."""
+    optimiser = make_optimiser(model, train_cfg)
+    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        optimiser, factor=train_cfg.plateau_factor, patience=train_cfg.plateau_patience, min_lr=train_cfg.min_lr
+    )
+    if "optimiser" in ckpt:
+        optimiser.load_state_dict(ckpt["optimiser"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+    return optimiser, scheduler
+
+
+def _log_interrupted(out_path: Path) -> None:
+    """Say, after Ctrl-C, whether out_path holds a state to resume from."""
+    if out_path.exists():
+        log.warning("training interrupted; %s holds the state after step %d: rerun the same command to resume",
+                    out_path, load_checkpoint(out_path)["step"])
+    else:
+        log.warning("training interrupted before its first epoch ended: no model was written to %s", out_path)
 
 
 def _cpu(obj, copy: bool = False):
