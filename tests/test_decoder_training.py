@@ -224,6 +224,8 @@ def test_time_pool_averages_consecutive_frames_ending_at_the_last():
     x = torch.randn(2, 66, 18, 3)
     means = x[:, 2:].reshape(2, 16, 4, 18, 3).mean(dim=2)  # the first 2 frames left out
     torch.testing.assert_close(pooled.outputs(x)["pos"], plain.outputs(means)["pos"], rtol=1e-5, atol=1e-6)
+    short = Decoder(dataclasses.replace(ModelConfig.cpu(), time_pool=4), (3, 18, 3), SCALE)
+    assert short.outputs(x[:, :3])["pos"].shape == (2, 2)  # a window shorter than time_pool: one mean frame
     with pytest.raises(ValueError, match="time_pool"):
         ModelConfig(time_pool=0)
 

@@ -34,7 +34,8 @@ class ModelConfig:
     """conv_filters: filters of the electrode-shared layers; conv_layers: their number; mix_filters and
     mix_layers: the time-shared layers that merge electrodes; head_units: hidden units of each head; sd_head:
     add the head of the position error's per-axis log variance (standardised units); time_pool: frames averaged
-    into one before the first convolution (1 = none; a cheaper trunk: its cost scales with the frames)."""
+    into one before the first convolution (1 = none; a cheaper trunk: its cost scales with the frames; the
+    leading T mod time_pool frames of a window are left out)."""
 
     name: str = "cpu"
     conv_filters: int = 16
@@ -133,10 +134,11 @@ class Decoder(nn.Module):
         self.register_buffer("speed_scale", torch.tensor(scale.speed_scale, dtype=torch.float32))
 
     def _trunk(self, x: torch.Tensor) -> torch.Tensor:
-        if self.cfg.time_pool > 1:  # mean of time_pool consecutive frames, the last frame kept in the last group
+        pool = min(self.cfg.time_pool, x.shape[1])  # a window shorter than time_pool is averaged whole
+        if pool > 1:  # means of `pool` consecutive frames, the last frame in the last group (leading spare ones dropped)
             b, t, f, c = x.shape
-            keep = t - t % self.cfg.time_pool
-            x = x[:, t - keep :].reshape(b, keep // self.cfg.time_pool, self.cfg.time_pool, f, c).mean(dim=2)
+            keep = t - t % pool
+            x = x[:, t - keep :].reshape(b, keep // pool, pool, f, c).mean(dim=2)
         b, t, f, c = x.shape
         z = x.permute(0, 3, 1, 2).reshape(b * c, 1, t, f)  # electrodes share the weights
         z = self.shared(z.contiguous(memory_format=self.memory_format))
