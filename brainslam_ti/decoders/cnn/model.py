@@ -34,7 +34,8 @@ class ModelConfig:
     """conv_filters: filters of the electrode-shared layers; conv_layers: their number; mix_filters and
     mix_layers: the time-shared layers that merge electrodes; head_units: hidden units of each head; sd_head:
     add the head of the position error's per-axis log variance (standardised units); time_pool: frames averaged
-    into one before the first convolution (1 = none; a cheaper trunk: its cost scales with the frames)."""
+    into one before the first convolution (1 = none; a cheaper trunk: its cost scales with the frames; the
+    leading T mod time_pool frames of a window are left out)."""
 
     name: str = "cpu"
     conv_filters: int = 16
@@ -43,7 +44,7 @@ class ModelConfig:
     mix_layers: int = 3
     head_units: int = 256
     sd_head: bool = True
-    time_pool: int = 1
+    time_pool: int = 2
 
     def __post_init__(self) -> None:
         if self.time_pool < 1:
@@ -51,17 +52,18 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
-        """The config stored in a checkpoint; one written before the s.d. head existed has none."""
-        return cls(**{"sd_head": False, **d})
+        """The config stored in a checkpoint; one written before issue 24 has no s.d. head and no time pooling."""
+        return cls(**{"sd_head": False, "time_pool": 1, **d})
 
     @classmethod
     def paper(cls) -> "ModelConfig":
         """The paper's sizes: 10 x 64 filters, 3 x 128 filters, 1024-unit heads (DeepInsight's widths)."""
-        return cls(name="paper", conv_filters=64, conv_layers=10, mix_filters=128, mix_layers=3, head_units=1024)
+        return cls(name="paper", conv_filters=64, conv_layers=10, mix_filters=128, mix_layers=3, head_units=1024, time_pool=1)
 
     @classmethod
     def cpu(cls) -> "ModelConfig":
-        """Same depth, narrower (16 / 32 filters, 256-unit heads): trains in minutes on 2 CPU cores."""
+        """Same depth, narrower (16 / 32 filters, 256-unit heads), pairs of frames averaged (time_pool 2: half a
+        step's time; docs/results.md, "Tuning record"): trains in minutes on 2 CPU cores."""
         return cls(name="cpu")
 
     @classmethod
@@ -132,10 +134,11 @@ class Decoder(nn.Module):
         self.register_buffer("speed_scale", torch.tensor(scale.speed_scale, dtype=torch.float32))
 
     def _trunk(self, x: torch.Tensor) -> torch.Tensor:
-        if self.cfg.time_pool > 1:  # mean of time_pool consecutive frames, the last frame kept in the last group
+        pool = min(self.cfg.time_pool, x.shape[1])  # a window shorter than time_pool is averaged whole
+        if pool > 1:  # means of `pool` consecutive frames, the last frame in the last group (leading spare ones dropped)
             b, t, f, c = x.shape
-            keep = t - t % self.cfg.time_pool
-            x = x[:, t - keep :].reshape(b, keep // self.cfg.time_pool, self.cfg.time_pool, f, c).mean(dim=2)
+            keep = t - t % pool
+            x = x[:, t - keep :].reshape(b, keep // pool, pool, f, c).mean(dim=2)
         b, t, f, c = x.shape
         z = x.permute(0, 3, 1, 2).reshape(b * c, 1, t, f)  # electrodes share the weights
         z = self.shared(z.contiguous(memory_format=self.memory_format))
