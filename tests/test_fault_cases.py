@@ -514,7 +514,7 @@ def test_a_swallowed_signal_still_stops_map_before_its_output(tmp_path, capsys, 
     result = main(["map", str(map_session), "--out", str(out), "--decoder", "oracle", "--oracle-noise", "white", "--quiet"])
     printed = capsys.readouterr()
     assert result == code and "map written" not in printed.out
-    assert list(out.iterdir()) == [] and [p.name for p in tmp_path.iterdir()] == ["out"]
+    assert not out.exists() and list(tmp_path.iterdir()) == []  # not even the output folder the run created
 
 
 @pytest.mark.parametrize("signame, code", [("SIGTERM", 143), ("SIGINT", 130)])
