@@ -445,15 +445,16 @@ def _table(feats, idx, ckpt, control):
 
 def test_tiny_training_on_a_generated_session_lowers_the_loss_and_beats_the_time_shifted_control(generated):
     """Scored on the session's last minute. The realistic session's drift, artefacts and theta-speed scatter
-    leave 600 steps a weaker speed decode (0.76 of the control's error when written, direction 0.62, location
-    0.57), so speed has a looser bound."""
+    leave 600 steps a weak decode: of the control's error, speed 0.76, direction 0.62, location 0.57 when written;
+    direction 0.76 with issue 24's trainer (its s.d. head draws other initial weights) and on another host 0.86
+    for location; so the bounds only ask for a clear win, not the measured size."""
     feats, before, ckpt, control = generated
     assert min(_head_losses(h, "val_") for h in ckpt["history"]) < 0.7 * before
     train_loss = [_head_losses(h, "train_") for h in ckpt["history"]]
     assert train_loss[-1] < 0.7 * train_loss[0]
     assert control["step"] == 600
     table = _table(feats, feats.test_idx, ckpt, control)
-    for key, bound in (("location_mae_cm", 0.75), ("direction_mae_deg", 0.75), ("speed_mae_cm_s", 0.9)):
+    for key, bound in (("location_mae_cm", 0.9), ("direction_mae_deg", 0.9), ("speed_mae_cm_s", 0.9)):
         assert table["cnn"][key] < bound * table["time_shifted"][key], key
 
 

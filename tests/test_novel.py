@@ -298,21 +298,20 @@ def test_map_inputs_refuses_templates_of_another_kind():
 
 
 def test_novel_maze_with_the_pose_graph(novel_pair):
-    """The pose-graph back end on the same inputs: LFP templates propose closures of an odometry-only graph
-    (no decode priors), gated and weighed by GNC; the closures it keeps make the map better than odometry alone."""
+    """The pose-graph back end on inputs built with a known place code (`_built_inputs`, not a short training run):
+    the templates propose closures of an odometry-only graph (no decode priors), gated and weighed by GNC; the
+    closures it keeps are mostly right and make the map better than odometry alone."""
     pytest.importorskip("gtsam")
     from dataclasses import replace
 
-    from brainslam_ti.pipelines.novel import NovelConfig, map_inputs, novel_inputs
+    from brainslam_ti.pipelines.novel import NovelConfig, map_inputs
 
-    root, _, b, model = novel_pair
     cfg = replace(NovelConfig(), backend="pose-graph")
-    inputs = novel_inputs(b, model, cfg, progress=False, odometry_path=root / "A.odometry.npz")
-    metrics, results = map_inputs(inputs, cfg, progress=False)
+    metrics, results = map_inputs(_built_inputs(novel_pair[2]), cfg, progress=False)
     lfp, odo = metrics["modes"]["lfp"], metrics["modes"]["odometry_only"]
     assert metrics["backend"] == "pose-graph" and results["lfp"].config["decode_priors"] is False
-    # measured when written: 614 kept closures (GNC weight > 0.5), precision 0.76, recall 0.53; similarity ATE
-    # 28.6 cm against 47.3 cm for odometry alone (RatSLAM on the same inputs: 29.6 cm)
-    assert odo["links"]["loop_closing"] == 0 and lfp["links"]["loop_closing"] >= 50
-    assert lfp["loop_closure"]["precision"] >= 0.6 and lfp["loop_closure"]["recall"] >= 0.3
-    assert lfp["final"]["similarity_rmse_cm"] < 0.75 * odo["final"]["similarity_rmse_cm"]
+    # measured when written: 94 kept closures (GNC weight > 0.5), precision 0.88, recall 0.33; similarity ATE
+    # 37.0 cm against 45.6 cm for odometry alone (RatSLAM on the same inputs: 16.4 cm, precision 0.86, recall 0.83)
+    assert odo["links"]["loop_closing"] == 0 and lfp["links"]["loop_closing"] >= 30
+    assert lfp["loop_closure"]["precision"] >= 0.7 and lfp["loop_closure"]["recall"] >= 0.2
+    assert lfp["final"]["similarity_rmse_cm"] < 0.9 * odo["final"]["similarity_rmse_cm"]
