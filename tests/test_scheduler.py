@@ -177,7 +177,7 @@ def test_the_process_pool_path_never_imports_dask():
     import subprocess
     import sys
 
-    code = ("import sys\nfrom brainslam_ti import batch, cli, stress, stress_search\n"
+    code = ("import sys\nfrom brainslam_ti import cli\nfrom brainslam_ti.benches import batch, stress, stress_search\n"
             "from brainslam_ti.runtime.scheduler import open_scheduler\n"
             "with open_scheduler('processes', workers=1) as s:\n    pass\n"
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))")
