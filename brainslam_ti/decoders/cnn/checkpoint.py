@@ -205,8 +205,10 @@ def check_compatible(ckpt: dict, features: Features) -> None:
 def check_resumable(ckpt: dict, features: Features, model_cfg: ModelConfig, path: Path) -> None:
     """DecoderError unless training of `model_cfg` on `features` may go on from the checkpoint at path."""
     why = None
-    if ModelConfig.from_dict(ckpt["model_config"]) != model_cfg:
-        why = f"it is a '{ckpt['model_config']['name']}' model, not '{model_cfg.name}'"
+    stored = ModelConfig.from_dict(ckpt["model_config"])
+    if stored != model_cfg:
+        diff = ", ".join(f"{k} {v} (asked {getattr(model_cfg, k)})" for k, v in stored.to_dict().items() if v != getattr(model_cfg, k))
+        why = f"its '{stored.name}' model differs from the '{model_cfg.name}' asked for: {diff}"
     elif ckpt["fingerprint"] != features.fingerprint():
         why = "its feature parameters, channels or sample rate differ"
     elif features.session_hash and ckpt["session_hash"] and ckpt["session_hash"] != features.session_hash:
