@@ -983,7 +983,12 @@ def main(argv: list[str] | None = None) -> int:
     parser's imports (torch, scipy: a second), so a signal at any point after the start ends the run by code."""
     try:
         with signals_as_exceptions():
-            return _run(build_parser().parse_args(argv))
+            try:
+                parser = build_parser()
+            except Exception:  # a library that turned the signal's exception into its own (numpy: ImportError)
+                check_interrupted()
+                raise
+            return _run(parser.parse_args(argv))
     except (KeyboardInterrupt, Terminated) as exc:  # while the parser was being built
         code = exit_code(exc)
         print(f"brainslam-ti: {'interrupted' if code == 130 else exc}", file=sys.stderr)
@@ -1007,6 +1012,10 @@ def _run(args: argparse.Namespace) -> int:
             check_interrupted()  # a signal whose exception a library swallowed is no success
             return code
     except (Exception, KeyboardInterrupt, Terminated) as exc:  # every one becomes a message and an exit code
+        try:
+            check_interrupted()
+        except (KeyboardInterrupt, Terminated) as received:  # a signal a library turned into another exception
+            exc = received
         code = exit_code(exc)
         if code == 1:
             traceback.print_exc()

@@ -39,9 +39,9 @@ def json_text(obj, indent: int = 2) -> str:
     return json.dumps(strict_json(obj), indent=indent, allow_nan=False)
 
 
-def write_json(obj, path: str | Path, indent: int = 2) -> Path:
-    """Write obj as strict JSON (`json_text`) to path atomically."""
-    with atomic_path(path) as tmp:
+def write_json(obj, path: str | Path, indent: int = 2, interruptible: bool = True) -> Path:
+    """Write obj as strict JSON (`json_text`) to path atomically (interruptible: see `atomic_path`)."""
+    with atomic_path(path, interruptible=interruptible) as tmp:
         tmp.write_text(json_text(obj, indent))
     return Path(path)
 

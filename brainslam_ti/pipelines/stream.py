@@ -302,7 +302,7 @@ def stream(ckpt: dict, source, sink, cfg: StreamConfig = StreamConfig(), summary
         sink.close()
         summary = run.summary(ended)
         if summary_path is not None:
-            write_json(summary, summary_path)
+            write_json(summary, summary_path, interruptible=False)  # how it ended, an interruption included
         if report is not None:
             report(format_summary(summary))
     return summary

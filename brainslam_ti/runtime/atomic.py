@@ -19,9 +19,11 @@ from typing import Iterator
 
 
 @contextmanager
-def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[Path]:
+def atomic_path(path: str | Path, suffix: str = ".tmp", interruptible: bool = True) -> Iterator[Path]:
     """Yield a temporary path in the target's folder; rename it over `path` when the block succeeds, delete it
-    when the block raises. A reader of `path` sees the old file or the complete new one, never half of one."""
+    when the block raises. A reader of `path` sees the old file or the complete new one, never half of one.
+    interruptible: a signal received before the rename stops it (`check_interrupted`); False for a record that
+    an interrupted run must still leave (the stream's summary of how it ended)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
@@ -29,7 +31,8 @@ def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[Path]:
     os.chmod(tmp, default_mode())  # mkstemp makes 0600; give the file the permissions of a normal open()
     try:
         yield Path(tmp)
-        check_interrupted()
+        if interruptible:
+            check_interrupted()
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
