@@ -24,7 +24,6 @@ from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
@@ -34,7 +33,7 @@ from brainslam_ti.evaluation.baselines import kalman_tracks  # noqa: E402
 from brainslam_ti.evaluation.hmm import HmmConfig, grid_hmm, skeleton_hmm  # noqa: E402
 from brainslam_ti.recording.maze import Maze  # noqa: E402
 from brainslam_ti.recording.session import Session  # noqa: E402
-from synth.generate import main as generate  # noqa: E402
+from bench_common import cached_session, interval  # noqa: E402
 
 #: Report columns: label -> (estimator, which of its two tracks).
 ESTIMATORS = {"RTS": ("kalman", "offline"), "Kalman": ("kalman", "causal"),
@@ -50,22 +49,8 @@ TUNE_GRID = {"decode_sd_m": (0.05, 0.07, 0.1, 0.14, 0.2, 0.3), "floor_weight": (
              "restart_prob": (1e-12, 1e-30, 1e-60, 1e-100)}
 
 
-def interval(values) -> tuple[float, float]:
-    """Mean and the half-width of its 95 % t interval (nan for one value)."""
-    v = np.asarray(values, dtype=float)
-    half = float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("nan")
-    return float(v.mean()), half
 
 
-def session_path(seed: int, minutes: float, folder: Path) -> Path:
-    """The session of `seed`, generated into folder (atomically, by synth.generate) unless already there."""
-    path = folder / f"seed{seed}_{minutes:g}min.h5"
-    if not path.exists():
-        folder.mkdir(parents=True, exist_ok=True)
-        code = generate(["--out", str(path), "--minutes", f"{minutes:g}", "--seed", str(seed), "--quiet"])
-        if code != 0:
-            raise SystemExit(f"synth.generate --seed {seed} exited {code}")
-    return path
 
 
 def streams(path: Path) -> tuple[dict[str, Decodes], Maze]:
@@ -112,7 +97,7 @@ def bench(args) -> str:
     grid_cfg, skeleton_cfg = HmmConfig(), HmmConfig.skeleton()
     results = {"test": {}, "whole": {}, "ms per step": {}}
     for seed in args.seeds:
-        decodes, maze = streams(session_path(seed, args.minutes, args.sessions))
+        decodes, maze = streams(cached_session(args.sessions, seed, args.minutes))
         for part in ("test", "whole"):
             tracks, cost = run(decodes[part], maze, grid_cfg, skeleton_cfg)
             results[part][seed] = {label: mae_cm(tracks[e][k], decodes[part]) for label, (e, k) in ESTIMATORS.items()}
@@ -132,7 +117,7 @@ def bench(args) -> str:
 def tune(args) -> str:
     """Coordinate search over TUNE_GRID (args.rounds rounds, from the current defaults) of each of args.models'
     mean offline MAE on the tuning seeds' args.part ('test' or 'whole') streams; only args.fields if given."""
-    data = [streams(session_path(seed, args.minutes, args.sessions)) for seed in args.seeds]
+    data = [streams(cached_session(args.sessions, seed, args.minutes)) for seed in args.seeds]
     lines = []
     for name, cfg in (("grid", HmmConfig()), ("skeleton", HmmConfig.skeleton())):
         if name not in args.models:

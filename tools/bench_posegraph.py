@@ -32,7 +32,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
@@ -45,7 +44,7 @@ from brainslam_ti.runtime.atomic import atomic_path  # noqa: E402
 from brainslam_ti.slam.config import PRESETS  # noqa: E402
 from brainslam_ti.slam.posegraph import MEASURED_STATISTICS, PoseGraph, PoseGraphConfig, decode_statistics  # noqa: E402
 from brainslam_ti.slam.ratslam import RatSLAM  # noqa: E402
-from synth.generate import main as generate  # noqa: E402
+from bench_common import cached_session, interval  # noqa: E402
 
 #: Estimators of the report: name -> (label, causal online pose reported too).
 ROWS = {"pose_graph": "pose graph + skeleton", "pg_no_skeleton": "pose graph, no skeleton",
@@ -63,23 +62,8 @@ BASELINES = {"pose_graph": (("rts_smoother", "rts_on_skeleton", "grid_hmm", "ske
 BASELINES["pg_validation"], BASELINES["pg_no_skeleton_validation"] = BASELINES["pose_graph"], BASELINES["pg_no_skeleton"]
 
 
-def interval(values) -> tuple[float, float]:
-    """Mean and the half-width of its 95 % t interval (nan for fewer than two values)."""
-    v = np.asarray(values, dtype=float)
-    half = float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("nan")
-    return float(v.mean()), half
 
 
-def session_path(folder: Path, seed: int, minutes: float) -> Path:
-    """The cached session of one seed, generated (temporary name, then rename) unless present."""
-    path = folder / f"seed{seed}_{minutes:g}min.h5"
-    if not path.exists():
-        folder.mkdir(parents=True, exist_ok=True)
-        with atomic_path(path) as tmp:
-            code = generate(["--out", str(tmp), "--minutes", f"{minutes:g}", "--seed", str(seed), "--quiet"])
-            if code != 0:
-                raise SystemExit(f"synth.generate --seed {seed} exited {code}")
-    return path
 
 
 def mae_cm(xy: np.ndarray, ref: np.ndarray) -> float:
@@ -134,7 +118,7 @@ def run_seed(seed: int, args) -> dict:
     if done.exists():
         return json.loads(done.read_text())
     print(f"seed {seed} ...", file=sys.stderr, flush=True)
-    path = session_path(args.sessions, seed, args.minutes)
+    path = cached_session(args.sessions, seed, args.minutes)
     with Session.load(path) as session:
         test = oracle_stream(session, OracleConfig(), start_s=0.8 * session.duration_s)
         statistics = decode_statistics(oracle_stream(session, OracleConfig(), stop_s=0.8 * session.duration_s))
