@@ -313,3 +313,34 @@ def test_a_model_for_other_channels_is_refused(tiny, tmp_path, capsys):
     _session(channels=4, seconds=20.0).save(other)
     assert cli(["stream", "--model", str(model), "--source", f"replay:{other}", "--quiet"]) == 3
     assert "3 channels" in capsys.readouterr().err
+
+
+LSL_SINK_SCRIPT = """
+import sys, numpy as np, pylsl
+from brainslam_ti.outputs.sinks import POSE_COLUMNS, LslSink
+sink = LslSink(sys.argv[1], rate_hz=8.0)
+info = pylsl.resolve_byprop("name", sys.argv[1], timeout=30)[0]
+inlet = pylsl.StreamInlet(info)
+inlet.open_stream(timeout=30)
+assert sink.outlet.wait_for_consumers(30)
+rows = [(k, 0.125 * k, 0.5, 0.25 * k, -1.0, 0.4, 0.3, 0.2, 3.0, k // 2, 1.5) for k in range(5)]
+for row in rows:
+    sink.write(row)
+got, _ = [], None
+while len(got) < len(rows):
+    chunk, _ = inlet.pull_chunk(timeout=5.0)
+    assert chunk, "no pose samples arrived"
+    got += chunk
+labels = [c.child_value("label") for c in [inlet.info().desc().child("channels").child("channel")]]
+np.testing.assert_array_equal(np.array(got), np.array(rows, dtype=float))
+print(len(POSE_COLUMNS), inlet.info().channel_count(), inlet.info().type(), labels[0])
+"""
+
+
+@pytest.mark.skipif(importlib.util.find_spec("pylsl") is None, reason="pylsl (the stream extra) is not installed")
+def test_lsl_pose_sink_sends_every_column_on_loopback(tmp_path):
+    env = {**os.environ, "LSLAPICFG": str(write_loopback_config(tmp_path / "lsl_api.cfg"))}
+    done = subprocess.run([sys.executable, "-c", LSL_SINK_SCRIPT, f"brainslam-pose-{os.getpid()}"], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split()[-4:] == ["11", "11", "Pose", "step"]
