@@ -23,8 +23,8 @@ from brainslam_ti.features.incremental import IncrementalFrames
 from brainslam_ti.features.wavelets import band_frequencies, log_power_frames
 from brainslam_ti.outputs.sinks import CsvSink
 from brainslam_ti.pipelines.stream import LatencyStats, StreamConfig, stream
-from brainslam_ti.recording.faults import FaultConfig, SourceGap, SourceStopped
-from brainslam_ti.recording.sources import ReplaySource
+from brainslam_ti.recording.faults import FaultConfig, FaultMonitor, SourceGap, SourceStopped
+from brainslam_ti.recording.sources import Chunk, ReplaySource
 from brainslam_ti.runtime.lsl import write_loopback_config
 from brainslam_ti.slam.config import PRESETS
 from brainslam_ti.slam.front_end import front_end
@@ -344,3 +344,22 @@ def test_lsl_pose_sink_sends_every_column_on_loopback(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split()[-4:] == ["11", "11", "Pose", "step"]
+
+
+def test_flat_runs_count_once_each_whether_inside_one_chunk_or_across_many():
+    fs = 100.0
+    monitor = FaultMonitor(fs, ["a", "b"], FaultConfig(flat_s=0.5))
+    x = np.random.default_rng(5).standard_normal((400, 2)).astype(np.float32)
+    x[50:110, 0] = 2.0  # 0.6 s flat inside the first chunk
+    x[120:160, 0] = 3.0  # 0.4 s: too short
+    x[300:, 1] = 1.0  # flat from 3 s on, to the end of the second chunk and through the third
+    monitor.clean(Chunk(x[:200].copy(), np.arange(200) / fs, 0.0))
+    monitor.clean(Chunk(x[200:].copy(), np.arange(200, 400) / fs, 0.0))
+    y = np.full((50, 2), 1.0, dtype=np.float32)
+    y[:, 0] = np.random.default_rng(6).standard_normal(50)
+    monitor.clean(Chunk(y, np.arange(400, 450) / fs, 0.0))
+    assert monitor.counts.flat_episodes == 2 and monitor.flat_channels == {"a", "b"}
+    y = np.random.default_rng(7).standard_normal((80, 2)).astype(np.float32)  # b live again, then flat again
+    y[10:, 1] = 5.0
+    monitor.clean(Chunk(y, np.arange(450, 530) / fs, 0.0))
+    assert monitor.counts.flat_episodes == 3

@@ -130,15 +130,31 @@ class FaultMonitor:
         return ext[rows, np.arange(x.shape[1])][1:]
 
     def _check_flat(self, x: np.ndarray) -> None:
+        """Count every run of equal samples that reaches flat_s (a run carried over from earlier chunks counts
+        once); `_run` keeps each channel's trailing run for the next chunk."""
         changed = x != np.concatenate([self._last[None], x[:-1]])
-        any_change = changed.any(axis=0)
-        last_change = len(x) - 1 - np.argmax(changed[::-1], axis=0)
-        self._run = np.where(any_change, len(x) - last_change, self._run + len(x))
-        now_flat = self._run >= self._flat_samples
-        for c in np.flatnonzero(now_flat & ~self._flat):
-            self.counts.flat_episodes += 1
-            self.flat_channels.add(self.names[c])
-            log.warning("channel %s flat for %.2f s", self.names[c], self._run[c] / self.fs)
-        for c in np.flatnonzero(~now_flat & self._flat):
-            log.info("channel %s live again", self.names[c])
-        self._flat = now_flat
+        limit = self._flat_samples
+        for c in range(x.shape[1]):
+            starts = np.flatnonzero(changed[:, c])
+            if len(starts) == 0:
+                run = self._run[c] + len(x)
+                if run >= limit and not self._flat[c]:
+                    self._went_flat(c, run)
+                self._run[c] = run
+                continue
+            first = self._run[c] + starts[0]  # the run carried in, ended by the first change
+            if first >= limit and not self._flat[c]:
+                self._went_flat(c, first)
+            inner = np.diff(starts)
+            for run in inner[inner >= limit]:
+                self._went_flat(c, run)
+            self._run[c] = len(x) - starts[-1]
+            self._flat[c] = False
+            if self._run[c] >= limit:
+                self._went_flat(c, self._run[c])
+
+    def _went_flat(self, c: int, run: int) -> None:
+        self.counts.flat_episodes += 1
+        self.flat_channels.add(self.names[c])
+        self._flat[c] = True
+        log.warning("channel %s flat for %.2f s", self.names[c], run / self.fs)
