@@ -250,6 +250,8 @@ def test_a_signal_flushes_and_closes_the_sink(tiny, tmp_path, sig, code):
     rows = _rows(out)
     summary = json.loads((tmp_path / "p.csv.summary.json").read_text())
     assert len(rows) == summary["steps"] >= 3 and not partial.exists()
+    e2e = summary["end_to_end_latency_ms"]  # at --speed 1: from when each chunk was due, so at least the compute latency
+    assert e2e["count"] == summary["compute_latency_ms"]["count"] and e2e["p50"] >= summary["compute_latency_ms"]["p50"]
     assert summary["ended"].startswith("interrupted" if code == 130 else "terminated")
 
 

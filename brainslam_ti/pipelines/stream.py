@@ -9,8 +9,8 @@ front end and back end are the same computation. A window ending at sample e is 
 has arrived (the wavelet transform is not causal, `wavelets.wavelet_pad_samples`): `decode_delay_s` in the summary.
 
 Latency: compute latency is the time from a chunk's reception to the pose row written (per step; a chunk that
-completes several windows times each from its reception); end-to-end latency, for a source with a live clock
-(LSL), from the newest sample's timestamp. A step is late when its compute latency exceeds the step period at the
+completes several windows times each from its reception); end-to-end latency from the newest sample's time: its
+timestamp on a live source's clock (LSL), or when a replay at a set speed had it due. A step is late when its compute latency exceeds the step period at the
 source's pace (hop / fs / speed; real time for live sources and as-fast-as-possible replay). `compute_cpu_ms` is the
 CPU time of the same span (this thread's), the latency on an otherwise idle core. Latencies go into a
 fixed log-spaced histogram, so the summary's quantiles (within 0.5 %) take no memory that grows with the stream.
@@ -171,23 +171,31 @@ class StreamRun:
             times = self.first_time + np.arange(self.clock.samples, self.clock.samples + len(times)) / self.fs
         self.clock.add(times)
         self.last_time = float(times[-1])
-        self._on_frames(self.frames.push(samples), chunk.received, chunk.times[-1])
+        self._on_frames(self.frames.push(samples), chunk.received, self._origin(chunk))
+
+    def _origin(self, chunk):
+        """(clock, time) the end-to-end latency counts from: a replay chunk's due time (perf_counter), else a live
+        source's newest sample time (its clock), else None."""
+        if chunk.due is not None:
+            return time.perf_counter, chunk.due
+        clock = getattr(self.source, "clock", None)
+        return None if clock is None else (clock, float(chunk.times[-1]))
 
     def finish(self) -> None:
         """The frames the end of the source completes (the signal is zero after it, as offline); their steps
         (`flushed`) answer no chunk, so they enter no latency."""
         self._on_frames(self.frames.finish(), None, None)
 
-    def _on_frames(self, frames: np.ndarray, received: float | None, newest: float | None) -> None:
+    def _on_frames(self, frames: np.ndarray, received: float | None, origin) -> None:
         hop, a = self.features.hop_samples, self.features.average_samples
         first = self.frames.next_frame - len(frames)
         for k, frame in enumerate(frames, start=first):
             self.decoder.add(frame)
             end = (k + 1) * a
             if end % hop == 0 and end >= self.first_end:
-                self._step(end, received, newest)
+                self._step(end, received, origin)
 
-    def _step(self, end: int, received: float | None, newest: float | None) -> None:
+    def _step(self, end: int, received: float | None, origin) -> None:
         t = self.clock.time_of(end - 1)
         d = self.decoder.decode()
         front = self.front.step(t, d["x"], d["y"], d["speed"], d["direction"])
@@ -203,9 +211,8 @@ class StreamRun:
             return
         self.latency.add(latency)
         self.cpu.add(time.thread_time() - self._cpu_start)
-        clock = getattr(self.source, "clock", None)
-        if clock is not None and newest is not None:
-            self.e2e.add(clock() - float(newest))
+        if origin is not None:
+            self.e2e.add(origin[0]() - origin[1])
         if latency > self.deadline_s:
             self.late += 1
 
