@@ -22,7 +22,7 @@ from brainslam_ti.features.compute import compute_features
 from brainslam_ti.features.incremental import IncrementalFrames
 from brainslam_ti.features.wavelets import band_frequencies, log_power_frames
 from brainslam_ti.outputs.sinks import CsvSink
-from brainslam_ti.pipelines.stream import LatencyStats, StreamConfig, stream
+from brainslam_ti.pipelines.stream import LatencyStats, StreamConfig, StreamRun, stream
 from brainslam_ti.recording.faults import FaultConfig, FaultMonitor, SourceGap, SourceStopped
 from brainslam_ti.recording.sources import Chunk, ReplaySource
 from brainslam_ti.runtime.lsl import write_loopback_config
@@ -365,3 +365,19 @@ def test_flat_runs_count_once_each_whether_inside_one_chunk_or_across_many():
     y[10:, 1] = 5.0
     monitor.clean(Chunk(y, np.arange(450, 530) / fs, 0.0))
     assert monitor.counts.flat_episodes == 3
+
+
+def test_stream_state_does_not_grow_with_the_stream(tiny, tmp_path):
+    session, model = tiny
+    source = ScriptedSource(session)
+    run = StreamRun(load_checkpoint(model), source, CsvSink(tmp_path / "p.csv"), StreamConfig(status_interval_s=0, threads=1))
+    held = []
+    for k in range(1100):  # 55 s of 25-sample chunks
+        run.on_chunk(source.read(1.0))
+        if k >= 200:
+            held.append((run.frames.buffer_bytes, len(run.clock._parts), len(run.front._rel), run.decoder._ring.nbytes,
+                         run.latency.counts.nbytes))
+    run.sink.close()
+    source.close()
+    assert run.steps > 1000 and len(set(held)) == 1
+    assert held[0][1] <= run.frames.reach // 25 + 2  # sample times kept: the reach and a chunk
