@@ -22,9 +22,9 @@ from brainslam_ti.features.compute import compute_features
 from brainslam_ti.features.incremental import IncrementalFrames
 from brainslam_ti.features.wavelets import band_frequencies, log_power_frames
 from brainslam_ti.outputs.sinks import CsvSink
-from brainslam_ti.pipelines.stream import LatencyStats, StreamConfig, stream
-from brainslam_ti.recording.faults import FaultConfig, SourceGap, SourceStopped
-from brainslam_ti.recording.sources import ReplaySource
+from brainslam_ti.pipelines.stream import LatencyStats, StreamConfig, StreamRun, stream
+from brainslam_ti.recording.faults import FaultConfig, FaultMonitor, SourceGap, SourceStopped
+from brainslam_ti.recording.sources import Chunk, ReplaySource
 from brainslam_ti.runtime.lsl import write_loopback_config
 from brainslam_ti.slam.config import PRESETS
 from brainslam_ti.slam.front_end import front_end
@@ -250,6 +250,8 @@ def test_a_signal_flushes_and_closes_the_sink(tiny, tmp_path, sig, code):
     rows = _rows(out)
     summary = json.loads((tmp_path / "p.csv.summary.json").read_text())
     assert len(rows) == summary["steps"] >= 3 and not partial.exists()
+    e2e = summary["end_to_end_latency_ms"]  # at --speed 1: from when each chunk was due, so at least the compute latency
+    assert e2e["count"] == summary["compute_latency_ms"]["count"] and e2e["p50"] >= summary["compute_latency_ms"]["p50"]
     assert summary["ended"].startswith("interrupted" if code == 130 else "terminated")
 
 
@@ -313,3 +315,69 @@ def test_a_model_for_other_channels_is_refused(tiny, tmp_path, capsys):
     _session(channels=4, seconds=20.0).save(other)
     assert cli(["stream", "--model", str(model), "--source", f"replay:{other}", "--quiet"]) == 3
     assert "3 channels" in capsys.readouterr().err
+
+
+LSL_SINK_SCRIPT = """
+import sys, numpy as np, pylsl
+from brainslam_ti.outputs.sinks import POSE_COLUMNS, LslSink
+sink = LslSink(sys.argv[1], rate_hz=8.0)
+info = pylsl.resolve_byprop("name", sys.argv[1], timeout=30)[0]
+inlet = pylsl.StreamInlet(info)
+inlet.open_stream(timeout=30)
+assert sink.outlet.wait_for_consumers(30)
+rows = [(k, 0.125 * k, 0.5, 0.25 * k, -1.0, 0.4, 0.3, 0.2, 3.0, k // 2, 1.5) for k in range(5)]
+for row in rows:
+    sink.write(row)
+got, _ = [], None
+while len(got) < len(rows):
+    chunk, _ = inlet.pull_chunk(timeout=5.0)
+    assert chunk, "no pose samples arrived"
+    got += chunk
+labels = [c.child_value("label") for c in [inlet.info().desc().child("channels").child("channel")]]
+np.testing.assert_array_equal(np.array(got), np.array(rows, dtype=float))
+print(len(POSE_COLUMNS), inlet.info().channel_count(), inlet.info().type(), labels[0])
+"""
+
+
+@pytest.mark.skipif(importlib.util.find_spec("pylsl") is None, reason="pylsl (the stream extra) is not installed")
+def test_lsl_pose_sink_sends_every_column_on_loopback(tmp_path):
+    env = {**os.environ, "LSLAPICFG": str(write_loopback_config(tmp_path / "lsl_api.cfg"))}
+    done = subprocess.run([sys.executable, "-c", LSL_SINK_SCRIPT, f"brainslam-pose-{os.getpid()}"], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split()[-4:] == ["11", "11", "Pose", "step"]
+
+
+def test_flat_runs_count_once_each_whether_inside_one_chunk_or_across_many():
+    fs = 100.0
+    monitor = FaultMonitor(fs, ["a", "b"], FaultConfig(flat_s=0.5))
+    x = np.random.default_rng(5).standard_normal((400, 2)).astype(np.float32)
+    x[50:110, 0] = 2.0  # 0.6 s flat inside the first chunk
+    x[120:160, 0] = 3.0  # 0.4 s: too short
+    x[300:, 1] = 1.0  # flat from 3 s on, to the end of the second chunk and through the third
+    monitor.clean(Chunk(x[:200].copy(), np.arange(200) / fs, 0.0))
+    monitor.clean(Chunk(x[200:].copy(), np.arange(200, 400) / fs, 0.0))
+    y = np.full((50, 2), 1.0, dtype=np.float32)
+    y[:, 0] = np.random.default_rng(6).standard_normal(50)
+    monitor.clean(Chunk(y, np.arange(400, 450) / fs, 0.0))
+    assert monitor.counts.flat_episodes == 2 and monitor.flat_channels == {"a", "b"}
+    y = np.random.default_rng(7).standard_normal((80, 2)).astype(np.float32)  # b live again, then flat again
+    y[10:, 1] = 5.0
+    monitor.clean(Chunk(y, np.arange(450, 530) / fs, 0.0))
+    assert monitor.counts.flat_episodes == 3
+
+
+def test_stream_state_does_not_grow_with_the_stream(tiny, tmp_path):
+    session, model = tiny
+    source = ScriptedSource(session)
+    run = StreamRun(load_checkpoint(model), source, CsvSink(tmp_path / "p.csv"), StreamConfig(status_interval_s=0, threads=1))
+    held = []
+    for k in range(1100):  # 55 s of 25-sample chunks
+        run.on_chunk(source.read(1.0))
+        if k >= 200:
+            held.append((run.frames.buffer_bytes, len(run.clock._parts), len(run.front._rel), run.decoder._ring.nbytes,
+                         run.latency.counts.nbytes))
+    run.sink.close()
+    source.close()
+    assert run.steps > 1000 and len(set(held)) == 1
+    assert held[0][1] <= run.frames.reach // 25 + 2  # sample times kept: the reach and a chunk
