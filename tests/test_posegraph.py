@@ -270,3 +270,28 @@ def test_decode_statistics_recover_the_stream_they_are_measured_on():
     assert stats["correlation_s"] < 2 * STEP_S  # white errors
     with pytest.raises(ValueError, match="reference"):
         decode_statistics(Decodes(t=t, x=xy[:, 0], y=xy[:, 1], speed=speed, direction=direction))
+
+
+def test_decoder_sd_weighs_the_decodes():
+    """A stream whose decodes are good (3 cm) in some stretches and bad (30 cm) in others, with the decoder's
+    honest s.d. attached: weighing each keyframe by that s.d. beats one s.d. for all, and with use_decode_sd
+    off (or no s.d. in the stream) the graph is the plain one."""
+    t, xy, direction, speed = figure8_walk(4, speed=0.3, rate_hz=1 / STEP_S)
+    rng = np.random.default_rng(3)
+    n = len(t)
+    bad = (np.floor(t / 4.0) % 3) == 0  # every third 4-s stretch
+    sd = np.where(bad, 0.30, 0.03)
+    err = rng.normal(0.0, 1.0, (n, 2)) * sd[:, None]
+    common = dict(t=t + STEP_S, x=xy[:, 0] + err[:, 0], y=xy[:, 1] + err[:, 1],
+                  speed=speed * (1 + rng.normal(0, 0.03, n)), direction=direction + rng.normal(0, np.radians(3), n),
+                  ref_x=xy[:, 0], ref_y=xy[:, 1], ref_speed=speed, ref_direction=direction)
+    with_sd = Decodes(**common, x_sd=sd.copy(), y_sd=sd.copy())
+    without = Decodes(**common)
+    cfg = PoseGraphConfig(decode_sd_m=0.12, decode_correlation_s=STEP_S, odometry_var_m2ps=0.002, closures=False)
+    weighted = PoseGraph(cfg).run(with_sd)
+    plain = PoseGraph(cfg).run(without)
+    off = PoseGraph(PoseGraphConfig(**{**cfg.to_dict(), "use_decode_sd": False})).run(with_sd)
+    np.testing.assert_allclose(off.slam.map_xy, plain.slam.map_xy, atol=1e-9)
+    e_w, e_p = world_mae(weighted.slam.map_xy, with_sd), world_mae(plain.slam.map_xy, without)
+    assert e_w < 0.7 * e_p, (e_w, e_p)
+    assert world_mae(weighted.slam.map_xy_online, with_sd) < world_mae(plain.slam.map_xy_online, without)

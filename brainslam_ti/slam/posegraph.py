@@ -10,9 +10,10 @@ a Pose2 chain would only add heading drift the decodes do not have):
               isotropic noise with variance odometry_var_m2ps * (time between the anchors).
   decodes     a prior on each node: the mean of its steps' decoded positions, each moved to the anchor by the
               odometry after it. The decode errors are correlated over `decode_correlation_s`, so a keyframe
-              spanning less counts as that fraction of an independent measurement: s.d. decode_sd_m *
-              sqrt(decode_correlation_s / span) (no less than decode_sd_m). Whether a decode is an outlier (a
-              stretch on another arm) is judged on decode_sd_m itself: online (iSAM2) by a Cauchy kernel, in
+              spanning less counts as that fraction of an independent measurement: s.d. decode_sd_m (or, with
+              `use_decode_sd`, the decoder's own s.d. of its steps) * sqrt(decode_correlation_s / span) (no less
+              than that s.d.). Whether a decode is an outlier (a stretch on another arm) is judged on that s.d.
+              itself: online (iSAM2) by a Cauchy kernel, in
               the batch solution by graduated non-convexity (`gnc`), whose final weight is `decode_weight`.
   closures    view cells propose them: a keyframe whose template (a position, e.g. an independent estimate
               or, with `closures_from_decodes`, the decodes; or a vector such as LFP familiarity, matched by
@@ -73,6 +74,9 @@ class PoseGraphConfig:
     odometry_var_m2ps: variance per axis of the odometry error per second of integration (m^2/s).
     odometry_floor_m: s.d. (m) added in quadrature to every odometry factor.
     decode_sd_m: s.d. per axis of one decoded position (m), outliers aside.
+    use_decode_sd: where the stream carries the decoder's own s.d. (Decodes.x_sd, y_sd: a calibrated CNN), a
+        keyframe's decode is judged on the root mean square of its steps' s.d. per axis instead of decode_sd_m
+        (its information, its online Cauchy kernel and GNC's residuals): an uncertain decode counts less.
     decode_correlation_s: correlation time (s) of the decode errors (see the module doc).
     decode_cauchy_k: width of the online decode priors' Cauchy kernel, in decode_sd_m.
     decode_priors: the decoded positions are measurements. False where they are not (the novel-maze path, whose
@@ -109,6 +113,7 @@ class PoseGraphConfig:
     odometry_var_m2ps: float = 0.01
     odometry_floor_m: float = 0.005
     decode_sd_m: float = 0.11
+    use_decode_sd: bool = True
     decode_correlation_s: float = 1.0
     decode_cauchy_k: float = 3.0
     decode_priors: bool = True
@@ -299,9 +304,22 @@ def _cauchy(k: float, sd: float):
     return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(k / sd), _isotropic(sd))
 
 
+def decode_prior(s: "_Stream", k: int, cfg: PoseGraphConfig, weight: float | None = None) -> gtsam.PriorFactorPoint2:
+    """Keyframe k's decode prior: s.d. s.z_sd[k] (2,) m per axis, under a Cauchy kernel of width decode_cauchy_k
+    times the s.d. it is judged on (s.z_scale[k]) when weight is None (online), else Gaussian with its s.d.
+    divided by sqrt(weight) (a GNC round)."""
+    sd = np.asarray(s.z_sd[k], dtype=np.float64)
+    if weight is not None:
+        return gtsam.PriorFactorPoint2(X(k), s.z[k], gtsam.noiseModel.Diagonal.Sigmas(sd / np.sqrt(weight)))
+    kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(cfg.decode_cauchy_k * float(s.z_scale[k, 0] / sd[0]))
+    return gtsam.PriorFactorPoint2(X(k), s.z[k], gtsam.noiseModel.Robust.Create(kernel, gtsam.noiseModel.Diagonal.Sigmas(sd)))
+
+
 @dataclass(frozen=True)
 class _Stream:
-    """What the factors are built from (K keyframes): decode means z (K, 2) m and their s.d. (K,) m, odometry
+    """What the factors are built from (K keyframes): decode means z (K, 2) m, the s.d. per axis each is judged on
+    (outliers aside) z_scale (K, 2) m and its information's s.d. z_sd (K, 2) m (z_scale inflated for the errors'
+    correlation), odometry
     deltas into each keyframe (K, 2) m (row 0 zero) and their s.d. (K,) m, the gained cumulative odometry
     (N, 2) m, the decoded positions (N, 2) m and the keyframes (indices) that get a decode prior."""
 
@@ -310,6 +328,7 @@ class _Stream:
     odo: np.ndarray
     xy: np.ndarray
     z: np.ndarray
+    z_scale: np.ndarray
     z_sd: np.ndarray
     delta: np.ndarray
     delta_sd: np.ndarray
@@ -324,12 +343,18 @@ def _stream(decodes: Decodes, cfg: PoseGraphConfig) -> _Stream:
     xy = np.column_stack([decodes.x, decodes.y])
     t = decodes.t
     span = t[kf.anchor] - t[kf.first] + float(np.median(np.diff(t)))
-    z_sd = cfg.decode_sd_m * np.sqrt(np.maximum(cfg.decode_correlation_s / span, 1.0))
+    if cfg.use_decode_sd and decodes.has_sd:
+        var = np.zeros((len(kf), 2))
+        np.add.at(var, kf.of_step, np.column_stack([decodes.x_sd, decodes.y_sd]) ** 2)
+        z_scale = np.sqrt(var / (kf.anchor - kf.first + 1)[:, None])
+    else:
+        z_scale = np.full((len(kf), 2), cfg.decode_sd_m)
+    z_sd = z_scale * np.sqrt(np.maximum(cfg.decode_correlation_s / span, 1.0))[:, None]
     gap = np.diff(t[kf.anchor], prepend=t[kf.anchor[0]])
     delta_sd = np.sqrt(cfg.odometry_var_m2ps * gap + cfg.odometry_floor_m**2)
     delta = np.diff(odo[kf.anchor], axis=0, prepend=odo[kf.anchor[:1]])
     priors = np.arange(len(kf)) if cfg.decode_priors else np.empty(0, dtype=np.int64)
-    return _Stream(decodes, kf, odo, xy, keyframe_means(xy, odo, kf), z_sd, delta, delta_sd, priors)
+    return _Stream(decodes, kf, odo, xy, keyframe_means(xy, odo, kf), z_scale, z_sd, delta, delta_sd, priors)
 
 
 def _odometry_graph(s: _Stream, cfg: PoseGraphConfig) -> gtsam.NonlinearFactorGraph:
@@ -427,7 +452,7 @@ def _online(s: _Stream, cfg: PoseGraphConfig, matcher: _TemplateMatcher | None) 
     for k in range(n_kf):
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         if cfg.decode_priors:
-            graph.add(gtsam.PriorFactorPoint2(X(k), s.z[k], _cauchy(cfg.decode_cauchy_k * cfg.decode_sd_m, s.z_sd[k])))
+            graph.add(decode_prior(s, k, cfg))
         elif k == 0:
             graph.add(_anchor(s, cfg))
         if k:
@@ -480,7 +505,7 @@ def _batch(s: _Stream, cfg: PoseGraphConfig, skeleton: SkeletonDistance | None, 
     a = np.array([g[0] for g in gated], dtype=np.int64)
     b = np.array([g[1] for g in gated], dtype=np.int64)
     offset = np.array([g[2] for g in gated], dtype=np.float64).reshape(-1, 2)
-    dec_scale, clo_scale = cfg.decode_sd_m, cfg.closure_sd_m
+    clo_scale = cfg.closure_sd_m
 
     dec = s.prior_keys
 
@@ -491,9 +516,9 @@ def _batch(s: _Stream, cfg: PoseGraphConfig, skeleton: SkeletonDistance | None, 
                 graph.add(factor)
         for i, k in enumerate(dec):
             if w_dec is None:
-                graph.add(gtsam.PriorFactorPoint2(X(k), s.z[k], _cauchy(cfg.decode_cauchy_k * dec_scale, s.z_sd[k])))
+                graph.add(decode_prior(s, k, cfg))
             elif w_dec[i] > 0:
-                graph.add(gtsam.PriorFactorPoint2(X(k), s.z[k], _isotropic(s.z_sd[k] / np.sqrt(w_dec[i]))))
+                graph.add(decode_prior(s, k, cfg, w_dec[i]))
         for c in range(len(a)):
             if w_clo is None:
                 graph.add(gtsam.BetweenFactorPoint2(X(b[c]), X(a[c]), offset[c], _cauchy(cfg.closure_cauchy_k * clo_scale, clo_scale)))
@@ -502,7 +527,7 @@ def _batch(s: _Stream, cfg: PoseGraphConfig, skeleton: SkeletonDistance | None, 
         return gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
 
     def residuals(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r_dec = np.sum((xy[dec] - s.z[dec]) ** 2, axis=1) / dec_scale**2
+        r_dec = np.sum(((xy[dec] - s.z[dec]) / s.z_scale[dec]) ** 2, axis=1)
         r_clo = np.sum((xy[a] - xy[b] - offset) ** 2, axis=1) / clo_scale**2
         return r_dec, r_clo
 
