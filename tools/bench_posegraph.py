@@ -16,10 +16,13 @@ pass plus its batch solution), and with --whole also over the whole session. The
 writes (`pipelines.map.estimate_maze` on the no-skeleton pose graph's final map) is scored against the true maze
 (`recording.maze_fit.compare_mazes`). On the test segment the pose graphs are also run with the decode s.d. and
 odometry variance measured on the oracle's stream over the training split (`slam.posegraph.decode_statistics`,
-`map --pg-statistics validation`). Synthetic data, not rats.
+`map --pg-statistics validation`). With --decodes DIR the stream is instead a decoder's own test-segment decodes,
+DIR/seed<S>/decodes_test.csv (e.g. the CNN's, written by tools/bench_decoder25.py; with their reference columns);
+where they carry the decoder's s.d., the pose graph and the baselines are also run without it (the `no s.d.` rows),
+and no statistics are measured (the decoder's training split is not a validation stream). Synthetic data, not rats.
 
     python tools/bench_posegraph.py [--seeds 5] [--first-seed 1000] [--minutes 25] [--whole]
-        [--sessions /work/coord/sessions] [--out bench_posegraph]
+        [--decodes DIR] [--sessions /work/coord/sessions] [--out bench_posegraph]
 """
 
 from __future__ import annotations
@@ -29,12 +32,14 @@ import json
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
+from brainslam_ti.decoders.decodes import Decodes  # noqa: E402
 from brainslam_ti.decoders.oracle import OracleConfig, oracle_stream  # noqa: E402
 from brainslam_ti.evaluation.baselines import baseline_trajectories  # noqa: E402
 from brainslam_ti.pipelines.map import estimate_maze  # noqa: E402
@@ -52,6 +57,9 @@ ROWS = {"pose_graph": "pose graph + skeleton", "pg_no_skeleton": "pose graph, no
         "pg_no_skeleton_validation": "pose graph, no skeleton, statistics from the training split",
         "ratslam": "RatSLAM (full)", "rts_smoother": "RTS smoother", "rts_on_skeleton": "RTS smoother, projected onto the skeleton",
         "grid_hmm": "grid HMM", "skeleton_hmm": "skeleton HMM (map matching)",
+        "pg_no_sd": "pose graph + skeleton, without the decoder's s.d.",
+        "pg_no_skeleton_no_sd": "pose graph, no skeleton, without the decoder's s.d.",
+        "rts_no_sd": "RTS smoother, without the decoder's s.d.", "skeleton_hmm_no_sd": "skeleton HMM, without the decoder's s.d.",
         "kalman_filter": "Kalman filter", "kalman_on_skeleton": "Kalman filter, projected onto the skeleton",
         "decoded": "decoded"}
 #: The baselines each pose graph is compared with: offline for its final map, causal for its online pose, each
@@ -60,10 +68,6 @@ BASELINES = {"pose_graph": (("rts_smoother", "rts_on_skeleton", "grid_hmm", "ske
                             ("kalman_filter", "kalman_on_skeleton", "decoded", "grid_hmm", "skeleton_hmm")),
              "pg_no_skeleton": (("rts_smoother", "grid_hmm"), ("kalman_filter", "decoded", "grid_hmm"))}
 BASELINES["pg_validation"], BASELINES["pg_no_skeleton_validation"] = BASELINES["pose_graph"], BASELINES["pg_no_skeleton"]
-
-
-
-
 
 
 def mae_cm(xy: np.ndarray, ref: np.ndarray) -> float:
@@ -99,6 +103,14 @@ def score_stream(decodes, maze, statistics: dict | None = None) -> dict:
     out["ms_per_step"] = {"pose_graph": 1e3 * pg_s / n, "pose_graph_online": pg.timings["online_ms_per_step"],
                           "ratslam": 1e3 * rat_s / n}
     out["decode_rejected"] = float(np.mean(pg.decode_weight < 0.5))
+    if decodes.has_sd:
+        bare = replace(decodes, x_sd=None, y_sd=None)
+        for name, skeleton in (("pg_no_sd", True), ("pg_no_skeleton_no_sd", False)):
+            run = PoseGraph(PoseGraphConfig(skeleton=skeleton)).run(bare, maze=maze).slam
+            out[name] = {"final": mae_cm(run.map_xy, ref), "online": mae_cm(run.map_xy_online, ref)}
+        base_bare, tracks_bare = baseline_trajectories(bare, np.c_[bare.x, bare.y], maze=maze)
+        out["rts_no_sd"] = {"final": mae_cm(tracks_bare.smoothed, ref)}
+        out["skeleton_hmm_no_sd"] = {"final": mae_cm(base_bare["skeleton_hmm"], ref), "online": mae_cm(base_bare["skeleton_hmm_filter"], ref)}
     if statistics is not None:
         measured = {k: statistics[k] for k in MEASURED_STATISTICS}
         for name, skeleton in (("pg_validation", True), ("pg_no_skeleton_validation", False)):
@@ -114,15 +126,20 @@ def score_stream(decodes, maze, statistics: dict | None = None) -> dict:
 
 def run_seed(seed: int, args) -> dict:
     """The scores of one seed, computed unless cached in --out."""
-    done = args.out / f"seed{seed}{'_whole' if args.whole else ''}.json"
+    done = args.out / f"seed{seed}{'_whole' if args.whole else ''}{'_decodes' if args.decodes else ''}.json"
     if done.exists():
         return json.loads(done.read_text())
     print(f"seed {seed} ...", file=sys.stderr, flush=True)
     path = cached_session(args.sessions, seed, args.minutes)
     with Session.load(path) as session:
-        test = oracle_stream(session, OracleConfig(), start_s=0.8 * session.duration_s)
-        statistics = decode_statistics(oracle_stream(session, OracleConfig(), stop_s=0.8 * session.duration_s))
-        whole = oracle_stream(session, OracleConfig()) if args.whole else None
+        if args.decodes:
+            test, statistics, whole = Decodes.from_csv(args.decodes / f"seed{seed}" / "decodes_test.csv"), None, None
+            if not test.has_reference:
+                raise SystemExit(f"{args.decodes}/seed{seed}/decodes_test.csv has no reference columns to score against")
+        else:
+            test = oracle_stream(session, OracleConfig(), start_s=0.8 * session.duration_s)
+            statistics = decode_statistics(oracle_stream(session, OracleConfig(), stop_s=0.8 * session.duration_s))
+            whole = oracle_stream(session, OracleConfig()) if args.whole else None
         maze = session.maze
     if maze is None:
         raise SystemExit(f"{path}: the session has no maze skeleton; the bench compares the pose graph with and without it")
@@ -208,15 +225,21 @@ def main(argv=None) -> int:
     p.add_argument("--sessions", type=Path, default=Path("bench_posegraph/sessions"),
                    help="folder of cached sessions seed<S>_<M>min.h5 (reused, created when absent)")
     p.add_argument("--out", type=Path, default=Path("bench_posegraph"), help="folder for per-seed results (reused)")
+    p.add_argument("--decodes", type=Path, default=None,
+                   help="folder of a decoder's test-segment decodes, <DIR>/seed<S>/decodes_test.csv, instead of the oracle stream")
     args = p.parse_args(argv)
     if args.first_seed < 100:
         p.error("--first-seed must be >= 100: seeds below 100 are the tuning seeds")
+    if args.whole and args.decodes:
+        p.error("--whole needs the oracle stream (a decoder's decodes of its own training split are not a test)")
     if args.seeds < 1 or not args.minutes > 0:
         p.error(f"--seeds must be >= 1 and --minutes > 0, got {args.seeds} and {args.minutes}")
     runs = [run_seed(seed, args) for seed in range(args.first_seed, args.first_seed + args.seeds)]
     parts = [f"Held-out pose-graph benchmark (`python tools/bench_posegraph.py --seeds {args.seeds} --first-seed "
-             f"{args.first_seed} --minutes {args.minutes:g}{' --whole' if args.whole else ''}`): realistic sessions, "
-             "oracle decodes with the cnn-like errors; synthetic data.", report("test", runs)]
+             f"{args.first_seed} --minutes {args.minutes:g}{' --whole' if args.whole else ''}"
+             f"{f' --decodes {args.decodes}' if args.decodes else ''}`): realistic sessions, "
+             f"{'the decoder' + chr(39) + 's own decodes' if args.decodes else 'oracle decodes with the cnn-like errors'}; synthetic data.",
+             report("test", runs)]
     if args.whole:
         parts.append(report("whole", runs))
     text = "\n\n".join(parts)
