@@ -90,7 +90,16 @@ def reference_front_end(decodes, cfg):
     least-squares odometry gain over windows, complementary position filter."""
     n = len(decodes)
     dt = np.median(np.diff(decodes.t))
-    g_head, g_pos = 1 - np.exp(-dt / cfg.heading_filter_s), 1 - np.exp(-dt / cfg.position_fusion_s)
+    g_head = 1 - np.exp(-dt / cfg.heading_filter_s)
+    g_pos = np.full(n, 1 - np.exp(-dt / cfg.position_fusion_s))
+    if decodes.has_sd:  # a scalar Kalman filter: variance p, decode variance r, steady gain g_pos at fusion_sd_m
+        r = (decodes.x_sd ** 2 + decodes.y_sd ** 2) / 2
+        k = g_pos[0]
+        q = k ** 2 * cfg.fusion_sd_m ** 2 / (1 - k)
+        p = r[0]
+        for i in range(1, n):
+            g_pos[i] = (p + q) / (p + q + r[i])
+            p = (1 - g_pos[i]) * (p + q)
     w_out = 2 * int(round(cfg.outlier_window_s / (2 * dt))) + 1
     w_cal = int(round(cfg.speed_calibration_s / dt))
     vtrans, heading, odo = np.zeros(n), np.zeros(n), np.zeros((n, 2))
@@ -119,7 +128,7 @@ def reference_front_end(decodes, cfg):
     fused[0] = clean[0]
     for i in range(1, n):
         predicted = fused[i - 1] + gain[i] * odo[i]
-        fused[i] = predicted + g_pos * (clean[i] - predicted)
+        fused[i] = predicted + g_pos[i] * (clean[i] - predicted)
     return vtrans * gain, heading, fused, gain
 
 
@@ -146,6 +155,42 @@ def test_front_end_matches_a_step_by_step_reference(stream):
     held = np.flatnonzero(still[1:] & still[:-1]) + 1
     np.testing.assert_array_equal(front.heading[held], front.heading[held - 1])  # heading held while still
     assert 0.75 < gain[-1] < 0.92  # on its way from 1 to 1 / 1.2 (the walk's own speed error is +-10 %)
+
+
+def sd_stream(decodes):
+    """The stream with 40 cm errors on every third 3-s stretch, and the decoder's honest s.d. (0.4 m there,
+    0.03 m elsewhere)."""
+    rng = np.random.default_rng(8)
+    bad = (np.floor(decodes.t / 3.0) % 3) == 0
+    sd = np.where(bad, 0.4, 0.03)
+    x, y = decodes.x + rng.normal(0, 1, len(sd)) * np.where(bad, 0.4, 0.0), decodes.y + rng.normal(0, 1, len(sd)) * np.where(bad, 0.4, 0.0)
+    return replace(decodes, x=x, y=y, x_sd=sd, y_sd=sd.copy()), bad
+
+
+def test_the_decoders_sd_weighs_the_fusion(stream):
+    """With the decoder's s.d. the fusion's gain follows it (the step-by-step reference above), its online
+    recursion gives the same numbers, the fused positions are closer to the truth than without it, and
+    fusion_sd_m = 0 ignores it."""
+    from brainslam_ti.slam.online import OnlineFrontEnd
+
+    xy, decodes = stream
+    d, bad = sd_stream(decodes)
+    cfg = RatSLAMConfig(speed_calibration_s=2.0)  # every stage on (the reference needs a calibration window)
+    front = front_end(d, cfg)
+    _, _, fused, _ = reference_front_end(d, cfg)
+    np.testing.assert_allclose(np.c_[front.x, front.y], fused, atol=1e-12)
+    online = OnlineFrontEnd(cfg, step_s=float(np.median(np.diff(d.t))))
+    got = np.array([[f.x, f.y] for f in (online.step(*v) for v in zip(d.t, d.x, d.y, d.speed, d.direction, d.x_sd, d.y_sd))])
+    np.testing.assert_allclose(got, fused, rtol=0, atol=1e-12)
+    plain = front_end(replace(d, x_sd=None, y_sd=None), cfg)
+    err_sd = np.linalg.norm(np.c_[front.x, front.y] - xy, axis=1).mean()
+    err_plain = np.linalg.norm(np.c_[plain.x, plain.y] - xy, axis=1).mean()
+    assert err_sd < 0.6 * err_plain, (err_sd, err_plain)
+    ignored = front_end(d, replace(cfg, fusion_sd_m=0.0))
+    np.testing.assert_array_equal(ignored.x, plain.x)
+    full = RatSLAM(PRESETS["full"]).run(d, progress=False)
+    full_plain = RatSLAM(PRESETS["full"]).run(replace(d, x_sd=None, y_sd=None), progress=False)
+    assert aligned_mae(full.map_xy, xy) < aligned_mae(full_plain.map_xy, xy)
 
 
 def test_odometry_calibration_recovers_a_speed_gain_error():

@@ -198,7 +198,7 @@ class StreamRun:
     def _step(self, end: int, received: float | None, origin) -> None:
         t = self.clock.time_of(end - 1)
         d = self.decoder.decode()
-        front = self.front.step(t, d["x"], d["y"], d["speed"], d["direction"])
+        front = self.front.step(t, d["x"], d["y"], d["speed"], d["direction"], d.get("x_sd"), d.get("y_sd"))
         if self.back is None:
             self.back = SlamStep(self.slam_cfg, front, self.vcells)
         out = self.back.step(self.steps, t, front, front.x, front.y)

@@ -32,6 +32,10 @@ class RatSLAMConfig:
       position_fusion_s: time constant (s, default 1.0) of the complementary filter that moves the estimate
         by the odometry each step and then a fraction 1 - exp(-dt / this) of the way to the decode; the view
         cells match on it and the closure offsets are measured on it. 0: off (raw decodes).
+      fusion_sd_m: where the stream carries the decoder's own s.d. (Decodes.x_sd, y_sd), the fusion is a Kalman
+        filter whose gain follows each decode's s.d. (root mean square over the axes), with the process noise
+        at which a constant s.d. of fusion_sd_m gives the complementary filter above (`front_end.FusionGain`;
+        default 0.11 m, the cnn-like stream's s.d. outliers aside). 0: the decoder's s.d. is ignored.
     View cells
       match_median: view cells see the per-axis median of the last this-many decoded positions (default 1:
         each raw decode).
@@ -84,6 +88,7 @@ class RatSLAMConfig:
     outlier_window_s: float = 0.5
     speed_calibration_s: float = 0.0
     position_fusion_s: float = 1.0
+    fusion_sd_m: float = 0.11
     match_median: int = 1
     match_distance_m: float = 0.058
     inject_energy: float = 0.15
@@ -126,7 +131,7 @@ class RatSLAMConfig:
             raise ValueError(f"RatSLAMConfig.match_median must be an int >= 1, got {self.match_median!r}")
         non_negative = ("global_inhibition", "inject_energy", "active_decay", "restore", "centre_window",
                         "exclude_recent", "relax_loops", "final_relax_loops", "still_speed_mps", "heading_filter_s",
-                        "position_fusion_s", "recent_max_age_s", "outlier_gate_m", "outlier_window_s",
+                        "position_fusion_s", "fusion_sd_m", "recent_max_age_s", "outlier_gate_m", "outlier_window_s",
                         "speed_calibration_s", "position_prior")
         for name in non_negative:
             if getattr(self, name) < 0:

@@ -10,7 +10,8 @@ Stages (dt = t[i] - t[i-1], 0 for the first step):
   calibration   the speed scaled by the causal gain that best maps odometry onto decoded displacement
                 (`calibrate_odometry`, windows of `speed_calibration_s`);
   fusion        the position fused with the calibrated odometry (`fuse_positions`, time constant
-                `position_fusion_s`).
+                `position_fusion_s`, per step scaled by the decoder's own s.d. where the stream has one,
+                `fusion_gains`).
 """
 
 from __future__ import annotations
@@ -103,11 +104,59 @@ def calibrate_odometry(xy: np.ndarray, step_xy: np.ndarray, window: int) -> np.n
     return np.clip(gain, 1.0 / CALIBRATION_LIMIT, CALIBRATION_LIMIT)
 
 
-def fuse_positions(xy: np.ndarray, step_xy: np.ndarray, gain: float) -> np.ndarray:
+class FusionGain:
+    """The position fusion's gain where decodes come with the decoder's s.d.: a Kalman filter of the position
+    per axis, its process noise per step q chosen so that at a constant decode s.d. of fusion_sd_m its
+    steady-state gain is the complementary filter's 1 - exp(-step_s / time_constant_s) (k): q = k^2 r0 / (1 - k),
+    r0 = fusion_sd_m^2. Each decode of s.d. sd then has gain p / (p + sd^2), p = the estimate's variance
+    predicted by the odometry (grows by q per step, shrinks with each decode); the first decode is taken as it
+    is (variance sd^2). A confident decode pulls the estimate more, an uncertain one less, and after a run of
+    uncertain decodes the next confident one pulls it most."""
+
+    def __init__(self, step_s: float, time_constant_s: float, fusion_sd_m: float) -> None:
+        k = float(-np.expm1(-step_s / time_constant_s))
+        self.q = k * k * fusion_sd_m**2 / (1.0 - k)
+        self.p = None
+
+    def __call__(self, sd_m: float) -> float:
+        """The gain (0, 1] of the next decode of s.d. sd_m (m)."""
+        r = sd_m * sd_m
+        if self.p is None:
+            self.p = r
+            return 1.0
+        predicted = self.p + self.q
+        gain = predicted / (predicted + r)
+        self.p = (1.0 - gain) * predicted
+        return gain
+
+
+def fusion_gains(step_s: float, time_constant_s: float, sd_m=None, fusion_sd_m: float = 0.0):
+    """The position fusion's gain: 1 - exp(-step_s / time_constant_s) for every step (1 for a time constant of
+    0), or with the decoder's s.d.s sd_m (N,) m and fusion_sd_m > 0 one per step (N,) (`FusionGain`)."""
+    if time_constant_s <= 0:
+        return 1.0
+    if sd_m is None or fusion_sd_m <= 0:
+        return float(-np.expm1(-step_s / time_constant_s))
+    gain = FusionGain(step_s, time_constant_s, fusion_sd_m)
+    return np.array([gain(float(s)) for s in sd_m])
+
+
+def decode_sd(x_sd, y_sd):
+    """The root mean square over the axes of a decoder's per-axis s.d.s (m; scalars or (N,) arrays)."""
+    return np.sqrt(0.5 * (np.asarray(x_sd, dtype=np.float64) ** 2 + np.asarray(y_sd, dtype=np.float64) ** 2))
+
+
+def fuse_positions(xy: np.ndarray, step_xy: np.ndarray, gain) -> np.ndarray:
     """(N, 2) complementary filter of decoded positions xy (N, 2) m with odometry steps step_xy (N, 2) m (the
     displacement into each step): p[i] = p[i-1] + step_xy[i] + gain * (xy[i] - p[i-1] - step_xy[i]),
-    p[0] = xy[0]. A gain of 1 returns the decodes."""
+    p[0] = xy[0]; gain a scalar or one per step (N,). A gain of 1 returns the decodes."""
     xy = np.asarray(xy, dtype=np.float64)
+    if np.ndim(gain):
+        fused = xy.copy()
+        for i in range(1, len(xy)):
+            u = gain[i] * xy[i] + (1.0 - gain[i]) * step_xy[i]
+            fused[i] = u + -(gain[i] - 1.0) * fused[i - 1]
+        return fused
     if gain >= 1.0 or len(xy) < 2:
         return xy.copy()
     # p[i] = (1 - gain) p[i-1] + u[i], u = gain * xy + (1 - gain) * step_xy: a first-order recursive filter
@@ -140,5 +189,6 @@ def front_end(decodes: Decodes, cfg: RatSLAMConfig) -> FrontEnd:
     step_s = float(np.median(dt[1:])) if len(dt) > 1 else 1.0
     xy = reject_outliers(xy, steps, 2 * int(round(cfg.outlier_window_s / (2 * step_s))) + 1, cfg.outlier_gate_m)
     gain = calibrate_odometry(xy, steps, int(round(cfg.speed_calibration_s / step_s)))
-    fused = fuse_positions(xy, steps * gain[:, None], step_gain(decodes.t, cfg.position_fusion_s))
+    sd = decode_sd(decodes.x_sd, decodes.y_sd) if decodes.has_sd else None
+    fused = fuse_positions(xy, steps * gain[:, None], fusion_gains(step_s, cfg.position_fusion_s, sd, cfg.fusion_sd_m))
     return FrontEnd(vtrans * gain, heading, fused[:, 0], fused[:, 1], gain)

@@ -20,7 +20,7 @@ import numpy as np
 from ..geometry import wrap_angle
 from .config import RatSLAMConfig
 from .experience_map import ExperienceMap
-from .front_end import CALIBRATION_LIMIT, CALIBRATION_PRIOR_M2
+from .front_end import CALIBRATION_LIMIT, CALIBRATION_PRIOR_M2, FusionGain, decode_sd
 from .posecells import make_pose_cells
 
 
@@ -45,6 +45,7 @@ class OnlineFrontEnd:
 
     def __init__(self, cfg: RatSLAMConfig, step_s: float) -> None:
         self.cfg = cfg
+        self.sd_gain = FusionGain(step_s, cfg.position_fusion_s, cfg.fusion_sd_m) if cfg.position_fusion_s > 0 and cfg.fusion_sd_m > 0 else None
         self.heading_gain = _gain(step_s, cfg.heading_filter_s)
         self.fusion_gain = _gain(step_s, cfg.position_fusion_s)
         self.outlier_window = 2 * int(round(cfg.outlier_window_s / (2 * step_s))) + 1
@@ -65,8 +66,10 @@ class OnlineFrontEnd:
         values.append(new)
         return float(np.median(np.asarray(values))) if values.maxlen > 1 else new
 
-    def step(self, t: float, x: float, y: float, speed: float, direction: float) -> FrontStep:
-        """The front end's view of one more decode (t s, x y m, speed m/s, direction rad)."""
+    def step(self, t: float, x: float, y: float, speed: float, direction: float, x_sd: float | None = None,
+             y_sd: float | None = None) -> FrontStep:
+        """The front end's view of one more decode (t s, x y m, speed m/s, direction rad; the decoder's s.d. x_sd,
+        y_sd m, or None)."""
         cfg = self.cfg
         dt = 0.0 if self._t is None else t - self._t
         self._t = t
@@ -85,7 +88,8 @@ class OnlineFrontEnd:
         self._travelled = self._travelled + step_xy
         xy = self._reject(xy)
         gain = self._calibrate(xy)
-        fused = self._fuse(xy, step_xy * gain)
+        g = self.fusion_gain if x_sd is None or self.sd_gain is None else self.sd_gain(float(decode_sd(x_sd, y_sd)))
+        fused = self._fuse(xy, step_xy * gain, g)
         self.steps += 1
         return FrontStep(vtrans * gain, heading, float(fused[0]), float(fused[1]), gain)
 
@@ -112,8 +116,7 @@ class OnlineFrontEnd:
         gain = (CALIBRATION_PRIOR_M2 + self._num / w) / (CALIBRATION_PRIOR_M2 + self._den / w)
         return float(np.clip(gain, 1.0 / CALIBRATION_LIMIT, CALIBRATION_LIMIT))
 
-    def _fuse(self, xy: np.ndarray, step_xy: np.ndarray) -> np.ndarray:
-        g = self.fusion_gain
+    def _fuse(self, xy: np.ndarray, step_xy: np.ndarray, g: float) -> np.ndarray:
         if g >= 1.0 or self._fused is None:
             self._fused = xy
         else:
