@@ -71,7 +71,10 @@ BASELINES["pg_validation"], BASELINES["pg_no_skeleton_validation"] = BASELINES["
 
 
 def mae_cm(xy: np.ndarray, ref: np.ndarray) -> float:
-    return 100.0 * float(np.mean(np.linalg.norm(xy - ref, axis=1)))
+    """Mean distance (cm) over the steps with a finite reference (a decoder's labels are NaN where the tracking
+    was invalid)."""
+    ok = np.all(np.isfinite(ref), axis=1)
+    return 100.0 * float(np.mean(np.linalg.norm(xy[ok] - ref[ok], axis=1)))
 
 
 def timed(run):
