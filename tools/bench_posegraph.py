@@ -59,7 +59,7 @@ ROWS = {"pose_graph": "pose graph + skeleton", "pg_no_skeleton": "pose graph, no
         "grid_hmm": "grid HMM", "skeleton_hmm": "skeleton HMM (map matching)",
         "pg_no_sd": "pose graph + skeleton, without the decoder's s.d.",
         "pg_no_skeleton_no_sd": "pose graph, no skeleton, without the decoder's s.d.",
-        "rts_no_sd": "RTS smoother, without the decoder's s.d.", "skeleton_hmm_no_sd": "skeleton HMM, without the decoder's s.d.",
+        "ratslam_no_sd": "RatSLAM (full), without the decoder's s.d.", "rts_no_sd": "RTS smoother, without the decoder's s.d.", "skeleton_hmm_no_sd": "skeleton HMM, without the decoder's s.d.",
         "kalman_filter": "Kalman filter", "kalman_on_skeleton": "Kalman filter, projected onto the skeleton",
         "decoded": "decoded"}
 #: The baselines each pose graph is compared with: offline for its final map, causal for its online pose, each
@@ -111,6 +111,8 @@ def score_stream(decodes, maze, statistics: dict | None = None) -> dict:
         for name, skeleton in (("pg_no_sd", True), ("pg_no_skeleton_no_sd", False)):
             run = PoseGraph(PoseGraphConfig(skeleton=skeleton)).run(bare, maze=maze).slam
             out[name] = {"final": mae_cm(run.map_xy, ref), "online": mae_cm(run.map_xy_online, ref)}
+        rat_bare = RatSLAM(PRESETS["full"]).run(bare, progress=False)
+        out["ratslam_no_sd"] = {"final": mae_cm(rat_bare.map_xy, ref), "online": mae_cm(rat_bare.map_xy_online, ref)}
         base_bare, tracks_bare = baseline_trajectories(bare, np.c_[bare.x, bare.y], maze=maze)
         out["rts_no_sd"] = {"final": mae_cm(tracks_bare.smoothed, ref)}
         out["skeleton_hmm_no_sd"] = {"final": mae_cm(base_bare["skeleton_hmm"], ref), "online": mae_cm(base_bare["skeleton_hmm_filter"], ref)}
