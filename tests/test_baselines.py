@@ -132,3 +132,74 @@ def test_gate_reopens_for_a_filter_that_lost_the_rat():
     err = np.linalg.norm(tracks.filtered - truth, axis=1)
     assert err[1150] > 0.25  # lost while the control is wrong (with a 25 cm gate it follows only part way)
     assert err[1300:].max() < 0.1 and tracks.rejected < 100
+
+
+def with_sd(d, x_sd, y_sd=None):
+    """The same decodes with predicted s.d. x_sd, y_sd (m; y_sd defaults to x_sd)."""
+    return Decodes(**{**d.__dict__, "x_sd": x_sd, "y_sd": x_sd if y_sd is None else y_sd})
+
+
+def least_squares_track(z, u, r, q):
+    """Per axis, the minimiser of sum_i (z_i - x_i)^2 / r_i + sum_{i>=1} (x_i - x_{i-1} - u_i)^2 / q_i: the
+    smoothed track of the filter's model (flat prior, x_0 measured by z_0), by a dense normal-equation solve."""
+    n = len(z)
+    d = np.zeros((n - 1, n))
+    d[np.arange(n - 1), np.arange(n - 1)] = -1.0
+    d[np.arange(n - 1), np.arange(1, n)] = 1.0
+    out = np.empty_like(z)
+    for axis in range(z.shape[1]):
+        a = np.diag(1 / r[:, axis]) + d.T @ np.diag(1 / q[1:]) @ d
+        b = z[:, axis] / r[:, axis] + d.T @ (u[1:, axis] / q[1:])
+        out[:, axis] = np.linalg.solve(a, b)
+    return out
+
+
+def test_sd_weighted_smoother_and_filter_equal_least_squares():
+    """With per-step s.d. (differing per axis) the RTS smoother is the least-squares track of all decodes and
+    the filter at step k that of the decodes up to k; measurement variance = pos_sd_m^2 x s.d.^2 x mean(1 / s.d.^2)"""
+    d, _ = model_stream(300, seed=8)
+    rng = np.random.default_rng(9)
+    x_sd, y_sd = rng.uniform(0.02, 0.3, 300), rng.uniform(0.01, 0.1, 300)
+    weighted = with_sd(d, x_sd, y_sd)
+    cfg = KalmanConfig(pos_sd_m=0.04, vel_sd_mps=0.05, gate_m=0.0)
+    tracks = kalman_tracks(weighted, cfg)
+    assert tracks.weighted
+    z = np.c_[d.x, d.y]
+    u = np.r_[np.zeros((1, 2)), (d.speed * DT)[1:, None] * np.c_[np.cos(d.direction), np.sin(d.direction)][1:]]
+    r = 0.04**2 * np.c_[x_sd, y_sd] ** 2 * np.mean(1 / np.r_[x_sd, y_sd] ** 2)
+    q = np.full(300, (0.05 * DT) ** 2)
+    np.testing.assert_allclose(tracks.smoothed, least_squares_track(z, u, r, q), atol=1e-9)
+    for k in (1, 57, 200):
+        np.testing.assert_allclose(tracks.filtered[k], least_squares_track(z[: k + 1], u[: k + 1], r[: k + 1], q[: k + 1])[-1], atol=1e-9)
+    unweighted = kalman_tracks(d, cfg)
+    assert np.abs(unweighted.smoothed - tracks.smoothed).max() > 1e-3
+
+
+def test_without_sd_or_with_a_constant_sd_nothing_changes():
+    """A constant s.d. weighs every decode alike, and use_sd=False ignores the s.d.: both give the unweighted
+    filter, smoother and fitted noise levels of the decodes without s.d."""
+    d, _ = model_stream(2000, seed=10)
+    plain = kalman_tracks(d)
+    assert not plain.weighted
+    rng = np.random.default_rng(11)
+    for other in (kalman_tracks(with_sd(d, np.full(2000, 0.3))),
+                  kalman_tracks(with_sd(d, rng.uniform(0.01, 1.0, 2000)), KalmanConfig(use_sd=False))):
+        assert (other.pos_sd_m, other.vel_sd_mps, other.rejected) == (plain.pos_sd_m, plain.vel_sd_mps, plain.rejected)
+        np.testing.assert_allclose(other.filtered, plain.filtered, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(other.smoothed, plain.smoothed, rtol=0, atol=1e-12)
+
+
+def test_sd_weighted_rts_beats_unweighted_on_planted_errors():
+    """Half the decodes (stretches of 2 s) carry errors of s.d. 25 cm and say so with s.d. 25 cm, the rest 3 cm
+    and s.d. 3 cm: weighing by the s.d. (default config: fitted scale, 1-s time constant, gate) cuts the
+    smoother's and the filter's error well below those of the same filter blind to the s.d."""
+    d, truth = model_stream(8000, pos_sd=0.03, seed=12)
+    rng = np.random.default_rng(13)
+    bad = np.repeat(rng.random(8000 // 16) < 0.5, 16)
+    sd = np.where(bad, 0.25, 0.03)
+    z = np.c_[d.ref_x, d.ref_y] + rng.normal(0, 1, (8000, 2)) * sd[:, None]
+    noisy = Decodes(**{**d.__dict__, "x": z[:, 0], "y": z[:, 1]})
+    err = lambda xy: np.linalg.norm(xy - truth, axis=1).mean()  # noqa: E731
+    blind, weighted = kalman_tracks(noisy), kalman_tracks(with_sd(noisy, sd))
+    assert err(weighted.smoothed) < 0.7 * err(blind.smoothed)
+    assert err(weighted.filtered) < 0.8 * err(blind.filtered)

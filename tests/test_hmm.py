@@ -38,11 +38,13 @@ def step_moves(d, cfg):
     return u, np.maximum(dt * np.sqrt(cfg.motion_sd_mps**2 + (cfg.speed_sd_frac * d.speed) ** 2), MIN_SD_CELLS * cfg.cell_m)
 
 
-def dense_model(d, cfg, xy, position_kernel, jump_density):
+def dense_model(d, cfg, xy, position_kernel, jump_density, decode_sd=None):
     """Prior (2S,), transitions (N, 2S, 2S) [dest, source] and likelihoods (N, 2S) over (regime, position), the
     state index regime * S + position, from the module doc: the regime chain, a position kernel with restarts
-    shared by both regimes, and the two decode likelihoods."""
+    shared by both regimes, and the two decode likelihoods (the normal one with s.d. decode_sd (N, 2) m per
+    step and axis, default cfg.decode_sd_m)."""
     s = len(xy)
+    decode_sd = np.full((len(d), 2), cfg.decode_sd_m) if decode_sd is None else decode_sd
     dt = np.diff(d.t, prepend=d.t[0])
     share = cfg.jump_rate_hz * cfg.jump_duration_s / (1 + cfg.jump_rate_hz * cfg.jump_duration_s)
     prior = np.r_[np.full(s, (1 - share) / s), np.full(s, share / s)]
@@ -52,8 +54,9 @@ def dense_model(d, cfg, xy, position_kernel, jump_density):
         p_in, p_out = 1 - np.exp(-cfg.jump_rate_hz * dt[i]), 1 - np.exp(-dt[i] / cfg.jump_duration_s)
         regime = np.array([[1 - p_in, p_out], [p_in, 1 - p_out]])  # [to, from]
         trans.append(np.kron(regime, pos))
-        d2 = (xy[:, 0] - d.x[i]) ** 2 + (xy[:, 1] - d.y[i]) ** 2
-        normal = (1 - cfg.floor_weight) * gauss(np.sqrt(d2), cfg.decode_sd_m) / (2 * np.pi * cfg.decode_sd_m**2)
+        sx, sy = decode_sd[i]
+        density = gauss(xy[:, 0] - d.x[i], sx) * gauss(xy[:, 1] - d.y[i], sy) / (2 * np.pi * sx * sy)
+        normal = (1 - cfg.floor_weight) * density
         lik.append(np.r_[normal + cfg.floor_weight * jump_density, np.full(s, jump_density)])
     return prior, np.array(trans), np.array(lik)
 
@@ -137,6 +140,29 @@ def test_grid_hmm_equals_dense_forward_backward(memory_mb):
         np.testing.assert_allclose(got_jump, want_jump, atol=1e-9)
 
 
+def with_sd(d, seed):
+    """The decodes with random predicted s.d. per step and axis (m) and those s.d. relative to their reference
+    (`Decodes.relative_sd`: sd * sqrt(mean(1 / sd^2)) over both axes), (N, 2)."""
+    rng = np.random.default_rng(seed)
+    sd = rng.uniform(0.02, 0.3, (len(d), 2))
+    return Decodes(**{**d.__dict__, "x_sd": sd[:, 0], "y_sd": sd[:, 1]}), sd * np.sqrt(np.mean(1 / sd**2))
+
+
+def test_grid_hmm_with_sd_equals_dense_forward_backward():
+    """Decodes with an s.d. per step and axis: the normal-regime s.d. is decode_sd_m x the relative s.d."""
+    bounds = (0.0, 0.0, 0.4, 0.3)
+    d, rel = with_sd(random_stream(60, (-0.05, -0.05), (0.45, 0.35), seed=4), seed=5)
+    xy, kernel, jump_density = grid_reference(d, TINY, bounds)
+    alpha, post = dense_forward_backward(*dense_model(d, TINY, xy, kernel, jump_density, TINY.decode_sd_m * rel))
+    got = grid_hmm(d, TINY, bounds)
+    np.testing.assert_allclose(got.causal_xy, summaries(alpha, xy)[0], atol=1e-9)
+    np.testing.assert_allclose(got.offline_xy, summaries(post, xy)[0], atol=1e-9)
+    blind = grid_hmm(d, HmmConfig(**{**TINY.__dict__, "use_sd": False}), bounds)
+    plain = grid_hmm(Decodes(**{**d.__dict__, "x_sd": None, "y_sd": None}), TINY, bounds)
+    np.testing.assert_array_equal(blind.offline_xy, plain.offline_xy)
+    assert np.abs(blind.offline_xy - got.offline_xy).max() > 1e-3
+
+
 def t_maze():
     """A T: stem 0 -> 1 along x (0.4 m), arms 1 -> 2 (+y, 0.3 m) and 1 -> 3 (-y, 0.2 m)."""
     return Maze("T", np.array([[0.0, 0.0], [0.4, 0.0], [0.4, 0.3], [0.4, -0.2]]), np.array([[0, 1], [1, 2], [1, 3]]))
@@ -179,6 +205,12 @@ def test_skeleton_hmm_equals_dense_forward_backward():
     np.testing.assert_allclose(got.causal_xy, summaries(alpha, xy)[0], atol=1e-9)
     np.testing.assert_allclose(got.offline_xy, summaries(post, xy)[0], atol=1e-9)
     np.testing.assert_allclose(got.jump_probability, summaries(post, xy)[1], atol=1e-9)
+    # with an s.d. per step and axis, the normal regime's s.d. is decode_sd_m x the relative s.d.
+    weighted, rel = with_sd(d, seed=6)
+    alpha, post = dense_forward_backward(*dense_model(d, cfg, xy, kernel, 1.0 / (maze.length * cfg.jump_spread_m), cfg.decode_sd_m * rel))
+    got = skeleton_hmm(weighted, maze, cfg)
+    np.testing.assert_allclose(got.causal_xy, summaries(alpha, xy)[0], atol=1e-9)
+    np.testing.assert_allclose(got.offline_xy, summaries(post, xy)[0], atol=1e-9)
 
 
 def planted_jumps_stream(minutes=4.0, seed=5):

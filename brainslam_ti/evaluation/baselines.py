@@ -16,6 +16,10 @@ decodes are gated as the SLAM front end gates them (`RatSLAMConfig.outlier_gate_
 decode further than `gate_m` from the prediction is not used, unless the decodes before it have already been
 skipped for half of `gate_window_s`, so a stray run shorter than that is ignored while a filter that has lost
 the rat takes the decodes again.
+Decodes with a predicted s.d. (x_sd, y_sd) weigh each decode by it: the measurement s.d. of step i on an axis is
+pos_sd_m times that axis's s.d. at step i over a reference s.d. (`Decodes.relative_sd`), so a decode the decoder
+doubts counts less and a typical one gets the noise level (and time constant) described above; the gate is
+unchanged. Without s.d. (or with `use_sd` off) every decode has pos_sd_m, as before.
 """
 
 from __future__ import annotations
@@ -39,13 +43,15 @@ class KalmanConfig:
     fit both levels); pos_sd_m: s.d. of a decoded position per axis (m; with a time constant it sets the scale,
     None: fitted); vel_sd_mps: s.d. of the decoded velocity per axis (m/s), white from step to step (with a time
     constant it follows from the ratio); both given: used as they are. gate_m (m): decodes further than this
-    from the prediction are skipped (0: every decode is used), at most half of gate_window_s (s) in a row."""
+    from the prediction are skipped (0: every decode is used), at most half of gate_window_s (s) in a row.
+    use_sd: weigh each decode by its predicted s.d. when the decodes carry one (see the module doc)."""
 
     time_constant_s: float | None = 1.0
     pos_sd_m: float | None = None
     vel_sd_mps: float | None = None
     gate_m: float = 0.25
     gate_window_s: float = 0.5
+    use_sd: bool = True
 
     def __post_init__(self) -> None:
         for name in ("pos_sd_m", "vel_sd_mps"):
@@ -61,13 +67,16 @@ class KalmanConfig:
 @dataclass
 class KalmanTracks:
     """filtered (N, 2) m: the causal estimate at each step; smoothed (N, 2) m: the RTS estimate from the
-    whole stream; pos_sd_m, vel_sd_mps: the noise levels used; rejected: decodes skipped by the gate."""
+    whole stream; pos_sd_m, vel_sd_mps: the noise levels used (pos_sd_m: that of a decode of the reference s.d. of
+    `Decodes.relative_sd` when the decodes were weighed by their s.d.); rejected: decodes skipped by the gate; weighted: whether the decodes
+    were weighed by their s.d."""
 
     filtered: np.ndarray
     smoothed: np.ndarray
     pos_sd_m: float
     vel_sd_mps: float
     rejected: int
+    weighted: bool = False
 
 
 def _inputs(decodes: Decodes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -77,23 +86,32 @@ def _inputs(decodes: Decodes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.column_stack([decodes.x, decodes.y]), u, dt
 
 
-def innovation_nll(decodes: Decodes, pos_sd_m: np.ndarray, vel_sd_mps: np.ndarray) -> np.ndarray:
+def variance_weights(decodes: Decodes, use_sd: bool) -> np.ndarray:
+    """(N, 2) factors of each step's measurement variance per axis: the squared `Decodes.relative_sd` when
+    use_sd and the decodes have s.d., else ones."""
+    rel = decodes.relative_sd() if use_sd else None
+    return np.ones((len(decodes), 2)) if rel is None else rel**2
+
+
+def innovation_nll(decodes: Decodes, pos_sd_m: np.ndarray, vel_sd_mps: np.ndarray, use_sd: bool = True) -> np.ndarray:
     """Negative log likelihood (up to a constant) of the decoded positions under the filter's model, for each
-    pair of noise levels: pos_sd_m and vel_sd_mps are arrays of one shape (G,), the result has that shape."""
+    pair of noise levels: pos_sd_m and vel_sd_mps are arrays of one shape (G,), the result has that shape.
+    use_sd: each step's measurement variance scaled by `variance_weights`."""
     z, u, dt = _inputs(decodes)
-    r = np.asarray(pos_sd_m, dtype=np.float64) ** 2
-    q = np.asarray(vel_sd_mps, dtype=np.float64) ** 2
+    w = variance_weights(decodes, use_sd)
+    r = np.asarray(pos_sd_m, dtype=np.float64)[:, None] ** 2  # (G, 1)
+    q = np.asarray(vel_sd_mps, dtype=np.float64)[:, None] ** 2
     x = np.repeat(z[:1], len(r), axis=0)  # (G, 2)
-    p = r.copy()
+    p = r * w[0]
     nll = np.zeros(len(r))
     for i in range(1, len(z)):
         x = x + u[i]
         p = p + q * dt[i] ** 2
-        s = p + r
+        s = p + r * w[i]
         e = z[i] - x
-        nll += 2.0 * np.log(s) + np.sum(e * e, axis=1) / s
+        nll += np.sum(np.log(s) + e * e / s, axis=1)
         k = p / s
-        x = x + k[:, None] * e
+        x = x + k * e
         p = (1.0 - k) * p
     return nll
 
@@ -109,12 +127,12 @@ def fit_noise(decodes: Decodes, cfg: KalmanConfig = KalmanConfig()) -> tuple[flo
         gain = -np.expm1(-dt / cfg.time_constant_s)
         ratio = np.sqrt(gain * gain / (1.0 - gain)) / dt  # vel_sd / pos_sd: (vel_sd dt)^2 = gain^2 / (1 - gain) pos_sd^2
         scales = POS_SD_GRID_M if cfg.pos_sd_m is None else np.array([cfg.pos_sd_m])
-        best = int(np.argmin(innovation_nll(decodes, scales, ratio * scales)))
+        best = int(np.argmin(innovation_nll(decodes, scales, ratio * scales, cfg.use_sd)))
         return float(scales[best]), float(ratio * scales[best])
     pos = np.array([cfg.pos_sd_m]) if cfg.pos_sd_m is not None else POS_SD_GRID_M
     vel = np.array([cfg.vel_sd_mps]) if cfg.vel_sd_mps is not None else VEL_SD_GRID_MPS
     pp, vv = np.meshgrid(pos, vel, indexing="ij")
-    best = int(np.argmin(innovation_nll(decodes, pp.ravel(), vv.ravel())))
+    best = int(np.argmin(innovation_nll(decodes, pp.ravel(), vv.ravel(), cfg.use_sd)))
     return float(pp.ravel()[best]), float(vv.ravel()[best])
 
 
@@ -125,11 +143,11 @@ def kalman_tracks(decodes: Decodes, cfg: KalmanConfig = KalmanConfig()) -> Kalma
     pos_sd, vel_sd = fit_noise(decodes, cfg)
     z, u, dt = _inputs(decodes)
     n = len(z)
-    r, q = pos_sd**2, vel_sd**2 * dt**2
+    r, q = pos_sd**2 * variance_weights(decodes, cfg.use_sd), vel_sd**2 * dt**2  # (N, 2) and (N,)
     filtered = np.empty((n, 2))
-    p_filt = np.empty(n)
-    p_pred = np.empty(n)
-    filtered[0], p_filt[0], p_pred[0] = z[0], r, r
+    p_filt = np.empty((n, 2))  # per axis: the two differ where the decodes' s.d. do
+    p_pred = np.empty((n, 2))
+    filtered[0], p_filt[0], p_pred[0] = z[0], r[0], r[0]
     max_skip = max(int(round(cfg.gate_window_s / (2.0 * float(np.median(dt[1:]))))), 1)
     rejected = run = 0
     for i in range(1, n):
@@ -143,13 +161,13 @@ def kalman_tracks(decodes: Decodes, cfg: KalmanConfig = KalmanConfig()) -> Kalma
             run += 1
             continue
         run = 0
-        k = p / (p + r)
+        k = p / (p + r[i])
         filtered[i], p_filt[i] = x + k * e, (1.0 - k) * p
     smoothed = filtered.copy()
     for i in range(n - 2, -1, -1):
         c = p_filt[i] / p_pred[i + 1]
         smoothed[i] = filtered[i] + c * (smoothed[i + 1] - filtered[i] - u[i + 1])
-    return KalmanTracks(filtered, smoothed, pos_sd, vel_sd, rejected)
+    return KalmanTracks(filtered, smoothed, pos_sd, vel_sd, rejected, cfg.use_sd and decodes.has_sd)
 
 
 #: The baselines that also use the maze skeleton: compared only with an estimator that uses it too.

@@ -18,8 +18,11 @@ Decoder regime: a two-state Markov chain independent of position, entered at jum
 jump_duration_s on average (the decoder's persistent stretches on another arm). Normal: a decode is the position
 plus Gaussian noise of decode_sd_m per axis, mixed (weight floor_weight) with the flat density; jumped: every
 decode has the flat density, that of a decode anywhere on the grid (1 / its area) or anywhere on the track
-(1 / (skeleton length * jump_spread_m)). Both regimes share the position chain, so forward-backward runs over
-(regime, position), in float64 (float32 messages underflowed to disjoint supports).
+(1 / (skeleton length * jump_spread_m)). Decodes with a predicted s.d. (x_sd, y_sd; and use_sd on) have a
+normal-regime s.d. per step and axis of decode_sd_m times that axis's s.d. over a reference s.d.
+(`Decodes.relative_sd`): a decode the decoder doubts is spread wider, a typical one keeps decode_sd_m. Both
+regimes share the position chain, so forward-backward runs over (regime, position), in float64 (float32
+messages underflowed to disjoint supports).
 Estimates: causal = the posterior mean given decodes 0..i (the forward filter, the online baseline); offline =
 the posterior mean given every decode (forward-backward, the offline baseline; forward messages kept every
 checkpoint_steps when all of them do not fit in memory_mb, and recomputed in between); jump_probability = the
@@ -59,7 +62,9 @@ class HmmConfig:
     cell_m: grid cell side / spacing of the skeleton states (2.5 cm).
     margin_m: grid HMM only: the grid covers the decodes' bounding box plus this on every side (m).
     reach_m: skeleton HMM only: a step moves at most this far along the track (m).
-    decode_sd_m: s.d. per axis of a decoded position in the normal regime (m).
+    decode_sd_m: s.d. per axis of a decoded position in the normal regime (m; that of a decode of the reference
+        s.d. of `Decodes.relative_sd` when the decodes carry s.d. and use_sd is on).
+    use_sd: scale decode_sd_m per step and axis by the decodes' predicted s.d. when they carry one.
     floor_weight: weight of the flat density in the normal regime's decode likelihood.
     motion_sd_mps, speed_sd_frac: diffusion of a step, dt * sqrt(motion_sd_mps^2 + (speed_sd_frac * speed)^2)
         (m/s; fraction of the decoded speed).
@@ -87,6 +92,7 @@ class HmmConfig:
     restart_prob: float = 1e-100
     memory_mb: float = 256.0
     checkpoint_steps: int = 128
+    use_sd: bool = True
 
     def __post_init__(self) -> None:
         for name in ("cell_m", "reach_m", "decode_sd_m", "jump_duration_s", "jump_spread_m"):
@@ -142,6 +148,13 @@ def motion(decodes: Decodes, cfg: HmmConfig) -> tuple[np.ndarray, np.ndarray]:
     u = (decodes.speed * dt)[:, None] * np.column_stack([np.cos(decodes.direction), np.sin(decodes.direction)])
     sd = dt * np.hypot(cfg.motion_sd_mps, cfg.speed_sd_frac * decodes.speed)
     return u, np.maximum(sd, MIN_SD_CELLS * cfg.cell_m)
+
+
+def decode_sds(decodes: Decodes, cfg: HmmConfig) -> np.ndarray:
+    """(N, 2) s.d. (m) of each step's decoded x and y in the normal regime: decode_sd_m, scaled by
+    `Decodes.relative_sd` when cfg.use_sd and the decodes have s.d."""
+    rel = decodes.relative_sd() if cfg.use_sd else None
+    return np.full((len(decodes), 2), cfg.decode_sd_m) if rel is None else cfg.decode_sd_m * rel
 
 
 def regime_chain(t: np.ndarray, cfg: HmmConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -292,6 +305,7 @@ def grid_hmm(decodes: Decodes, cfg: HmmConfig = HmmConfig(),
         bounds = (float(decodes.x.min()), float(decodes.y.min()), float(decodes.x.max()), float(decodes.y.max()))
     xs, ys = grid_axes(bounds, cfg)
     u, sd = (m / cfg.cell_m for m in motion(decodes, cfg))
+    decode_sd = decode_sds(decodes, cfg)
     kernels: dict[int, tuple[AxisMove, AxisMove]] = {}
 
     def moves(i: int) -> tuple[AxisMove, AxisMove]:
@@ -310,9 +324,10 @@ def grid_hmm(decodes: Decodes, cfg: HmmConfig = HmmConfig(),
         return along_y.adjoint(along_x.adjoint(b))
 
     def likelihood(i: int) -> np.ndarray:
-        gx = np.exp(-0.5 * ((xs - decodes.x[i]) / cfg.decode_sd_m) ** 2)
-        gy = np.exp(-0.5 * ((ys - decodes.y[i]) / cfg.decode_sd_m) ** 2)
-        return np.outer(gy, gx) / (2 * np.pi * cfg.decode_sd_m**2)
+        sx, sy = decode_sd[i]
+        gx = np.exp(-0.5 * ((xs - decodes.x[i]) / sx) ** 2)
+        gy = np.exp(-0.5 * ((ys - decodes.y[i]) / sy) ** 2)
+        return np.outer(gy, gx) / (2 * np.pi * sx * sy)
 
     def mean_xy(p: np.ndarray) -> np.ndarray:
         return np.array([p.sum(axis=0) @ xs, p.sum(axis=1) @ ys])
@@ -367,6 +382,7 @@ def skeleton_hmm(decodes: Decodes, maze: Maze, cfg: HmmConfig = HmmConfig()) -> 
     states = track_states(maze, cfg.cell_m, cfg.reach_m)
     n_states = len(states.xy)
     u, sd = motion(decodes, cfg)
+    decode_sd = decode_sds(decodes, cfg)
     source, target = states.source, states.target
     disp = states.xy[target] - states.xy[source]
     half_sq = 0.5 * np.sum(disp * disp, axis=1)
@@ -391,8 +407,9 @@ def skeleton_hmm(decodes: Decodes, maze: Maze, cfg: HmmConfig = HmmConfig()) -> 
         return (transition(i).T @ b.T).T
 
     def likelihood(i: int) -> np.ndarray:
-        d2 = (states.xy[:, 0] - decodes.x[i]) ** 2 + (states.xy[:, 1] - decodes.y[i]) ** 2
-        return np.exp(-0.5 * d2 / cfg.decode_sd_m**2) / (2 * np.pi * cfg.decode_sd_m**2)
+        sx, sy = decode_sd[i]
+        z2 = ((states.xy[:, 0] - decodes.x[i]) / sx) ** 2 + ((states.xy[:, 1] - decodes.y[i]) / sy) ** 2
+        return np.exp(-0.5 * z2) / (2 * np.pi * sx * sy)
 
     model = _Model(predict, adjoint, likelihood, lambda p: p @ states.xy, (n_states,))
     return _forward_backward(model, decodes.t, cfg, 1.0 / (maze.length * cfg.jump_spread_m))
