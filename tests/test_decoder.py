@@ -15,7 +15,7 @@ from brainslam_ti.decoders.control import control_decodes, label_shift_windows, 
 from brainslam_ti.decoders.shift import MIN_SHIFT_S
 from brainslam_ti.decoders.cnn.infer import as_decodes, decode, predict
 from brainslam_ti.pipelines.decode import decode_and_score
-from brainslam_ti.decoders.table import decoder_table, errors, format_table, ridge_decoder
+from brainslam_ti.decoders.table import band_power_summary, decoder_table, errors, format_table, knn_decodes, ridge_decoder
 from brainslam_ti.decoders.cnn.model import Decoder, ModelConfig, TargetScale
 from brainslam_ti.decoders.cnn.checkpoint import DecoderError, build_model, load_checkpoint
 from brainslam_ti.decoders.cnn.train import TrainConfig, TrainingData, augment, cosine_lr, evaluate_loss, fit, split_validation, train_decoder
@@ -274,6 +274,26 @@ def _features_from_frames(frames, t, labels, train_idx, test_idx):
 def test_ridge_recovers_a_linear_band_power_code():
     feats = _coded_features()
     assert errors(ridge_decoder(feats, feats.test_idx))["location_mae_cm"] < 2.0
+
+
+def test_knn_equals_a_brute_force_reference_and_recovers_the_code():
+    """With one k, each decode is the mean label (circular for the direction) of the k training windows whose band
+    power is nearest by a full sort of every distance; with the default choice of k it decodes far better than the
+    training windows' mean position."""
+    feats = _coded_features(n=1200)
+    got = knn_decodes(feats, feats.test_idx, ks=(4,))
+    train = feats.train_idx
+    x_train, x_test = band_power_summary(feats, train), band_power_summary(feats, feats.test_idx)
+    lab = feats.labels
+    for row in range(0, len(feats.test_idx), 37):
+        near = train[np.argsort(np.linalg.norm(x_train - x_test[row], axis=1))[:4]]
+        assert got.x[row] == pytest.approx(lab.x[near].mean()) and got.y[row] == pytest.approx(lab.y[near].mean())
+        assert got.speed[row] == pytest.approx(lab.speed[near].mean())
+        want = np.arctan2(np.sin(lab.direction[near]).mean(), np.cos(lab.direction[near]).mean()) % (2 * np.pi)
+        assert got.direction[row] == pytest.approx(want)
+    test = feats.test_idx
+    chance_cm = 100 * np.mean(np.hypot(lab.x[test] - lab.x[train].mean(), lab.y[test] - lab.y[train].mean()))
+    assert errors(knn_decodes(feats, test))["location_mae_cm"] < 0.2 * chance_cm  # the training mean: chance
 
 
 def test_decoder_table_scores_every_row_on_the_given_windows():

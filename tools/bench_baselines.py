@@ -7,10 +7,13 @@ and the skeleton HMM (`evaluation.hmm`; offline smoother and causal filter) on
   test: the last 20 % of the session alone (the segment `map --segment test` and tools/bench_slam.py score), and
   whole: the whole session;
 and prints each one's world-frame MAE (cm, no alignment) per seed, their mean and 95 % t interval, and the CPU
-time per step (process time, ms) on the whole session. Seeds from 1000 up are held out: the HMM defaults were
+time per step (process time, ms) on the whole session. With --decodes DIR the streams are a decoder's instead of
+the oracle's: DIR/seed<S>/decodes_test.csv and decodes_all.csv (as tools/bench_decoder25.py writes them; the
+session still gives the maze); decodes that carry a predicted s.d. are smoothed twice, weighed by it (the
+default) and not (use_sd off), and the difference (with - without) is tabled too. Seeds from 1000 up are held out: the HMM defaults were
 chosen with --tune on tuning seeds below 100. Synthetic data, not rats.
 
-    python tools/bench_baselines.py [--seeds 1000-1004] [--minutes 25] [--sessions bench_baselines/sessions]
+    python tools/bench_baselines.py [--seeds 1000-1004] [--minutes 25] [--sessions bench_baselines/sessions] [--decodes DIR]
     python tools/bench_baselines.py --tune --seeds 1,3 [--part whole] [--rounds 1] [--models grid,skeleton] [--fields ...]
 """
 
@@ -29,7 +32,7 @@ os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 
 from brainslam_ti.decoders.decodes import Decodes  # noqa: E402
 from brainslam_ti.decoders.oracle import OracleConfig, oracle_stream  # noqa: E402
-from brainslam_ti.evaluation.baselines import kalman_tracks  # noqa: E402
+from brainslam_ti.evaluation.baselines import KalmanConfig, kalman_tracks  # noqa: E402
 from brainslam_ti.evaluation.hmm import HmmConfig, grid_hmm, skeleton_hmm  # noqa: E402
 from brainslam_ti.recording.maze import Maze  # noqa: E402
 from brainslam_ti.recording.session import Session  # noqa: E402
@@ -49,10 +52,6 @@ TUNE_GRID = {"decode_sd_m": (0.05, 0.07, 0.1, 0.14, 0.2, 0.3), "floor_weight": (
              "restart_prob": (1e-12, 1e-30, 1e-60, 1e-100)}
 
 
-
-
-
-
 def streams(path: Path) -> tuple[dict[str, Decodes], Maze]:
     """The oracle streams {'test': last 20 %, 'whole': the session} of a session file, and its maze."""
     with Session.load(path) as session:
@@ -60,14 +59,24 @@ def streams(path: Path) -> tuple[dict[str, Decodes], Maze]:
         return {"test": oracle_stream(session, OracleConfig(), start_s=start), "whole": oracle_stream(session, OracleConfig())}, session.maze
 
 
+def decoder_streams(folder: Path, session: Path) -> tuple[dict[str, Decodes], Maze]:
+    """A decoder's streams {'test': folder/decodes_test.csv, 'whole': folder/decodes_all.csv} and the session's maze."""
+    with Session.load(session) as loaded:
+        maze = loaded.maze
+    return {"test": Decodes.from_csv(folder / "decodes_test.csv"), "whole": Decodes.from_csv(folder / "decodes_all.csv")}, maze
+
+
 def run(decodes: Decodes, maze: Maze, grid_cfg: HmmConfig, skeleton_cfg: HmmConfig,
-        only: tuple[str, ...] = ("kalman", "grid", "skeleton")) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, float]]:
-    """{estimator: {'offline': (N, 2), 'causal': (N, 2)}} m and {estimator: process time per step (ms)}."""
+        only: tuple[str, ...] = ("kalman", "grid", "skeleton"), use_sd: bool = True
+        ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, float]]:
+    """{estimator: {'offline': (N, 2), 'causal': (N, 2)}} m and {estimator: process time per step (ms)}; use_sd:
+    every estimator weighs the decodes by their s.d. (when they carry one)."""
     out, cost = {}, {}
+    grid_cfg, skeleton_cfg = replace(grid_cfg, use_sd=use_sd), replace(skeleton_cfg, use_sd=use_sd)
     for name in only:
         start = time.process_time()
         if name == "kalman":
-            tracks = kalman_tracks(decodes)
+            tracks = kalman_tracks(decodes, KalmanConfig(use_sd=use_sd))
             out[name] = {"offline": tracks.smoothed, "causal": tracks.filtered}
         else:
             result = grid_hmm(decodes, grid_cfg) if name == "grid" else skeleton_hmm(decodes, maze, skeleton_cfg)
@@ -77,40 +86,53 @@ def run(decodes: Decodes, maze: Maze, grid_cfg: HmmConfig, skeleton_cfg: HmmConf
 
 
 def mae_cm(xy: np.ndarray, decodes: Decodes) -> float:
-    return 100 * float(np.mean(np.linalg.norm(xy - np.c_[decodes.ref_x, decodes.ref_y], axis=1)))
+    """Mean distance (cm) of xy (N, 2) m to the decodes' reference, over the steps where it is finite (a decoder's
+    decodes have no reference where the tracking had none)."""
+    err = np.linalg.norm(xy - np.c_[decodes.ref_x, decodes.ref_y], axis=1)
+    return 100 * float(np.mean(err[np.isfinite(err)]))
 
 
 def table(title: str, seeds: list[int], rows: dict[int, dict[str, float]], digits: int = 1) -> str:
-    head = f"{title:<14}" + "".join(f"{label:>18}" for label in ESTIMATORS)
+    head = f"{title:<20}" + "".join(f"{label:>18}" for label in ESTIMATORS)
     lines = [head]
     for seed in seeds:
-        lines.append(f"{'seed ' + str(seed):<14}" + "".join(f"{rows[seed][label]:>18.{digits}f}" for label in ESTIMATORS))
+        lines.append(f"{'seed ' + str(seed):<20}" + "".join(f"{rows[seed][label]:>18.{digits}f}" for label in ESTIMATORS))
     cells = []
     for label in ESTIMATORS:
         mean, half = interval([rows[s][label] for s in seeds])
         cells.append(f"{mean:.{digits}f} ± {half:.{digits}f}" if np.isfinite(half) else f"{mean:.{digits}f}")
-    lines.append(f"{'mean ± 95 %':<14}" + "".join(f"{c:>18}" for c in cells))
+    lines.append(f"{'mean ± 95 %':<20}" + "".join(f"{c:>18}" for c in cells))
     return "\n".join(lines)
 
 
 def bench(args) -> str:
     grid_cfg, skeleton_cfg = HmmConfig(), HmmConfig.skeleton()
-    results = {"test": {}, "whole": {}, "ms per step": {}}
+    results = {"test": {}, "whole": {}, "ms per step": {}, "test, no s.d.": {}, "whole, no s.d.": {}}
     for seed in args.seeds:
-        decodes, maze = streams(cached_session(args.sessions, seed, args.minutes))
+        session = cached_session(args.sessions, seed, args.minutes)
+        decodes, maze = decoder_streams(args.decodes / f"seed{seed}", session) if args.decodes else streams(session)
         for part in ("test", "whole"):
             tracks, cost = run(decodes[part], maze, grid_cfg, skeleton_cfg)
             results[part][seed] = {label: mae_cm(tracks[e][k], decodes[part]) for label, (e, k) in ESTIMATORS.items()}
             if part == "whole":
                 results["ms per step"][seed] = {label: cost[e] for label, (e, _) in ESTIMATORS.items()}
+            if decodes[part].has_sd:
+                blind, _ = run(decodes[part], maze, grid_cfg, skeleton_cfg, use_sd=False)
+                results[f"{part}, no s.d."][seed] = {label: mae_cm(blind[e][k], decodes[part]) for label, (e, k) in ESTIMATORS.items()}
         print(f"seed {seed} done", file=sys.stderr, flush=True)
     steps = ", ".join(str(s) for s in args.seeds)
-    text = [f"Smoothers of the cnn-like oracle stream, default realistic {args.minutes:g}-min sessions of seeds {steps}; "
+    source = f"the decodes of {args.decodes}" if args.decodes else "the cnn-like oracle stream"
+    text = [f"Smoothers of {source}, default realistic {args.minutes:g}-min sessions of seeds {steps}; "
             "world-frame MAE (cm), mean ± 95 % t interval; synthetic data.",
-            table("test 20 %", args.seeds, results["test"]), table("whole", args.seeds, results["whole"]),
-            table("ms per step", args.seeds, results["ms per step"], digits=3) +
-            "\n(process CPU time on the whole session, the offline and causal tracks computed together; "
-            "skel. = uses the maze skeleton)"]
+            table("test 20 %", args.seeds, results["test"]), table("whole", args.seeds, results["whole"])]
+    for part in ("test", "whole"):
+        blind = results[f"{part}, no s.d."]
+        if len(blind) == len(args.seeds):
+            diff = {s: {label: results[part][s][label] - blind[s][label] for label in ESTIMATORS} for s in args.seeds}
+            text += [table(f"{part}, no s.d.", args.seeds, blind), table(f"{part}: s.d. - none", args.seeds, diff)]
+    text.append(table("ms per step", args.seeds, results["ms per step"], digits=3) +
+                "\n(process CPU time on the whole session, the offline and causal tracks computed together; "
+                "skel. = uses the maze skeleton)")
     return "\n\n".join(text)
 
 
@@ -160,6 +182,8 @@ def main(argv=None) -> int:
     p.add_argument("--minutes", type=float, default=25.0, help="session length in minutes (default 25)")
     p.add_argument("--sessions", type=Path, default=Path("bench_baselines/sessions"),
                    help="folder of the generated sessions, seed<S>_<M>min.h5 (reused when there)")
+    p.add_argument("--decodes", type=Path, default=None,
+                   help="smooth a decoder's streams, DIR/seed<S>/decodes_test.csv and decodes_all.csv, instead of the oracle's")
     p.add_argument("--tune", action="store_true", help="search the HMM defaults on tuning seeds (< 100) instead")
     p.add_argument("--part", choices=("test", "whole"), default="whole", help="--tune: the streams scored (default whole)")
     p.add_argument("--rounds", type=int, default=1, help="--tune: rounds of the coordinate search (default 1)")

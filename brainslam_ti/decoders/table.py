@@ -2,7 +2,8 @@
 same windows.
 
 Baseline: a ridge-regression decoder on log band power (each window's normalised log power averaged over
-four equal time blocks, one weight per block, band and channel). Control (when run, see
+four equal time blocks, one weight per block, band and channel); `knn_decodes`, a k-nearest-neighbour decoder on
+the same band power, is a second baseline (not in the table). Control (when run, see
 `brainslam_ti.decoders.control`): the CNN trained the same way on time-shifted training labels. Direction
 errors count only windows whose reference speed is at least `min_speed` (the direction is undefined at rest).
 """
@@ -120,6 +121,55 @@ def ridge_decodes(model: RidgeFit, features: Features, eval_idx: np.ndarray, blo
         ref_speed=lab.speed[eval_idx],
         ref_direction=lab.direction[eval_idx],
     )
+
+
+#: Neighbour counts the kNN baseline chooses from (on the trailing 10 % of its training windows).
+KNN_KS = (1, 3, 10, 30, 100)
+_KNN_BATCH = 256
+
+
+def nearest(train: np.ndarray, query: np.ndarray, k: int) -> np.ndarray:
+    """(len(query), k) row indices of each query row's k nearest train rows (Euclidean; float64), nearest first."""
+    k = min(k, len(train))
+    sq = np.sum(train * train, axis=1)
+    out = np.empty((len(query), k), dtype=np.int64)
+    for start in range(0, len(query), _KNN_BATCH):
+        q = query[start : start + _KNN_BATCH]
+        d2 = sq[None, :] - 2.0 * (q @ train.T) + np.sum(q * q, axis=1)[:, None]
+        part = np.argpartition(d2, k - 1, axis=1)[:, :k]
+        order = np.argsort(np.take_along_axis(d2, part, axis=1), axis=1, kind="stable")
+        out[start : start + len(q)] = np.take_along_axis(part, order, axis=1)
+    return out
+
+
+def _knn_predict(labels: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
+    """(M, 5) mean of the neighbours' rows of labels (x, y, speed, cos, sin of the direction)."""
+    return labels[neighbours].mean(axis=1)
+
+
+def knn_decodes(features: Features, eval_idx: np.ndarray, blocks: int = RIDGE_BLOCKS, ks: tuple[int, ...] = KNN_KS) -> Decodes:
+    """The k-nearest-neighbour baseline on band power: each window of eval_idx is decoded as the mean x, y, speed
+    and (circular) direction of the k training windows (valid labels, at most 20 000 evenly spaced) whose
+    block-averaged normalised log band power (`band_power_summary`, Euclidean) lies nearest. k: the one of ks
+    with the least location MAE on the trailing 10 % of the training windows, their neighbours taken from the
+    earlier windows that share no LFP with them (`split_tail`); then neighbours from all training windows."""
+    train = features.train_idx[features.labels.valid[features.train_idx]]
+    if len(train) > _RIDGE_MAX_TRAIN:
+        train = train[np.linspace(0, len(train) - 1, _RIDGE_MAX_TRAIN).round().astype(np.int64)]
+    head, tail = split_tail(features, train, 0.1)
+    if len(head) == 0 or len(tail) == 0:
+        raise ValueError("too few training windows to choose the kNN's neighbour count")
+    x = band_power_summary(features, train, blocks)
+    y = _ridge_targets(features, train)
+    n_head = len(head)  # head is a prefix of train, tail a suffix
+    neighbours = nearest(x[:n_head], x[len(train) - len(tail) :], max(ks))
+    truth = y[len(train) - len(tail) :, :2]
+    loss = [np.mean(np.hypot(*(_knn_predict(y[:n_head], neighbours[:, :k])[:, :2] - truth).T)) for k in ks]
+    k = ks[int(np.argmin(loss))]
+    pred = _knn_predict(y, nearest(x, band_power_summary(features, eval_idx, blocks), k))
+    lab = features.labels
+    return Decodes(t=features.t[eval_idx], x=pred[:, 0], y=pred[:, 1], speed=pred[:, 2], direction=direction_of(pred[:, 3], pred[:, 4]),
+                   ref_x=lab.x[eval_idx], ref_y=lab.y[eval_idx], ref_speed=lab.speed[eval_idx], ref_direction=lab.direction[eval_idx])
 
 
 def against_truth(decodes: Decodes, features: Features, idx: np.ndarray) -> Decodes | None:
