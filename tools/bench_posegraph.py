@@ -59,7 +59,11 @@ ROWS = {"pose_graph": "pose graph + skeleton", "pg_no_skeleton": "pose graph, no
         "grid_hmm": "grid HMM", "skeleton_hmm": "skeleton HMM (map matching)",
         "pg_no_sd": "pose graph + skeleton, without the decoder's s.d.",
         "pg_no_skeleton_no_sd": "pose graph, no skeleton, without the decoder's s.d.",
-        "ratslam_no_sd": "RatSLAM (full), without the decoder's s.d.", "rts_no_sd": "RTS smoother, without the decoder's s.d.", "skeleton_hmm_no_sd": "skeleton HMM, without the decoder's s.d.",
+        "ratslam_no_sd": "RatSLAM (full), without the decoder's s.d.", "rts_no_sd": "RTS smoother, without the decoder's s.d.",
+        "rts_on_skeleton_no_sd": "RTS smoother projected onto the skeleton, without the decoder's s.d.",
+        "grid_hmm_no_sd": "grid HMM, without the decoder's s.d.", "skeleton_hmm_no_sd": "skeleton HMM, without the decoder's s.d.",
+        "kalman_no_sd": "Kalman filter, without the decoder's s.d.",
+        "kalman_on_skeleton_no_sd": "Kalman filter projected onto the skeleton, without the decoder's s.d.",
         "kalman_filter": "Kalman filter", "kalman_on_skeleton": "Kalman filter, projected onto the skeleton",
         "decoded": "decoded"}
 #: The baselines each pose graph is compared with: offline for its final map, causal for its online pose, each
@@ -68,6 +72,9 @@ BASELINES = {"pose_graph": (("rts_smoother", "rts_on_skeleton", "grid_hmm", "ske
                             ("kalman_filter", "kalman_on_skeleton", "decoded", "grid_hmm", "skeleton_hmm")),
              "pg_no_skeleton": (("rts_smoother", "grid_hmm"), ("kalman_filter", "decoded", "grid_hmm"))}
 BASELINES["pg_validation"], BASELINES["pg_no_skeleton_validation"] = BASELINES["pose_graph"], BASELINES["pg_no_skeleton"]
+#: With a decoder's s.d., each baseline also runs without it, and the better of the two is the one to beat.
+NO_SD = {"rts_smoother": "rts_no_sd", "rts_on_skeleton": "rts_on_skeleton_no_sd", "grid_hmm": "grid_hmm_no_sd",
+         "skeleton_hmm": "skeleton_hmm_no_sd", "kalman_filter": "kalman_no_sd", "kalman_on_skeleton": "kalman_on_skeleton_no_sd"}
 
 
 def mae_cm(xy: np.ndarray, ref: np.ndarray) -> float:
@@ -115,7 +122,11 @@ def score_stream(decodes, maze, statistics: dict | None = None) -> dict:
         out["ratslam_no_sd"] = {"final": mae_cm(rat_bare.map_xy, ref), "online": mae_cm(rat_bare.map_xy_online, ref)}
         base_bare, tracks_bare = baseline_trajectories(bare, np.c_[bare.x, bare.y], maze=maze)
         out["rts_no_sd"] = {"final": mae_cm(tracks_bare.smoothed, ref)}
-        out["skeleton_hmm_no_sd"] = {"final": mae_cm(base_bare["skeleton_hmm"], ref), "online": mae_cm(base_bare["skeleton_hmm_filter"], ref)}
+        out["rts_on_skeleton_no_sd"] = {"final": mae_cm(maze.project(tracks_bare.smoothed).xy, ref)}
+        out["kalman_no_sd"] = {"online": mae_cm(tracks_bare.filtered, ref)}
+        out["kalman_on_skeleton_no_sd"] = {"online": mae_cm(maze.project(tracks_bare.filtered).xy, ref)}
+        for name in ("grid_hmm", "skeleton_hmm"):
+            out[f"{name}_no_sd"] = {"final": mae_cm(base_bare[name], ref), "online": mae_cm(base_bare[f"{name}_filter"], ref)}
     if statistics is not None:
         measured = {k: statistics[k] for k in MEASURED_STATISTICS}
         for name, skeleton in (("pg_validation", True), ("pg_no_skeleton_validation", False)):
@@ -179,6 +190,8 @@ def report(part: str, runs: list[dict]) -> str:
     for name, (offline, causal) in BASELINES.items():
         if name not in rows[0]:
             continue
+        offline = tuple(b for base in offline for b in (base, NO_SD.get(base)) if b in rows[0])
+        causal = tuple(b for base in causal for b in (base, NO_SD.get(base)) if b in rows[0])
         best_off = [min(r[b]["final"] for b in offline) for r in rows]
         best_causal = [min(r[b]["online"] for b in causal) for r in rows]
         ratio = [r[name]["final"] / b for r, b in zip(rows, best_off)]
