@@ -12,7 +12,7 @@ from brainslam_ti.evaluation.baselines import kalman_tracks  # noqa: E402
 from brainslam_ti.geometry import align  # noqa: E402
 from brainslam_ti.recording.maze import Maze  # noqa: E402
 from brainslam_ti.slam.posegraph import (  # noqa: E402
-    PoseGraph, PoseGraphConfig, SkeletonDistance, gnc_weights, skeleton_factor, skeleton_sd,
+    PoseGraph, PoseGraphConfig, PoseGraphOnline, SkeletonDistance, gnc_weights, skeleton_factor, skeleton_sd,
 )
 from brainslam_ti.slam.synthetic import figure8_walk  # noqa: E402
 
@@ -158,6 +158,49 @@ def test_online_pose_is_causal(stream):
     final_part = PoseGraph(CONFIG).run(decodes.slice(0, stop), maze=maze, templates=templates[:stop]).slam.map_xy
     final_full = PoseGraph(CONFIG).run(decodes, maze=maze, templates=templates).slam.map_xy[:stop]
     assert np.max(np.abs(final_part - final_full)) > 1e-3
+
+
+def test_run_online_pose_is_the_online_pass_stepped_one_decode_at_a_time(stream):
+    """PoseGraph.run's online pose and node estimates are those of PoseGraphOnline fed one decode at a time
+    (here only the first 900 of 1254 steps, so also causal), its keyframes those of make_keyframes, and its gated
+    closures the run's."""
+    decodes, templates, _ = stream
+    maze = Maze.default()
+    result = PoseGraph(CONFIG).run(decodes, maze=maze, templates=templates)
+    online = PoseGraphOnline(CONFIG, STEP_S, maze, templates="position")
+    stop = 900
+    poses = [online.step(decodes.t[i], decodes.x[i], decodes.y[i], decodes.speed[i], decodes.direction[i], templates[i])
+             for i in range(stop)]
+    np.testing.assert_allclose([(p.x, p.y) for p in poses], result.slam.map_xy_online[:stop], rtol=0, atol=1e-9)
+    closed = np.flatnonzero([p.closed for p in poses])
+    k = len(closed)
+    np.testing.assert_array_equal(closed, result.keyframes.anchor[:k])
+    np.testing.assert_array_equal([p.keyframe for p in poses], result.keyframes.of_step[:stop] - (~np.isin(np.arange(stop), closed)))
+    np.testing.assert_allclose(np.array(online.nodes), result.node_online[:k], rtol=0, atol=1e-9)
+    early = result.closures.a < k
+    assert early.sum() > 10 and [(a, b) for a, b, _ in online.gated] == list(zip(result.closures.a[early], result.closures.b[early]))
+    assert np.isnan(poses[-1].x_sd)  # no marginals asked for
+
+
+def test_online_pose_sd_is_the_kalman_filters_on_a_straight_run():
+    """Exact decodes along a line at 0.3 m/s: every 0.25-s keyframe is a prior of s.d. sigma_z and an odometry
+    factor of variance q from the last, so the newest node's marginal variance (the iSAM2 answer) converges to the
+    steady state of the scalar Kalman filter, P = (-q + sqrt(q^2 + 4 q r)) / 2 with r = sigma_z^2; a step inside a
+    keyframe adds the odometry variance since the anchor; before the first keyframe, the decode's own s.d."""
+    cfg = PoseGraphConfig()
+    n = 400
+    t = np.arange(n) * STEP_S
+    online = PoseGraphOnline(cfg, STEP_S, marginals=True)
+    poses = [online.step(t[i], 0.3 * t[i], 0.0, 0.3, 0.0) for i in range(n)]
+    r = (cfg.decode_sd_m * np.sqrt(cfg.decode_correlation_s / 0.25)) ** 2
+    q = cfg.odometry_var_m2ps * 0.25 + cfg.odometry_floor_m**2
+    steady = (-q + np.sqrt(q * q + 4 * q * r)) / 2
+    assert poses[0].x_sd == poses[0].y_sd == cfg.decode_sd_m and not poses[0].closed
+    last, inside = poses[-1], poses[-2]  # steps 399 (closes keyframe 199) and 398 (inside it)
+    assert last.closed and last.keyframe == 199 and not inside.closed
+    assert last.x_sd**2 == pytest.approx(steady, rel=1e-6) and last.y_sd == pytest.approx(last.x_sd, rel=1e-9)
+    assert inside.x_sd**2 == pytest.approx(steady + cfg.odometry_var_m2ps * STEP_S + cfg.odometry_floor_m**2, rel=1e-6)
+    np.testing.assert_allclose([(p.x, p.y) for p in poses], np.c_[0.3 * t, np.zeros(n)], rtol=0, atol=1e-9)
 
 
 def test_gnc_weights_follow_the_truncated_least_squares_rule():

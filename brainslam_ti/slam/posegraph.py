@@ -210,25 +210,47 @@ class PoseGraphResult:
         return np.isnan(w) | (w > threshold)
 
 
+def displacement(dt, speed, direction, rest_speed_mps: float) -> np.ndarray:
+    """Decoded displacement (m) over dt (s) at speed (m/s) along direction (rad), 0 below rest_speed_mps:
+    shape (2,) for scalars, (N, 2) for (N,) arrays."""
+    speed = np.where(np.asarray(speed) >= rest_speed_mps, speed, 0.0)
+    return (speed * dt)[..., None] * np.stack([np.cos(direction), np.sin(direction)], axis=-1)
+
+
 def odometry_steps(decodes: Decodes, rest_speed_mps: float) -> np.ndarray:
     """(N, 2) decoded displacement into each step (m): speed * dt along the direction, 0 below rest_speed_mps
     and at step 0."""
-    dt = np.diff(decodes.t, prepend=decodes.t[0])
-    speed = np.where(decodes.speed >= rest_speed_mps, decodes.speed, 0.0)
-    return (speed * dt)[:, None] * np.column_stack([np.cos(decodes.direction), np.sin(decodes.direction)])
+    return displacement(np.diff(decodes.t, prepend=decodes.t[0]), decodes.speed, decodes.direction, rest_speed_mps)
+
+
+class _KeyframeCutter:
+    """Where causal keyframes close, step by step (steps step_s apart, s): `step(t, moving)` says whether the
+    keyframe open at time t (s) closes there: once it spans at least cfg.keyframe_s and the step is moving, or
+    once it spans cfg.rest_merge_s (a pause)."""
+
+    def __init__(self, cfg: PoseGraphConfig, step_s: float) -> None:
+        self.cfg, self.step_s = cfg, step_s
+        self.start_t: float | None = None
+
+    def step(self, t: float, moving: bool) -> bool:
+        if self.start_t is None:
+            self.start_t = t
+        span = t - self.start_t + self.step_s
+        closes = bool((span >= self.cfg.keyframe_s - 1e-9 and moving) or span >= self.cfg.rest_merge_s - 1e-9)
+        if closes:
+            self.start_t = None
+        return closes
 
 
 def make_keyframes(t: np.ndarray, moving: np.ndarray, cfg: PoseGraphConfig) -> Keyframes:
-    """Causal keyframes: a keyframe closes at step i once it spans at least cfg.keyframe_s and step i is
-    moving, or once it spans cfg.rest_merge_s (a pause); the steps after the last one form a last, open one."""
+    """Causal keyframes (`_KeyframeCutter`); the steps after the last one form a last, open one."""
     n = len(t)
     first, anchor = [], []
     start = 0
-    step = t[1] - t[0] if n > 1 else 0.0
+    cutter = _KeyframeCutter(cfg, t[1] - t[0] if n > 1 else 0.0)
     open_last = False
     for i in range(n):
-        span = t[i] - t[start] + step
-        closes = (span >= cfg.keyframe_s - 1e-9 and moving[i]) or span >= cfg.rest_merge_s - 1e-9
+        closes = cutter.step(t[i], moving[i])
         if closes or i == n - 1:
             first.append(start)
             anchor.append(i)
@@ -316,6 +338,16 @@ class _Stream:
     prior_keys: np.ndarray
 
 
+def decode_prior_sd(span_s, cfg: PoseGraphConfig):
+    """s.d. (m) of the decode prior of a keyframe spanning span_s (s; scalar or array): see the module doc."""
+    return cfg.decode_sd_m * np.sqrt(np.maximum(cfg.decode_correlation_s / span_s, 1.0))
+
+
+def odometry_sd(gap_s, cfg: PoseGraphConfig):
+    """s.d. (m, per axis) of the odometry integrated over gap_s (s; scalar or array)."""
+    return np.sqrt(cfg.odometry_var_m2ps * gap_s + cfg.odometry_floor_m**2)
+
+
 def _stream(decodes: Decodes, cfg: PoseGraphConfig) -> _Stream:
     if len(decodes) < 2:
         raise ValueError(f"the pose graph needs at least two decodes, got {len(decodes)}")
@@ -323,10 +355,8 @@ def _stream(decodes: Decodes, cfg: PoseGraphConfig) -> _Stream:
     odo = np.cumsum(odometry_steps(decodes, cfg.rest_speed_mps), axis=0) * cfg.odometry_gain
     xy = np.column_stack([decodes.x, decodes.y])
     t = decodes.t
-    span = t[kf.anchor] - t[kf.first] + float(np.median(np.diff(t)))
-    z_sd = cfg.decode_sd_m * np.sqrt(np.maximum(cfg.decode_correlation_s / span, 1.0))
-    gap = np.diff(t[kf.anchor], prepend=t[kf.anchor[0]])
-    delta_sd = np.sqrt(cfg.odometry_var_m2ps * gap + cfg.odometry_floor_m**2)
+    z_sd = decode_prior_sd(t[kf.anchor] - t[kf.first] + float(np.median(np.diff(t))), cfg)
+    delta_sd = odometry_sd(np.diff(t[kf.anchor], prepend=t[kf.anchor[0]]), cfg)
     delta = np.diff(odo[kf.anchor], axis=0, prepend=odo[kf.anchor[:1]])
     priors = np.arange(len(kf)) if cfg.decode_priors else np.empty(0, dtype=np.int64)
     return _Stream(decodes, kf, odo, xy, keyframe_means(xy, odo, kf), z_sd, delta, delta_sd, priors)
@@ -336,15 +366,16 @@ def _odometry_graph(s: _Stream, cfg: PoseGraphConfig) -> gtsam.NonlinearFactorGr
     """The odometry factors between consecutive keyframes, and without decode priors the anchor of node 0."""
     graph = gtsam.NonlinearFactorGraph()
     if not cfg.decode_priors:
-        graph.add(_anchor(s, cfg))
+        graph.add(_anchor(s.z[0], cfg))
     for k in range(1, len(s.kf)):
         graph.add(gtsam.BetweenFactorPoint2(X(k - 1), X(k), s.delta[k], _isotropic(s.delta_sd[k])))
     return graph
 
 
-def _anchor(s: _Stream, cfg: PoseGraphConfig) -> gtsam.PriorFactorPoint2:
-    """Without decode priors, the one prior that fixes the map's frame: node 0 at its first position, s.d. decode_sd_m."""
-    return gtsam.PriorFactorPoint2(X(0), s.z[0], _isotropic(cfg.decode_sd_m))
+def _anchor(z0: np.ndarray, cfg: PoseGraphConfig) -> gtsam.PriorFactorPoint2:
+    """Without decode priors, the one prior that fixes the map's frame: node 0 at its first position z0 (2,) m,
+    s.d. decode_sd_m."""
+    return gtsam.PriorFactorPoint2(X(0), z0, _isotropic(cfg.decode_sd_m))
 
 
 def _points(values: gtsam.Values, n: int) -> np.ndarray:
@@ -359,105 +390,211 @@ def _per_step(node_xy: np.ndarray, kf: Keyframes, odo: np.ndarray) -> np.ndarray
 
 class _TemplateMatcher:
     """Causal view cells over keyframes: each keyframe's template is matched against those of keyframes at
-    least cfg.closure_min_gap_s older; `propose` returns (b, offset) after a matching sequence, else None."""
+    least cfg.closure_min_gap_s older; `propose` returns (b, offset) after a matching sequence, else None.
+    Holds every keyframe's template (the map's view cells)."""
 
-    def __init__(self, templates: np.ndarray, vector: bool, anchor_t: np.ndarray, cfg: PoseGraphConfig) -> None:
-        self.templates, self.vector, self.anchor_t, self.cfg = templates, vector, anchor_t, cfg
-        self.match = np.full(len(templates), -1, dtype=np.int64)
+    def __init__(self, vector: bool, cfg: PoseGraphConfig) -> None:
+        self.vector, self.cfg = vector, cfg
+        self.templates: np.ndarray | None = None
+        self.anchor_t: list[float] = []
+        self.match: list[int] = []
         self.n_old = 0
         self.last = -cfg.closure_every
 
-    def propose(self, k: int) -> tuple[int, np.ndarray] | None:
+    def propose(self, k: int, template: np.ndarray, anchor_t: float) -> tuple[int, np.ndarray] | None:
+        """Keyframe k (the next one), its template ((2,) m or a (D,) unit vector) and anchor time (s)."""
         cfg = self.cfg
-        while self.n_old < k and self.anchor_t[self.n_old] <= self.anchor_t[k] - cfg.closure_min_gap_s:
+        if self.templates is None or k == len(self.templates):  # room for twice as many
+            grown = np.empty((max(2 * k, 64), len(template)))
+            if k:
+                grown[:k] = self.templates
+            self.templates = grown
+        self.templates[k] = template
+        self.anchor_t.append(anchor_t)
+        self.match.append(-1)
+        while self.n_old < k and self.anchor_t[self.n_old] <= anchor_t - cfg.closure_min_gap_s:
             self.n_old += 1
         if self.n_old == 0:
             return None
         old = self.templates[: self.n_old]
         if self.vector:
-            sims = old @ self.templates[k]
+            sims = old @ template
             j = int(np.argmax(sims))
             ok = sims[j] >= cfg.vector_match_cos
         else:
-            d2 = np.sum((old - self.templates[k]) ** 2, axis=1)
+            d2 = np.sum((old - template) ** 2, axis=1)
             j = int(np.argmin(d2))
             ok = d2[j] < cfg.closure_radius_m**2
         if not ok:
             return None
         self.match[k] = j
-        seq = self.match[max(k - cfg.closure_sequence + 1, 0): k + 1]
+        seq = np.array(self.match[max(k - cfg.closure_sequence + 1, 0): k + 1])
         if len(seq) < cfg.closure_sequence or np.any(seq < 0) or np.any(np.abs(np.diff(seq)) > cfg.closure_sequence):
             return None
         if k - self.last < cfg.closure_every:
             return None
         self.last = k
-        return j, (np.zeros(2) if self.vector else self.templates[k] - self.templates[j])
+        return j, (np.zeros(2) if self.vector else template - self.templates[j])
 
 
-def _keyframe_templates(s: _Stream, templates: np.ndarray | None, vectors: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, bool]:
-    """Per-step template positions (N, 2) m (the decodes unless templates are given), per-keyframe templates
-    ((K, 2) positions moved to the anchor like the decodes, or (K, D) unit vectors), and whether they are vectors."""
-    n = len(s.decodes)
+def _step_templates(n: int, xy: np.ndarray, templates: np.ndarray | None, vectors: np.ndarray | None
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Checked per-step templates of an n-step stream whose decoded positions are xy (N, 2) m: the template
+    positions (N, 2) m (the decodes unless templates are given) and what the view cells match on: templates
+    (N, 2) m, vectors (N, D) or None (the decodes)."""
     if vectors is not None:
         vectors = np.asarray(vectors, dtype=np.float64)
         if vectors.ndim != 2 or len(vectors) != n or not np.all(np.isfinite(vectors)):
             raise ValueError(f"vector templates must be a finite ({n}, D) array like the decodes, got shape {vectors.shape}")
-        sums = np.zeros((len(s.kf), vectors.shape[1]))
-        np.add.at(sums, s.kf.of_step, vectors)
-        norm = np.linalg.norm(sums, axis=1, keepdims=True)
-        return s.xy, sums / np.where(norm > 0, norm, 1.0), True
-    xy = s.xy if templates is None else np.asarray(templates, dtype=np.float64)
-    if xy.shape != (n, 2) or not np.all(np.isfinite(xy)):
-        raise ValueError(f"position templates must be a finite ({n}, 2) array like the decodes, got shape {xy.shape}")
-    return xy, keyframe_means(xy, s.odo, s.kf), False
+        return xy, vectors
+    if templates is None:
+        return xy, None
+    templates = np.asarray(templates, dtype=np.float64)
+    if templates.shape != (n, 2) or not np.all(np.isfinite(templates)):
+        raise ValueError(f"position templates must be a finite ({n}, 2) array like the decodes, got shape {templates.shape}")
+    return templates, templates
 
 
-def _online(s: _Stream, cfg: PoseGraphConfig, matcher: _TemplateMatcher | None) -> tuple[np.ndarray, np.ndarray, gtsam.Values, list, int]:
-    """The causal pass: iSAM2, one update per keyframe (plus one per closure the gate lets through), without
-    the skeleton (see the module doc).
-    Returns the online pose per step (N, 2) m, each node's estimate right after it was added (K, 2) m, the
-    final iSAM2 estimate, the gated closures [(a, b, offset)] and the number of proposals."""
-    params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(cfg.isam_relinearize_m)
-    isam = gtsam.ISAM2(params)
-    kf, n_kf = s.kf, len(s.kf)
-    node_online = np.zeros((n_kf, 2))
-    closure_model = _cauchy(cfg.closure_cauchy_k * cfg.closure_sd_m, cfg.closure_sd_m)
-    gated, proposed = [], 0
-    for k in range(n_kf):
+@dataclass(frozen=True)
+class OnlinePose:
+    """One step of `PoseGraphOnline`: the online position x, y (m), its s.d. per axis x_sd, y_sd (m; nan
+    without marginals), the keyframe whose node it is or is predicted from (-1 before the first) and whether
+    that keyframe closed at this step (x, y are then its node's estimate)."""
+
+    x: float
+    y: float
+    x_sd: float
+    y_sd: float
+    keyframe: int
+    closed: bool
+
+
+class PoseGraphOnline:
+    """The pose graph's causal pass, one decode at a time: iSAM2, one update per keyframe (plus one per closure
+    the gate lets through), without the skeleton factor (see the module doc).
+
+    `step` takes one decode and returns its online pose: at a step that closes a keyframe, the new node's
+    estimate; inside a keyframe, the last node's estimate plus the odometry since its anchor (the prediction);
+    before the first keyframe, the decode. With a maze (and cfg.skeleton) the pose is moved to its nearest
+    skeleton point. `finish` closes a keyframe left open when the stream ends (a node for the batch solution;
+    no step's pose changes). step_s: the decodes' step (s). templates: what the view cells match on, 'position'
+    (a (2,) m template per step, the decode when none is given), 'vector' (a (D,) vector per step) or None
+    (the decodes, only with cfg.closures_from_decodes). marginals: compute each new node's marginal covariance
+    (the pose's s.d.; one more Bayes-tree query per keyframe).
+
+    State: what one keyframe's steps need (at most cfg.rest_merge_s of steps), and what grows with the map: the
+    iSAM2 graph (a node per keyframe), each node's estimate when added (`nodes`), the view-cell templates, the
+    gated closures."""
+
+    def __init__(self, cfg: PoseGraphConfig, step_s: float, maze: Maze | None = None, templates: str | None = None,
+                 marginals: bool = False) -> None:
+        if templates not in (None, "position", "vector"):
+            raise ValueError(f"templates must be 'position', 'vector' or None, got {templates!r}")
+        self.cfg, self.step_s, self.marginals = cfg, float(step_s), marginals
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(cfg.isam_relinearize_m)
+        self.isam = gtsam.ISAM2(params)
+        self.skeleton = SkeletonDistance(maze) if (maze is not None and cfg.skeleton) else None
+        self.proposing = cfg.closures and (templates is not None or cfg.closures_from_decodes)
+        self.vector = templates == "vector"
+        self.matcher = _TemplateMatcher(self.vector, cfg) if self.proposing else None
+        self._cutter = _KeyframeCutter(cfg, self.step_s)
+        self._closure_model = _cauchy(cfg.closure_cauchy_k * cfg.closure_sd_m, cfg.closure_sd_m)
+        self._travelled = np.zeros(2)
+        self._t_prev: float | None = None
+        self._open: list[tuple[float, np.ndarray, np.ndarray, np.ndarray | None]] = []
+        self.nodes: list[np.ndarray] = []
+        self._anchor_t = self._anchor_odo = self._node_var = None
+        self.gated: list[tuple[int, int, np.ndarray]] = []
+        self.proposed = 0
+
+    def step(self, t: float, x: float, y: float, speed: float, direction: float,
+             template: np.ndarray | None = None) -> OnlinePose:
+        """One decode at time t (s): position x, y (m), speed (m/s), direction (rad); template: the view cells'
+        template of this step (see the class doc)."""
+        cfg = self.cfg
+        dt = 0.0 if self._t_prev is None else t - self._t_prev
+        self._t_prev = t
+        self._travelled = self._travelled + displacement(dt, speed, direction, cfg.rest_speed_mps)
+        odo = self._travelled * cfg.odometry_gain
+        xy = np.array([x, y], dtype=np.float64)
+        self._open.append((t, xy, odo, template))
+        closed = self._cutter.step(t, speed >= cfg.rest_speed_mps)
+        if closed:
+            self._close()
+            pos, var = self.nodes[-1], self._node_var
+        elif self.nodes:
+            pos = self.nodes[-1] + odo - self._anchor_odo
+            var = None if self._node_var is None else self._node_var + odometry_sd(t - self._anchor_t, cfg) ** 2
+        else:
+            pos, var = xy, np.full(2, cfg.decode_sd_m**2) if self.marginals else None
+        if self.skeleton is not None:
+            pos = self.skeleton.nearest(pos[None])[0][0]
+        sd = np.sqrt(var) if var is not None else np.full(2, np.nan)
+        return OnlinePose(float(pos[0]), float(pos[1]), float(sd[0]), float(sd[1]), len(self.nodes) - 1, closed)
+
+    def finish(self) -> None:
+        """Close the keyframe the stream's end left open (if any) as a node."""
+        if self._open:
+            self._close()
+
+    def estimate(self) -> gtsam.Values:
+        """iSAM2's current estimate of every node."""
+        return self.isam.calculateEstimate()
+
+    def _close(self) -> None:
+        """The open keyframe's steps become node k: its decode prior (or, without decode priors, node 0's
+        anchor), the odometry from node k - 1, a proposed closure if the gate lets it through."""
+        cfg, isam, k = self.cfg, self.isam, len(self.nodes)
+        steps, self._open = self._open, []
+        t = np.array([s[0] for s in steps])
+        xy = np.array([s[1] for s in steps])
+        odo = np.array([s[2] for s in steps])
+        one = Keyframes(np.zeros(1, dtype=np.int64), np.array([len(steps) - 1]), np.zeros(len(steps), dtype=np.int64))
+        z = keyframe_means(xy, odo, one)[0]
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         if cfg.decode_priors:
-            graph.add(gtsam.PriorFactorPoint2(X(k), s.z[k], _cauchy(cfg.decode_cauchy_k * cfg.decode_sd_m, s.z_sd[k])))
+            z_sd = decode_prior_sd(t[-1] - t[0] + self.step_s, cfg)
+            graph.add(gtsam.PriorFactorPoint2(X(k), z, _cauchy(cfg.decode_cauchy_k * cfg.decode_sd_m, z_sd)))
         elif k == 0:
-            graph.add(_anchor(s, cfg))
+            graph.add(_anchor(z, cfg))
         if k:
-            graph.add(gtsam.BetweenFactorPoint2(X(k - 1), X(k), s.delta[k], _isotropic(s.delta_sd[k])))
-        values.insert(X(k), s.z[k] if k == 0 else node_online[k - 1] + s.delta[k])
+            delta = odo[-1] - self._anchor_odo
+            graph.add(gtsam.BetweenFactorPoint2(X(k - 1), X(k), delta, _isotropic(odometry_sd(t[-1] - self._anchor_t, cfg))))
+        values.insert(X(k), z if k == 0 else self.nodes[-1] + delta)
         isam.update(graph, values)
-        proposal = matcher.propose(k) if matcher is not None else None
-        if proposal is not None:
-            proposed += 1
-            b, offset = proposal
-            cov = isam.jointMarginalCovariance(gtsam.KeyVector([X(b), X(k)])).fullMatrix()
-            diff_cov = cov[:2, :2] + cov[2:, 2:] - cov[:2, 2:] - cov[2:, :2] + cfg.closure_sd_m**2 * np.eye(2)
-            r = isam.calculateEstimatePoint2(X(k)) - isam.calculateEstimatePoint2(X(b)) - offset
-            if float(r @ np.linalg.solve(diff_cov, r)) < cfg.closure_gate_chi2:
-                closure = gtsam.NonlinearFactorGraph()
-                closure.add(gtsam.BetweenFactorPoint2(X(b), X(k), offset, closure_model))
-                isam.update(closure, gtsam.Values())
-                gated.append((k, b, offset))
-        node_online[k] = isam.calculateEstimatePoint2(X(k))
-    online = np.empty((len(s.decodes), 2))
-    at_anchor = np.arange(len(s.decodes)) == kf.anchor[kf.of_step]
-    if kf.open_last:  # not a keyframe yet at that step: the prediction, as in a longer stream
-        at_anchor[-1] = False
-    online[at_anchor] = node_online[kf.of_step[at_anchor]]
-    prev = kf.of_step - 1
-    inside = ~at_anchor & (prev >= 0)
-    online[inside] = node_online[prev[inside]] + s.odo[inside] - s.odo[kf.anchor[prev[inside]]]
-    before = ~at_anchor & (prev < 0)
-    online[before] = s.xy[before]
-    return online, node_online, isam.calculateEstimate(), gated, proposed
+        if self.matcher is not None:
+            self._propose(k, steps, xy, odo, one, t[-1])
+        self.nodes.append(isam.calculateEstimatePoint2(X(k)))
+        if self.marginals:
+            self._node_var = np.diag(isam.marginalCovariance(X(k))).copy()
+        self._anchor_t, self._anchor_odo = t[-1], odo[-1]
+
+    def _propose(self, k: int, steps: list, xy: np.ndarray, odo: np.ndarray, one: Keyframes, anchor_t: float) -> None:
+        """Keyframe k's template to the view cells; a closure they propose enters if the gate lets it through."""
+        cfg, isam = self.cfg, self.isam
+        if self.vector:
+            vectors = np.array([s[3] for s in steps], dtype=np.float64)
+            sums = np.zeros((1, vectors.shape[1]))
+            np.add.at(sums, one.of_step, vectors)
+            norm = float(np.linalg.norm(sums[0]))
+            template = sums[0] / (norm if norm > 0 else 1.0)
+        else:
+            given = xy if steps[0][3] is None else np.array([s[3] for s in steps], dtype=np.float64)
+            template = keyframe_means(given, odo, one)[0]
+        proposal = self.matcher.propose(k, template, anchor_t)
+        if proposal is None:
+            return
+        self.proposed += 1
+        b, offset = proposal
+        cov = isam.jointMarginalCovariance(gtsam.KeyVector([X(b), X(k)])).fullMatrix()
+        diff_cov = cov[:2, :2] + cov[2:, 2:] - cov[:2, 2:] - cov[2:, :2] + cfg.closure_sd_m**2 * np.eye(2)
+        r = isam.calculateEstimatePoint2(X(k)) - isam.calculateEstimatePoint2(X(b)) - offset
+        if float(r @ np.linalg.solve(diff_cov, r)) < cfg.closure_gate_chi2:
+            closure = gtsam.NonlinearFactorGraph()
+            closure.add(gtsam.BetweenFactorPoint2(X(b), X(k), offset, self._closure_model))
+            isam.update(closure, gtsam.Values())
+            self.gated.append((k, b, offset))
 
 
 def gnc_weights(r2: np.ndarray, mu: float, chi2: float, loss: str) -> np.ndarray:
@@ -568,14 +705,17 @@ class PoseGraph:
         t0 = time.perf_counter()
         s = _stream(decodes, cfg)
         skeleton = SkeletonDistance(maze) if (maze is not None and cfg.skeleton) else None
-        template_xy, kf_templates, vector = _keyframe_templates(s, templates, vectors)
-        proposing = cfg.closures and (templates is not None or vectors is not None or cfg.closures_from_decodes)
-        matcher = _TemplateMatcher(kf_templates, vector, decodes.t[s.kf.anchor], cfg) if proposing else None
-        online, node_online, estimate, gated, proposed = _online(s, cfg, matcher)
-        if skeleton is not None:
-            online = skeleton.nearest(online)[0]
+        template_xy, matched = _step_templates(len(decodes), s.xy, templates, vectors)
+        vector = vectors is not None
+        online_pass = PoseGraphOnline(cfg, float(np.median(np.diff(decodes.t))), maze,
+                                      None if matched is None else "vector" if vector else "position")
+        online = np.array([(p.x, p.y) for p in (
+            online_pass.step(decodes.t[i], decodes.x[i], decodes.y[i], decodes.speed[i], decodes.direction[i],
+                             None if matched is None else matched[i]) for i in range(len(decodes)))])
+        online_pass.finish()
+        node_online, gated, proposed, proposing = np.array(online_pass.nodes), online_pass.gated, online_pass.proposed, online_pass.proposing
         t1 = time.perf_counter()
-        node_xy, decode_w, closure_w, rounds = _batch(s, cfg, skeleton, gated, estimate)
+        node_xy, decode_w, closure_w, rounds = _batch(s, cfg, skeleton, gated, online_pass.estimate())
         t2 = time.perf_counter()
         closures = Closures(
             a=np.array([g[0] for g in gated], dtype=np.int64), b=np.array([g[1] for g in gated], dtype=np.int64),
