@@ -545,10 +545,11 @@ def cmd_stream(args: argparse.Namespace) -> int:
         return 0
     if args.model is None:
         raise ValueError("stream needs --model (or --emit lsl:NAME to publish the source instead)")
-    cfg = StreamConfig(mode=args.mode, speed=args.speed, stop_after_s=args.stop_after, max_seconds=args.max_seconds,
+    cfg = StreamConfig(backend=args.backend, skeleton=args.skeleton, mode=args.mode, speed=args.speed,
+                       stop_after_s=args.stop_after, max_seconds=args.max_seconds,
                        status_interval_s=0.0 if args.quiet else args.status_interval, threads=args.threads)
     run_stream(args.model, args.source, args.sink, cfg, summary_path=args.summary, fs=args.fs,
-               report=lambda line: print(line, file=sys.stderr, flush=True))
+               report=lambda line: print(line, file=sys.stderr, flush=True), maze=_maze(args))
     return 0
 
 
@@ -859,7 +860,8 @@ def _add_stream_command(sub) -> None:
         "stream",
         help="online mode: LFP in (a replayed file or an LSL stream), pose out every step",
         description="Decode and map as the LFP arrives: per 0.125 s step only the new wavelet frames, one CNN "
-        "forward on the newest window and one RatSLAM step; the online pose equals map's on the same file and model. "
+        "forward on the newest window and one back-end step (RatSLAM, or the pose graph: one iSAM2 update per "
+        "keyframe); the online pose equals map's (--segment all, same --backend) on the same file and model. "
         "Each pose is written when the window's last sample plus the wavelet's reach (~2.8 s) has arrived. "
         "A summary of compute latency (p50, p99, max, steps late) and faults is printed at exit and written to "
         "--summary (default FILE.summary.json beside a csv sink). Ctrl-C or SIGTERM flush and close (exit 130 / 143); "
@@ -873,7 +875,14 @@ def _add_stream_command(sub) -> None:
                    help="csv:FILE, stdout or lsl:NAME (an outlet of the pose rows) (default stdout)")
     p.add_argument("--speed", type=_positive, default=None, metavar="X",
                    help="replay at X times real time (default: as fast as possible)")
-    _add_mode_arg(p, "SLAM mode (default full)")
+    p.add_argument("--backend", choices=("ratslam", "pose-graph"), default="ratslam",
+                   help="SLAM back end, as map's: ratslam (default) or pose-graph (its online pass: iSAM2, the pose's "
+                   "s.d. from the newest node's marginal covariance, the pose moved onto the maze skeleton)")
+    p.add_argument("--no-skeleton", dest="skeleton", action="store_false",
+                   help="pose graph: do not use the maze skeleton (--maze, or a replayed file's maze attribute)")
+    _add_maze_arg(p, "pose graph: maze skeleton JSON used instead of a replayed file's maze attribute (an LSL source "
+                  "has none)")
+    _add_mode_arg(p, "RatSLAM's SLAM mode (default full)")
     p.add_argument("--summary", type=Path, default=None, metavar="FILE.json", help="where to write the summary JSON")
     p.add_argument("--max-seconds", type=_positive, default=None, metavar="S", help="stop after S s of signal")
     p.add_argument("--stop-after", type=_positive, default=5.0, metavar="S",

@@ -28,7 +28,9 @@ from brainslam_ti.recording.sources import Chunk, ReplaySource
 from brainslam_ti.runtime.lsl import write_loopback_config
 from brainslam_ti.slam.config import PRESETS
 from brainslam_ti.slam.front_end import front_end
+from brainslam_ti.recording.maze import Maze
 from brainslam_ti.slam.online import OnlineFrontEnd
+from brainslam_ti.slam.posegraph import PoseGraph
 from brainslam_ti.slam.ratslam import RatSLAM
 from brainslam_ti.slam.synthetic import figure8_walk, noisy_decodes
 from test_decoder import FAST, ONE, SMALL_MINDMAP, TINY, _session
@@ -144,6 +146,9 @@ def test_streamed_online_pose_equals_maps_online_pose(tiny, tmp_path):
     assert len(rows) == len(decodes) > 1000
     np.testing.assert_array_equal(rows["t"], decodes.t)
     np.testing.assert_allclose(np.c_[rows["decoded_x"], rows["decoded_y"]], np.c_[decodes.x, decodes.y], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.c_[rows["decoded_x_sd"], rows["decoded_y_sd"]], np.c_[decodes.x_sd, decodes.y_sd],
+                               rtol=0, atol=1e-6)
+    assert np.all(np.isnan(rows["x_sd"])) and np.all(np.isnan(rows["y_sd"]))  # RatSLAM has no pose s.d.
     np.testing.assert_allclose(np.c_[rows["x"], rows["y"]], slam.map_xy_online, rtol=0, atol=1e-6)
     np.testing.assert_allclose(rows["heading"], slam.map_theta_online, rtol=0, atol=1e-5)
     mapped = tmp_path / "map"
@@ -159,6 +164,38 @@ def test_streamed_online_pose_equals_maps_online_pose(tiny, tmp_path):
     assert summary["compute_latency_ms"]["p50"] <= summary["compute_latency_ms"]["p99"] <= summary["compute_latency_ms"]["max"]
     assert np.nanmax(rows["latency_ms"]) == pytest.approx(summary["compute_latency_ms"]["max"], rel=1e-9)
     assert not (tmp_path / "pose.csv.partial").exists()
+
+
+def test_streamed_pose_graph_online_pose_equals_maps(tiny, tmp_path):
+    """--backend pose-graph: the online pose equals map --backend pose-graph's (the session's maze skeleton
+    used by both), and its s.d. is the newest node's marginal (positive, finite, steady once the graph has
+    settled; larger inside a keyframe than at its anchor)."""
+    session, model = tiny
+    out = tmp_path / "pg.csv"
+    assert cli(["stream", "--model", str(model), "--source", f"replay:{session}", "--sink", f"csv:{out}", "--quiet",
+                "--threads", "1", "--backend", "pose-graph"]) == 0
+    rows = _rows(out)
+    decodes = decode(session, model, segment="all", progress=False)
+    result = PoseGraph().run(decodes, maze=Maze.default())
+    assert len(rows) == len(decodes) > 1000
+    np.testing.assert_allclose(np.c_[rows["x"], rows["y"]], result.slam.map_xy_online, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(rows["heading"], decodes.direction, rtol=0, atol=1e-6)
+    anchors = result.keyframes.anchor[:-1] if result.keyframes.open_last else result.keyframes.anchor
+    np.testing.assert_array_equal(np.unique(rows["experience"][rows["experience"] >= 0]), np.arange(len(anchors)))
+    sd = np.c_[rows["x_sd"], rows["y_sd"]]
+    assert np.all(np.isfinite(sd)) and np.all(sd > 0)
+    at_anchor = np.isin(np.arange(len(rows)), anchors)
+    later = np.arange(len(rows)) > len(rows) // 2
+    assert np.median(sd[~at_anchor & later, 0]) > np.median(sd[at_anchor & later, 0])
+    assert np.ptp(sd[at_anchor & later, 0]) < 0.5 * np.median(sd[at_anchor & later, 0])
+    mapped = tmp_path / "map"
+    assert cli(["map", str(session), "--out", str(mapped), "--model", str(model), "--segment", "all", "--quiet",
+                "--backend", "pose-graph"]) == 0
+    trajectory = _rows(mapped / "trajectory.csv")  # written with 6 decimals
+    np.testing.assert_allclose(np.c_[rows["x"], rows["y"]], np.c_[trajectory["online_x"], trajectory["online_y"]],
+                               rtol=0, atol=1e-6)
+    summary = json.loads((tmp_path / "pg.csv.summary.json").read_text())
+    assert summary["backend"] == "pose-graph" and summary["state"]["keyframes"] == len(anchors)  # the open one is no node
 
 
 class ScriptedSource:
@@ -325,7 +362,7 @@ info = pylsl.resolve_byprop("name", sys.argv[1], timeout=30)[0]
 inlet = pylsl.StreamInlet(info)
 inlet.open_stream(timeout=30)
 assert sink.outlet.wait_for_consumers(30)
-rows = [(k, 0.125 * k, 0.5, 0.25 * k, -1.0, 0.4, 0.3, 0.2, 3.0, k // 2, 1.5) for k in range(5)]
+rows = [(k, 0.125 * k, 0.5, 0.25 * k, -1.0, 0.05, 0.06, 0.4, 0.3, 0.1, 0.12, 0.2, 3.0, k // 2, 1.5) for k in range(5)]
 for row in rows:
     sink.write(row)
 got, _ = [], None
@@ -345,7 +382,7 @@ def test_lsl_pose_sink_sends_every_column_on_loopback(tmp_path):
     done = subprocess.run([sys.executable, "-c", LSL_SINK_SCRIPT, f"brainslam-pose-{os.getpid()}"], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.split()[-4:] == ["11", "11", "Pose", "step"]
+    assert done.stdout.split()[-4:] == ["15", "15", "Pose", "step"]
 
 
 def test_flat_runs_count_once_each_whether_inside_one_chunk_or_across_many():
@@ -381,3 +418,21 @@ def test_stream_state_does_not_grow_with_the_stream(tiny, tmp_path):
     source.close()
     assert run.steps > 1000 and len(set(held)) == 1
     assert held[0][1] <= run.frames.reach // 25 + 2  # sample times kept: the reach and a chunk
+
+
+def test_pose_graph_stream_state_grows_only_with_its_keyframes(tiny, tmp_path):
+    """The pose graph's per-step state is one open keyframe (at most rest_merge_s of steps); what grows is the
+    map: one node per keyframe."""
+    session, model = tiny
+    source = ScriptedSource(session)
+    run = StreamRun(load_checkpoint(model), source, CsvSink(tmp_path / "p.csv"),
+                    StreamConfig(backend="pose-graph", status_interval_s=0, threads=1))
+    pg, most_open, nodes = run.pose_graph, 0, []
+    for k in range(1100):
+        run.on_chunk(source.read(1.0))
+        most_open = max(most_open, len(pg._open))
+        nodes.append(len(pg.nodes))
+    run.sink.close()
+    source.close()
+    assert run.steps > 1000 and most_open <= pg.cfg.rest_merge_s / run.step_s
+    assert run.steps / 16 <= nodes[-1] <= run.steps and nodes == sorted(nodes)

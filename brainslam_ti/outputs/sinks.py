@@ -13,10 +13,14 @@ from pathlib import Path
 
 from ..runtime.lsl import require_pylsl
 
-#: One row per step: step, t (s), the online map pose x, y (m), heading (rad), the decode (x, y m, speed m/s,
-#: direction rad), the experience id and the step's compute latency (ms).
-POSE_COLUMNS = ("step", "t", "x", "y", "heading", "decoded_x", "decoded_y", "speed", "direction", "experience",
-                "latency_ms")
+#: One row per step: step, t (s), the online map pose x, y (m), heading (rad) and the s.d. of x and y (m; the
+#: pose graph's marginal, NaN with RatSLAM), the decode (x, y m, their predicted s.d. m, NaN from a model without
+#: an s.d. head, speed m/s, direction rad), the experience id (the pose graph's keyframe) and the step's compute
+#: latency (ms).
+POSE_COLUMNS = ("step", "t", "x", "y", "heading", "x_sd", "y_sd", "decoded_x", "decoded_y", "decoded_x_sd",
+                "decoded_y_sd", "speed", "direction", "experience", "latency_ms")
+#: The unit of each of POSE_COLUMNS (the LSL outlet's channel metadata).
+POSE_UNITS = ("count", "s", "m", "m", "rad", "m", "m", "m", "m", "m", "m", "m/s", "rad", "id", "ms")
 
 
 def _text(row) -> str:
@@ -78,8 +82,7 @@ class LslSink:
         pylsl = require_pylsl()
         info = pylsl.StreamInfo(name, "Pose", len(POSE_COLUMNS), rate_hz, "double64", f"brainslam-ti-{name}")
         channels = info.desc().append_child("channels")
-        units = ("count", "s", "m", "m", "rad", "m", "m", "m/s", "rad", "id", "ms")
-        for label, unit in zip(POSE_COLUMNS, units):
+        for label, unit in zip(POSE_COLUMNS, POSE_UNITS, strict=True):
             ch = channels.append_child("channel")
             ch.append_child_value("label", label)
             ch.append_child_value("unit", unit)

@@ -2,10 +2,12 @@
 
 Per chunk received: the fault monitor checks and repairs it (`recording.faults`), the new wavelet frames are
 computed (`features.incremental`), and for every window end the chunk completes, the CNN decodes the newest
-window (`decoders.cnn.online`), the online front end and the RatSLAM back end take one step
-(`slam.online`), and the sink gets one row. The numbers are those of `map` on the same file and model: the
-frames equal the offline ones to float32 rounding (then rounded to float16, as the feature cache stores them), the
-front end and back end are the same computation. A window ending at sample e is decoded once sample e + reach
+window (`decoders.cnn.online`), the back end takes one step and the sink gets one row: with RatSLAM
+(`--backend ratslam`) the online front end and the RatSLAM back end (`slam.online`); with the pose graph
+(`--backend pose-graph`) `slam.posegraph.PoseGraphOnline` on the decodes (one iSAM2 update per keyframe; the
+maze skeleton, given or the replayed file's, moves the pose onto the track as in `map`). The numbers are those of
+`map` on the same file and model: the frames equal the offline ones to float32 rounding (then rounded to float16,
+as the feature cache stores them), the front end and back ends are the same computation. A window ending at sample e is decoded once sample e + reach
 has arrived (the wavelet transform is not causal, `wavelets.wavelet_pad_samples`): `decode_delay_s` in the summary.
 
 Latency: compute latency is the time from a chunk's reception to the pose row written (per step; a chunk that
@@ -34,26 +36,33 @@ from ..features.incremental import IncrementalFrames
 from ..outputs.run_folder import write_json
 from ..outputs.sinks import open_sink
 from ..recording.faults import FaultConfig, FaultMonitor, SourceStopped
+from ..recording.maze import Maze
 from ..recording.sources import EndOfStream, open_source
 from ..runtime.atomic import Terminated
 from ..slam.config import PRESETS
 from ..slam.online import OnlineFrontEnd, SlamStep
 from ..slam.posecells import make_pose_cells
 from ..slam.viewcells import ViewCells
+from .map import BACKENDS
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class StreamConfig:
-    """mode: SLAM mode (`slam.config.PRESETS`); slam: overrides of its RatSLAMConfig; speed: replay pace (x real
-    time; None = as fast as possible); stop_after_s: wall seconds without a chunk after which the source counts as
+    """backend: 'ratslam' or 'pose-graph' (as `map --backend`); mode: RatSLAM's SLAM mode (`slam.config.PRESETS`);
+    slam: overrides of its RatSLAMConfig; posegraph: overrides of the pose graph's `PoseGraphConfig`; skeleton: let
+    the pose graph use the maze skeleton when there is one; speed: replay pace (x real time; None = as fast as
+    possible); stop_after_s: wall seconds without a chunk after which the source counts as
     stopped (SourceStopped); max_seconds: stop cleanly after this much stream time (s; None = until the source
     ends); status_interval_s: seconds between live lines on stderr (0 = none); threads: torch threads (None:
     `train.default_threads`); faults: what counts as a fault (`recording.faults.FaultConfig`)."""
 
+    backend: str = "ratslam"
     mode: str = "full"
     slam: dict = field(default_factory=dict)
+    posegraph: dict = field(default_factory=dict)
+    skeleton: bool = True
     speed: float | None = None
     stop_after_s: float = 5.0
     max_seconds: float | None = None
@@ -62,6 +71,8 @@ class StreamConfig:
     faults: FaultConfig = FaultConfig()
 
     def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
         if self.mode not in PRESETS:
             raise ValueError(f"mode must be one of {', '.join(PRESETS)}, got {self.mode!r}")
         if self.stop_after_s <= 0:
@@ -123,9 +134,10 @@ class SampleClock:
 class StreamRun:
     """The state of one stream: model, incremental frames, decoder, SLAM, faults, latencies (see the module doc).
 
-    source: a `recording.sources` source; sink: an `outputs.sinks` sink; ckpt: a loaded checkpoint."""
+    source: a `recording.sources` source; sink: an `outputs.sinks` sink; ckpt: a loaded checkpoint; maze: the
+    skeleton the pose graph may use (default: a replayed file's maze attribute, as `map` uses it)."""
 
-    def __init__(self, ckpt: dict, source, sink, cfg: StreamConfig) -> None:
+    def __init__(self, ckpt: dict, source, sink, cfg: StreamConfig, maze: Maze | None = None) -> None:
         self.cfg = cfg
         self.source, self.sink = source, sink
         fingerprint = ckpt["fingerprint"]
@@ -142,6 +154,15 @@ class StreamRun:
         self.front = OnlineFrontEnd(self.slam_cfg, self.step_s)
         self.vcells = ViewCells(self.slam_cfg)
         self.back: SlamStep | None = None
+        self.pose_graph = None
+        if cfg.backend == "pose-graph":
+            from ..slam.posegraph import PoseGraphConfig, PoseGraphOnline
+
+            if maze is None:
+                maze = getattr(getattr(source, "session", None), "maze", None)
+            self.skeleton = maze if cfg.skeleton else None
+            self.pose_graph_cfg = PoseGraphConfig(**cfg.posegraph)
+            self.pose_graph = PoseGraphOnline(self.pose_graph_cfg, self.step_s, self.skeleton, marginals=True)
         self.first_end = -(-self.features.window_samples // hop) * hop
         self.monitor = FaultMonitor(self.fs, source.channel_names, cfg.faults, getattr(source, "clock", None))
         self.clock = SampleClock()
@@ -156,10 +177,15 @@ class StreamRun:
         self._next_status = self.started + cfg.status_interval_s
 
     def _warm_up(self) -> None:
-        """One forward and one pose-cell step on throwaway state, so the first real step does not pay for
-        torch's and Taichi's first-call set-up."""
+        """One forward and one back-end step on throwaway state (pose cells; a pose graph's first keyframes), so
+        the first real step does not pay for torch's, Taichi's or gtsam's first-call set-up."""
         self.decoder.decode()
-        make_pose_cells(self.slam_cfg).step(0.0, 0.0)
+        if self.pose_graph is None:
+            make_pose_cells(self.slam_cfg).step(0.0, 0.0)
+            return
+        throwaway = type(self.pose_graph)(self.pose_graph_cfg, self.step_s, self.skeleton, marginals=True)
+        for k in range(4):
+            throwaway.step(k * self.step_s, 0.0, 0.0, 0.2, 0.0)
 
     # ---- one chunk ------------------------------------------------------------------------------------
     def on_chunk(self, chunk) -> None:
@@ -198,13 +224,18 @@ class StreamRun:
     def _step(self, end: int, received: float | None, origin) -> None:
         t = self.clock.time_of(end - 1)
         d = self.decoder.decode()
-        front = self.front.step(t, d["x"], d["y"], d["speed"], d["direction"])
-        if self.back is None:
-            self.back = SlamStep(self.slam_cfg, front, self.vcells)
-        out = self.back.step(self.steps, t, front, front.x, front.y)
+        if self.pose_graph is not None:
+            p = self.pose_graph.step(t, d["x"], d["y"], d["speed"], d["direction"])
+            pose, experience = (p.x, p.y, d["direction"], p.x_sd, p.y_sd), p.keyframe
+        else:
+            front = self.front.step(t, d["x"], d["y"], d["speed"], d["direction"])
+            if self.back is None:
+                self.back = SlamStep(self.slam_cfg, front, self.vcells)
+            out = self.back.step(self.steps, t, front, front.x, front.y)
+            pose, experience = (*out.online, math.nan, math.nan), out.experience
         latency = float("nan") if received is None else time.perf_counter() - received
-        self.sink.write((self.steps, t, *out.online, d["x"], d["y"], d["speed"], d["direction"], out.experience,
-                         1e3 * latency))
+        self.sink.write((self.steps, t, *pose, d["x"], d["y"], d.get("x_sd", math.nan), d.get("y_sd", math.nan),
+                         d["speed"], d["direction"], experience, 1e3 * latency))
         self.steps += 1
         if received is None:
             self.flushed += 1
@@ -232,11 +263,17 @@ class StreamRun:
             report(self.status_line())
             self._next_status = time.perf_counter() + self.cfg.status_interval_s
 
+    def _map_size(self) -> dict:
+        """What grows with the map: RatSLAM's view cells and experiences, or the pose graph's keyframes (its
+        nodes) and gated closures."""
+        if self.pose_graph is not None:
+            return {"keyframes": len(self.pose_graph.nodes), "closures": len(self.pose_graph.gated)}
+        return {"view_cells": len(self.vcells), "experiences": 0 if self.back is None else len(self.back.emap)}
+
     def summary(self, ended: str) -> dict:
         wall = time.perf_counter() - self.started
-        emap = self.back.emap if self.back is not None else None
         return {
-            "source": self.source.describe(), "sink": self.sink.describe(), "mode": self.cfg.mode,
+            "source": self.source.describe(), "sink": self.sink.describe(), "backend": self.cfg.backend, "mode": self.cfg.mode,
             "ended": ended, "steps": self.steps, "flushed_steps": self.flushed, "rows_written": self.sink.rows, "step_s": self.step_s,
             "stream_s": self.stream_seconds(), "wall_s": wall,
             "real_time_factor": self.stream_seconds() / wall if wall > 0 else None,
@@ -245,8 +282,7 @@ class StreamRun:
             "compute_latency_ms": self.latency.summary_ms(), "compute_cpu_ms": self.cpu.summary_ms(),
             "end_to_end_latency_ms": self.e2e.summary_ms(),
             "faults": {**self.monitor.counts.to_dict(), "flat_channels": sorted(self.monitor.flat_channels)},
-            "state": {"view_cells": len(self.vcells), "experiences": 0 if emap is None else len(emap),
-                      "buffer_bytes": self.frames.buffer_bytes},
+            "state": {**self._map_size(), "buffer_bytes": self.frames.buffer_bytes},
             "config": {**asdict(self.cfg), "faults": asdict(self.cfg.faults)},
         }
 
@@ -265,9 +301,9 @@ def _check_source(fingerprint: dict, source) -> None:
 
 def run_stream(model_path: str | Path, source_spec: str, sink_spec: str, cfg: StreamConfig = StreamConfig(),
                summary_path: str | Path | None = None, report: Callable[[str], None] | None = None,
-               fs: float | None = None) -> dict:
+               fs: float | None = None, maze: Maze | None = None) -> dict:
     """Stream `source_spec` ('replay:FILE' or 'lsl:NAME') through the model into `sink_spec` ('csv:FILE', 'stdout',
-    'lsl:NAME'); see `stream`. summary_path defaults to FILE.summary.json beside a csv sink."""
+    'lsl:NAME'); see `stream`. summary_path defaults to FILE.summary.json beside a csv sink; maze: see `StreamRun`."""
     ckpt = load_checkpoint(model_path)
     hop = FeatureConfig.from_dict(ckpt["fingerprint"]["config"]).hop_samples
     source = open_source(source_spec, hop, speed=cfg.speed, fs=fs)
@@ -275,20 +311,20 @@ def run_stream(model_path: str | Path, source_spec: str, sink_spec: str, cfg: St
         sink = open_sink(sink_spec, rate_hz=float(source.fs) / hop)
         if summary_path is None and sink_spec.startswith("csv:"):
             summary_path = Path(sink_spec[4:] + ".summary.json")
-        return stream(ckpt, source, sink, cfg, summary_path, report)
+        return stream(ckpt, source, sink, cfg, summary_path, report, maze)
     finally:
         source.close()
 
 
 def stream(ckpt: dict, source, sink, cfg: StreamConfig = StreamConfig(), summary_path: str | Path | None = None,
-           report: Callable[[str], None] | None = None) -> dict:
+           report: Callable[[str], None] | None = None, maze: Maze | None = None) -> dict:
     """Run a source through a loaded checkpoint into a sink until the source ends, cfg.max_seconds, an error or a
     signal. The sink is closed and the summary (returned, handed as text to `report` with the live status lines,
     written atomically to summary_path when given) is produced on every exit path, its 'ended' saying which; the
     exception, if any, is raised after it. report: where status lines go (the CLI prints them on stderr; None:
-    nowhere)."""
+    nowhere); maze: see `StreamRun`."""
     try:
-        run = StreamRun(ckpt, source, sink, cfg)
+        run = StreamRun(ckpt, source, sink, cfg, maze)
     except BaseException:
         sink.close()
         raise
