@@ -436,3 +436,11 @@ def test_pose_graph_stream_state_grows_only_with_its_keyframes(tiny, tmp_path):
     source.close()
     assert run.steps > 1000 and most_open <= pg.cfg.rest_merge_s / run.step_s
     assert run.steps / 16 <= nodes[-1] <= run.steps and nodes == sorted(nodes)
+
+
+def test_stream_runs_every_back_end_of_map():
+    from brainslam_ti.pipelines import map as map_pipeline, stream as stream_pipeline
+
+    assert stream_pipeline.BACKENDS == map_pipeline.BACKENDS
+    with pytest.raises(ValueError, match="backend"):
+        StreamConfig(backend="ekf")

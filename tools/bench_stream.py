@@ -1,7 +1,8 @@
 """Online-mode benchmark (issue 27): compute latency per step and real-time factor of `brainslam-ti stream`.
 
 Replays a session file as fast as possible through the whole online path (fault checks, incremental wavelet
-frames, one cpu-preset CNN forward, one RatSLAM step, a CSV row) and reports, per channel count, the compute
+frames, one cpu-preset CNN forward, one back-end step: RatSLAM, or the pose graph's iSAM2 pass with the session's
+maze skeleton and the newest node's marginal s.d.; a CSV row) and reports, per back end and channel count, the compute
 latency per 0.125 s step (p50, p99, max), the steps later than one step period, the real-time factor, and the
 resident memory at each minute of signal (flat memory: minute 5 against the last minute). On a shared machine
 the wall-clock latency includes waiting for a core; the CPU time per step (this thread's, chunk received to row
@@ -13,6 +14,7 @@ normalisation taken from the first minute of the session's frames; --model uses 
 channel count must match). Fixed lengths: --minutes of signal for 16 channels, --wide-minutes for 64 and 128.
 
     nice -n 10 python tools/bench_stream.py --session SESSION.h5 [--minutes 25] [--wide-minutes 2]
+        [--backends ratslam,pose-graph] [--copies 1,4,8] [--model MODEL.pt]
 """
 
 from __future__ import annotations
@@ -106,14 +108,14 @@ def untrained_checkpoint(path: Path, n_channels: int, copies: int, preset: str =
             "model_config": ModelConfig.preset(preset).to_dict(), "best_state": model.state_dict()}
 
 
-def bench(path: Path, copies: int, minutes: float, ckpt: dict | None, threads: int) -> dict:
-    """One replay as fast as possible; the stream's summary plus memory and wall figures."""
+def bench(path: Path, copies: int, minutes: float, ckpt: dict | None, threads: int, backend: str = "ratslam") -> dict:
+    """One replay as fast as possible through `backend`; the stream's summary plus memory and wall figures."""
     source = BenchSource(path, FeatureConfig().hop_samples, 60.0 * minutes, copies)
     ckpt = ckpt or untrained_checkpoint(path, source.n_channels, copies)
     with tempfile.TemporaryDirectory() as tmp:
         summary = stream(ckpt, source, CsvSink(Path(tmp) / "pose.csv"),
-                         StreamConfig(status_interval_s=30.0, threads=threads),
-                         report=lambda line: print(line, file=sys.stderr, flush=True))
+                         StreamConfig(backend=backend, status_interval_s=30.0, threads=threads),
+                         report=lambda line: print(line, file=sys.stderr, flush=True), maze=source.replay.session.maze)
     source.close()
     rss = source.rss
     flat = {"rss_mb_by_minute": [round(v, 1) for v in rss]}
@@ -130,24 +132,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--minutes", type=float, default=25.0, help="minutes of signal at 16 channels (default 25)")
     p.add_argument("--wide-minutes", type=float, default=2.0, help="minutes of signal at 64 and 128 channels (default 2)")
     p.add_argument("--copies", default="1,4,8", help="channel multiples to run (default 1,4,8: 16, 64, 128 channels)")
+    p.add_argument("--backends", default="ratslam", help="back ends to run, comma-separated (ratslam, pose-graph; "
+                   "default ratslam)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
     ckpt = load_checkpoint(args.model) if args.model else None
     results = []
-    for copies in (int(c) for c in args.copies.split(",")):
+    for backend, copies in ((b, int(c)) for b in args.backends.split(",") for c in args.copies.split(",")):
         minutes = args.minutes if copies == 1 else args.wide_minutes
-        r = bench(args.session, copies, minutes, ckpt if copies == 1 else None, args.threads)
+        r = bench(args.session, copies, minutes, ckpt if copies == 1 else None, args.threads, backend)
         results.append(r)
         lat, cpu = r["compute_latency_ms"], r["compute_cpu_ms"]
-        print(f"{r['channels']:4d} channels, {minutes:g} min: compute latency p50 {lat['p50']:.1f} ms, p99 "
+        print(f"{backend}: {r['channels']:4d} channels, {minutes:g} min: compute latency p50 {lat['p50']:.1f} ms, p99 "
               f"{lat['p99']:.1f} ms, max {lat['max']:.1f} ms, {r['steps_late']} of {lat['count']} steps late "
               f"(> {r['deadline_ms']:.0f} ms); {r['real_time_factor']:.1f}x real time; CPU time per step p50 "
               f"{cpu['p50']:.1f} ms, p99 {cpu['p99']:.1f} ms, max {cpu['max']:.1f} ms "
               f"({r['stream_s'] / (1e-3 * cpu['mean'] * cpu['count']):.1f}x real time on one idle core); memory "
               f"{r['rss_mb_by_minute'][min(5, len(r['rss_mb_by_minute']) - 1)]:.0f} MB at minute "
               f"{min(5, len(r['rss_mb_by_minute']) - 1)}, {r['rss_mb_by_minute'][-1]:.0f} MB at the last"
-              + (f" ({100 * r['rss_change_min5_to_last']:+.1f} %)" if "rss_change_min5_to_last" in r else ""), flush=True)
+              + (f" ({100 * r['rss_change_min5_to_last']:+.1f} %)" if "rss_change_min5_to_last" in r else "")
+              + f"; map {r['state']}", flush=True)
     print(f"load average during the run: {os.getloadavg()[0]:.1f} (1 min) on {os.cpu_count()} cores; "
           f"{time.strftime('%Y-%m-%d %H:%M')}")
     if args.out:

@@ -43,9 +43,11 @@ from ..slam.config import PRESETS
 from ..slam.online import OnlineFrontEnd, SlamStep
 from ..slam.posecells import make_pose_cells
 from ..slam.viewcells import ViewCells
-from .map import BACKENDS
 
 log = logging.getLogger(__name__)
+
+#: The back ends the stream runs: `map`'s (`pipelines.map.BACKENDS`, not imported: it would load map's renderers).
+BACKENDS = ("ratslam", "pose-graph")
 
 
 @dataclass(frozen=True)
