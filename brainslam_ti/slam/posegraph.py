@@ -33,9 +33,10 @@ Tzoumas & Carlone 2020, IEEE RA-L 5:1127): the decode priors and closures are re
 Levenberg-Marquardt solutions while the loss is made gradually less convex; odometry and skeleton factors are
 known inliers. It runs here rather than in gtsam's GncOptimizer so that the decodes' weights are judged on
 decode_sd_m while their information uses the correlation-inflated s.d.
-Online pose: iSAM2, one update per keyframe, so the estimate at step i uses steps <= i only; with a skeleton,
-moved to its nearest skeleton point (causal too). Final map: the batch solution started from the last iSAM2
-estimate. Units: m, s, rad.
+Online pose (`PoseGraphOnline`, stepped one decode at a time by `PoseGraph.run` and by `stream`): iSAM2, one
+update per keyframe, so the estimate at step i uses steps <= i only; with a skeleton, moved to its nearest
+skeleton point (causal too); its s.d. from the newest node's marginal covariance. Final map: the batch
+solution started from the last iSAM2 estimate. Units: m, s, rad.
 """
 
 from __future__ import annotations
