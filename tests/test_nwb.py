@@ -216,3 +216,29 @@ def test_export_into_a_copy_of_the_input(tmp_path, capsys):
     argv[argv.index("--out") + 1] = str(tmp_path / "twice.nwb")
     assert main(argv) == 2 and "already has a processing module 'brainslam'" in capsys.readouterr().err
     assert not (tmp_path / "twice.nwb").exists()
+
+
+def test_export_writes_run_and_rest_intervals_that_import_reads_back(tmp_path):
+    """A spikes-only session with run and rest intervals (as import-neuralynx writes them): the exported epochs,
+    read back by import-nwb, are the same intervals on the imported clock (shifted by its nwb_start_time_s)."""
+    from brainslam_ti.recording.session import Units
+
+    runs, rest = [[1.5, 4.0], [9.0, 12.25]], [[4.5, 8.5]]
+    t = np.arange(1.0, 14.0, 0.04)
+    spikes = np.sort(np.random.default_rng(5).uniform(1.2, 13.5, 300))
+    session = Session(lfp=None, fs=None, tracking=Tracking(t, np.c_[0.1 * t, 0.2 + 0.0 * t]), attrs={"runs_s": runs, "rest_s": rest},
+                      units=Units(spikes, np.zeros(len(spikes), int), ["u0"], ["good"]))
+    session.save(tmp_path / "s.h5")
+    (tmp_path / "map").mkdir()
+    Decodes(t=t, x=0.1 * t, y=0.2 + 0 * t, speed=np.full(len(t), 0.1), direction=np.zeros(len(t))).to_csv(tmp_path / "map" / "decodes.csv")
+    traj = np.c_[np.arange(len(t)), t, 0.1 * t, 0.2 + 0 * t, 0 * t, 0.1 * t, 0.2 + 0 * t, np.full((len(t), 4), np.nan)]
+    np.savetxt(tmp_path / "map" / "trajectory.csv", traj, delimiter=",", comments="", fmt="%.6f",
+               header="step,t,x,y,theta,online_x,online_y,aligned_x,aligned_y,ref_x,ref_y")
+    assert main(["export-nwb", str(tmp_path / "s.h5"), "--map", str(tmp_path / "map"), "--out", str(tmp_path / "o.nwb")]) == 0
+    nwb.import_nwb(tmp_path / "o.nwb", tmp_path / "back.h5")
+    with Session.load(tmp_path / "back.h5") as back:
+        shift = back.attrs["nwb_start_time_s"]
+        assert shift == pytest.approx(1.0)  # the imported clock starts at the first tracking frame
+        np.testing.assert_allclose(np.asarray(back.attrs["runs_s"]) + shift, runs, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(back.attrs["rest_s"]) + shift, rest, atol=1e-9)
+        np.testing.assert_allclose(back.units.times_s + shift, spikes, atol=1e-9)

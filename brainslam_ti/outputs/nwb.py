@@ -70,9 +70,14 @@ def _check_series(path: Path, columns: dict[str, np.ndarray], finite: tuple[str,
         raise NwbDataError(f"{path}: t must be strictly increasing; row {i + 1} has t = {t[i]:g} s after {t[i - 1]:g} s")
 
 
+#: Session attributes of intervals (s) written as NWB epochs, with their tag (`recording.nwb` reads them back).
+EPOCH_TAGS = {"runs_s": "run", "rest_s": "rest"}
+
+
 def _session_nwbfile(pynwb, session: Session, t0: float, frame: str, lfp: bool):
-    """A new NWBFile of the session: its LFP (unless lfp=False or it has none), tracking and units, times shifted
-    by t0 (s) onto the NWB clock; `frame` describes the spatial reference frame."""
+    """A new NWBFile of the session: its LFP (unless lfp=False or it has none), tracking, run and rest intervals
+    (EPOCH_TAGS, as the epochs table) and units, times shifted by t0 (s) onto the NWB clock; `frame` describes
+    the spatial reference frame."""
     from pynwb.behavior import Position, SpatialSeries
     from pynwb.ecephys import LFP, ElectricalSeries
 
@@ -102,6 +107,10 @@ def _session_nwbfile(pynwb, session: Session, t0: float, frame: str, lfp: bool):
         behavior.add(Position(name="Position", spatial_series=SpatialSeries(
             name="tracking", data=session.tracking.xy, timestamps=session.tracking.t + t0, reference_frame=frame,
             unit="meters", description="raw head position; NaN rows are tracker dropouts")))
+    epochs = [(a + t0, b + t0, tag) for attr, tag in EPOCH_TAGS.items()
+              for a, b in np.asarray(session.attrs.get(attr, []), dtype=np.float64).reshape(-1, 2)]
+    for start, stop, tag in sorted(epochs):
+        nwbfile.add_epoch(start_time=start, stop_time=stop, tags=[tag])
     if session.units is not None:
         nwbfile.add_unit_column(name="unit_name", description="unit name in the session file")
         nwbfile.add_unit_column(name="quality", description="unit quality label in the session file")
@@ -117,8 +126,9 @@ def export_nwb(session: Session, map_dir: str | Path, out: str | Path, lfp: bool
     With `into` (an NWB file, e.g. the one the session was imported from), `out` is a copy of it with that module
     added; else a new file that also holds the session's LFP as an ElectricalSeries (processing/ecephys/LFP,
     float32 microvolts streamed in row blocks, conversion 1e-6 to volts) unless lfp=False or the session has
-    none, its tracking in processing/behavior and its units as the Units table (unit_name and quality
-    columns). Times are on the NWB clock of an imported session (the session's times plus its
+    none, its tracking in processing/behavior, its runs_s and rest_s as epochs tagged run and rest (so that
+    `--test-runs` and the running scores work on the file read back) and its units as the Units table
+    (unit_name and quality columns). Times are on the NWB clock of an imported session (the session's times plus its
     nwb_start_time_s)."""
     pynwb = require_pynwb()
     from pynwb.behavior import CompassDirection, Position, SpatialSeries
