@@ -176,8 +176,10 @@ def _add_backend_arg(p: argparse.ArgumentParser) -> None:
                    "map, scored against the true maze in metrics.json (RatSLAM never uses the skeleton)")
     p.add_argument("--pg-statistics", choices=("fixed", "validation"), default="fixed",
                    help="pose graph: its decode s.d. and odometry variance fixed (defaults tuned on the cnn-like oracle "
-                   "stream; default) or measured on the oracle's stream over the training split (--decoder oracle, "
-                   "--segment test)")
+                   "stream; default) or measured before the test segment (--segment test): on the oracle's stream over "
+                   "the training split (--decoder oracle), or on the spike decoder's decodes of the --test-runs K runs "
+                   "before the held-out ones (else a span as long as the test segment just before it), rate maps from "
+                   "before those (--decoder bayes)")
 
 
 def _add_noise_arg(p: argparse.ArgumentParser, default: str | None, default_help: str) -> None:

@@ -10,6 +10,7 @@ import json
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -39,7 +40,8 @@ from brainslam_ti.decoders.spikes.bayes import (
 from brainslam_ti.cli import main
 from brainslam_ti.decoders.decodes import Decodes
 from brainslam_ti.recording.maze import Maze
-from brainslam_ti.recording.session import Session, Units
+from brainslam_ti.outputs.render import BASELINE_COLOUR
+from brainslam_ti.recording.session import Session, Tracking, Units
 from synth.generate import GeneratorConfig, generate_session
 
 
@@ -296,3 +298,59 @@ def test_r042_end_to_end_import_and_map_of_its_held_out_laps(tmp_path):
     assert full["final"]["world_mae_cm"] < 0.5 * metrics["modes"]["odometry_only"]["final"]["world_mae_cm"]
     for name in ("map.png", "experience_map.json", "trajectory.tum", "decodes.csv"):
         assert (out / name).exists(), name
+    # map.png draws the best offline baseline beside the map exactly when it beats the map (RatSLAM does not use
+    # the skeleton, so the skeleton HMM is not among them)
+    better = min(base[n]["world_mae_cm"] for n in ("rts_smoother", "grid_hmm")) < full["final"]["world_mae_cm"]
+    assert better == (not metrics["comparison"]["final_vs_offline"]["slam_better"])
+    baseline_pixels = np.all(cv2.imread(str(out / "map.png")) == BASELINE_COLOUR, axis=2).sum()
+    assert (baseline_pixels > 500) if better else (baseline_pixels == 0)
+    assert metrics["running"]["steps"] > 200  # the running steps of the held-out runs are scored apart
+
+
+def test_r042_pose_graph_statistics_from_the_runs_before_the_held_out_ones(tmp_path):
+    """--pg-statistics validation with the spike decoder: the pose graph's decode s.d. and odometry variance are
+    those of the decodes of runs 11-14 (rate maps from runs 1-10), never of the held-out runs 15-18; with them
+    the final map beats the RTS smoother of the same decodes while the rat runs (bench_real: 6.4 against 8.0 cm)."""
+    pytest.importorskip("gtsam")
+    from brainslam_ti.recording.neuralynx import import_neuralynx
+    from brainslam_ti.slam.posegraph import decode_statistics
+
+    folder = Path(__file__).resolve().parents[1] / "data" / "R042"
+    path, _ = import_neuralynx(folder, tmp_path / "r042.h5", maze=folder / "maze.json")
+    out = tmp_path / "map"
+    assert main(["map", str(path), "--decoder", "bayes", "--test-runs", "4", "--runs-only", "--backend", "pose-graph",
+                 "--pg-statistics", "validation", "--out", str(out), "--quiet"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    with Session.load(path) as s:
+        starts = np.sort(np.asarray(s.attrs["runs_s"])[:, 0])
+        validation, _ = decoder_table(s, BayesConfig(test_from_s=float(starts[10]), test_to_s=float(starts[14]),
+                                                     running_only=True), controls=False)
+    expected = decode_statistics(validation)
+    stats = metrics["posegraph_statistics"]
+    for key in ("decode_sd_m", "odometry_var_m2ps"):
+        assert stats[key] == pytest.approx(expected[key], rel=1e-9)
+    assert validation.t[-1] < starts[14] and stats["decode_sd_m"] < 0.05  # a few cm on the track, not the fixed 11
+    running = metrics["running"]
+    assert running["modes"]["pose_graph"]["final"] < running["baselines"]["rts_smoother"]
+
+
+def test_r042_map_without_tracking_in_the_test_part_draws_no_baseline(tmp_path):
+    """R042 with its tracking blanked from the held-out runs on: the rate maps still come from runs 1-14, but the
+    decodes have no reference, so nothing is scored and map.png draws the map alone (no baseline, no legend)."""
+    from brainslam_ti.recording.neuralynx import import_neuralynx
+
+    folder = Path(__file__).resolve().parents[1] / "data" / "R042"
+    path, _ = import_neuralynx(folder, tmp_path / "r042.h5", maze=folder / "maze.json")
+    with Session.load(path) as s:
+        split = float(np.sort(np.asarray(s.attrs["runs_s"])[:, 0])[-4])
+        xy = s.tracking.xy.copy()
+        xy[s.tracking.t >= split - 1.0] = np.nan
+        blind = Session(lfp=None, fs=None, tracking=Tracking(s.tracking.t, xy), units=s.units, maze=s.maze, attrs=dict(s.attrs))
+    blind.save(tmp_path / "blind.h5")
+    out = tmp_path / "map"
+    assert main(["map", str(tmp_path / "blind.h5"), "--decoder", "bayes", "--test-runs", "4", "--runs-only",
+                 "--out", str(out), "--quiet"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert "baselines" not in metrics and "running" not in metrics
+    image = cv2.imread(str(out / "map.png"))
+    assert image is not None and not np.all(image == BASELINE_COLOUR, axis=2).any()

@@ -10,7 +10,7 @@ from brainslam_ti.evaluation.config import EvalConfig
 from brainslam_ti.geometry import align
 from brainslam_ti.evaluation.closures import closure_events, place_recognition, revisit_events
 from brainslam_ti.evaluation.map_graph import erroneous_links, map_shape
-from brainslam_ti.evaluation.scoring import evaluate_run, flat_columns, flat_row
+from brainslam_ti.evaluation.scoring import evaluate_run, flat_columns, flat_row, running_medians
 from brainslam_ti.evaluation.trajectory import relative_error, score_trajectories, trajectory_scores
 from brainslam_ti.decoders.decodes import Decodes
 from brainslam_ti.recording.maze import Maze
@@ -196,3 +196,22 @@ def test_evaluate_run_in_a_rotated_frame_and_with_dropouts():
     row = flat_row(m)
     assert row["final_rigid_mae_cm"] == m["final"]["rigid_mae_cm"] and row["erroneous_links"] == 0
     assert set(row) <= set(flat_columns())
+
+
+def test_running_medians_score_only_the_running_steps_with_a_reference():
+    """Steps 0-9 run, 10-19 rest: a baseline 3 cm off while running and 50 cm off at rest has a 3 cm running
+    median; a run's final map i cm off at step i has the median of 0..9 minus the dropout at step 4."""
+    n = 20
+    ref = np.c_[np.linspace(0, 1, n), np.zeros(n)]
+    ref[4] = np.nan
+    running = np.arange(n) < 10
+    offset = np.where(running, 0.03, 0.5)
+    baseline = ref + np.c_[np.zeros(n), offset]
+    run = SimpleNamespace(map_xy=ref + np.c_[np.arange(n) / 100, np.zeros(n)], map_xy_online=baseline)
+    out = running_medians({"full": run}, {"decoded": np.nan_to_num(baseline)}, ref, running)
+    assert out["steps"] == 9
+    assert out["baselines"]["decoded"] == pytest.approx(3.0)
+    assert out["modes"]["full"]["final"] == pytest.approx(np.median([0, 1, 2, 3, 5, 6, 7, 8, 9]))
+    assert out["modes"]["full"]["online"] == pytest.approx(3.0)
+    none = running_medians({"full": run}, {"decoded": baseline}, ref, np.zeros(n, bool))
+    assert none["steps"] == 0 and none["baselines"]["decoded"] is None and none["modes"]["full"]["final"] is None

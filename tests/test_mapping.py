@@ -46,6 +46,11 @@ def test_map_oracle_writes_every_output(lap_file, tmp_path, capsys):
     xy = np.array([[float(r["x"]), float(r["y"])] for r in rows])
     ref = np.array([[float(r["ref_x"]), float(r["ref_y"])] for r in rows])
     assert full["final"]["world_mae_cm"] == pytest.approx(100 * np.linalg.norm(xy - ref, axis=1).mean(), rel=1e-4)
+    # the running medians: steps whose tracked speed is at least 5 cm/s (a lap session has no run intervals)
+    ref_speed = np.array([float(r["ref_speed"]) for r in csv.DictReader(open(out / "decodes.csv"))])
+    running = ref_speed >= 0.05
+    assert 0 < metrics["running"]["steps"] == running.sum() <= steps
+    assert metrics["running"]["modes"]["full"]["final"] == pytest.approx(100 * np.median(np.linalg.norm(xy - ref, axis=1)[running]), rel=1e-4)
     online = np.array([[float(r["online_x"]), float(r["online_y"])] for r in rows])
     assert full["online"]["world_mae_cm"] == pytest.approx(100 * np.linalg.norm(online - ref, axis=1).mean(), rel=1e-4)
     # the comparison states the full system against the best baseline of each causality

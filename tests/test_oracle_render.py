@@ -7,7 +7,7 @@ import pytest
 from brainslam_ti.recording.maze import Maze
 from brainslam_ti.decoders.oracle import OracleConfig, oracle_decodes, oracle_stream
 from brainslam_ti.decoders.perturb import CNN_LIKE, CNN_STEP_S, parse_noise, perturb
-from brainslam_ti.outputs.render import RenderConfig, render_map, render_report, running_mean
+from brainslam_ti.outputs.render import BASELINE_COLOUR, RenderConfig, render_map, render_report, running_mean
 from brainslam_ti.recording.session import Session
 
 
@@ -117,3 +117,24 @@ def test_render_map_draws_camera_axes_with_y_down(tmp_path):
         rows[y_down] = (np.median(node_rows), np.median(path_rows))
     assert rows[False][0] < rows[False][1] - 300  # 1 m at 400 px/m: the node well above the path
     assert rows[True][0] > rows[True][1] + 300  # and well below it in camera axes
+
+
+def test_render_map_draws_a_baseline_path_with_its_legend_row(tmp_path):
+    """A baseline along y = 0.2 m beside a path along y = 1.0 m: its colour lies on that line and in the legend
+    swatch, and nowhere without it; each legend row adds its height above the map."""
+    cfg = RenderConfig(px_per_m=200)
+    x = np.linspace(0.0, 1.0, 50)
+    path, base = np.c_[x, np.full(50, 1.0)], np.c_[x, np.full(50, 0.2)]
+    nodes = np.array([[0.0, 0.2], [1.0, 1.0]])  # the same extent with and without the baseline
+    plain = render_map(tmp_path / "plain.png", nodes, [], [], path_xy=path, cfg=cfg)
+    shown = render_map(tmp_path / "shown.png", nodes, [], [], path_xy=path, cfg=cfg, legend="SLAM",
+                       baseline=(base, "best baseline"))
+    assert shown.shape[0] == plain.shape[0] + 2 * 22 and shown.shape[1] == plain.shape[1]
+    green = np.all(shown == BASELINE_COLOUR, axis=2)
+    assert not np.all(plain == BASELINE_COLOUR, axis=2).any()
+    rows, cols = np.nonzero(green)
+    below = rows > 2 * 22 + 30  # under the title and the legend
+    line_row = 2 * 22 + (1.0 + 0.15 - 0.2) * 200  # y = 0.2 m on a picture spanning y 0.05-1.15 m
+    assert np.all(np.abs(rows[below] - line_row) <= 1.5)
+    assert below.sum() >= 0.9 * 200  # the whole 1 m of the baseline
+    assert (~below).sum() == 31 * 5  # the legend swatch, 31 x 5 px of the exact colour

@@ -130,7 +130,8 @@ def test_map_without_a_maze_estimates_one(tmp_path):
 
 def test_pose_graph_statistics_from_the_training_split(pose_graph_run, tmp_path):
     """--pg-statistics validation: the decode s.d. and odometry variance the pose graph uses are measured on
-    the oracle's stream over the training split, not the fixed defaults; other decoders are refused."""
+    the oracle's stream over the training split, not the fixed defaults; the CNN is refused (its validation
+    decodes are not kept)."""
     from brainslam_ti.decoders.oracle import OracleConfig, oracle_stream
     from brainslam_ti.pipelines.map import MapConfig
     from brainslam_ti.recording.session import Session
@@ -146,5 +147,5 @@ def test_pose_graph_statistics_from_the_training_split(pose_graph_run, tmp_path)
     assert stats["used"] == ["decode_sd_m", "odometry_var_m2ps"]
     for key in ("decode_sd_m", "odometry_var_m2ps"):
         assert stats[key] == pytest.approx(expected[key], rel=1e-12)
-    with pytest.raises(ValueError, match="oracle decoder"):
+    with pytest.raises(ValueError, match="oracle or bayes"):
         MapConfig(decoder="cnn", backend="pose-graph", pg_statistics="validation")

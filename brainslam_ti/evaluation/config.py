@@ -20,6 +20,9 @@ class EvalConfig:
     erroneous_link_m: a map link joining places further apart than this in truth is erroneous (paper: 20 cm).
     coverage_m: a skeleton point is covered when a map link passes within this (5 cm).
     sample_step_m: spacing of the points sampled along links and along the skeleton.
+    running_speed_mps, running_epochs: a step is 'running' when its tracked speed is at least running_speed_mps
+        (the spike decoder's 5 cm/s) and it lies inside the session's intervals of the attribute running_epochs
+        (a recording's run intervals; every step when the session has none): the steps of `metrics['running']`.
     """
 
     match_radius_m: float = 0.058
@@ -34,6 +37,8 @@ class EvalConfig:
     erroneous_link_m: float = 0.20
     coverage_m: float = 0.05
     sample_step_m: float = 0.01
+    running_speed_mps: float = 0.05
+    running_epochs: str = "runs_s"
 
     @property
     def lc_correct_m(self) -> float:

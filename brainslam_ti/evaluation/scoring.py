@@ -97,6 +97,20 @@ def score_run(results: dict, decodes: Decodes, maze: Maze | None, cfg: EvalConfi
     return out, trajectories
 
 
+def running_medians(results: dict, baselines: dict[str, np.ndarray], ref: np.ndarray, running: np.ndarray) -> dict:
+    """The median world-frame error (cm) over the (N,) bool `running` steps (see `EvalConfig.running_speed_mps`) of
+    every baseline trajectory (N, 2) m and of every run's final map and online pose against ref (N, 2) m:
+    {'steps': count, 'baselines': {name: cm}, 'modes': {name: {'final': cm, 'online': cm}}}; None where no step
+    runs. The real-data target compares these (a real rat's test segment is mostly rest off the track)."""
+    use = np.asarray(running, dtype=bool) & np.all(np.isfinite(ref), axis=1)
+
+    def median(xy: np.ndarray) -> float | None:
+        return 100 * float(np.median(np.linalg.norm(np.asarray(xy)[use] - ref[use], axis=1))) if use.any() else None
+
+    return {"steps": int(use.sum()), "baselines": {name: median(xy) for name, xy in baselines.items()},
+            "modes": {name: {"final": median(r.map_xy), "online": median(r.map_xy_online)} for name, r in results.items()}}
+
+
 #: One table of what a run reports, used by the `map` terminal table and the stress results:
 #: column name -> (path inside a mode's scores, label, format). Trajectory columns apply to every trajectory.
 TRAJECTORY_COLUMNS = {

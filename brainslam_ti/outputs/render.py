@@ -17,6 +17,10 @@ _PATH = (230, 160, 60)
 _LINK = (40, 40, 40)
 _NODE = (30, 30, 200)
 _TEXT = (0, 0, 0)
+#: The best baseline's path (map.png draws it beside the SLAM's where it scores better).
+BASELINE_COLOUR = (40, 170, 40)
+#: Height (px) of one legend row, and the length (px) of its colour swatch.
+_LEGEND_ROW_PX, _SWATCH_PX = 22, 30
 
 
 @dataclass(frozen=True)
@@ -51,16 +55,22 @@ def render_map(
     maze: Maze | None = None,
     title: str = "",
     cfg: RenderConfig = RenderConfig(),
+    legend: str = "",
+    baseline: tuple[np.ndarray, str] | None = None,
 ) -> np.ndarray:
     """Rasterise an experience map (node_xy (K, 2) m, links as index arrays (L,)) to a PNG and return the image.
 
     path_xy (N, 2) m: the estimated path drawn under the map; maze: the true skeleton drawn beneath (pass
-    coordinates already in the map's frame, i.e. after alignment). +y points up in the picture.
+    coordinates already in the map's frame, i.e. after alignment). +y points up in the picture. legend: a legend
+    row for the path (its colour and this text); baseline: ((N, 2) m, text), another trajectory drawn under the
+    path in BASELINE_COLOUR with its own legend row. The legend rows sit under the title, above the map.
     """
     node_xy = np.asarray(node_xy, dtype=np.float64).reshape(-1, 2)
     pts = [node_xy]
     if path_xy is not None:
         pts.append(np.asarray(path_xy, dtype=np.float64))
+    if baseline is not None:
+        pts.append(np.asarray(baseline[0], dtype=np.float64))
     if maze is not None:
         pts.append(maze.nodes)
     allpts = np.concatenate(pts)
@@ -71,7 +81,10 @@ def render_map(
     hi = allpts.max(axis=0) + cfg.margin_m
     scale = cfg.px_per_m
     width = int(np.ceil((hi[0] - lo[0]) * scale)) + 1
-    height = int(np.ceil((hi[1] - lo[1]) * scale)) + 40  # room for the scale bar
+    rows = [(colour, text) for colour, text in ((_PATH, legend), (BASELINE_COLOUR, baseline[1] if baseline else ""))
+            if text]
+    top = _LEGEND_ROW_PX * len(rows)  # room for the legend
+    height = int(np.ceil((hi[1] - lo[1]) * scale)) + 40 + top  # and for the scale bar
     if width * height > 40_000_000:
         raise ValueError(f"map spans {hi - lo} m: too large to rasterise at {scale} px/m")
     image = np.full((height, width, 3), 255, np.uint8)
@@ -80,13 +93,15 @@ def render_map(
     def to_px(xy: np.ndarray) -> np.ndarray:
         px = np.empty((len(xy), 2))
         px[:, 0] = (xy[:, 0] - lo[0]) * scale
-        px[:, 1] = ((xy[:, 1] - lo[1]) if cfg.y_down else (hi[1] - xy[:, 1])) * scale
+        px[:, 1] = ((xy[:, 1] - lo[1]) if cfg.y_down else (hi[1] - xy[:, 1])) * scale + top
         return np.round(px * (1 << shift)).astype(np.int32)
 
     if maze is not None:
         a, b = to_px(maze.nodes[maze.edges[:, 0]]), to_px(maze.nodes[maze.edges[:, 1]])
         for p, q in zip(a, b):
             cv2.line(image, tuple(map(int, p)), tuple(map(int, q)), _SKELETON, cfg.skeleton_px, cv2.LINE_AA, shift)
+    if baseline is not None and len(baseline[0]) > 1:
+        cv2.polylines(image, [to_px(np.asarray(baseline[0]))], False, BASELINE_COLOUR, cfg.path_px + 1, cv2.LINE_AA, shift)
     if path_xy is not None and len(path_xy) > 1:
         cv2.polylines(image, [to_px(np.asarray(path_xy))], False, _PATH, cfg.path_px, cv2.LINE_AA, shift)
     if len(link_src):
@@ -102,6 +117,10 @@ def render_map(
     cv2.putText(image, f"{bar_m * 100:.0f} cm", (x0 + int(bar_m * scale) + 8, y0 + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.5, _TEXT, 1, cv2.LINE_AA)
     if title:
         cv2.putText(image, title, (10, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, _TEXT, 1, cv2.LINE_AA)
+    for k, (colour, text) in enumerate(rows):
+        y = 20 + _LEGEND_ROW_PX * (k + 1)
+        cv2.rectangle(image, (10, y - 7), (10 + _SWATCH_PX, y - 3), colour, -1)  # no anti-aliasing: the exact colour
+        cv2.putText(image, text, (18 + _SWATCH_PX, y), cv2.FONT_HERSHEY_SIMPLEX, 0.5, _TEXT, 1, cv2.LINE_AA)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     _write_png(path, image)

@@ -13,12 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..decoders.spikes.bayes import BayesConfig
+from ..decoders.spikes.bayes import BayesConfig, running_epochs
 from ..decoders.decodes import Decodes
 from ..runtime.atomic import check_interrupted
 from ..geometry import Alignment
 from ..evaluation.config import EvalConfig
-from ..evaluation.scoring import score_run
+from ..evaluation.scoring import comparison, running_medians, score_run
 from ..outputs.export import experience_map_json, write_map_exports
 from ..recording.maze import Maze
 from ..recording.maze_fit import MazeFit, MazeFitConfig, MazeFitError, compare_mazes, fit_maze
@@ -51,8 +51,8 @@ class MapConfig:
     back end, which must then map without it (the pose graph also writes `maze_estimate.json`), while the
     scoring still uses it (RatSLAM never uses the skeleton); pg_statistics: the pose graph's decode s.d. and
     odometry variance, 'fixed' (PoseGraphConfig's defaults, tuned on the cnn-like oracle stream) or 'validation'
-    (`slam.posegraph.decode_statistics` of the oracle's stream over the training split, the part before the test
-    segment; oracle decoder and test segment only so far);
+    (`slam.posegraph.decode_statistics` measured before the test segment: the oracle's stream over the training
+    split, or the spike decoder's decodes of a validation part, `bayes_validation_config`; test segment only);
     device: torch device of the CNN's training and decoding (`brainslam_ti.decoders.cnn.device.DEVICES`); bayes: the
     spike decoder's parameters (decoder 'bayes': rate maps from the first bayes.train_fraction, no LFP needed)."""
 
@@ -83,10 +83,10 @@ class MapConfig:
             raise ValueError(f"segment must be 'test' or 'all', got {self.segment!r}")
         if self.pg_statistics not in PG_STATISTICS:
             raise ValueError(f"pg_statistics must be one of {', '.join(PG_STATISTICS)}, got {self.pg_statistics!r}")
-        if self.pg_statistics == "validation" and (self.decoder != "oracle" or self.segment != "test"):
-            raise ValueError("pg_statistics 'validation' measures the oracle's stream over the training split: it needs "
-                             "the oracle decoder and the test segment (the CNN's and the spike decoder's validation "
-                             "decodes are not kept)")
+        if self.pg_statistics == "validation" and (self.decoder == "cnn" or self.segment != "test"):
+            raise ValueError("pg_statistics 'validation' measures the oracle's or the spike decoder's stream on a "
+                             "validation part before the test segment: it needs --decoder oracle or bayes and the test "
+                             "segment (the CNN's validation decodes are not kept)")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
 
@@ -195,16 +195,49 @@ def estimate_maze(result: SlamResult, decodes: Decodes, keep: np.ndarray | None 
     return fit_maze(result.map_xy[use], cfg, name="maze_estimate")
 
 
+def bayes_validation_config(session: Session, cfg: BayesConfig) -> BayesConfig:
+    """The spike decoder's config of a validation part, decoded like the test segment but before it: the
+    cfg.test_runs runs before the held-out ones (runs 11-14 for R042's runs 15-18), else a span of the test
+    segment's length just before it; rate maps from before the validation part, decodes inside the run intervals
+    only when the session has them (a pedestal rest off the track is no position). BayesError when the session
+    leaves no room for the rate maps before it."""
+    from ..decoders.spikes.bayes import session_span, test_segment
+    from ..decoders.spikes.config import BayesError
+
+    start, end = test_segment(session, cfg, session_span(session))
+    if cfg.test_runs:
+        runs = np.sort(np.asarray(session.attrs[cfg.epochs_attr], dtype=float).reshape(-1, 2)[:, 0])
+        before = runs[runs < start]
+        if len(before) <= cfg.test_runs:
+            raise BayesError(f"pg_statistics 'validation' with --test-runs {cfg.test_runs} needs more than "
+                             f"{2 * cfg.test_runs} runs (the validation runs and runs for their rate maps); the session has "
+                             f"{len(before) + cfg.test_runs}")
+        begin = float(before[-cfg.test_runs])
+    else:
+        begin = start - (end - start)
+    return replace(cfg, test_runs=0, test_from_s=begin, test_to_s=start, running_only=cfg.epochs_attr in session.attrs)
+
+
 def validation_statistics(session: Session, cfg: MapConfig) -> dict | None:
-    """With cfg.pg_statistics 'validation': `decode_statistics` of the oracle's stream (cfg.oracle) over the
-    session's training split (before cfg.train_fraction of its duration), with 'used' (the ones that replace
-    the fixed values) and 'measured_on'; else None."""
+    """With cfg.pg_statistics 'validation': `decode_statistics` of a stream before the test segment, the oracle's
+    (cfg.oracle) over the session's training split (before cfg.train_fraction of its duration) or the spike
+    decoder's decodes of `bayes_validation_config`, with 'used' (the ones that replace the fixed values) and
+    'measured_on'; else None."""
     if cfg.pg_statistics != "validation":
         return None
     from ..slam.posegraph import MEASURED_STATISTICS, decode_statistics
 
-    stats = decode_statistics(oracle_stream(session, cfg.oracle, stop_s=cfg.train_fraction * session.duration_s))
-    return {**stats, "used": list(MEASURED_STATISTICS), "measured_on": "the oracle stream over the training split"}
+    if cfg.decoder == "bayes":
+        from ..decoders.spikes.bayes import decoder_table
+
+        part = bayes_validation_config(session, cfg.bayes)
+        stream = decoder_table(session, part, controls=False)[0]
+        where = (f"the spike decoder's decodes of {part.test_from_s:.1f}-{part.test_to_s:.1f} s"
+                 f"{' inside the run intervals' if part.running_only else ''}, rate maps from before it")
+    else:
+        stream = oracle_stream(session, cfg.oracle, stop_s=cfg.train_fraction * session.duration_s)
+        where = "the oracle stream over the training split"
+    return {**decode_statistics(stream), "used": list(MEASURED_STATISTICS), "measured_on": where}
 
 
 def write_maze_estimate(run: RunFolder, result: SlamResult, decodes: Decodes, true_maze: Maze | None,
@@ -225,6 +258,32 @@ def write_maze_estimate(run: RunFolder, result: SlamResult, decodes: Decodes, tr
     return summary
 
 
+def running_steps(session: Session, decodes: Decodes, cfg: EvalConfig) -> np.ndarray:
+    """(N,) bool: the decodes' running steps, tracked speed at least cfg.running_speed_mps (m/s) inside the
+    session's cfg.running_epochs intervals (every step when it has none); all False without a reference."""
+    if not decodes.has_reference:
+        return np.zeros(len(decodes), bool)
+    fast = np.nan_to_num(decodes.ref_speed) >= cfg.running_speed_mps
+    return fast & np.isfinite(decodes.ref_direction) & running_epochs(session, decodes.t, cfg.running_epochs)
+
+
+def map_legend(metrics: dict, drawn: str, uses_skeleton: bool, baselines: dict[str, np.ndarray]
+               ) -> tuple[str, tuple[np.ndarray, str] | None]:
+    """map.png's legend row of the drawn run's final map and, where the best offline baseline with the same
+    information (`scoring.comparison` on the drawn run: world-frame MAE over the scored steps, the skeleton HMM
+    only for a back end that used the skeleton) beats it, that baseline's trajectory (N, 2) m and legend row, so
+    the picture shows the best estimate of the run; else None. Needs scored metrics (a reference)."""
+    final = metrics["modes"][drawn]["final"]["world_mae_cm"]
+    text = f"{drawn} final map: MAE {final:.1f} cm"
+    best = comparison(metrics["baselines"], metrics["modes"][drawn], uses_skeleton=uses_skeleton).get("final_vs_offline")
+    if best is None:
+        return text, None
+    if best["slam_better"]:
+        return f"{text}; best baseline {best['best_baseline']} {best['baseline']:.1f} cm", None
+    name = best["best_baseline"]
+    return text, (baselines[name], f"{name} (better baseline, world frame): MAE {best['baseline']:.1f} cm")
+
+
 def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapConfig(), fs: float | None = None,
             metres_per_unit: float = 1.0, progress: bool = True, maze: Maze | None = None) -> dict:
     """Run the whole stack; returns the metrics dict also written to out_dir/metrics.json. maze: skeleton used
@@ -240,6 +299,7 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
             decodes, source = get_decodes(session_path, session, cfg, out_dir, stage, progress)
             check_interrupted()
             maze = session.maze
+            running = running_steps(session, decodes, cfg.evaluation)
             picture = RenderConfig(y_down=bool(session.attrs.get("y_down", False)))
             statistics = validation_statistics(session, cfg) if cfg.backend == "pose-graph" else None
         decode_s = time.perf_counter() - t0
@@ -262,6 +322,7 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
             scores, baselines = score_run(results, decodes, maze, cfg.evaluation, main=main)
             metrics.update(scores)
             ref = np.c_[decodes.ref_x, decodes.ref_y]
+            metrics["running"] = running_medians(results, baselines, ref, running)
             fit = metrics["modes"][drawn]["alignment"]  # the drawn mode's rigid fit, as scored
             rigid = Alignment(np.array(fit["rotation"]), np.array(fit["translation_m"]), 1.0)
             aligned = rigid.apply(result.map_xy)
@@ -270,8 +331,9 @@ def run_map(session_path: str | Path, out_dir: str | Path, cfg: MapConfig = MapC
                 # draw the skeleton in the map frame: invert the map -> truth alignment
                 back = (maze.nodes - rigid.translation) @ rigid.rotation
                 inverse_maze = Maze(maze.name, back, maze.edges)
+            legend, overlay = map_legend(metrics, drawn, bool(result.config.get("skeleton_used")), baselines)
             render_map(stage / "map.png", rigid.apply(node_xy), *links, path_xy=aligned, maze=maze,
-                       title=f"{drawn} map, aligned to truth", cfg=picture)
+                       title=f"{drawn} map, aligned to truth", cfg=picture, legend=legend, baseline=overlay)
             render_map(stage / "map_raw.png", node_xy, *links, path_xy=result.map_xy,
                        maze=inverse_maze, title=f"{drawn} map as built (skeleton drawn in the map frame)", cfg=picture)
             errors = {f"{drawn} final map": result.map_xy, "RTS smoother": baselines["rts_smoother"],
