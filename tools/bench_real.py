@@ -11,7 +11,10 @@ two paths. Target: the final map's running median <= the decodes' and <= the bes
 HMM, and the skeleton HMM for a back end that uses the skeleton). Writes report.md and report.json into --out.
 
     PYTHONPATH=. python tools/bench_real.py [--folder data/R042] [--maze data/R042/maze.json] [--test-runs 4]
-        [--out runs/bench_real] [--no-nwb]
+        [--out runs/bench_real] [--no-nwb] [--first-runs 14]
+
+--first-runs 14 runs the same on the recording cut before run 15 (runs 11-14 held out): the validation part on
+which the pose graph's options were chosen; runs 15-18 are the test.
 """
 
 from __future__ import annotations
@@ -23,9 +26,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+from brainslam_ti.decoders.decodes import Decodes
 from brainslam_ti.decoders.spikes.config import BayesConfig
+from brainslam_ti.evaluation.config import EvalConfig
 from brainslam_ti.outputs.run_folder import strict_json
-from brainslam_ti.pipelines.map import MapConfig, run_map
+from brainslam_ti.pipelines.map import MapConfig, run_map, running_steps
 from brainslam_ti.recording.maze import Maze
 from brainslam_ti.recording.neuralynx import import_neuralynx
 from brainslam_ti.recording.session import Session
@@ -50,7 +57,7 @@ ROWS = {
     "skeleton HMM smoother*": ("ratslam", "baselines", "skeleton_hmm"),
     "RatSLAM final map": ("ratslam", "full", "final"),
     "RatSLAM online": ("ratslam", "full", "online"),
-    **{f"pose graph{extra}{skeleton}, {part}": (run, mode, key)
+    **{f"pose graph{skeleton}{extra}, {part}": (run, mode, key)
        for run, extra in (("pose-graph", ""), ("pose-graph validation", ", validation statistics"),
                           ("pose-graph validation 0.125 s", ", validation statistics, 0.125 s keyframes (proposal)"))
        for mode, skeleton in (("pose_graph", " + skeleton*"), ("pg_no_skeleton", ", no skeleton"))
@@ -75,8 +82,32 @@ def map_runs(session: Path, out: Path, bayes: BayesConfig) -> dict:
             t0 = time.perf_counter()
             metrics = run_map(session, out / f"map_{stream}_{k}", cfg, progress=False)
             metrics["map_s"] = time.perf_counter() - t0
+            metrics["gap"] = median_gap(session, out / f"map_{stream}_{k}")
             runs[stream][name] = metrics
     return runs
+
+
+def median_gap(session: Path, map_dir: Path, block_s: float = 1.0, draws: int = 2000, seed: int = 0) -> dict:
+    """The drawn final map's running median error minus the decodes' (cm, from the run's trajectory.csv and
+    decodes.csv), with a 95 % interval from a bootstrap of block_s blocks of running steps (the errors are
+    correlated in time, so steps are not resampled one by one): {'gap_cm', 'low_cm', 'high_cm', 'blocks'}."""
+    decodes = Decodes.from_csv(map_dir / "decodes.csv")
+    trajectory = np.genfromtxt(map_dir / "trajectory.csv", delimiter=",", names=True)
+    with Session.load(session) as s:
+        running = running_steps(s, decodes, EvalConfig())
+    ref = np.c_[decodes.ref_x, decodes.ref_y][running]
+    slam = np.linalg.norm(np.c_[trajectory["x"], trajectory["y"]][running] - ref, axis=1)
+    raw = np.linalg.norm(np.c_[decodes.x, decodes.y][running] - ref, axis=1)
+    block = np.floor((decodes.t[running] - decodes.t[running][0]) / block_s).astype(int)
+    members = [np.flatnonzero(block == b) for b in np.unique(block)]
+    rng = np.random.default_rng(seed)
+    gaps = []
+    for _ in range(draws):
+        idx = np.concatenate([members[i] for i in rng.integers(0, len(members), len(members))])
+        gaps.append(np.median(slam[idx]) - np.median(raw[idx]))
+    low, high = np.percentile(gaps, [2.5, 97.5])
+    return {"gap_cm": 100 * float(np.median(slam) - np.median(raw)), "low_cm": 100 * float(low),
+            "high_cm": 100 * float(high), "blocks": len(members)}
 
 
 def running_table(runs: dict) -> dict:
@@ -103,7 +134,8 @@ def verdicts(runs: dict) -> dict:
             best = min((s for s in smoothers if running["baselines"].get(s) is not None), key=running["baselines"].get)
             decoded, smooth = running["baselines"]["decoded"], running["baselines"][best]
             out[stream][name] = {"final_cm": final, "decodes_cm": decoded, "best_smoother": best, "smoother_cm": smooth,
-                                 "met": bool(final <= decoded and final <= smooth)}
+                                 "met": bool(final <= decoded and final <= smooth),
+                                 "gap": by_run[run]["gap"] if mode == by_run[run]["drawn_mode"] else None}
     return out
 
 
@@ -122,16 +154,52 @@ def markdown(tables: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def verdict_text(path: str, verdict: dict) -> list[str]:
-    return [f"- {path}, {STREAMS[stream][1]}, {name}: final map {v['final_cm']:.1f} cm vs decodes {v['decodes_cm']:.1f} "
-            f"and {v['best_smoother']} {v['smoother_cm']:.1f} cm: target {'met' if v['met'] else 'missed'}"
-            for stream, by_name in verdict.items() for name, v in by_name.items()]
+def verdict_markdown(checks: dict[str, dict]) -> str:
+    """The target per TARGETS row and (path, stream) of `verdicts` keyed by path: final map / decodes / best smoother."""
+    columns = [(path, stream) for path, v in checks.items() for stream in v]
+    lines = ["| final map vs decodes and the best smoother (running median, cm) | "
+             + " | ".join(f"{p}, {STREAMS[s][1]}" for p, s in columns) + " |", "|---|" + "---|" * len(columns)]
+    for name in TARGETS:
+        cells = [checks[p][s][name] for p, s in columns]
+        lines.append(f"| {name} | " + " | ".join(f"{v['final_cm']:.1f} vs {v['decodes_cm']:.1f} / {v['smoother_cm']:.1f} "
+                                                  f"({v['best_smoother']}): {'met' if v['met'] else 'missed'}{_gap(v['gap'])}"
+                                                  for v in cells) + " |")
+    lines.append("[a, b]: 95 % interval of the final map's median minus the decodes' (cm), a bootstrap of 1-s blocks "
+                 "of running steps (the drawn run only: the ablations' trajectories are not written)")
+    return "\n".join(lines)
+
+
+def _gap(gap: dict | None) -> str:
+    return "" if gap is None else f" [{gap['low_cm']:+.1f}, {gap['high_cm']:+.1f}]"
 
 
 def largest_difference(a: dict, b: dict) -> float:
     """The largest |a - b| (cm) over the cells both running tables have."""
     diffs = [abs(a[s][k] - b[s][k]) for s in a for k in ROWS if a[s][k] is not None and b[s].get(k) is not None]
     return max(diffs) if diffs else float("nan")
+
+
+def first_runs(path: Path, out: Path, n_runs: int) -> Path:
+    """A copy of the session at `path` ending where its run n_runs + 1 starts (tracking, spikes and intervals cut
+    there), written to `out`: the validation protocol (`--first-runs 14 --test-runs 4` maps runs 11-14 with the
+    pose graph's statistics from runs 7-10), which never sees the later runs."""
+    from brainslam_ti.recording.session import Tracking, Units
+
+    with Session.load(path) as s:
+        runs = np.sort(np.asarray(s.attrs["runs_s"], dtype=float).reshape(-1, 2), axis=0)
+        if not 0 < n_runs < len(runs):
+            raise SystemExit(f"--first-runs must be between 1 and {len(runs) - 1}, got {n_runs}")
+        cut = float(runs[n_runs, 0])
+        keep_t, keep_spike = s.tracking.t < cut, s.units.times_s < cut
+        attrs = {k: v for k, v in s.attrs.items() if k not in ("runs_s", "rest_s", "trials_s", "trial_side")}
+        for key in ("runs_s", "rest_s"):
+            spans = np.asarray(s.attrs[key], dtype=float).reshape(-1, 2)
+            attrs[key] = spans[spans[:, 1] < cut].tolist()
+        cut_session = Session(lfp=None, fs=None, tracking=Tracking(s.tracking.t[keep_t], s.tracking.xy[keep_t]),
+                              units=Units(s.units.times_s[keep_spike], s.units.unit[keep_spike], s.units.names,
+                                          s.units.quality), maze=s.maze, attrs=attrs)
+    cut_session.save(out)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -141,6 +209,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--test-runs", type=int, default=4, help="hold out the last K run intervals (default 4: runs 15-18)")
     p.add_argument("--out", type=Path, default=Path("runs/bench_real"), help="output folder")
     p.add_argument("--no-nwb", action="store_true", help="skip the NWB round trip")
+    p.add_argument("--first-runs", type=int, metavar="N",
+                   help="use only the recording up to run N (the validation protocol: --first-runs 14 holds out runs "
+                   "11-14 and never sees runs 15-18)")
     args = p.parse_args(argv)
     if not args.folder.is_dir():
         p.error(f"no such folder: {args.folder} (a Neuralynx / MClust recording folder)")
@@ -152,6 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     bayes = BayesConfig(test_runs=args.test_runs)
     session = args.out / "r042.h5"
     import_neuralynx(args.folder, session, maze=args.maze)
+    if args.first_runs is not None:
+        session = first_runs(session, args.out / f"r042_runs1-{args.first_runs}.h5", args.first_runs)
     t0 = time.perf_counter()
     runs = {"Neuralynx": map_runs(session, args.out / "neuralynx", bayes)}
     if not args.no_nwb:
@@ -166,18 +239,19 @@ def main(argv: list[str] | None = None) -> int:
     tables = {path: running_table(r) for path, r in runs.items()}
     checks = {path: verdicts(r) for path, r in runs.items()}
     first = runs["Neuralynx"]["held_out"]["ratslam"]["source"]["table"]
-    text = [f"# Real data: R042, map --decoder bayes --test-runs {args.test_runs}", "",
+    scope = "" if args.first_runs is None else f", the recording up to run {args.first_runs} (validation)"
+    text = [f"# Real data: R042{scope}, map --decoder bayes --test-runs {args.test_runs}", "",
             f"Held out {first['test_from_s']:.1f}-{first['test_to_s']:.1f} s (the last {args.test_runs} runs; rate maps "
             f"from before), {first['n_units']} units; running = tracked speed >= 5 cm/s inside runs_s; world frame. "
-            f"Maps {time.perf_counter() - t0:.0f} s in all.", "", markdown(tables), "", "Target (final map <= decodes "
-            "and <= the best smoother with the same information):", *[line for path, v in checks.items()
-                                                                        for line in verdict_text(path, v)]]
+            f"Maps {time.perf_counter() - t0:.0f} s in all.", "", markdown(tables), "", "Target: the final map's "
+            "running median <= the decodes' and <= the best offline smoother's with the same information:", "",
+            verdict_markdown(checks)]
     statistics = {path: r["held_out"]["pose-graph validation"]["posegraph_statistics"] for path, r in runs.items()}
     text += ["", "Validation statistics (pose graph): " + "; ".join(
         f"{path}: decode s.d. {100 * st['decode_sd_m']:.2f} cm, odometry variance {st['odometry_var_m2ps']:.4f} m^2/s "
         f"(fixed: {100 * PoseGraphConfig.decode_sd_m:.0f} cm, {PoseGraphConfig.odometry_var_m2ps:g}), measured on "
         f"{st['measured_on']}" for path, st in statistics.items())]
-    report = {"test_runs": args.test_runs, "running_median_cm": tables, "target": checks, "posegraph_statistics": statistics,
+    report = {"test_runs": args.test_runs, "first_runs": args.first_runs, "running_median_cm": tables, "target": checks, "posegraph_statistics": statistics,
               "comparison_world_mae": {path: {s: {b: m["comparison"] for b, m in by.items()} for s, by in r.items()}
                                        for path, r in runs.items()}}
     if "NWB" in tables:
