@@ -241,6 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     first = runs["Neuralynx"]["held_out"]["ratslam"]["source"]["table"]
     scope = "" if args.first_runs is None else f", the recording up to run {args.first_runs} (validation)"
     text = [f"# Real data: R042{scope}, map --decoder bayes --test-runs {args.test_runs}", "",
+            f"`PYTHONPATH=. python tools/bench_real.py {' '.join(sys.argv[1:] if argv is None else argv)}`", "",
             f"Held out {first['test_from_s']:.1f}-{first['test_to_s']:.1f} s (the last {args.test_runs} runs; rate maps "
             f"from before), {first['n_units']} units; running = tracked speed >= 5 cm/s inside runs_s; world frame. "
             f"Maps {time.perf_counter() - t0:.0f} s in all.", "", markdown(tables), "", "Target: the final map's "

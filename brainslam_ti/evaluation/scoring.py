@@ -189,6 +189,11 @@ def format_metrics(metrics: dict) -> str:
         cells = [_cell(lookup(modes[n], path), fmt) for n in names]
         if any(c != "-" for c in cells):
             lines.append(f"{label:<28}" + "".join(f"{c:>16}" for c in cells))
+    running = metrics.get("running")
+    if running and running["steps"]:
+        cells = [f"{n}{'*' if n in SKELETON_BASELINES else ''} {_cell(v, '{:.1f}')}" for n, v in running["baselines"].items()]
+        cells += [f"{m} final {_cell(v['final'], '{:.1f}')} / online {_cell(v['online'], '{:.1f}')}" for m, v in running["modes"].items()]
+        lines.extend(["", f"median error while running ({running['steps']} steps, cm, world): " + ", ".join(cells)])
     for label, c in metrics.get("comparison", {}).items():
         verdict = "beats" if c["slam_better"] else "does not beat"
         lines.append(f"{label.replace('_', ' ')}: SLAM {c['slam']:.1f} cm {verdict} {c['best_baseline']} "
