@@ -174,12 +174,13 @@ def _add_backend_arg(p: argparse.ArgumentParser) -> None:
                    help="withhold the maze skeleton (the session's or --maze) from the back end and keep it for scoring "
                    "only: the pose graph maps without it and writes maze_estimate.json, a skeleton fitted to its final "
                    "map, scored against the true maze in metrics.json (RatSLAM never uses the skeleton)")
-    p.add_argument("--pg-statistics", choices=("fixed", "validation"), default="fixed",
+    p.add_argument("--pg-statistics", choices=("auto", "fixed", "validation"), default="auto",
                    help="pose graph: its decode s.d. and odometry variance fixed (defaults tuned on the cnn-like oracle "
-                   "stream; default) or measured before the test segment (--segment test): on the oracle's stream over "
+                   "stream) or measured before the test segment (--segment test): on the oracle's stream over "
                    "the training split (--decoder oracle), or on the spike decoder's decodes of the --test-runs K runs "
                    "before the held-out ones (else a span as long as the test segment just before it), rate maps from "
-                   "before those (--decoder bayes)")
+                   "before those (--decoder bayes); auto (default): validation for --decoder bayes on the test "
+                   "segment where the session has room for it, else fixed")
 
 
 def _add_noise_arg(p: argparse.ArgumentParser, default: str | None, default_help: str) -> None:

@@ -35,7 +35,7 @@ from ..slam.ratslam import RatSLAM, SlamResult
 #: The SLAM back ends of `map`.
 BACKENDS = ("ratslam", "pose-graph")
 #: Where the pose graph's decode statistics come from (MapConfig.pg_statistics).
-PG_STATISTICS = ("fixed", "validation")
+PG_STATISTICS = ("auto", "fixed", "validation")
 
 
 @dataclass(frozen=True)
@@ -50,9 +50,13 @@ class MapConfig:
     skeleton: give the maze skeleton (the session's or --maze) to the back end; False withholds it from the
     back end, which must then map without it (the pose graph also writes `maze_estimate.json`), while the
     scoring still uses it (RatSLAM never uses the skeleton); pg_statistics: the pose graph's decode s.d. and
-    odometry variance, 'fixed' (PoseGraphConfig's defaults, tuned on the cnn-like oracle stream) or 'validation'
+    odometry variance, 'fixed' (PoseGraphConfig's defaults, tuned on the cnn-like oracle stream), 'validation'
     (`slam.posegraph.decode_statistics` measured before the test segment: the oracle's stream over the training
-    split, or the spike decoder's decodes of a validation part, `bayes_validation_config`; test segment only);
+    split, or the spike decoder's decodes of a validation part, `bayes_validation_config`; test segment only) or
+    'auto' (the default: 'validation' for the spike decoder's test segment where the session has room for a
+    validation part, else 'fixed'; on R042 with its runs 15-18 withheld, `tools/bench_real.py --first-runs 14`,
+    validation statistics gave 4.0-4.1 cm against the decodes' 4.3, the fixed ones were tuned on a synthetic stream
+    whose decode s.d. is 11 cm, not the spike decoder's 2 cm);
     device: torch device of the CNN's training and decoding (`brainslam_ti.decoders.cnn.device.DEVICES`); bayes: the
     spike decoder's parameters (decoder 'bayes': rate maps from the first bayes.train_fraction, no LFP needed)."""
 
@@ -72,7 +76,7 @@ class MapConfig:
     backend: str = "ratslam"
     posegraph: dict = field(default_factory=dict)
     skeleton: bool = True
-    pg_statistics: str = "fixed"
+    pg_statistics: str = "auto"
 
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
@@ -223,14 +227,22 @@ def validation_statistics(session: Session, cfg: MapConfig) -> dict | None:
     (cfg.oracle) over the session's training split (before cfg.train_fraction of its duration) or the spike
     decoder's decodes of `bayes_validation_config`, with 'used' (the ones that replace the fixed values) and
     'measured_on'; else None."""
-    if cfg.pg_statistics != "validation":
+    auto = cfg.pg_statistics == "auto"
+    if not (cfg.pg_statistics == "validation" or auto and cfg.decoder == "bayes" and cfg.segment == "test"):
         return None
     from ..slam.posegraph import MEASURED_STATISTICS, decode_statistics
+    from ..decoders.spikes.config import BayesError
 
     if cfg.decoder == "bayes":
         from ..decoders.spikes.bayes import decoder_table
 
-        part = bayes_validation_config(session, cfg.bayes)
+        try:
+            part = bayes_validation_config(session, cfg.bayes)
+        except BayesError as err:
+            if not auto:
+                raise
+            logging.getLogger(__name__).warning("the pose graph's statistics stay fixed: %s", err)
+            return None
         stream = decoder_table(session, part, controls=False)[0]
         where = (f"the spike decoder's decodes of {part.test_from_s:.1f}-{part.test_to_s:.1f} s"
                  f"{' inside the run intervals' if part.running_only else ''}, rate maps from before it")
