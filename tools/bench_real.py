@@ -38,11 +38,12 @@ from brainslam_ti.recording.neuralynx import import_neuralynx
 from brainslam_ti.recording.session import Session
 from brainslam_ti.slam.posegraph import PoseGraphConfig
 
-#: The map runs of each stream: name -> MapConfig overrides (the decoder is bayes). The last two measure the pose
-#: graph's decode s.d. and odometry variance on the runs before the held-out ones (`--pg-statistics validation`);
+#: The map runs of each stream: name -> MapConfig overrides (the decoder is bayes). 'pose-graph' keeps the fixed
+#: decode statistics (`--pg-statistics fixed`); the last two measure the pose graph's decode s.d. and odometry
+#: variance on the runs before the held-out ones (`--pg-statistics validation`, what `auto`, the default, does here);
 #: the 0.125 s keyframes are a proposal chosen on R042's runs 1-14 only (statistics from runs 7-10, maps of runs
 #: 11-14: final map 3.9 cm against 4.1 cm with 0.25 s keyframes and 4.35 cm for the decodes).
-VARIANTS = {"ratslam": {"backend": "ratslam"}, "pose-graph": {"backend": "pose-graph"},
+VARIANTS = {"ratslam": {"backend": "ratslam"}, "pose-graph": {"backend": "pose-graph", "pg_statistics": "fixed"},
             "pose-graph validation": {"backend": "pose-graph", "pg_statistics": "validation"},
             "pose-graph validation 0.125 s": {"backend": "pose-graph", "pg_statistics": "validation",
                                               "posegraph": {"keyframe_s": 0.125}}}
