@@ -156,7 +156,7 @@ def least_squares_track(z, u, r, q):
 
 def test_sd_weighted_smoother_and_filter_equal_least_squares():
     """With per-step s.d. (differing per axis) the RTS smoother is the least-squares track of all decodes and
-    the filter at step k that of the decodes up to k; measurement variance = pos_sd_m^2 x s.d.^2 x mean(1 / s.d.^2)"""
+    the filter at step k that of the decodes up to k; measurement s.d. = pos_sd_m x s.d. / median s.d."""
     d, _ = model_stream(300, seed=8)
     rng = np.random.default_rng(9)
     x_sd, y_sd = rng.uniform(0.02, 0.3, 300), rng.uniform(0.01, 0.1, 300)
@@ -166,7 +166,7 @@ def test_sd_weighted_smoother_and_filter_equal_least_squares():
     assert tracks.weighted
     z = np.c_[d.x, d.y]
     u = np.r_[np.zeros((1, 2)), (d.speed * DT)[1:, None] * np.c_[np.cos(d.direction), np.sin(d.direction)][1:]]
-    r = 0.04**2 * np.c_[x_sd, y_sd] ** 2 * np.mean(1 / np.r_[x_sd, y_sd] ** 2)
+    r = (0.04 * np.c_[x_sd, y_sd] / np.median(np.r_[x_sd, y_sd])) ** 2
     q = np.full(300, (0.05 * DT) ** 2)
     np.testing.assert_allclose(tracks.smoothed, least_squares_track(z, u, r, q), atol=1e-9)
     for k in (1, 57, 200):
@@ -190,12 +190,12 @@ def test_without_sd_or_with_a_constant_sd_nothing_changes():
 
 
 def test_sd_weighted_rts_beats_unweighted_on_planted_errors():
-    """Half the decodes (stretches of 2 s) carry errors of s.d. 25 cm and say so with s.d. 25 cm, the rest 3 cm
-    and s.d. 3 cm: weighing by the s.d. (default config: fitted scale, 1-s time constant, gate) cuts the
+    """A third of the decodes (stretches of 2 s) carry errors of s.d. 25 cm and say so with s.d. 25 cm, the rest
+    3 cm and s.d. 3 cm: weighing by the s.d. (default config: fitted scale, 1-s time constant, gate) cuts the
     smoother's and the filter's error well below those of the same filter blind to the s.d."""
     d, truth = model_stream(8000, pos_sd=0.03, seed=12)
     rng = np.random.default_rng(13)
-    bad = np.repeat(rng.random(8000 // 16) < 0.5, 16)
+    bad = np.repeat(rng.random(8000 // 16) < 1 / 3, 16)
     sd = np.where(bad, 0.25, 0.03)
     z = np.c_[d.ref_x, d.ref_y] + rng.normal(0, 1, (8000, 2)) * sd[:, None]
     noisy = Decodes(**{**d.__dict__, "x": z[:, 0], "y": z[:, 1]})

@@ -142,10 +142,10 @@ def test_grid_hmm_equals_dense_forward_backward(memory_mb):
 
 def with_sd(d, seed):
     """The decodes with random predicted s.d. per step and axis (m) and those s.d. relative to their reference
-    (`Decodes.relative_sd`: sd * sqrt(mean(1 / sd^2)) over both axes), (N, 2)."""
+    (`Decodes.relative_sd`: sd / their median over both axes), (N, 2)."""
     rng = np.random.default_rng(seed)
     sd = rng.uniform(0.02, 0.3, (len(d), 2))
-    return Decodes(**{**d.__dict__, "x_sd": sd[:, 0], "y_sd": sd[:, 1]}), sd * np.sqrt(np.mean(1 / sd**2))
+    return Decodes(**{**d.__dict__, "x_sd": sd[:, 0], "y_sd": sd[:, 1]}), sd / np.median(sd)
 
 
 def test_grid_hmm_with_sd_equals_dense_forward_backward():

@@ -67,14 +67,15 @@ class Decodes:
         return self.x_sd is not None
 
     def relative_sd(self) -> np.ndarray | None:
-        """(N, 2) the predicted s.d. of x and y over the reference s.d. sqrt(1 / mean(1 / s.d.^2)) (over both
-        axes and every step: decodes all of that s.d. carry the same mean information, 1 / variance), or None
-        without s.d.: how much a smoother widens (> 1) or narrows (< 1) its decode noise at each step, its
-        overall level left to its own fit."""
+        """(N, 2) the predicted s.d. of x and y over their median over both axes and every step (1: a typical
+        decode), or None without s.d.: how much a smoother widens (> 1) or narrows (< 1) its decode noise at
+        each step, its overall level left to its own fit. (The median, not the s.d. of the mean information
+        sqrt(1 / mean(1 / s.d.^2)): on the CNN's test decodes of tuning seeds 1 and 3, whose s.d. span 0.5 to 40
+        cm, that made a typical decode count far less and cost every smoother; tools/bench_baselines.py.)"""
         if not self.has_sd:
             return None
         sd = np.column_stack([self.x_sd, self.y_sd])
-        return sd * np.sqrt(np.mean(1.0 / sd**2))
+        return sd / np.median(sd)
 
     def __len__(self) -> int:
         return len(self.t)
