@@ -545,7 +545,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
         return 0
     if args.model is None:
         raise ValueError("stream needs --model (or --emit lsl:NAME to publish the source instead)")
-    cfg = StreamConfig(backend=args.backend, skeleton=args.skeleton, mode=args.mode, speed=args.speed,
+    cfg = StreamConfig(backend=args.backend, skeleton=args.skeleton, lag_s=args.lag or None, mode=args.mode, speed=args.speed,
                        stop_after_s=args.stop_after, max_seconds=args.max_seconds,
                        status_interval_s=0.0 if args.quiet else args.status_interval, threads=args.threads)
     run_stream(args.model, args.source, args.sink, cfg, summary_path=args.summary, fs=args.fs,
@@ -882,6 +882,10 @@ def _add_stream_command(sub) -> None:
                    help="pose graph: do not use the maze skeleton (--maze, or a replayed file's maze attribute)")
     _add_maze_arg(p, "pose graph: maze skeleton JSON used instead of a replayed file's maze attribute (an LSL source "
                   "has none)")
+    p.add_argument("--lag", type=_non_negative, default=60.0, metavar="S",
+                   help="pose graph: keep the nodes of the last S seconds in iSAM2, older ones marginalised, so the cost "
+                   "per keyframe and the graph stay bounded (default %(default)s; 0: keep every node, as map, at a cost "
+                   "that grows with the time travelled)")
     _add_mode_arg(p, "RatSLAM's SLAM mode (default full)")
     p.add_argument("--summary", type=Path, default=None, metavar="FILE.json", help="where to write the summary JSON")
     p.add_argument("--max-seconds", type=_positive, default=None, metavar="S", help="stop after S s of signal")

@@ -182,6 +182,25 @@ def test_run_online_pose_is_the_online_pass_stepped_one_decode_at_a_time(stream)
     assert np.isnan(poses[-1].x_sd)  # no marginals asked for
 
 
+def test_a_fixed_lag_keeps_the_graph_bounded_and_the_online_pose(stream):
+    """lag_s: the graph holds only the last lag_s seconds of nodes, and the online pose and its s.d. stay those
+    of the full graph (the marginalised nodes' information is kept as a prior on the window); closures, which
+    join old nodes, are refused."""
+    decodes, templates, _ = stream
+    maze = Maze.default()
+    full, lagged = (PoseGraphOnline(CONFIG, STEP_S, maze, marginals=True, lag_s=lag) for lag in (None, 30.0))
+    window = []
+    for i in range(len(decodes)):
+        args = decodes.t[i], decodes.x[i], decodes.y[i], decodes.speed[i], decodes.direction[i]
+        a, b = full.step(*args), lagged.step(*args)
+        assert (b.x, b.y) == pytest.approx((a.x, a.y), abs=1e-6) and (b.x_sd, b.y_sd) == pytest.approx((a.x_sd, a.y_sd), rel=1e-6)
+        window.append(lagged.estimate().size())
+    assert full.estimate().size() == len(full.nodes) > 4 * max(window)
+    assert max(window) <= 30.0 / CONFIG.keyframe_s + 2
+    with pytest.raises(ValueError, match="lag"):
+        PoseGraphOnline(CONFIG, STEP_S, templates="position", lag_s=30.0)
+
+
 def test_online_pose_sd_is_the_kalman_filters_on_a_straight_run():
     """Exact decodes along a line at 0.3 m/s: every 0.25-s keyframe is a prior of s.d. sigma_z and an odometry
     factor of variance q from the last, so the newest node's marginal variance (the iSAM2 answer) converges to the

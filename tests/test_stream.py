@@ -421,21 +421,23 @@ def test_stream_state_does_not_grow_with_the_stream(tiny, tmp_path):
 
 
 def test_pose_graph_stream_state_grows_only_with_its_keyframes(tiny, tmp_path):
-    """The pose graph's per-step state is one open keyframe (at most rest_merge_s of steps); what grows is the
-    map: one node per keyframe."""
+    """The pose graph's per-step state is one open keyframe (at most rest_merge_s of steps) and, with a lag, the
+    last lag_s seconds of nodes in iSAM2; what grows is the list of node estimates: one per keyframe."""
     session, model = tiny
     source = ScriptedSource(session)
     run = StreamRun(load_checkpoint(model), source, CsvSink(tmp_path / "p.csv"),
-                    StreamConfig(backend="pose-graph", status_interval_s=0, threads=1))
-    pg, most_open, nodes = run.pose_graph, 0, []
+                    StreamConfig(backend="pose-graph", lag_s=5.0, status_interval_s=0, threads=1))
+    pg, most_open, nodes, window = run.pose_graph, 0, [], []
     for k in range(1100):
         run.on_chunk(source.read(1.0))
         most_open = max(most_open, len(pg._open))
         nodes.append(len(pg.nodes))
+        window.append(pg.estimate().size())
     run.sink.close()
     source.close()
     assert run.steps > 1000 and most_open <= pg.cfg.rest_merge_s / run.step_s
     assert run.steps / 16 <= nodes[-1] <= run.steps and nodes == sorted(nodes)
+    assert max(window) <= 5.0 / pg.cfg.keyframe_s + 2 < nodes[-1] / 4  # the graph: the last 5 s of nodes
 
 
 def test_stream_runs_every_back_end_of_map():

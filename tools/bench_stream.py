@@ -9,12 +9,16 @@ the wall-clock latency includes waiting for a core; the CPU time per step (this 
 written) is the latency on an idle core. 64 and 128 channels
 are the session's 16 channels repeated (each copy scaled, so no two are equal).
 
+--pose-graph-costs: the pose graph's online pass alone (`PoseGraphOnline`, the session's maze skeleton) on the
+oracle's cnn-like stream of the whole session: the time of each keyframe's step (its iSAM2 update) and of the
+newest node's marginal covariance (the pose's s.d.), over the whole stream and its first and last 5 minutes.
+
 The latency does not depend on the weights, so by default the model is the cpu preset untrained (seed 0), its
 normalisation taken from the first minute of the session's frames; --model uses a trained checkpoint instead (its
 channel count must match). Fixed lengths: --minutes of signal for 16 channels, --wide-minutes for 64 and 128.
 
     nice -n 10 python tools/bench_stream.py --session SESSION.h5 [--minutes 25] [--wide-minutes 2]
-        [--backends ratslam,pose-graph] [--copies 1,4,8] [--model MODEL.pt]
+        [--backends ratslam,pose-graph] [--copies 1,4,8] [--model MODEL.pt] [--pose-graph-costs]
 """
 
 from __future__ import annotations
@@ -125,6 +129,36 @@ def bench(path: Path, copies: int, minutes: float, ckpt: dict | None, threads: i
             "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3}
 
 
+def pose_graph_costs(path: Path) -> dict:
+    """ms per keyframe of PoseGraphOnline's keyframe steps and of the newest node's marginal, on the oracle's
+    cnn-like stream of the session at `path` (see the module doc)."""
+    from gtsam.symbol_shorthand import X
+
+    from brainslam_ti.decoders.oracle import OracleConfig, oracle_stream
+    from brainslam_ti.recording.session import Session
+    from brainslam_ti.slam.posegraph import PoseGraphConfig, PoseGraphOnline
+
+    with Session.load(path) as session:
+        d, maze = oracle_stream(session, OracleConfig()), session.maze
+    online = PoseGraphOnline(PoseGraphConfig(), float(np.median(np.diff(d.t))), maze)
+    update, marginal, at = [], [], []
+    for i in range(len(d)):
+        t0 = time.perf_counter()
+        pose = online.step(d.t[i], d.x[i], d.y[i], d.speed[i], d.direction[i])
+        t1 = time.perf_counter()
+        if pose.closed:
+            online.isam.marginalCovariance(X(pose.keyframe))
+            update.append(t1 - t0)
+            marginal.append(time.perf_counter() - t1)
+            at.append(d.t[i] - d.t[0])
+    at = np.array(at)
+    out = {"steps": len(d), "keyframes": len(online.nodes)}
+    for name, v in (("keyframe_step_ms", 1e3 * np.array(update)), ("marginal_ms", 1e3 * np.array(marginal))):
+        out[name] = {part: {"mean": float(v[sel].mean()), "p99": float(np.quantile(v[sel], 0.99)), "max": float(v[sel].max())}
+                     for part, sel in (("all", at >= 0), ("first_5_min", at < 300), ("last_5_min", at >= at[-1] - 300))}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--session", type=Path, required=True, help="a 16-channel 2 kHz session file")
@@ -136,7 +170,18 @@ def main(argv: list[str] | None = None) -> int:
                    "default ratslam)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
+    p.add_argument("--pose-graph-costs", action="store_true", help="time the pose graph's online pass alone instead "
+                   "(see the module doc)")
     args = p.parse_args(argv)
+    if args.pose_graph_costs:
+        costs = pose_graph_costs(args.session)
+        for name in ("keyframe_step_ms", "marginal_ms"):
+            print(f"{name} over {costs['keyframes']} keyframes of {costs['steps']} steps: " + "; ".join(
+                f"{part} mean {v['mean']:.3f}, p99 {v['p99']:.3f}, max {v['max']:.2f}" for part, v in costs[name].items()))
+        print(f"load average: {os.getloadavg()[0]:.1f} (1 min) on {os.cpu_count()} cores; {time.strftime('%Y-%m-%d %H:%M')}")
+        if args.out:
+            args.out.write_text(json.dumps(costs, indent=1))
+        return 0
     ckpt = load_checkpoint(args.model) if args.model else None
     results = []
     for backend, copies in ((b, int(c)) for b in args.backends.split(",") for c in args.copies.split(",")):

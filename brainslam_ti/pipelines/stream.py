@@ -54,7 +54,10 @@ BACKENDS = ("ratslam", "pose-graph")
 class StreamConfig:
     """backend: 'ratslam' or 'pose-graph' (as `map --backend`); mode: RatSLAM's SLAM mode (`slam.config.PRESETS`);
     slam: overrides of its RatSLAMConfig; posegraph: overrides of the pose graph's `PoseGraphConfig`; skeleton: let
-    the pose graph use the maze skeleton when there is one; speed: replay pace (x real time; None = as fast as
+    the pose graph use the maze skeleton when there is one; lag_s: the pose graph keeps the nodes of the last
+    lag_s seconds, older ones marginalised (`PoseGraphOnline`), so its cost per keyframe and its graph stay
+    bounded; None keeps every node, as `map` (equal online poses: max 4e-16 m apart at 60 s on tuning seed 1's
+    cnn-like oracle stream; 20 s: 1.6e-6 m); needs a pose graph without loop closures; speed: replay pace (x real time; None = as fast as
     possible); stop_after_s: wall seconds without a chunk after which the source counts as
     stopped (SourceStopped); max_seconds: stop cleanly after this much stream time (s; None = until the source
     ends); status_interval_s: seconds between live lines on stderr (0 = none); threads: torch threads (None:
@@ -65,6 +68,7 @@ class StreamConfig:
     slam: dict = field(default_factory=dict)
     posegraph: dict = field(default_factory=dict)
     skeleton: bool = True
+    lag_s: float | None = 60.0
     speed: float | None = None
     stop_after_s: float = 5.0
     max_seconds: float | None = None
@@ -164,7 +168,8 @@ class StreamRun:
                 maze = getattr(getattr(source, "session", None), "maze", None)
             self.skeleton = maze if cfg.skeleton else None
             self.pose_graph_cfg = PoseGraphConfig(**cfg.posegraph)
-            self.pose_graph = PoseGraphOnline(self.pose_graph_cfg, self.step_s, self.skeleton, marginals=True)
+            self.pose_graph = PoseGraphOnline(self.pose_graph_cfg, self.step_s, self.skeleton, marginals=True,
+                                              lag_s=cfg.lag_s)
         self.first_end = -(-self.features.window_samples // hop) * hop
         self.monitor = FaultMonitor(self.fs, source.channel_names, cfg.faults, getattr(source, "clock", None))
         self.clock = SampleClock()
@@ -185,7 +190,8 @@ class StreamRun:
         if self.pose_graph is None:
             make_pose_cells(self.slam_cfg).step(0.0, 0.0)
             return
-        throwaway = type(self.pose_graph)(self.pose_graph_cfg, self.step_s, self.skeleton, marginals=True)
+        throwaway = type(self.pose_graph)(self.pose_graph_cfg, self.step_s, self.skeleton, marginals=True,
+                                          lag_s=self.cfg.lag_s)
         for k in range(4):
             throwaway.step(k * self.step_s, 0.0, 0.0, 0.2, 0.0)
 

@@ -481,22 +481,34 @@ class PoseGraphOnline:
     no step's pose changes). step_s: the decodes' step (s). templates: what the view cells match on, 'position'
     (a (2,) m template per step, the decode when none is given), 'vector' (a (D,) vector per step) or None
     (the decodes, only with cfg.closures_from_decodes). marginals: compute each new node's marginal covariance
-    (the pose's s.d.; one more Bayes-tree query per keyframe).
+    (the pose's s.d.; one more Bayes-tree query per keyframe). lag_s: keep only the nodes of the last lag_s
+    seconds in the graph, older ones marginalised out (gtsam's IncrementalFixedLagSmoother); None keeps every
+    node, as `PoseGraph.run` needs for its batch solution and closures need for the old nodes they join.
 
-    State: what one keyframe's steps need (at most cfg.rest_merge_s of steps), and what grows with the map: the
-    iSAM2 graph (a node per keyframe), each node's estimate when added (`nodes`), the view-cell templates, the
-    gated closures."""
+    State: what one keyframe's steps need (at most cfg.rest_merge_s of steps), each node's estimate when added
+    (`nodes`), and, growing with the map, the view-cell templates and gated closures. The iSAM2 graph holds a
+    node per keyframe: with lag_s None it grows with the time travelled, and so does the cost of an iSAM2 update
+    (gtsam's update does work linear in the graph's size; docs/online.md has the measurement); with lag_s both
+    stay bounded."""
 
     def __init__(self, cfg: PoseGraphConfig, step_s: float, maze: Maze | None = None, templates: str | None = None,
-                 marginals: bool = False) -> None:
+                 marginals: bool = False, lag_s: float | None = None) -> None:
         if templates not in (None, "position", "vector"):
             raise ValueError(f"templates must be 'position', 'vector' or None, got {templates!r}")
-        self.cfg, self.step_s, self.marginals = cfg, float(step_s), marginals
+        self.cfg, self.step_s, self.marginals, self.lag_s = cfg, float(step_s), marginals, lag_s
+        self.proposing = cfg.closures and (templates is not None or cfg.closures_from_decodes)
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(cfg.isam_relinearize_m)
-        self.isam = gtsam.ISAM2(params)
+        if lag_s is None:
+            self.isam = gtsam.ISAM2(params)
+        elif not lag_s > 0:
+            raise ValueError(f"lag_s must be > 0 (s) or None, got {lag_s!r}")
+        elif self.proposing:
+            raise ValueError("a fixed lag marginalises the old nodes that loop closures join: propose closures "
+                             "(templates, closures_from_decodes) only without a lag")
+        else:
+            self.isam = gtsam.IncrementalFixedLagSmoother(float(lag_s), params)
         self.skeleton = SkeletonDistance(maze) if (maze is not None and cfg.skeleton) else None
-        self.proposing = cfg.closures and (templates is not None or cfg.closures_from_decodes)
         self.vector = templates == "vector"
         self.matcher = _TemplateMatcher(self.vector, cfg) if self.proposing else None
         self._cutter = _KeyframeCutter(cfg, self.step_s)
@@ -540,7 +552,7 @@ class PoseGraphOnline:
             self._close()
 
     def estimate(self) -> gtsam.Values:
-        """iSAM2's current estimate of every node."""
+        """iSAM2's current estimate of every node (with lag_s, of the nodes in the window)."""
         return self.isam.calculateEstimate()
 
     def _close(self) -> None:
@@ -563,7 +575,10 @@ class PoseGraphOnline:
             delta = odo[-1] - self._anchor_odo
             graph.add(gtsam.BetweenFactorPoint2(X(k - 1), X(k), delta, _isotropic(odometry_sd(t[-1] - self._anchor_t, cfg))))
         values.insert(X(k), z if k == 0 else self.nodes[-1] + delta)
-        isam.update(graph, values)
+        if self.lag_s is None:
+            isam.update(graph, values)
+        else:
+            isam.update(graph, values, {X(k): float(t[-1])})
         if self.matcher is not None:
             self._propose(k, steps, xy, odo, one, t[-1])
         self.nodes.append(isam.calculateEstimatePoint2(X(k)))
