@@ -9,16 +9,18 @@ the wall-clock latency includes waiting for a core; the CPU time per step (this 
 written) is the latency on an idle core. 64 and 128 channels
 are the session's 16 channels repeated (each copy scaled, so no two are equal).
 
---pose-graph-costs: the pose graph's online pass alone (`PoseGraphOnline`, the session's maze skeleton) on the
-oracle's cnn-like stream of the whole session: the time of each keyframe's step (its iSAM2 update) and of the
-newest node's marginal covariance (the pose's s.d.), over the whole stream and its first and last 5 minutes.
+--pose-graph-costs: the pose graph's online pass alone (`PoseGraphOnline`, the session's maze skeleton, the
+newest node's marginal) on the oracle's cnn-like stream of the session played --repeats times in a row: the time
+of each keyframe's step (its iSAM2 update) per 20 minutes, with every node kept (as `map`) and with the stream's
+fixed lag (--lag), and the largest distance between the two online poses.
 
 The latency does not depend on the weights, so by default the model is the cpu preset untrained (seed 0), its
 normalisation taken from the first minute of the session's frames; --model uses a trained checkpoint instead (its
 channel count must match). Fixed lengths: --minutes of signal for 16 channels, --wide-minutes for 64 and 128.
 
     nice -n 10 python tools/bench_stream.py --session SESSION.h5 [--minutes 25] [--wide-minutes 2]
-        [--backends ratslam,pose-graph] [--copies 1,4,8] [--model MODEL.pt] [--pose-graph-costs]
+        [--backends ratslam,pose-graph] [--lag 60] [--copies 1,4,8] [--model MODEL.pt]
+    nice -n 10 python tools/bench_stream.py --session SESSION.h5 --pose-graph-costs [--repeats 4] [--lag 60]
 """
 
 from __future__ import annotations
@@ -112,13 +114,15 @@ def untrained_checkpoint(path: Path, n_channels: int, copies: int, preset: str =
             "model_config": ModelConfig.preset(preset).to_dict(), "best_state": model.state_dict()}
 
 
-def bench(path: Path, copies: int, minutes: float, ckpt: dict | None, threads: int, backend: str = "ratslam") -> dict:
-    """One replay as fast as possible through `backend`; the stream's summary plus memory and wall figures."""
+def bench(path: Path, copies: int, minutes: float, ckpt: dict | None, threads: int, backend: str = "ratslam",
+          lag_s: float | None = StreamConfig.lag_s) -> dict:
+    """One replay as fast as possible through `backend` (the pose graph with a fixed lag of lag_s s, None: every
+    node); the stream's summary plus memory and wall figures."""
     source = BenchSource(path, FeatureConfig().hop_samples, 60.0 * minutes, copies)
     ckpt = ckpt or untrained_checkpoint(path, source.n_channels, copies)
     with tempfile.TemporaryDirectory() as tmp:
         summary = stream(ckpt, source, CsvSink(Path(tmp) / "pose.csv"),
-                         StreamConfig(backend=backend, status_interval_s=30.0, threads=threads),
+                         StreamConfig(backend=backend, lag_s=lag_s, status_interval_s=30.0, threads=threads),
                          report=lambda line: print(line, file=sys.stderr, flush=True), maze=source.replay.session.maze)
     source.close()
     rss = source.rss
@@ -129,9 +133,11 @@ def bench(path: Path, copies: int, minutes: float, ckpt: dict | None, threads: i
             "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3}
 
 
-def pose_graph_costs(path: Path) -> dict:
-    """ms per keyframe of PoseGraphOnline's keyframe steps and of the newest node's marginal, on the oracle's
-    cnn-like stream of the session at `path` (see the module doc)."""
+def pose_graph_costs(path: Path, repeats: int, lag_s: float) -> dict:
+    """ms per keyframe of PoseGraphOnline's keyframe steps (with the newest node's marginal, as the stream) on
+    the oracle's cnn-like stream of the session at `path` played `repeats` times in a row (times shifted), with
+    every node kept and with a lag of lag_s (s); the time of the marginal alone (its call repeated after the
+    step); and the largest distance (m) between the two online poses."""
     from gtsam.symbol_shorthand import X
 
     from brainslam_ti.decoders.oracle import OracleConfig, oracle_stream
@@ -140,22 +146,34 @@ def pose_graph_costs(path: Path) -> dict:
 
     with Session.load(path) as session:
         d, maze = oracle_stream(session, OracleConfig()), session.maze
-    online = PoseGraphOnline(PoseGraphConfig(), float(np.median(np.diff(d.t))), maze)
-    update, marginal, at = [], [], []
-    for i in range(len(d)):
-        t0 = time.perf_counter()
-        pose = online.step(d.t[i], d.x[i], d.y[i], d.speed[i], d.direction[i])
-        t1 = time.perf_counter()
-        if pose.closed:
-            online.isam.marginalCovariance(X(pose.keyframe))
-            update.append(t1 - t0)
-            marginal.append(time.perf_counter() - t1)
-            at.append(d.t[i] - d.t[0])
-    at = np.array(at)
-    out = {"steps": len(d), "keyframes": len(online.nodes)}
-    for name, v in (("keyframe_step_ms", 1e3 * np.array(update)), ("marginal_ms", 1e3 * np.array(marginal))):
-        out[name] = {part: {"mean": float(v[sel].mean()), "p99": float(np.quantile(v[sel], 0.99)), "max": float(v[sel].max())}
-                     for part, sel in (("all", at >= 0), ("first_5_min", at < 300), ("last_5_min", at >= at[-1] - 300))}
+    step = float(np.median(np.diff(d.t)))
+    span = d.t[-1] - d.t[0] + step
+    t = np.concatenate([d.t + r * span for r in range(repeats)])
+    x, y, speed, direction = (np.tile(v, repeats) for v in (d.x, d.y, d.speed, d.direction))
+    out: dict = {"steps": len(t), "minutes": len(t) * step / 60.0, "lag_s": lag_s}
+    poses = {}
+    for name, lag in (("every_node", None), ("lag", lag_s)):
+        online = PoseGraphOnline(PoseGraphConfig(), step, maze, marginals=True, lag_s=lag)
+        cost, marginal, at, xy = [], [], [], np.empty((len(t), 2))
+        for i in range(len(t)):
+            t0 = time.perf_counter()
+            pose = online.step(t[i], x[i], y[i], speed[i], direction[i])
+            if pose.closed:
+                t1 = time.perf_counter()
+                online.isam.marginalCovariance(X(pose.keyframe))
+                marginal.append(time.perf_counter() - t1)
+                cost.append(t1 - t0)
+                at.append((t[i] - t[0]) / 60.0)
+            xy[i] = pose.x, pose.y
+        poses[name] = xy
+        cost, marginal, at = 1e3 * np.array(cost), 1e3 * np.array(marginal), np.array(at)
+        out[name] = {"keyframes": len(online.nodes), "marginal_ms": {
+            "mean": float(marginal.mean()), "p99": float(np.quantile(marginal, 0.99)), "max": float(marginal.max())},
+            "per_20_min": [
+            {"from_min": lo, "mean": float(cost[sel].mean()), "p99": float(np.quantile(cost[sel], 0.99)),
+             "max": float(cost[sel].max())}
+            for lo in range(0, int(np.ceil(at[-1])), 20) if (sel := (at >= lo) & (at < lo + 20)).any()]}
+    out["max_pose_difference_m"] = float(np.max(np.linalg.norm(poses["lag"] - poses["every_node"], axis=1)))
     return out
 
 
@@ -172,12 +190,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     p.add_argument("--pose-graph-costs", action="store_true", help="time the pose graph's online pass alone instead "
                    "(see the module doc)")
+    p.add_argument("--repeats", type=int, default=4, help="--pose-graph-costs: plays of the session (default 4)")
+    p.add_argument("--lag", type=float, default=StreamConfig.lag_s, help="the pose graph's fixed lag (s, default the "
+                   "stream's; 0: every node, not with --pose-graph-costs)")
     args = p.parse_args(argv)
     if args.pose_graph_costs:
-        costs = pose_graph_costs(args.session)
-        for name in ("keyframe_step_ms", "marginal_ms"):
-            print(f"{name} over {costs['keyframes']} keyframes of {costs['steps']} steps: " + "; ".join(
-                f"{part} mean {v['mean']:.3f}, p99 {v['p99']:.3f}, max {v['max']:.2f}" for part, v in costs[name].items()))
+        costs = pose_graph_costs(args.session, args.repeats, args.lag)
+        for name in ("every_node", "lag"):
+            c = costs[name]
+            print(f"{name if name != 'lag' else f'lag {args.lag:g} s'}: {c['keyframes']} keyframes over "
+                  f"{costs['minutes']:.0f} min; ms per keyframe step (mean / p99 / max) by 20 min: " + "; ".join(
+                      f"{v['from_min']}: {v['mean']:.2f} / {v['p99']:.2f} / {v['max']:.1f}" for v in c["per_20_min"])
+                  + "; the marginal alone {mean:.3f} / {p99:.3f} / {max:.2f}".format(**c["marginal_ms"]))
+        print(f"online pose, lag vs every node: at most {costs['max_pose_difference_m']:.1e} m apart")
         print(f"load average: {os.getloadavg()[0]:.1f} (1 min) on {os.cpu_count()} cores; {time.strftime('%Y-%m-%d %H:%M')}")
         if args.out:
             args.out.write_text(json.dumps(costs, indent=1))
@@ -186,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     for backend, copies in ((b, int(c)) for b in args.backends.split(",") for c in args.copies.split(",")):
         minutes = args.minutes if copies == 1 else args.wide_minutes
-        r = bench(args.session, copies, minutes, ckpt if copies == 1 else None, args.threads, backend)
+        r = bench(args.session, copies, minutes, ckpt if copies == 1 else None, args.threads, backend, args.lag or None)
         results.append(r)
         lat, cpu = r["compute_latency_ms"], r["compute_cpu_ms"]
         print(f"{backend}: {r['channels']:4d} channels, {minutes:g} min: compute latency p50 {lat['p50']:.1f} ms, p99 "

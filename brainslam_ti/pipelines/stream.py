@@ -7,8 +7,9 @@ window (`decoders.cnn.online`), the back end takes one step and the sink gets on
 (`--backend pose-graph`) `slam.posegraph.PoseGraphOnline` on the decodes (one iSAM2 update per keyframe; the
 maze skeleton, given or the replayed file's, moves the pose onto the track as in `map`). The numbers are those of
 `map` on the same file and model: the frames equal the offline ones to float32 rounding (then rounded to float16,
-as the feature cache stores them), the front end and back ends are the same computation. A window ending at sample e is decoded once sample e + reach
-has arrived (the wavelet transform is not causal, `wavelets.wavelet_pad_samples`): `decode_delay_s` in the summary.
+as the feature cache stores them), the front end and back ends are the same computation (the pose graph's fixed
+lag, `StreamConfig.lag_s`, aside). A window ending at sample e is decoded once sample e + reach has arrived (the
+wavelet transform is not causal, `wavelets.wavelet_pad_samples`): `decode_delay_s` in the summary.
 
 Latency: compute latency is the time from a chunk's reception to the pose row written (per step; a chunk that
 completes several windows times each from its reception); end-to-end latency from the newest sample's time: its
@@ -57,8 +58,8 @@ class StreamConfig:
     the pose graph use the maze skeleton when there is one; lag_s: the pose graph keeps the nodes of the last
     lag_s seconds, older ones marginalised (`PoseGraphOnline`), so its cost per keyframe and its graph stay
     bounded; None keeps every node, as `map` (equal online poses: max 4e-16 m apart at 60 s on tuning seed 1's
-    cnn-like oracle stream; 20 s: 1.6e-6 m); needs a pose graph without loop closures; speed: replay pace (x real time; None = as fast as
-    possible); stop_after_s: wall seconds without a chunk after which the source counts as
+    cnn-like oracle stream; 20 s: 1.6e-6 m); needs a pose graph without loop closures; speed: replay pace (x real
+    time; None = as fast as possible); stop_after_s: wall seconds without a chunk after which the source counts as
     stopped (SourceStopped); max_seconds: stop cleanly after this much stream time (s; None = until the source
     ends); status_interval_s: seconds between live lines on stderr (0 = none); threads: torch threads (None:
     `train.default_threads`); faults: what counts as a fault (`recording.faults.FaultConfig`)."""
