@@ -234,10 +234,10 @@ class StreamRun:
         t = self.clock.time_of(end - 1)
         d = self.decoder.decode()
         if self.pose_graph is not None:
-            p = self.pose_graph.step(t, d["x"], d["y"], d["speed"], d["direction"])
+            p = self.pose_graph.step(t, d["x"], d["y"], d["speed"], d["direction"], None, d.get("x_sd"), d.get("y_sd"))
             pose, experience = (p.x, p.y, d["direction"], p.x_sd, p.y_sd), p.keyframe
         else:
-            front = self.front.step(t, d["x"], d["y"], d["speed"], d["direction"])
+            front = self.front.step(t, d["x"], d["y"], d["speed"], d["direction"], d.get("x_sd"), d.get("y_sd"))
             if self.back is None:
                 self.back = SlamStep(self.slam_cfg, front, self.vcells)
             out = self.back.step(self.steps, t, front, front.x, front.y)

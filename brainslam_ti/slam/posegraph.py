@@ -10,9 +10,10 @@ a Pose2 chain would only add heading drift the decodes do not have):
               isotropic noise with variance odometry_var_m2ps * (time between the anchors).
   decodes     a prior on each node: the mean of its steps' decoded positions, each moved to the anchor by the
               odometry after it. The decode errors are correlated over `decode_correlation_s`, so a keyframe
-              spanning less counts as that fraction of an independent measurement: s.d. decode_sd_m *
-              sqrt(decode_correlation_s / span) (no less than decode_sd_m). Whether a decode is an outlier (a
-              stretch on another arm) is judged on decode_sd_m itself: online (iSAM2) by a Cauchy kernel, in
+              spanning less counts as that fraction of an independent measurement: s.d. decode_sd_m (or, with
+              `use_decode_sd`, the decoder's own s.d. of its steps) * sqrt(decode_correlation_s / span) (no less
+              than that s.d.). Whether a decode is an outlier (a stretch on another arm) is judged on that s.d.
+              itself: online (iSAM2) by a Cauchy kernel, in
               the batch solution by graduated non-convexity (`gnc`), whose final weight is `decode_weight`.
   closures    view cells propose them: a keyframe whose template (a position, e.g. an independent estimate
               or, with `closures_from_decodes`, the decodes; or a vector such as LFP familiarity, matched by
@@ -74,6 +75,9 @@ class PoseGraphConfig:
     odometry_var_m2ps: variance per axis of the odometry error per second of integration (m^2/s).
     odometry_floor_m: s.d. (m) added in quadrature to every odometry factor.
     decode_sd_m: s.d. per axis of one decoded position (m), outliers aside.
+    use_decode_sd: where the stream carries the decoder's own s.d. (Decodes.x_sd, y_sd: a calibrated CNN), a
+        keyframe's decode is judged on the root mean square of its steps' s.d. per axis instead of decode_sd_m
+        (its information, its online Cauchy kernel and GNC's residuals): an uncertain decode counts less.
     decode_correlation_s: correlation time (s) of the decode errors (see the module doc).
     decode_cauchy_k: width of the online decode priors' Cauchy kernel, in decode_sd_m.
     decode_priors: the decoded positions are measurements. False where they are not (the novel-maze path, whose
@@ -110,6 +114,7 @@ class PoseGraphConfig:
     odometry_var_m2ps: float = 0.01
     odometry_floor_m: float = 0.005
     decode_sd_m: float = 0.11
+    use_decode_sd: bool = True
     decode_correlation_s: float = 1.0
     decode_cauchy_k: float = 3.0
     decode_priors: bool = True
@@ -322,9 +327,32 @@ def _cauchy(k: float, sd: float):
     return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(k / sd), _isotropic(sd))
 
 
+def decode_scale(mean_var: np.ndarray | None, cfg: PoseGraphConfig, n: int | None = None) -> np.ndarray:
+    """The s.d. per axis (m) a keyframe's decode is judged on, outliers aside: with cfg.use_decode_sd and the
+    mean variance per axis mean_var ((2,) or (K, 2), m^2) of the decoder's s.d. over its steps, its root;
+    without (mean_var None), decode_sd_m ((2,), or (n, 2) for n keyframes)."""
+    if cfg.use_decode_sd and mean_var is not None:
+        return np.sqrt(np.asarray(mean_var, dtype=np.float64))
+    return np.full((2,) if n is None else (n, 2), cfg.decode_sd_m)
+
+
+def decode_prior(key: int, z: np.ndarray, sd: np.ndarray, scale: np.ndarray, cfg: PoseGraphConfig,
+                 weight: float | None = None) -> gtsam.PriorFactorPoint2:
+    """A keyframe's decode prior on node `key` at z (2,) m: s.d. sd (2,) m per axis, under a Cauchy kernel of
+    width decode_cauchy_k times the s.d. it is judged on (scale (2,) m) when weight is None (online), else
+    Gaussian with its s.d. divided by sqrt(weight) (a GNC round)."""
+    sd = np.asarray(sd, dtype=np.float64)
+    if weight is not None:
+        return gtsam.PriorFactorPoint2(key, z, gtsam.noiseModel.Diagonal.Sigmas(sd / np.sqrt(weight)))
+    kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(cfg.decode_cauchy_k * float(scale[0] / sd[0]))
+    return gtsam.PriorFactorPoint2(key, z, gtsam.noiseModel.Robust.Create(kernel, gtsam.noiseModel.Diagonal.Sigmas(sd)))
+
+
 @dataclass(frozen=True)
 class _Stream:
-    """What the factors are built from (K keyframes): decode means z (K, 2) m and their s.d. (K,) m, odometry
+    """What the factors are built from (K keyframes): decode means z (K, 2) m, the s.d. per axis each is judged on
+    (outliers aside) z_scale (K, 2) m and its information's s.d. z_sd (K, 2) m (z_scale inflated for the errors'
+    correlation), odometry
     deltas into each keyframe (K, 2) m (row 0 zero) and their s.d. (K,) m, the gained cumulative odometry
     (N, 2) m, the decoded positions (N, 2) m and the keyframes (indices) that get a decode prior."""
 
@@ -333,15 +361,17 @@ class _Stream:
     odo: np.ndarray
     xy: np.ndarray
     z: np.ndarray
+    z_scale: np.ndarray
     z_sd: np.ndarray
     delta: np.ndarray
     delta_sd: np.ndarray
     prior_keys: np.ndarray
 
 
-def decode_prior_sd(span_s, cfg: PoseGraphConfig):
-    """s.d. (m) of the decode prior of a keyframe spanning span_s (s; scalar or array): see the module doc."""
-    return cfg.decode_sd_m * np.sqrt(np.maximum(cfg.decode_correlation_s / span_s, 1.0))
+def decode_prior_sd(span_s, cfg: PoseGraphConfig, scale: np.ndarray) -> np.ndarray:
+    """s.d. per axis (m) of the decode prior of a keyframe spanning span_s (s; scalar or (K,)) judged on scale
+    ((2,) or (K, 2) m, `decode_scale`): scale inflated for the errors' correlation (see the module doc)."""
+    return scale * np.sqrt(np.maximum(cfg.decode_correlation_s / np.asarray(span_s, dtype=np.float64), 1.0))[..., None]
 
 
 def odometry_sd(gap_s, cfg: PoseGraphConfig):
@@ -356,11 +386,18 @@ def _stream(decodes: Decodes, cfg: PoseGraphConfig) -> _Stream:
     odo = np.cumsum(odometry_steps(decodes, cfg.rest_speed_mps), axis=0) * cfg.odometry_gain
     xy = np.column_stack([decodes.x, decodes.y])
     t = decodes.t
-    z_sd = decode_prior_sd(t[kf.anchor] - t[kf.first] + float(np.median(np.diff(t))), cfg)
+    span = t[kf.anchor] - t[kf.first] + float(np.median(np.diff(t)))
+    if cfg.use_decode_sd and decodes.has_sd:
+        var = np.zeros((len(kf), 2))
+        np.add.at(var, kf.of_step, np.column_stack([decodes.x_sd, decodes.y_sd]) ** 2)
+        z_scale = decode_scale(var / (kf.anchor - kf.first + 1)[:, None], cfg)
+    else:
+        z_scale = decode_scale(None, cfg, len(kf))
+    z_sd = decode_prior_sd(span, cfg, z_scale)
     delta_sd = odometry_sd(np.diff(t[kf.anchor], prepend=t[kf.anchor[0]]), cfg)
     delta = np.diff(odo[kf.anchor], axis=0, prepend=odo[kf.anchor[:1]])
     priors = np.arange(len(kf)) if cfg.decode_priors else np.empty(0, dtype=np.int64)
-    return _Stream(decodes, kf, odo, xy, keyframe_means(xy, odo, kf), z_sd, delta, delta_sd, priors)
+    return _Stream(decodes, kf, odo, xy, keyframe_means(xy, odo, kf), z_scale, z_sd, delta, delta_sd, priors)
 
 
 def _odometry_graph(s: _Stream, cfg: PoseGraphConfig) -> gtsam.NonlinearFactorGraph:
@@ -515,23 +552,23 @@ class PoseGraphOnline:
         self._closure_model = _cauchy(cfg.closure_cauchy_k * cfg.closure_sd_m, cfg.closure_sd_m)
         self._travelled = np.zeros(2)
         self._t_prev: float | None = None
-        self._open: list[tuple[float, np.ndarray, np.ndarray, np.ndarray | None]] = []
+        self._open: list[tuple[float, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]] = []
         self.nodes: list[np.ndarray] = []
         self._anchor_t = self._anchor_odo = self._node_var = None
         self.gated: list[tuple[int, int, np.ndarray]] = []
         self.proposed = 0
 
     def step(self, t: float, x: float, y: float, speed: float, direction: float,
-             template: np.ndarray | None = None) -> OnlinePose:
+             template: np.ndarray | None = None, x_sd: float | None = None, y_sd: float | None = None) -> OnlinePose:
         """One decode at time t (s): position x, y (m), speed (m/s), direction (rad); template: the view cells'
-        template of this step (see the class doc)."""
+        template of this step (see the class doc); x_sd, y_sd: the decoder's s.d. of x and y (m), or None."""
         cfg = self.cfg
         dt = 0.0 if self._t_prev is None else t - self._t_prev
         self._t_prev = t
         self._travelled = self._travelled + displacement(dt, speed, direction, cfg.rest_speed_mps)
         odo = self._travelled * cfg.odometry_gain
         xy = np.array([x, y], dtype=np.float64)
-        self._open.append((t, xy, odo, template))
+        self._open.append((t, xy, odo, template, None if x_sd is None else np.array([x_sd, y_sd], dtype=np.float64)))
         closed = self._cutter.step(t, speed >= cfg.rest_speed_mps)
         if closed:
             self._close()
@@ -567,8 +604,10 @@ class PoseGraphOnline:
         z = keyframe_means(xy, odo, one)[0]
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         if cfg.decode_priors:
-            z_sd = decode_prior_sd(t[-1] - t[0] + self.step_s, cfg)
-            graph.add(gtsam.PriorFactorPoint2(X(k), z, _cauchy(cfg.decode_cauchy_k * cfg.decode_sd_m, z_sd)))
+            sds = [st[4] for st in steps]
+            mean_var = None if any(v is None for v in sds) else np.mean(np.square(sds), axis=0)
+            scale = decode_scale(mean_var, cfg)
+            graph.add(decode_prior(X(k), z, decode_prior_sd(t[-1] - t[0] + self.step_s, cfg, scale), scale, cfg))
         elif k == 0:
             graph.add(_anchor(z, cfg))
         if k:
@@ -633,7 +672,7 @@ def _batch(s: _Stream, cfg: PoseGraphConfig, skeleton: SkeletonDistance | None, 
     a = np.array([g[0] for g in gated], dtype=np.int64)
     b = np.array([g[1] for g in gated], dtype=np.int64)
     offset = np.array([g[2] for g in gated], dtype=np.float64).reshape(-1, 2)
-    dec_scale, clo_scale = cfg.decode_sd_m, cfg.closure_sd_m
+    clo_scale = cfg.closure_sd_m
 
     dec = s.prior_keys
 
@@ -644,9 +683,9 @@ def _batch(s: _Stream, cfg: PoseGraphConfig, skeleton: SkeletonDistance | None, 
                 graph.add(factor)
         for i, k in enumerate(dec):
             if w_dec is None:
-                graph.add(gtsam.PriorFactorPoint2(X(k), s.z[k], _cauchy(cfg.decode_cauchy_k * dec_scale, s.z_sd[k])))
+                graph.add(decode_prior(X(k), s.z[k], s.z_sd[k], s.z_scale[k], cfg))
             elif w_dec[i] > 0:
-                graph.add(gtsam.PriorFactorPoint2(X(k), s.z[k], _isotropic(s.z_sd[k] / np.sqrt(w_dec[i]))))
+                graph.add(decode_prior(X(k), s.z[k], s.z_sd[k], s.z_scale[k], cfg, w_dec[i]))
         for c in range(len(a)):
             if w_clo is None:
                 graph.add(gtsam.BetweenFactorPoint2(X(b[c]), X(a[c]), offset[c], _cauchy(cfg.closure_cauchy_k * clo_scale, clo_scale)))
@@ -655,7 +694,7 @@ def _batch(s: _Stream, cfg: PoseGraphConfig, skeleton: SkeletonDistance | None, 
         return gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
 
     def residuals(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r_dec = np.sum((xy[dec] - s.z[dec]) ** 2, axis=1) / dec_scale**2
+        r_dec = np.sum(((xy[dec] - s.z[dec]) / s.z_scale[dec]) ** 2, axis=1)
         r_clo = np.sum((xy[a] - xy[b] - offset) ** 2, axis=1) / clo_scale**2
         return r_dec, r_clo
 
@@ -727,7 +766,8 @@ class PoseGraph:
                                       None if matched is None else "vector" if vector else "position")
         online = np.array([(p.x, p.y) for p in (
             online_pass.step(decodes.t[i], decodes.x[i], decodes.y[i], decodes.speed[i], decodes.direction[i],
-                             None if matched is None else matched[i]) for i in range(len(decodes)))])
+                             None if matched is None else matched[i], *((decodes.x_sd[i], decodes.y_sd[i]) if decodes.has_sd else ()))
+            for i in range(len(decodes)))])
         online_pass.finish()
         node_online, gated, proposed, proposing = np.array(online_pass.nodes), online_pass.gated, online_pass.proposed, online_pass.proposing
         t1 = time.perf_counter()
