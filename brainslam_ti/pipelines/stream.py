@@ -7,8 +7,9 @@ window (`decoders.cnn.online`), the back end takes one step and the sink gets on
 (`--backend pose-graph`) `slam.posegraph.PoseGraphOnline` on the decodes (one iSAM2 update per keyframe; the
 maze skeleton, given or the replayed file's, moves the pose onto the track as in `map`). The numbers are those of
 `map` on the same file and model: the frames equal the offline ones to float32 rounding (then rounded to float16,
-as the feature cache stores them), the front end and back ends are the same computation. A window ending at sample e is decoded once sample e + reach
-has arrived (the wavelet transform is not causal, `wavelets.wavelet_pad_samples`): `decode_delay_s` in the summary.
+as the feature cache stores them), the front end and back ends are the same computation (the pose graph's fixed
+lag, `StreamConfig.lag_s`, aside). A window ending at sample e is decoded once sample e + reach has arrived (the
+wavelet transform is not causal, `wavelets.wavelet_pad_samples`): `decode_delay_s` in the summary.
 
 Latency: compute latency is the time from a chunk's reception to the pose row written (per step; a chunk that
 completes several windows times each from its reception); end-to-end latency from the newest sample's time: its
@@ -54,8 +55,11 @@ BACKENDS = ("ratslam", "pose-graph")
 class StreamConfig:
     """backend: 'ratslam' or 'pose-graph' (as `map --backend`); mode: RatSLAM's SLAM mode (`slam.config.PRESETS`);
     slam: overrides of its RatSLAMConfig; posegraph: overrides of the pose graph's `PoseGraphConfig`; skeleton: let
-    the pose graph use the maze skeleton when there is one; speed: replay pace (x real time; None = as fast as
-    possible); stop_after_s: wall seconds without a chunk after which the source counts as
+    the pose graph use the maze skeleton when there is one; lag_s: the pose graph keeps the nodes of the last
+    lag_s seconds, older ones marginalised (`PoseGraphOnline`), so its cost per keyframe and its graph stay
+    bounded; None keeps every node, as `map` (equal online poses: max 4e-16 m apart at 60 s on tuning seed 1's
+    cnn-like oracle stream; 20 s: 1.6e-6 m); needs a pose graph without loop closures; speed: replay pace (x real
+    time; None = as fast as possible); stop_after_s: wall seconds without a chunk after which the source counts as
     stopped (SourceStopped); max_seconds: stop cleanly after this much stream time (s; None = until the source
     ends); status_interval_s: seconds between live lines on stderr (0 = none); threads: torch threads (None:
     `train.default_threads`); faults: what counts as a fault (`recording.faults.FaultConfig`)."""
@@ -65,6 +69,7 @@ class StreamConfig:
     slam: dict = field(default_factory=dict)
     posegraph: dict = field(default_factory=dict)
     skeleton: bool = True
+    lag_s: float | None = 60.0
     speed: float | None = None
     stop_after_s: float = 5.0
     max_seconds: float | None = None
@@ -164,7 +169,8 @@ class StreamRun:
                 maze = getattr(getattr(source, "session", None), "maze", None)
             self.skeleton = maze if cfg.skeleton else None
             self.pose_graph_cfg = PoseGraphConfig(**cfg.posegraph)
-            self.pose_graph = PoseGraphOnline(self.pose_graph_cfg, self.step_s, self.skeleton, marginals=True)
+            self.pose_graph = PoseGraphOnline(self.pose_graph_cfg, self.step_s, self.skeleton, marginals=True,
+                                              lag_s=cfg.lag_s)
         self.first_end = -(-self.features.window_samples // hop) * hop
         self.monitor = FaultMonitor(self.fs, source.channel_names, cfg.faults, getattr(source, "clock", None))
         self.clock = SampleClock()
@@ -185,7 +191,8 @@ class StreamRun:
         if self.pose_graph is None:
             make_pose_cells(self.slam_cfg).step(0.0, 0.0)
             return
-        throwaway = type(self.pose_graph)(self.pose_graph_cfg, self.step_s, self.skeleton, marginals=True)
+        throwaway = type(self.pose_graph)(self.pose_graph_cfg, self.step_s, self.skeleton, marginals=True,
+                                          lag_s=self.cfg.lag_s)
         for k in range(4):
             throwaway.step(k * self.step_s, 0.0, 0.0, 0.2, 0.0)
 
