@@ -53,6 +53,7 @@ def _today(**kw) -> tuple[ModelConfig, TrainConfig]:
 RECIPES = {
     "today": lambda: TODAY,
     "new": _new,
+    "new_lr1": lambda: _new(lr=7e-4),
     "cl": lambda: _today(channels_last=True),
     "bf16": lambda: _today(bf16=True),
     "cl_b16": lambda: _today(channels_last=True, batch_size=16, lr=7e-4 * math.sqrt(2)),

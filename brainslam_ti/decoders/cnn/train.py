@@ -104,10 +104,10 @@ class TrainConfig:
     @classmethod
     def cpu(cls) -> "TrainConfig":
         """The paper recipe with cheaper validation (at most 512 windows every 500 steps), a cosine learning-rate
-        schedule, input noise of s.d. 2.0 (in normalised log-power units), twice the paper's learning rate
-        (1.4e-3), electrode gain jitter of s.d. 0.2 (log amplitude) and channels-last convolutions. The
-        measurements behind it: docs/results.md ("Tuning record")."""
-        return cls(steps_per_epoch=500, val_max_windows=512, lr_schedule="cosine", input_noise_sd=2.0, lr=1.4e-3,
+        schedule, input noise of s.d. 2.0 (in normalised log-power units), the paper's learning rate (7e-4; twice
+        that failed to learn on tuning seed 0), electrode gain jitter of s.d. 0.2 (log amplitude) and channels-last
+        convolutions. The measurements behind it: docs/results.md ("Tuning record")."""
+        return cls(steps_per_epoch=500, val_max_windows=512, lr_schedule="cosine", input_noise_sd=2.0, lr=7e-4,
                    gain_jitter_sd=0.2, channels_last=True)
 
     @classmethod
