@@ -12,7 +12,7 @@ from brainslam_ti.evaluation.baselines import kalman_tracks  # noqa: E402
 from brainslam_ti.geometry import align  # noqa: E402
 from brainslam_ti.recording.maze import Maze  # noqa: E402
 from brainslam_ti.slam.posegraph import (  # noqa: E402
-    PoseGraph, PoseGraphConfig, SkeletonDistance, gnc_weights, skeleton_factor, skeleton_sd,
+    PoseGraph, PoseGraphConfig, PoseGraphOnline, SkeletonDistance, gnc_weights, skeleton_factor, skeleton_sd,
 )
 from brainslam_ti.slam.synthetic import figure8_walk  # noqa: E402
 
@@ -160,6 +160,68 @@ def test_online_pose_is_causal(stream):
     assert np.max(np.abs(final_part - final_full)) > 1e-3
 
 
+def test_run_online_pose_is_the_online_pass_stepped_one_decode_at_a_time(stream):
+    """PoseGraph.run's online pose and node estimates are those of PoseGraphOnline fed one decode at a time
+    (here only the first 900 of 1254 steps, so also causal), its keyframes those of make_keyframes, and its gated
+    closures the run's."""
+    decodes, templates, _ = stream
+    maze = Maze.default()
+    result = PoseGraph(CONFIG).run(decodes, maze=maze, templates=templates)
+    online = PoseGraphOnline(CONFIG, STEP_S, maze, templates="position")
+    stop = 900
+    poses = [online.step(decodes.t[i], decodes.x[i], decodes.y[i], decodes.speed[i], decodes.direction[i], templates[i])
+             for i in range(stop)]
+    np.testing.assert_allclose([(p.x, p.y) for p in poses], result.slam.map_xy_online[:stop], rtol=0, atol=1e-9)
+    closed = np.flatnonzero([p.closed for p in poses])
+    k = len(closed)
+    np.testing.assert_array_equal(closed, result.keyframes.anchor[:k])
+    np.testing.assert_array_equal([p.keyframe for p in poses], result.keyframes.of_step[:stop] - (~np.isin(np.arange(stop), closed)))
+    np.testing.assert_allclose(np.array(online.nodes), result.node_online[:k], rtol=0, atol=1e-9)
+    early = result.closures.a < k
+    assert early.sum() > 10 and [(a, b) for a, b, _ in online.gated] == list(zip(result.closures.a[early], result.closures.b[early]))
+    assert np.isnan(poses[-1].x_sd)  # no marginals asked for
+
+
+def test_a_fixed_lag_keeps_the_graph_bounded_and_the_online_pose(stream):
+    """lag_s: the graph holds only the last lag_s seconds of nodes, and the online pose and its s.d. stay those
+    of the full graph (the marginalised nodes' information is kept as a prior on the window); closures, which
+    join old nodes, are refused."""
+    decodes, templates, _ = stream
+    maze = Maze.default()
+    full, lagged = (PoseGraphOnline(CONFIG, STEP_S, maze, marginals=True, lag_s=lag) for lag in (None, 30.0))
+    window = []
+    for i in range(len(decodes)):
+        args = decodes.t[i], decodes.x[i], decodes.y[i], decodes.speed[i], decodes.direction[i]
+        a, b = full.step(*args), lagged.step(*args)
+        assert (b.x, b.y) == pytest.approx((a.x, a.y), abs=1e-6) and (b.x_sd, b.y_sd) == pytest.approx((a.x_sd, a.y_sd), rel=1e-6)
+        window.append(lagged.estimate().size())
+    assert full.estimate().size() == len(full.nodes) > 4 * max(window)
+    assert max(window) <= 30.0 / CONFIG.keyframe_s + 2
+    with pytest.raises(ValueError, match="lag"):
+        PoseGraphOnline(CONFIG, STEP_S, templates="position", lag_s=30.0)
+
+
+def test_online_pose_sd_is_the_kalman_filters_on_a_straight_run():
+    """Exact decodes along a line at 0.3 m/s: every 0.25-s keyframe is a prior of s.d. sigma_z and an odometry
+    factor of variance q from the last, so the newest node's marginal variance (the iSAM2 answer) converges to the
+    steady state of the scalar Kalman filter, P = (-q + sqrt(q^2 + 4 q r)) / 2 with r = sigma_z^2; a step inside a
+    keyframe adds the odometry variance since the anchor; before the first keyframe, the decode's own s.d."""
+    cfg = PoseGraphConfig()
+    n = 400
+    t = np.arange(n) * STEP_S
+    online = PoseGraphOnline(cfg, STEP_S, marginals=True)
+    poses = [online.step(t[i], 0.3 * t[i], 0.0, 0.3, 0.0) for i in range(n)]
+    r = (cfg.decode_sd_m * np.sqrt(cfg.decode_correlation_s / 0.25)) ** 2
+    q = cfg.odometry_var_m2ps * 0.25 + cfg.odometry_floor_m**2
+    steady = (-q + np.sqrt(q * q + 4 * q * r)) / 2
+    assert poses[0].x_sd == poses[0].y_sd == cfg.decode_sd_m and not poses[0].closed
+    last, inside = poses[-1], poses[-2]  # steps 399 (closes keyframe 199) and 398 (inside it)
+    assert last.closed and last.keyframe == 199 and not inside.closed
+    assert last.x_sd**2 == pytest.approx(steady, rel=1e-6) and last.y_sd == pytest.approx(last.x_sd, rel=1e-9)
+    assert inside.x_sd**2 == pytest.approx(steady + cfg.odometry_var_m2ps * STEP_S + cfg.odometry_floor_m**2, rel=1e-6)
+    np.testing.assert_allclose([(p.x, p.y) for p in poses], np.c_[0.3 * t, np.zeros(n)], rtol=0, atol=1e-9)
+
+
 def test_gnc_weights_follow_the_truncated_least_squares_rule():
     chi2, mu = 9.0, 2.0
     r2 = np.array([0.0, mu / (mu + 1) * chi2 - 1e-9, 7.0, (mu + 1) / mu * chi2 + 1e-9, 100.0])
@@ -270,3 +332,28 @@ def test_decode_statistics_recover_the_stream_they_are_measured_on():
     assert stats["correlation_s"] < 2 * STEP_S  # white errors
     with pytest.raises(ValueError, match="reference"):
         decode_statistics(Decodes(t=t, x=xy[:, 0], y=xy[:, 1], speed=speed, direction=direction))
+
+
+def test_decoder_sd_weighs_the_decodes():
+    """A stream whose decodes are good (3 cm) in some stretches and bad (30 cm) in others, with the decoder's
+    honest s.d. attached: weighing each keyframe by that s.d. beats one s.d. for all, and with use_decode_sd
+    off (or no s.d. in the stream) the graph is the plain one."""
+    t, xy, direction, speed = figure8_walk(4, speed=0.3, rate_hz=1 / STEP_S)
+    rng = np.random.default_rng(3)
+    n = len(t)
+    bad = (np.floor(t / 4.0) % 3) == 0  # every third 4-s stretch
+    sd = np.where(bad, 0.30, 0.03)
+    err = rng.normal(0.0, 1.0, (n, 2)) * sd[:, None]
+    common = dict(t=t + STEP_S, x=xy[:, 0] + err[:, 0], y=xy[:, 1] + err[:, 1],
+                  speed=speed * (1 + rng.normal(0, 0.03, n)), direction=direction + rng.normal(0, np.radians(3), n),
+                  ref_x=xy[:, 0], ref_y=xy[:, 1], ref_speed=speed, ref_direction=direction)
+    with_sd = Decodes(**common, x_sd=sd.copy(), y_sd=sd.copy())
+    without = Decodes(**common)
+    cfg = PoseGraphConfig(decode_sd_m=0.12, decode_correlation_s=STEP_S, odometry_var_m2ps=0.002, closures=False)
+    weighted = PoseGraph(cfg).run(with_sd)
+    plain = PoseGraph(cfg).run(without)
+    off = PoseGraph(PoseGraphConfig(**{**cfg.to_dict(), "use_decode_sd": False})).run(with_sd)
+    np.testing.assert_allclose(off.slam.map_xy, plain.slam.map_xy, atol=1e-9)
+    e_w, e_p = world_mae(weighted.slam.map_xy, with_sd), world_mae(plain.slam.map_xy, without)
+    assert e_w < 0.7 * e_p, (e_w, e_p)
+    assert world_mae(weighted.slam.map_xy_online, with_sd) < world_mae(plain.slam.map_xy_online, without)
