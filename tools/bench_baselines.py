@@ -10,8 +10,8 @@ and prints each one's world-frame MAE (cm, no alignment) per seed, their mean an
 time per step (process time, ms) on the whole session. With --decodes DIR the streams are a decoder's instead of
 the oracle's: DIR/seed<S>/decodes_test.csv and decodes_all.csv (as tools/bench_decoder25.py writes them; the
 session still gives the maze); decodes that carry a predicted s.d. are smoothed twice, weighed by it (the
-default) and not (use_sd off), and the difference (with - without) is tabled too. Seeds from 1000 up are held out: the HMM defaults were
-chosen with --tune on tuning seeds below 100. Synthetic data, not rats.
+default) and not (use_sd off), and the difference (with - without) is tabled too. Seeds from 1000 up are held
+out: the HMM defaults were chosen with --tune on tuning seeds below 100. Synthetic data, not rats.
 
     python tools/bench_baselines.py [--seeds 1000-1004] [--minutes 25] [--sessions bench_baselines/sessions] [--decodes DIR]
     python tools/bench_baselines.py --tune --seeds 1,3 [--part whole] [--rounds 1] [--models grid,skeleton] [--fields ...]
