@@ -357,3 +357,17 @@ def test_decoder_sd_weighs_the_decodes():
     e_w, e_p = world_mae(weighted.slam.map_xy, with_sd), world_mae(plain.slam.map_xy, without)
     assert e_w < 0.7 * e_p, (e_w, e_p)
     assert world_mae(weighted.slam.map_xy_online, with_sd) < world_mae(plain.slam.map_xy_online, without)
+
+
+def test_a_missing_gtsam_is_a_usage_error_naming_the_extra():
+    """Without gtsam, `map --backend pose-graph` ends with exit 2 and says which extra to install (no traceback)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['gtsam'] = None; from brainslam_ti.cli import exit_code\n"
+            "try:\n    import brainslam_ti.slam.posegraph\nexcept Exception as exc:\n"
+            "    print(exit_code(exc), exc)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "TI_SKIP_VERSION_CHECK": "ON"})
+    assert out.stdout.startswith("2 the pose-graph back end needs gtsam: pip install 'brainslam-ti[posegraph]'"), out.stdout + out.stderr

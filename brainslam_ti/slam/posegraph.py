@@ -45,9 +45,18 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass, field
 
-import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import X
+
+
+class PoseGraphUnavailable(ValueError):
+    """gtsam (the `posegraph` extra) is not installed (a usage error: exit 2)."""
+
+
+try:
+    import gtsam
+    from gtsam.symbol_shorthand import X
+except ImportError as exc:
+    raise PoseGraphUnavailable(f"the pose-graph back end needs gtsam: pip install 'brainslam-ti[posegraph]' ({exc})") from None
 
 from ..decoders.decodes import Decodes
 from ..decoders.error_fit import correlation_time
