@@ -34,12 +34,15 @@ def causal_median(values: np.ndarray, window: int) -> np.ndarray:
     return np.nanmedian(sliding_window_view(padded, window), axis=1)
 
 
+def first_order_gain(step_s: float, time_constant_s: float) -> float:
+    """Per-step gain 1 - exp(-step_s / time_constant_s) of a first-order filter (1, no filtering, for a time
+    constant of 0)."""
+    return 1.0 if time_constant_s <= 0 else float(-np.expm1(-step_s / time_constant_s))
+
+
 def step_gain(t: np.ndarray, time_constant_s: float) -> float:
-    """Per-step gain 1 - exp(-dt / time_constant_s) of a first-order filter, dt the median step (s) of the
-    (evenly spaced) decodes; 1 (no filtering) for a time constant of 0 or a single decode."""
-    if time_constant_s <= 0 or len(t) < 2:
-        return 1.0
-    return float(-np.expm1(-np.median(np.diff(t)) / time_constant_s))
+    """`first_order_gain` at the median step (s) of the (evenly spaced) decodes t; 1 for a single decode."""
+    return 1.0 if len(t) < 2 else first_order_gain(float(np.median(np.diff(t))), time_constant_s)
 
 
 def _exponential(values: np.ndarray, gain: float, initial) -> np.ndarray:
@@ -114,7 +117,7 @@ class FusionGain:
     uncertain decodes the next confident one pulls it most."""
 
     def __init__(self, step_s: float, time_constant_s: float, fusion_sd_m: float) -> None:
-        k = float(-np.expm1(-step_s / time_constant_s))
+        k = first_order_gain(step_s, time_constant_s)
         self.q = k * k * fusion_sd_m**2 / (1.0 - k)
         self.p = None
 
@@ -133,10 +136,8 @@ class FusionGain:
 def fusion_gains(step_s: float, time_constant_s: float, sd_m=None, fusion_sd_m: float = 0.0):
     """The position fusion's gain: 1 - exp(-step_s / time_constant_s) for every step (1 for a time constant of
     0), or with the decoder's s.d.s sd_m (N,) m and fusion_sd_m > 0 one per step (N,) (`FusionGain`)."""
-    if time_constant_s <= 0:
-        return 1.0
-    if sd_m is None or fusion_sd_m <= 0:
-        return float(-np.expm1(-step_s / time_constant_s))
+    if time_constant_s <= 0 or sd_m is None or fusion_sd_m <= 0:
+        return first_order_gain(step_s, time_constant_s)
     gain = FusionGain(step_s, time_constant_s, fusion_sd_m)
     return np.array([gain(float(s)) for s in sd_m])
 

@@ -20,13 +20,8 @@ import numpy as np
 from ..geometry import wrap_angle
 from .config import RatSLAMConfig
 from .experience_map import ExperienceMap
-from .front_end import CALIBRATION_LIMIT, CALIBRATION_PRIOR_M2, FusionGain, decode_sd
+from .front_end import CALIBRATION_LIMIT, CALIBRATION_PRIOR_M2, FusionGain, decode_sd, first_order_gain
 from .posecells import make_pose_cells
-
-
-def _gain(step_s: float, time_constant_s: float) -> float:
-    """Per-step gain 1 - exp(-step_s / time_constant_s) (1 for a time constant of 0), as `front_end.step_gain`."""
-    return 1.0 if time_constant_s <= 0 else float(-np.expm1(-step_s / time_constant_s))
 
 
 @dataclass(frozen=True)
@@ -46,8 +41,8 @@ class OnlineFrontEnd:
     def __init__(self, cfg: RatSLAMConfig, step_s: float) -> None:
         self.cfg = cfg
         self.sd_gain = FusionGain(step_s, cfg.position_fusion_s, cfg.fusion_sd_m) if cfg.position_fusion_s > 0 and cfg.fusion_sd_m > 0 else None
-        self.heading_gain = _gain(step_s, cfg.heading_filter_s)
-        self.fusion_gain = _gain(step_s, cfg.position_fusion_s)
+        self.heading_gain = first_order_gain(step_s, cfg.heading_filter_s)
+        self.fusion_gain = first_order_gain(step_s, cfg.position_fusion_s)
         self.outlier_window = 2 * int(round(cfg.outlier_window_s / (2 * step_s))) + 1
         self.calibration_window = int(round(cfg.speed_calibration_s / step_s))
         self._xs: deque = deque(maxlen=max(1, cfg.match_median))
