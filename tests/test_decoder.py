@@ -166,7 +166,7 @@ def test_a_checkpoint_from_before_the_schedule_option_resumes(trained, tmp_path)
 
 def test_resume_refuses_another_model_or_session(trained, tmp_path):
     path, model_path, feats, _ = trained
-    with pytest.raises(DecoderError, match="'tiny' model differs from the 'cpu' asked for: name tiny \(asked cpu\), conv_filters 4 \(asked 16\)"):
+    with pytest.raises(DecoderError, match=r"'tiny' model differs from the 'cpu' asked for: name tiny \(asked cpu\), conv_filters 4 \(asked 16\)"):
         fit(feats, model_path, ModelConfig.cpu(), FAST, epochs=1, progress=False, threads=ONE)
     other = build_features(_session(seed=1), SMALL_MINDMAP, progress=False)
     other = dataclasses.replace(other, session_hash="f" * 32)

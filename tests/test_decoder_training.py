@@ -12,7 +12,7 @@ from test_decoder import FAST, ONE, SCALE, TINY, tiny_run
 
 from brainslam_ti.decoders.cnn.model import Decoder, ModelConfig
 from brainslam_ti.decoders.cnn.train import (ARTEFACT_MAX_FRAMES, DROPOUT_MAX_FRAMES, LOGVAR_RANGE, SD_COVERAGE,
-                                             TrainConfig, augment, calibrate_sd, fit, gaussian_nll, losses)
+                                             TrainConfig, augment, calibrate_sd, coverage_factor, fit, gaussian_nll, losses)
 
 
 @pytest.fixture(scope="module")
@@ -59,9 +59,32 @@ def test_sd_calibration_covers_the_configured_fraction_of_validation_errors(run)
     assert np.all(k > 0)
     pred = predict(build_model(ckpt), feats, val)
     # y only: the test rat runs along x = const, so its x errors are float32 rounding, full of ties
-    inside = np.abs(pred["y"] - feats.labels.y[val]) <= pred["y_sd"] * (1 + 1e-6)
-    assert inside.mean() == pytest.approx(SD_COVERAGE, abs=1.5 / len(val))
+    z = np.abs(pred["y"] - feats.labels.y[val]) / pred["y_sd"]  # errors in calibrated s.d.
+    scales = np.linspace(0.2, 5.0, 4801)  # brute force: no other factor fits both coverages better
+    assert _coverage_misfit(z, 1.0 + 1e-6) <= min(_coverage_misfit(z, c) for c in scales) + 1e-12
     np.testing.assert_allclose(calibrate_sd(ckpt, feats, val), k, rtol=1e-6)
+
+
+def _coverage_misfit(z: np.ndarray, k: float) -> float:
+    """Squared misses of the fractions of z within k and 2 k against a Gaussian's 1- and 2-s.d. coverage."""
+    return (np.mean(z <= k) - 0.682689) ** 2 + (np.mean(z <= 2 * k) - 0.954500) ** 2
+
+
+def test_coverage_factor_of_gaussian_errors_is_their_sd():
+    z = np.abs(np.random.default_rng(0).normal(0.0, 1.7, 40_000))
+    assert coverage_factor(z) == pytest.approx(1.7, rel=0.02)
+    assert SD_COVERAGE == pytest.approx((0.682689, 0.954500), abs=1e-6)
+
+
+def test_coverage_factor_balances_the_two_coverages_of_heavy_tailed_errors():
+    z = np.abs(np.random.default_rng(1).standard_t(3, 5_000))
+    k = coverage_factor(z)
+    grid = np.linspace(0.5, 3.0, 25_001)
+    assert _coverage_misfit(z, k) <= min(_coverage_misfit(z, c) for c in grid) + 1e-12
+    one_sd, two_sd = np.quantile(z, 0.682689), np.quantile(z, 0.9545) / 2  # each coverage alone
+    assert one_sd < k < two_sd
+    with pytest.raises(ValueError, match="no errors"):
+        coverage_factor(np.array([]))
 
 
 def test_an_old_model_without_the_sd_head_still_loads_and_decodes(run):
@@ -230,6 +253,34 @@ def test_time_pool_averages_consecutive_frames_ending_at_the_last():
         ModelConfig(time_pool=0)
 
 
+def test_he_init_draws_fan_in_normal_weights_and_keeps_the_output_layers_default():
+    torch.manual_seed(0)
+    model = Decoder(ModelConfig.cpu(), (16, 18, 16), SCALE)
+    assert model.cfg.he_init
+    for layer in [*model.shared, *model.mix, model.position[0], model.speed[0], model.direction[0]]:
+        if isinstance(layer, (torch.nn.Conv2d, torch.nn.Linear)):
+            w = layer.weight.detach().numpy()
+            fan_in = w[0].size
+            assert w.std() == pytest.approx(math.sqrt(2 / fan_in), rel=0.15)  # He et al. 2015: var = 2 / fan_in
+            assert np.all(layer.bias.detach().numpy() == 0)
+    out = model.position[2]  # torch's default: uniform within 1 / sqrt(fan_in)
+    assert np.abs(out.weight.detach().numpy()).max() <= 1 / math.sqrt(out.in_features)
+
+
+def test_he_init_makes_the_untrained_output_depend_on_the_input():
+    """torch's default init shrinks the signal layer by layer, so the untrained position barely moves between
+    inputs (the plateau some runs never left); with He init it moves by a fair part of the targets' scale."""
+    x = 2.0 * torch.randn(64, 16, 18, 16)
+
+    def spread(he: bool) -> float:
+        torch.manual_seed(0)
+        model = Decoder(dataclasses.replace(ModelConfig.cpu(), he_init=he), (16, 18, 16), SCALE)
+        with torch.no_grad():
+            return float(model.outputs(x)["pos"].std(dim=0).mean())
+
+    assert spread(False) < 1e-4 and spread(True) > 0.05
+
+
 def _bench_training():
     import sys
     from pathlib import Path
@@ -256,3 +307,36 @@ def test_bench_training_refuses_bad_arguments_by_name(tmp_path, capsys, argv, fr
     with pytest.raises(SystemExit) as exc:
         _bench_training().main([a.replace("{tmp}", str(tmp_path)) for a in argv])
     assert exc.value.code == 2 and fragment in capsys.readouterr().err
+
+
+def test_weight_average_follows_the_exponential_recursion_of_the_trained_weights(run):
+    """With ema_decay d the scored weights are e_1 = w_1, e_k = d e_(k-1) + (1 - d) w_k over the weights w_k after
+    each optimiser step (a NumPy recursion), and the best state is the average's, not the raw weights."""
+    from brainslam_ti.decoders.cnn.train import Trainer
+
+    _, _, feats, _ = run
+    d = 0.9
+    trainer = Trainer(feats, TINY, dataclasses.replace(FAST, ema_decay=d), total_steps=FAST.steps_per_epoch, seed=2)
+    name = "position.2.weight"
+    seen = []
+    trainer.epoch(on_step=lambda step, mean: seen.append(trainer.model.state_dict()[name].numpy().copy()))
+    expected = seen[0]
+    for w in seen[1:]:
+        expected = d * expected + (1 - d) * w
+    np.testing.assert_allclose(trainer.scored.state_dict()[name].numpy(), expected, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(trainer.ckpt["best_state"][name].numpy(), expected, rtol=1e-5, atol=1e-7)
+    assert not np.allclose(expected, seen[-1])
+    with pytest.raises(ValueError, match="ema_decay"):
+        TrainConfig(ema_decay=1.0)
+
+
+def test_a_resumed_run_with_a_weight_average_equals_an_uninterrupted_one(run, tmp_path):
+    _, _, feats, _ = run
+    cfg = dataclasses.replace(FAST, ema_decay=0.95)
+    whole = fit(feats, tmp_path / "whole.pt", TINY, cfg, epochs=2, seed=4, progress=False, threads=ONE)
+    fit(feats, tmp_path / "parts.pt", TINY, cfg, epochs=1, seed=4, progress=False, threads=ONE)
+    parts = fit(feats, tmp_path / "parts.pt", TINY, cfg, epochs=2, seed=4, progress=False, threads=ONE)
+    for key in ("ema_state", "best_state"):
+        for k, v in whole[key].items():
+            torch.testing.assert_close(parts[key][k], v, rtol=0, atol=0)
+    assert [h["val_total"] for h in parts["history"]] == [h["val_total"] for h in whole["history"]]

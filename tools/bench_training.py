@@ -37,7 +37,7 @@ from brainslam_ti.features.compute import FeatureConfig, compute_features
 from brainslam_ti.runtime.atomic import atomic_path
 
 #: The cpu recipe before issue 24 (TrainConfig.cpu() of 484fe62, no s.d. head): the reference.
-TODAY = (dataclasses.replace(ModelConfig.cpu(), sd_head=False, time_pool=1),
+TODAY = (dataclasses.replace(ModelConfig.cpu(), sd_head=False, time_pool=1, he_init=False),
          TrainConfig(steps_per_epoch=500, val_max_windows=512, lr_schedule="cosine", input_noise_sd=2.0))
 
 
@@ -49,11 +49,17 @@ def _today(**kw) -> tuple[ModelConfig, TrainConfig]:
     return TODAY[0], dataclasses.replace(TODAY[1], **kw)
 
 
-#: Recipes by name: (model config, training config). 'new' is today's cpu preset (`TrainConfig.cpu`).
+#: Recipes by name: (model config, training config). 'new' is today's cpu preset (`ModelConfig.cpu`,
+#: `TrainConfig.cpu`); 'prev' the preset before the He init (torch's default init, lr 7e-4).
 RECIPES = {
     "today": lambda: TODAY,
     "new": _new,
+    "prev": lambda: (dataclasses.replace(ModelConfig.cpu(), he_init=False), dataclasses.replace(TrainConfig.cpu(), lr=7e-4)),
+    "new_default_init": lambda: (dataclasses.replace(ModelConfig.cpu(), he_init=False), TrainConfig.cpu()),
     "new_lr1": lambda: _new(lr=7e-4),
+    "ema": lambda: _new(ema_decay=0.999),
+    "ema_fast": lambda: _new(ema_decay=0.995),
+    "new_aug": lambda: _new(dropout_p=0.1, artefact_p=0.1),
     "cl": lambda: _today(channels_last=True),
     "bf16": lambda: _today(bf16=True),
     "cl_b16": lambda: _today(channels_last=True, batch_size=16, lr=7e-4 * math.sqrt(2)),
@@ -71,17 +77,17 @@ RECIPES = {
 def location_mae_cm(trainer: Trainer, features, idx: np.ndarray) -> float:
     """Mean Euclidean error (cm) of the trainer's current weights on windows idx with valid labels."""
     idx = idx[features.labels.valid[idx]]
-    pred = predict(trainer.model, features, idx)
+    pred = predict(trainer.scored, features, idx)
     return float(100 * np.mean(np.hypot(pred["x"] - features.labels.x[idx], pred["y"] - features.labels.y[idx])))
 
 
 def coverage(trainer: Trainer, features, idx: np.ndarray) -> dict:
     """Fractions of test errors within 1 and 2 calibrated s.d. per axis (calibration on the validation split,
     of the current weights: `calibrate_sd`)."""
-    ckpt = {**trainer.ckpt, "best_state": {k: v.clone() for k, v in trainer.model.state_dict().items()}}
+    ckpt = {**trainer.ckpt, "best_state": {k: v.clone() for k, v in trainer.scored.state_dict().items()}}
     k = calibrate_sd(ckpt, features, trainer.val_idx)
     idx = idx[features.labels.valid[idx]]
-    pred = predict(trainer.model, features, idx)
+    pred = predict(trainer.scored, features, idx)
     out = {"sd_scale": k}
     for axis, scale in zip(("x", "y"), k):
         z = np.abs(pred[axis] - getattr(features.labels, axis)[idx]) / (pred[f"{axis}_sd"] * scale)

@@ -9,7 +9,8 @@ Keys: format, version; model_config, train_config (dicts of the dataclasses); fi
 features must agree with: `Features.fingerprint`); median, mad ((F, C) float32 tensors: the training frames'
 normalisation statistics); window_shape [T, F, C]; target_scale (dict of `TargetScale`); session_hash; seed;
 step, elapsed_s (s of training), best_val, best_epoch, history; and once an epoch has run: best_state, state
-(weight tensors), optimiser, scheduler (state dicts), numpy_rng (dict of ints), torch_rng (uint8 tensor).
+(weight tensors), optimiser, scheduler (state dicts), numpy_rng (dict of ints), torch_rng (uint8 tensor) and, with
+TrainConfig.ema_decay, ema_state (the moving average of the weights, a state dict).
 
 Version 1 (before this module) held median and mad as numpy arrays, which pickle numpy's own reconstructors
 into the file. `load_checkpoint` still reads them: the file goes through the same restricted unpickler with

@@ -35,7 +35,10 @@ class ModelConfig:
     mix_layers: the time-shared layers that merge electrodes; head_units: hidden units of each head; sd_head:
     add the head of the position error's per-axis log variance (standardised units); time_pool: frames averaged
     into one before the first convolution (1 = none; a cheaper trunk: its cost scales with the frames; the
-    leading T mod time_pool frames of a window are left out)."""
+    leading T mod time_pool frames of a window are left out); he_init: initialise every convolution and hidden
+    layer with He et al.'s (2015, arXiv:1502.01852) fan-in normal weights and zero biases (torch's default
+    init shrinks the signal through the 13 trunk layers until the untrained output does not depend on the
+    input, a plateau some runs never leave); the heads' output layers keep torch's default."""
 
     name: str = "cpu"
     conv_filters: int = 16
@@ -45,6 +48,7 @@ class ModelConfig:
     head_units: int = 256
     sd_head: bool = True
     time_pool: int = 2
+    he_init: bool = False
 
     def __post_init__(self) -> None:
         if self.time_pool < 1:
@@ -63,8 +67,8 @@ class ModelConfig:
     @classmethod
     def cpu(cls) -> "ModelConfig":
         """Same depth, narrower (16 / 32 filters, 256-unit heads), pairs of frames averaged (time_pool 2: half a
-        step's time; docs/results.md, "Tuning record"): trains in minutes on 2 CPU cores."""
-        return cls(name="cpu")
+        step's time), He init (docs/results.md, "Tuning record"): trains in minutes on 2 CPU cores."""
+        return cls(name="cpu", he_init=True)
 
     @classmethod
     def preset(cls, name: str) -> "ModelConfig":
@@ -126,12 +130,22 @@ class Decoder(nn.Module):
         self.speed = head(1)
         self.direction = head(2)
         self.position_logvar = head(2) if cfg.sd_head else None
+        if cfg.he_init:
+            self._he_init()
         if cfg.sd_head:  # calibration factors of the predicted s.d. per axis (set after training)
             self.register_buffer("sd_scale", torch.ones(2))
         self.register_buffer("pos_mean", torch.tensor(scale.pos_mean, dtype=torch.float32))
         self.register_buffer("pos_scale", torch.tensor(scale.pos_scale, dtype=torch.float32))
         self.register_buffer("speed_mean", torch.tensor(scale.speed_mean, dtype=torch.float32))
         self.register_buffer("speed_scale", torch.tensor(scale.speed_scale, dtype=torch.float32))
+
+    def _he_init(self) -> None:
+        """He-normal weights (fan in, ReLU gain) and zero biases for the convolutions and the heads' hidden layers."""
+        heads = [h for h in (self.position, self.speed, self.direction, self.position_logvar) if h is not None]
+        for layer in [*self.shared, *self.mix, *(h[0] for h in heads)]:
+            if isinstance(layer, (nn.Conv2d, nn.Linear)):
+                nn.init.kaiming_normal_(layer.weight, nonlinearity="relu")
+                nn.init.zeros_(layer.bias)
 
     def _trunk(self, x: torch.Tensor) -> torch.Tensor:
         pool = min(self.cfg.time_pool, x.shape[1])  # a window shorter than time_pool is averaged whole

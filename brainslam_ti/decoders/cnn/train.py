@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm import tqdm
 
 from ...runtime.atomic import check_interrupted
@@ -65,7 +66,9 @@ class TrainConfig:
     mantissa); lr_schedule: 'plateau' (reduce
     by plateau_factor after plateau_patience epochs without a better validation loss) or 'cosine' (fall from
     lr to min_lr along a half cosine of the run's progress: the larger of the fraction of steps done and the
-    fraction of the time budget used, so a time-limited run ends annealed); min_lr: floor (both schedules)."""
+    fraction of the time budget used, so a time-limited run ends annealed); min_lr: floor (both schedules);
+    ema_decay: per-step decay of an exponential moving average of the weights (`torch.optim.swa_utils`; 0 =
+    none): with one, validation, the best weights and so the decodes are the average's."""
 
     lr: float = 7e-4
     batch_size: int = 8
@@ -86,6 +89,7 @@ class TrainConfig:
     artefact_p: float = 0.0
     channels_last: bool = False
     bf16: bool = False
+    ema_decay: float = 0.0
 
     def __post_init__(self) -> None:
         if self.steps_per_epoch < 1 or self.batch_size < 1:
@@ -93,6 +97,8 @@ class TrainConfig:
         if self.channels_last and self.bf16:
             raise ValueError("channels_last and bf16 together train non-deterministically on the CPU (oneDNN, torch 2.13): "
                              "choose one")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got '{self.lr_schedule}'")
 
@@ -104,10 +110,11 @@ class TrainConfig:
     @classmethod
     def cpu(cls) -> "TrainConfig":
         """The paper recipe with cheaper validation (at most 512 windows every 500 steps), a cosine learning-rate
-        schedule, input noise of s.d. 2.0 (in normalised log-power units), the paper's learning rate (7e-4; twice
-        that failed to learn on tuning seed 0), electrode gain jitter of s.d. 0.2 (log amplitude) and channels-last
-        convolutions. The measurements behind it: docs/results.md ("Tuning record")."""
-        return cls(steps_per_epoch=500, val_max_windows=512, lr_schedule="cosine", input_noise_sd=2.0, lr=7e-4,
+        schedule, input noise of s.d. 2.0 (in normalised log-power units), twice the paper's learning rate (1.4e-3:
+        with the cpu model's He init; without it that rate left some runs on a plateau), electrode gain jitter of
+        s.d. 0.2 (log amplitude) and channels-last convolutions. The measurements behind it: docs/results.md
+        ("Tuning record")."""
+        return cls(steps_per_epoch=500, val_max_windows=512, lr_schedule="cosine", input_noise_sd=2.0, lr=1.4e-3,
                    gain_jitter_sd=0.2, channels_last=True)
 
     @classmethod
@@ -352,7 +359,17 @@ class Trainer:
         self.model.use_channels_last(train_cfg.channels_last).to(device)
         self.data = TrainingData(features, self.model, device=device)
         self.optimiser, self.scheduler = _optimisers(self.model, train_cfg, ckpt)
+        self.ema = None
+        if train_cfg.ema_decay:
+            self.ema = AveragedModel(self.model, multi_avg_fn=get_ema_multi_avg_fn(train_cfg.ema_decay), use_buffers=True)
+            if "ema_state" in ckpt:
+                self.ema.load_state_dict(ckpt["ema_state"])
         self.step, self.elapsed = int(ckpt["step"]), float(ckpt["elapsed_s"])
+
+    @property
+    def scored(self) -> Decoder:
+        """The weights validation scores and the best state keeps: the moving average's, else the model's."""
+        return self.model if self.ema is None else self.ema.module
 
     @property
     def done(self) -> bool:
@@ -379,6 +396,8 @@ class Trainer:
             self.optimiser.zero_grad()
             total_loss(cfg, parts).backward()
             self.optimiser.step()
+            if self.ema is not None:
+                self.ema.update_parameters(model)
             sums += torch.stack(list(parts.values())).detach()
             self.step += 1
             n_steps += 1
@@ -386,7 +405,7 @@ class Trainer:
                 on_step(self.step, sums / n_steps)
             if self.elapsed + time.perf_counter() - started >= self.budget_s:
                 break
-        val = evaluate_loss(model, self.data, self.val_idx, cfg)
+        val = evaluate_loss(self.scored, self.data, self.val_idx, cfg)
         if not cosine:
             self.scheduler.step(val["total"])
         self.elapsed += time.perf_counter() - started
@@ -397,7 +416,7 @@ class Trainer:
         ckpt = self.ckpt
         ckpt["history"].append(record)
         if val["total"] < ckpt["best_val"]:
-            ckpt.update(best_val=val["total"], best_epoch=epoch, best_state=_cpu(model.state_dict(), copy=True))
+            ckpt.update(best_val=val["total"], best_epoch=epoch, best_state=_cpu(self.scored.state_dict(), copy=True))
         ckpt.update(
             step=self.step,
             elapsed_s=self.elapsed,
@@ -407,6 +426,8 @@ class Trainer:
             numpy_rng=self.rng.bit_generator.state,
             torch_rng=self.noise_gen.get_state(),
         )
+        if self.ema is not None:
+            ckpt["ema_state"] = _cpu(self.ema.state_dict())
         return record
 
 
@@ -474,14 +495,27 @@ def fit(
     return run.ckpt
 
 
-#: Fraction of the validation errors, per axis, that the calibrated s.d. covers (that of a Gaussian's 1 s.d.).
-SD_COVERAGE = math.erf(1 / math.sqrt(2))
+#: Fractions of a Gaussian within 1 and 2 s.d.: the coverages the calibrated s.d. is fitted to.
+SD_COVERAGE = (math.erf(1 / math.sqrt(2)), math.erf(2 / math.sqrt(2)))
+
+
+def coverage_factor(z: np.ndarray) -> float:
+    """The factor k for which k times an s.d. covers, in the least-squares sense, SD_COVERAGE of the errors
+    within 1 and 2 s.d. at once: the k minimising sum_j (mean(z <= j k) - SD_COVERAGE[j-1])^2 over j = 1, 2, for
+    z (n,) the errors over their uncalibrated s.d. (finite, >= 0). Decode errors have heavy tails, so no single
+    factor gives both coverages; this one balances them (the smallest k among equally good ones)."""
+    z = np.sort(np.asarray(z, dtype=np.float64))
+    if z.size == 0:
+        raise ValueError("no errors to calibrate on")
+    candidates = np.unique(np.concatenate([z, z / 2]))  # where a coverage steps up
+    misfit = sum((np.searchsorted(z, j * candidates, side="right") / z.size - c) ** 2 for j, c in zip((1, 2), SD_COVERAGE))
+    return float(max(candidates[int(np.argmin(misfit))], 1e-12))
 
 
 def calibrate_sd(ckpt: dict, features: Features, idx: np.ndarray, batch: int = 256) -> list[float]:
     """Per-axis factors [kx, ky] for the s.d. head of a checkpoint's best weights: on windows idx (with valid
-    labels), the SD_COVERAGE quantile of |error| / the head's uncalibrated s.d., so that k times that s.d.
-    covers that fraction of the errors (a quantile, not the r.m.s. ratio: decode errors have heavy tails)."""
+    labels), `coverage_factor` of |error| / the head's uncalibrated s.d., so that k times that s.d. covers
+    about 68 % and 95 % of the errors within 1 and 2 s.d."""
     model = build_model(ckpt)
     model.sd_scale.fill_(1.0)
     lab = features.labels
@@ -492,7 +526,7 @@ def calibrate_sd(ckpt: dict, features: Features, idx: np.ndarray, batch: int = 2
             pred = model.predict(torch.from_numpy(features.windows(part)))
             for k in z:
                 z[k].append(np.abs(pred[k].numpy() - getattr(lab, k)[part]) / pred[f"{k}_sd"].numpy())
-    return [float(np.quantile(np.concatenate(v), SD_COVERAGE)) for v in z.values()]
+    return [coverage_factor(np.concatenate(v)) for v in z.values()]
 
 
 def _optimisers(model: Decoder, train_cfg: TrainConfig, ckpt: dict):
