@@ -10,7 +10,8 @@ machine falls on all of them alike; only the epochs' own time (steps and validat
 After every epoch the current weights decode the session's test part (the last 20 %, never trained or
 validated on; not counted), giving the location MAE (cm) against steps and against wall time.
 
-Printed per recipe: each evaluation (steps, s, MAE cm), the mean time per step, the final MAE, and for every
+Printed per recipe: each evaluation (steps, s, MAE cm), the mean time per step, the final MAE (and the final
+speed and direction MAE), and for every
 recipe after the first, the time it first reached the first recipe's final MAE (linear between evaluations;
 intermediate points of a cosine run are not annealed, so this is conservative) and the ratio of the first
 recipe's time to it, with the ratio of mean step times. With an s.d. head, the fraction of test errors within 1
@@ -30,9 +31,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from brainslam_ti.decoders.cnn.infer import predict
+from brainslam_ti.decoders.cnn.infer import as_decodes, predict
 from brainslam_ti.decoders.cnn.model import ModelConfig
 from brainslam_ti.decoders.cnn.train import Trainer, TrainConfig, calibrate_sd, set_threads
+from brainslam_ti.decoders.table import errors
 from brainslam_ti.features.compute import FeatureConfig, compute_features
 from brainslam_ti.runtime.atomic import atomic_path
 
@@ -60,6 +62,7 @@ RECIPES = {
     "ema": lambda: _new(ema_decay=0.999),
     "ema_fast": lambda: _new(ema_decay=0.995),
     "new_aug": lambda: _new(dropout_p=0.1, artefact_p=0.1),
+    "new_speed2": lambda: _new(w_speed=2.0),
     "cl": lambda: _today(channels_last=True),
     "bf16": lambda: _today(bf16=True),
     "cl_b16": lambda: _today(channels_last=True, batch_size=16, lr=7e-4 * math.sqrt(2)),
@@ -79,6 +82,13 @@ def location_mae_cm(trainer: Trainer, features, idx: np.ndarray) -> float:
     idx = idx[features.labels.valid[idx]]
     pred = predict(trainer.scored, features, idx)
     return float(100 * np.mean(np.hypot(pred["x"] - features.labels.x[idx], pred["y"] - features.labels.y[idx])))
+
+
+def speed_direction_mae(trainer: Trainer, features, idx: np.ndarray) -> dict:
+    """Speed MAE (cm/s) and direction MAE (deg, moving windows) of the trainer's current weights on windows idx."""
+    idx = idx[features.labels.valid[idx]]
+    scores = errors(as_decodes(features, idx, predict(trainer.scored, features, idx)), features.config.min_speed_mps)
+    return {k: scores[k] for k in ("speed_mae_cm_s", "direction_mae_deg")}
 
 
 def coverage(trainer: Trainer, features, idx: np.ndarray) -> dict:
@@ -167,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
             row["time_ratio_to_equal_mae"] = None if reach is None else ref_final["elapsed_s"] / reach
             line += (f"; reached {ref_final['mae_cm']:.1f} cm after {reach:.0f} s: {ref_final['elapsed_s'] / reach:.2f}x faster"
                      if reach is not None else f"; never reached {ref_final['mae_cm']:.1f} cm")
+        row.update(speed_direction_mae(t, features, features.test_idx))
+        line += f"; speed {row['speed_mae_cm_s']:.2f} cm/s, direction {row['direction_mae_deg']:.1f} deg"
         if t.model.position_logvar is not None:
             row["coverage"] = cov = coverage(t, features, features.test_idx)
             line += "; within 1 / 2 s.d. " + ", ".join(f"{a} {cov[a]['within_1sd']:.2f} / {cov[a]['within_2sd']:.2f}" for a in ("x", "y"))
