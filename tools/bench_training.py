@@ -80,18 +80,12 @@ RECIPES = {
 }
 
 
-def location_mae_cm(trainer: Trainer, features, idx: np.ndarray) -> float:
-    """Mean Euclidean error (cm) of the trainer's current weights on windows idx with valid labels."""
-    idx = idx[features.labels.valid[idx]]
-    pred = predict(trainer.scored, features, idx)
-    return float(100 * np.mean(np.hypot(pred["x"] - features.labels.x[idx], pred["y"] - features.labels.y[idx])))
-
-
-def speed_direction_mae(trainer: Trainer, features, idx: np.ndarray) -> dict:
-    """Speed MAE (cm/s) and direction MAE (deg, moving windows) of the trainer's current weights on windows idx."""
+def held_out_errors(trainer: Trainer, features, idx: np.ndarray) -> dict:
+    """Location MAE (cm, mean Euclidean), speed MAE (cm/s) and direction MAE (deg, moving windows) of the
+    trainer's current weights on windows idx with valid labels (`table.errors`)."""
     idx = idx[features.labels.valid[idx]]
     scores = errors(as_decodes(features, idx, predict(trainer.scored, features, idx)), features.config.min_speed_mps)
-    return {k: scores[k] for k in ("speed_mae_cm_s", "direction_mae_deg")}
+    return {k: scores[k] for k in ("location_mae_cm", "speed_mae_cm_s", "direction_mae_deg")}
 
 
 def coverage(trainer: Trainer, features, idx: np.ndarray) -> dict:
@@ -158,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
             if t.done:
                 continue
             t.epoch()
-            r["curve"].append({"step": t.step, "elapsed_s": t.elapsed, "mae_cm": location_mae_cm(t, features, features.test_idx)})
+            r["errors"] = held_out_errors(t, features, features.test_idx)
+            r["curve"].append({"step": t.step, "elapsed_s": t.elapsed, "mae_cm": r["errors"]["location_mae_cm"]})
             print(f"{name:>12} step {t.step:6d}  {t.elapsed:7.1f} s  test location MAE {r['curve'][-1]['mae_cm']:6.1f} cm", flush=True)
     ref_name = recipes[0][0]
     ref = runs[ref_name]
@@ -180,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
             row["time_ratio_to_equal_mae"] = None if reach is None else ref_final["elapsed_s"] / reach
             line += (f"; reached {ref_final['mae_cm']:.1f} cm after {reach:.0f} s: {ref_final['elapsed_s'] / reach:.2f}x faster"
                      if reach is not None else f"; never reached {ref_final['mae_cm']:.1f} cm")
-        row.update(speed_direction_mae(t, features, features.test_idx))
+        row.update(speed_mae_cm_s=r["errors"]["speed_mae_cm_s"], direction_mae_deg=r["errors"]["direction_mae_deg"])
         line += f"; speed {row['speed_mae_cm_s']:.2f} cm/s, direction {row['direction_mae_deg']:.1f} deg"
         if t.model.position_logvar is not None:
             row["coverage"] = cov = coverage(t, features, features.test_idx)
