@@ -1,13 +1,13 @@
 """Benchmark: CNN training recipes side by side in one process: location error against steps and wall time.
 
     .venv/bin/python tools/bench_training.py --session S.h5 [--recipes today:4000,new:1500] [--threads 1]
-        [--seed 0] [--json out.json]
+        [--seed 0] [--json out.json] [--eval-every 1]
 
 Each recipe (`RECIPES`: a model config and a training config) trains its own model on the session's training
 part for its fixed number of steps (name:steps), with its own cosine schedule over those steps. The runs take
 turns epoch by epoch (`Trainer.epoch`: steps then validation), so a load that comes and goes on a shared
 machine falls on all of them alike; only the epochs' own time (steps and validation) is counted as wall time.
-After every epoch the current weights decode the session's test part (the last 20 %, never trained or
+After every epoch (every --eval-every K-th and the last) the current weights decode the session's test part (the last 20 %, never trained or
 validated on; not counted), giving the location MAE (cm) against steps and against wall time.
 
 Printed per recipe: each evaluation (steps, s, MAE cm), the mean time per step, the final MAE (and the final
@@ -66,6 +66,12 @@ RECIPES = {
     "new_speed2": lambda: _new(w_speed=2.0),
     "new_noise3": lambda: _new(input_noise_sd=3.0),
     "new_gain3": lambda: _new(gain_jitter_sd=0.3),
+    "new_hdrop3": lambda: (dataclasses.replace(ModelConfig.cpu(), head_dropout=0.3), TrainConfig.cpu()),
+    "new_hdrop5": lambda: (dataclasses.replace(ModelConfig.cpu(), head_dropout=0.5), TrainConfig.cpu()),
+    "new_wd05": lambda: _new(weight_decay=0.05),
+    "new_wd2": lambda: _new(weight_decay=0.2),
+    "new_rec600": lambda: _new(recency_s=600.0),
+    "new_rec1200": lambda: _new(recency_s=1200.0),
     "cl": lambda: _today(channels_last=True),
     "bf16": lambda: _today(bf16=True),
     "cl_b16": lambda: _today(channels_last=True, batch_size=16, lr=7e-4 * math.sqrt(2)),
@@ -132,14 +138,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write the curves here")
+    ap.add_argument("--eval-every", type=int, default=1, metavar="K",
+                    help="decode the test part after every K-th epoch and the last (default 1; an ablation at fixed steps "
+                         "needs only the last)")
     args = ap.parse_args(argv)
     recipes = parse_recipes(args.recipes)
     if recipes is None or len({n for n, _ in recipes}) != len(recipes):
         ap.error(f"--recipes {args.recipes}: give distinct name:steps items (steps >= 1; names {', '.join(RECIPES)})")
     if not Path(args.session).is_file():
         ap.error(f"--session {args.session}: no such file")
-    if args.threads < 1:
-        ap.error(f"--threads must be >= 1, got {args.threads}")
+    if args.threads < 1 or args.eval_every < 1:
+        ap.error(f"--threads and --eval-every must be >= 1, got {args.threads} and {args.eval_every}")
     set_threads(args.threads)
     features = compute_features(args.session, FeatureConfig.preset("mindmap"), progress=False)
     runs = {}
@@ -152,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
             if t.done:
                 continue
             t.epoch()
+            if not t.done and len(t.ckpt["history"]) % args.eval_every:
+                continue
             r["errors"] = held_out_errors(t, features, features.test_idx)
             r["curve"].append({"step": t.step, "elapsed_s": t.elapsed, "mae_cm": r["errors"]["location_mae_cm"]})
             print(f"{name:>12} step {t.step:6d}  {t.elapsed:7.1f} s  test location MAE {r['curve'][-1]['mae_cm']:6.1f} cm", flush=True)
