@@ -302,8 +302,10 @@ def test_bench_training_time_to_reach_interpolates_between_evaluations():
     (["--session", "{tmp}/none.h5"], "no such file"),
     (["--session", "{tmp}/none.h5", "--recipes", "today:10,nope:5"], "--recipes"),
     (["--session", "{tmp}/none.h5", "--recipes", "today:0"], "--recipes"),
+    (["--session", "{tmp}/empty.h5", "--eval-every", "0"], "--eval-every"),
 ])
 def test_bench_training_refuses_bad_arguments_by_name(tmp_path, capsys, argv, fragment):
+    (tmp_path / "empty.h5").touch()
     with pytest.raises(SystemExit) as exc:
         _bench_training().main([a.replace("{tmp}", str(tmp_path)) for a in argv])
     assert exc.value.code == 2 and fragment in capsys.readouterr().err
@@ -340,37 +342,3 @@ def test_a_resumed_run_with_a_weight_average_equals_an_uninterrupted_one(run, tm
         for k, v in whole[key].items():
             torch.testing.assert_close(parts[key][k], v, rtol=0, atol=0)
     assert [h["val_total"] for h in parts["history"]] == [h["val_total"] for h in whole["history"]]
-
-
-def test_weight_decay_shrinks_a_weight_without_gradient_by_lr_times_decay_per_step():
-    """AdamW's decoupled decay: with a zero gradient the adaptive step is 0, so each step multiplies a weight by
-    (1 - lr * weight_decay) exactly; with no decay the weight stays."""
-    from brainslam_ti.decoders.cnn.train import make_optimiser
-
-    model = Decoder(TINY, (64, 8, 4), SCALE)
-    w0 = model.position[0].weight.detach().clone()
-    for decay, factor in ((0.0, 1.0), (0.5, (1 - 1e-2 * 0.5) ** 3)):
-        model.position[0].weight.data.copy_(w0)
-        opt = make_optimiser(model, dataclasses.replace(FAST, lr=1e-2, weight_decay=decay))
-        for _ in range(3):
-            for p in model.parameters():
-                p.grad = torch.zeros_like(p)
-            opt.step()
-        torch.testing.assert_close(model.position[0].weight.detach(), w0 * factor, rtol=1e-6, atol=0)
-    with pytest.raises(ValueError, match="weight_decay"):
-        TrainConfig(weight_decay=-1.0)
-
-
-def test_recency_weights_favour_the_latest_training_windows_by_their_time_constant(run):
-    """With recency_s r a window at time t is drawn with probability proportional to exp((t - t_last) / r): the
-    last r seconds of the fitted windows hold 1 - exp(-1) of the mass when the windows are evenly spaced and
-    span much more than r; recency_s 0 draws uniformly."""
-    from brainslam_ti.decoders.cnn.train import Trainer
-
-    _, _, feats, _ = run
-    t = feats.t[Trainer(feats, TINY, FAST, total_steps=1, seed=0).fit_idx]
-    r = (t[-1] - t[0]) / 8
-    trainer = Trainer(feats, TINY, dataclasses.replace(FAST, recency_s=r), total_steps=1, seed=0)
-    assert trainer.fit_p.sum() == pytest.approx(1.0)
-    assert trainer.fit_p[t >= t[-1] - r].sum() == pytest.approx(1 - math.exp(-1), abs=0.02)
-    assert Trainer(feats, TINY, FAST, total_steps=1, seed=0).fit_p is None

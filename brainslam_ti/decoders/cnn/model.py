@@ -49,13 +49,10 @@ class ModelConfig:
     sd_head: bool = True
     time_pool: int = 2
     he_init: bool = False
-    head_dropout: float = 0.0
 
     def __post_init__(self) -> None:
         if self.time_pool < 1:
             raise ValueError(f"time_pool must be >= 1, got {self.time_pool}")
-        if not 0.0 <= self.head_dropout < 1.0:
-            raise ValueError(f"head_dropout must be in [0, 1), got {self.head_dropout}")
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
@@ -127,10 +124,7 @@ class Decoder(nn.Module):
         self.flat_features = int(flat)
 
         def head(out: int) -> nn.Sequential:
-            hidden = [nn.Linear(flat, cfg.head_units), nn.ELU()]
-            if cfg.head_dropout:
-                hidden.append(nn.Dropout(cfg.head_dropout))
-            return nn.Sequential(*hidden, nn.Linear(cfg.head_units, out))
+            return nn.Sequential(nn.Linear(flat, cfg.head_units), nn.ELU(), nn.Linear(cfg.head_units, out))
 
         self.position = head(2)
         self.speed = head(1)

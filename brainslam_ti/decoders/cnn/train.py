@@ -68,10 +68,7 @@ class TrainConfig:
     lr to min_lr along a half cosine of the run's progress: the larger of the fraction of steps done and the
     fraction of the time budget used, so a time-limited run ends annealed); min_lr: floor (both schedules);
     ema_decay: per-step decay of an exponential moving average of the weights (`torch.optim.swa_utils`; 0 =
-    none): with one, validation, the best weights and so the decodes are the average's; weight_decay: AdamW's
-    decoupled weight decay (per unit learning rate; 0 = plain AMSGrad); recency_s: training windows are drawn
-    with weights exp((t - t_last) / recency_s), t the window's time (s), favouring the latest (drifting place
-    fields make them the most like the test part; 0 = uniform)."""
+    none): with one, validation, the best weights and so the decodes are the average's."""
 
     lr: float = 7e-4
     batch_size: int = 8
@@ -93,8 +90,6 @@ class TrainConfig:
     channels_last: bool = False
     bf16: bool = False
     ema_decay: float = 0.0
-    weight_decay: float = 0.0
-    recency_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.steps_per_epoch < 1 or self.batch_size < 1:
@@ -102,8 +97,6 @@ class TrainConfig:
         if self.channels_last and self.bf16:
             raise ValueError("channels_last and bf16 together train non-deterministically on the CPU (oneDNN, torch 2.13): "
                              "choose one")
-        if self.weight_decay < 0 or self.recency_s < 0:
-            raise ValueError(f"weight_decay and recency_s must be >= 0, got {self.weight_decay} and {self.recency_s}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.lr_schedule not in LR_SCHEDULES:
@@ -214,8 +207,7 @@ def make_optimiser(model: Decoder, cfg: TrainConfig) -> torch.optim.Adam:
     """AMSGrad at cfg.lr, fused where torch has a fused kernel for the model's device (cpu, cuda: one kernel
     for all parameters, 3.5 ms -> 0.3 ms per cpu-preset step under load)."""
     device = next(model.parameters()).device
-    return torch.optim.AdamW(model.parameters(), lr=cfg.lr, amsgrad=True, weight_decay=cfg.weight_decay,
-                             fused=fused_adam_supported(device) or None)
+    return torch.optim.Adam(model.parameters(), lr=cfg.lr, amsgrad=True, fused=fused_adam_supported(device) or None)
 
 
 def augment(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator, mad: torch.Tensor | None = None) -> torch.Tensor:
@@ -350,10 +342,6 @@ class Trainer:
         if len(val_idx) > train_cfg.val_max_windows:
             val_idx = val_idx[np.linspace(0, len(val_idx) - 1, train_cfg.val_max_windows).round().astype(np.int64)]
         self.val_idx = val_idx
-        self.fit_p = None
-        if train_cfg.recency_s > 0:
-            w = np.exp((features.t[self.fit_idx] - features.t[self.fit_idx[-1]]) / train_cfg.recency_s)
-            self.fit_p = w / w.sum()
         if ckpt is not None:
             self.model = build_model(ckpt, "state")
             self.rng = np.random.default_rng()
@@ -402,7 +390,7 @@ class Trainer:
                 progress = max(self.step / self.total_steps, (self.elapsed + time.perf_counter() - started) / self.budget_s)
                 for group in self.optimiser.param_groups:
                     group["lr"] = cosine_lr(cfg, progress)
-            idx = np.sort(self.rng.choice(self.fit_idx, size=cfg.batch_size, p=self.fit_p))
+            idx = np.sort(self.rng.choice(self.fit_idx, size=cfg.batch_size))
             x = augment(self.data.windows(idx), cfg, self.noise_gen, self.data.mad)
             parts = losses(model, x, self.data.targets_at(idx), cfg.bf16)
             self.optimiser.zero_grad()
