@@ -1,0 +1,50 @@
+"""tools/decoder_seed_spread.py: pooling bench_decoder25 runs over training seeds."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+import decoder_seed_spread as spread  # noqa: E402
+
+
+def _run(folder: Path, train_seed: int, location: dict, steps: int = 16000) -> Path:
+    rows = {s: {k: 1.0 for k in spread.FIGURES} | {"location_mae_cm": v} for s, v in location.items()}
+    folder.mkdir()
+    (folder / "summary.json").write_text(json.dumps({"steps": steps, "train_minutes": None, "session_minutes": 25.0,
+                                                     "preset": "cpu", "train_seed": train_seed, "seeds": rows}))
+    return folder
+
+
+def test_pooled_location_is_the_mean_of_session_means_with_a_t_interval_over_sessions(tmp_path, capsys):
+    a = _run(tmp_path / "a", 0, {"1000": 10.0, "1001": 20.0, "1002": 14.0})
+    b = _run(tmp_path / "b", 1, {"1000": 14.0, "1001": 16.0, "1002": 18.0})
+    p = spread.pool(spread.load_runs([a, b]))["location_mae_cm"]
+    assert p["per_session"] == {"1000": 12.0, "1001": 18.0, "1002": 16.0}
+    assert p["mean"] == pytest.approx(46.0 / 3)
+    # t(0.975, 2 dof) = 4.302653; s.d. of (12, 18, 16) = sqrt(28 / 3)
+    assert p["half"] == pytest.approx(4.302653 * np.sqrt(28.0 / 3.0) / np.sqrt(3.0), rel=1e-5)
+    assert p["per_train_seed"] == {"0": pytest.approx(44.0 / 3), "1": 16.0}
+    # per session s.d. across the two runs |a - b| / sqrt(2): 2.83, 2.83, 2.83
+    assert p["rms_spread"] == pytest.approx(np.sqrt(8.0))
+    assert spread.main([str(a), str(b), "--json", str(tmp_path / "out.json")]) == 0
+    assert "location_mae_cm" in capsys.readouterr().out
+    assert json.loads((tmp_path / "out.json").read_text())["figures"]["location_mae_cm"]["mean"] == pytest.approx(46.0 / 3)
+
+
+@pytest.mark.parametrize("second, fragment", [
+    ({"train_seed": 0}, "distinct training seeds"),
+    ({"steps": 8000}, "differ in steps"),
+    ({"location": {"1000": 1.0}}, "different held-out seeds"),
+])
+def test_runs_that_do_not_pool_are_refused_by_name(tmp_path, second, fragment):
+    a = _run(tmp_path / "a", 0, {"1000": 10.0, "1001": 20.0})
+    kw = {"train_seed": 1, "location": {"1000": 10.0, "1001": 20.0}} | second
+    b = _run(tmp_path / "b", kw["train_seed"], kw["location"], steps=kw.get("steps", 16000))
+    with pytest.raises(SystemExit, match=fragment):
+        spread.load_runs([a, b])
+    with pytest.raises(SystemExit, match="no summary.json"):
+        spread.load_runs([a, tmp_path / "missing"])

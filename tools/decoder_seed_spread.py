@@ -1,0 +1,94 @@
+"""The CNN's held-out figures over several training seeds: runs of tools/bench_decoder25.py that differ only in
+--train-seed, pooled.
+
+    PYTHONPATH=. .venv/bin/python tools/bench_decoder25.py --train-seed K --out RUN_K     (for K = 0, 1, 2)
+    PYTHONPATH=. .venv/bin/python tools/decoder_seed_spread.py RUN_0 RUN_1 RUN_2 [--json out.json]
+
+Each RUN folder holds the summary.json bench_decoder25 writes. Every run must cover the same held-out seeds
+with the same steps (or training minutes), session length and preset, each with its own training seed. For
+every figure (location, direction and speed MAE, the ridge's and kNN's location MAE, the fractions within 1
+and 2 s.d.) printed: the mean over sessions of each session's mean over training seeds, with its 95 % t
+interval over the sessions; each training seed's mean over the sessions; and the root mean square over the
+sessions of the s.d. across training seeds (one run's spread on one session).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+
+from bench_common import interval  # noqa: E402
+
+#: The figures pooled, in the order printed (keys of a seed's row in summary.json).
+FIGURES = ("location_mae_cm", "direction_mae_deg", "speed_mae_cm_s", "ridge_location_mae_cm", "knn_location_mae_cm",
+           "x_within_1sd", "x_within_2sd", "y_within_1sd", "y_within_2sd")
+#: What the pooled runs must share.
+SHARED = ("steps", "train_minutes", "session_minutes", "preset")
+
+
+def load_runs(folders: list[Path]) -> list[dict]:
+    """The runs' summary.json dicts; SystemExit with a readable message unless they pool."""
+    runs = []
+    for folder in folders:
+        path = folder / "summary.json"
+        if not path.is_file():
+            raise SystemExit(f"{folder}: no summary.json (run tools/bench_decoder25.py --out {folder} first)")
+        runs.append(json.loads(path.read_text()))
+    for key in SHARED:
+        values = {json.dumps(r.get(key)) for r in runs}
+        if len(values) > 1:
+            raise SystemExit(f"the runs differ in {key} ({', '.join(sorted(values))}): they do not pool")
+    train_seeds = [r.get("train_seed") for r in runs]
+    if len(set(train_seeds)) != len(runs):
+        raise SystemExit(f"the runs must have distinct training seeds, got {train_seeds}")
+    sessions = [sorted(r["seeds"]) for r in runs]
+    if any(s != sessions[0] for s in sessions):
+        raise SystemExit(f"the runs cover different held-out seeds: {sessions}")
+    return runs
+
+
+def pool(runs: list[dict]) -> dict:
+    """{figure: {'mean', 'half', 'per_train_seed': {seed: mean over sessions}, 'rms_spread',
+    'per_session': {session: mean over training seeds}}} over the runs' common sessions."""
+    sessions = sorted(runs[0]["seeds"], key=int)
+    out = {}
+    for fig in FIGURES:
+        table = np.array([[float(r["seeds"][s].get(fig, np.nan)) for s in sessions] for r in runs])  # (runs, sessions)
+        per_session = table.mean(axis=0)
+        mean, half = interval(per_session)
+        out[fig] = {"mean": mean, "half": half,
+                    "per_train_seed": {str(r["train_seed"]): float(row.mean()) for r, row in zip(runs, table)},
+                    "rms_spread": float(np.sqrt(np.mean(table.std(axis=0, ddof=1) ** 2))) if len(runs) > 1 else float("nan"),
+                    "per_session": dict(zip(sessions, per_session.tolist()))}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("runs", nargs="+", help="bench_decoder25 --out folders, one per training seed")
+    ap.add_argument("--json", help="write the pooled figures here")
+    args = ap.parse_args(argv)
+    runs = load_runs([Path(f) for f in args.runs])
+    pooled = pool(runs)
+    sessions = sorted(runs[0]["seeds"], key=int)
+    print(f"held-out seeds {', '.join(sessions)}; training seeds {', '.join(str(r['train_seed']) for r in runs)}; "
+          f"{runs[0].get('steps')} steps, {runs[0].get('session_minutes')}-min sessions")
+    for fig, p in pooled.items():
+        seeds = ", ".join(f"{k} {v:.2f}" for k, v in p["per_train_seed"].items())
+        print(f"  {fig:<22} {p['mean']:7.2f} +- {p['half']:5.2f}   per training seed: {seeds}; one run's s.d. on a "
+              f"session {p['rms_spread']:.2f}; per session: {', '.join(f'{v:.2f}' for v in p['per_session'].values())}")
+    if args.json:
+        from brainslam_ti.outputs.run_folder import write_json
+
+        write_json({"runs": [str(f) for f in args.runs], "sessions": sessions, "figures": pooled}, Path(args.json))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
