@@ -48,3 +48,22 @@ def test_runs_that_do_not_pool_are_refused_by_name(tmp_path, second, fragment):
         spread.load_runs([a, b])
     with pytest.raises(SystemExit, match="no summary.json"):
         spread.load_runs([a, tmp_path / "missing"])
+
+
+@pytest.mark.parametrize("text", ["{not json", "[]", '{"seeds": {}}', '{"seeds": {"a": {}}}'])
+def test_a_file_that_is_not_a_summary_is_refused_by_name(tmp_path, text):
+    a = _run(tmp_path / "a", 0, {"1000": 10.0})
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "summary.json").write_text(text)
+    with pytest.raises(SystemExit, match="not a bench_decoder25 summary"):
+        spread.load_runs([a, bad])
+
+
+def test_the_output_may_not_overwrite_an_input(tmp_path, capsys):
+    a = _run(tmp_path / "a", 0, {"1000": 10.0, "1001": 20.0})
+    before = (a / "summary.json").read_text()
+    with pytest.raises(SystemExit) as exc:
+        spread.main([str(a), "--json", str(a / "summary.json")])
+    assert exc.value.code == 2 and "one of the inputs" in capsys.readouterr().err
+    assert (a / "summary.json").read_text() == before

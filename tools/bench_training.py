@@ -7,8 +7,9 @@ Each recipe (`RECIPES`: a model config and a training config) trains its own mod
 part for its fixed number of steps (name:steps), with its own cosine schedule over those steps. The runs take
 turns epoch by epoch (`Trainer.epoch`: steps then validation), so a load that comes and goes on a shared
 machine falls on all of them alike; only the epochs' own time (steps and validation) is counted as wall time.
-After every epoch (every --eval-every K-th and the last) the current weights decode the session's test part (the last 20 %, never trained or
-validated on; not counted), giving the location MAE (cm) against steps and against wall time.
+After every epoch (with --eval-every K, every K-th and the last) the current weights decode the session's test
+part (the last 20 %, never trained or validated on; not counted), giving the location MAE (cm) against steps and
+against wall time.
 
 Printed per recipe: each evaluation (steps, s, MAE cm), the mean time per step, the final MAE (and the final
 speed and direction MAE), and for every

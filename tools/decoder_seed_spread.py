@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 from bench_common import interval  # noqa: E402
+from brainslam_ti.outputs.run_folder import write_json  # noqa: E402
 
 #: The figures pooled, in the order printed (keys of a seed's row in summary.json).
 FIGURES = ("location_mae_cm", "direction_mae_deg", "speed_mae_cm_s", "ridge_location_mae_cm", "knn_location_mae_cm",
@@ -39,7 +40,14 @@ def load_runs(folders: list[Path]) -> list[dict]:
         path = folder / "summary.json"
         if not path.is_file():
             raise SystemExit(f"{folder}: no summary.json (run tools/bench_decoder25.py --out {folder} first)")
-        runs.append(json.loads(path.read_text()))
+        try:
+            run = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise SystemExit(f"{path}: not a bench_decoder25 summary ({err})") from None
+        if (not isinstance(run, dict) or not isinstance(run.get("seeds"), dict) or not run["seeds"]
+                or not all(str(k).isdigit() and isinstance(v, dict) for k, v in run["seeds"].items())):
+            raise SystemExit(f"{path}: not a bench_decoder25 summary (no per-seed rows)")
+        runs.append(run)
     for key in SHARED:
         values = {json.dumps(r.get(key)) for r in runs}
         if len(values) > 1:
@@ -47,16 +55,21 @@ def load_runs(folders: list[Path]) -> list[dict]:
     train_seeds = [r.get("train_seed") for r in runs]
     if len(set(train_seeds)) != len(runs):
         raise SystemExit(f"the runs must have distinct training seeds, got {train_seeds}")
-    sessions = [sorted(r["seeds"]) for r in runs]
+    sessions = [sessions_of(r) for r in runs]
     if any(s != sessions[0] for s in sessions):
         raise SystemExit(f"the runs cover different held-out seeds: {sessions}")
     return runs
 
 
+def sessions_of(run: dict) -> list[str]:
+    """A run's held-out seeds (the keys of its per-seed rows), in numeric order."""
+    return sorted(run["seeds"], key=int)
+
+
 def pool(runs: list[dict]) -> dict:
     """{figure: {'mean', 'half', 'per_train_seed': {seed: mean over sessions}, 'rms_spread',
     'per_session': {session: mean over training seeds}}} over the runs' common sessions."""
-    sessions = sorted(runs[0]["seeds"], key=int)
+    sessions = sessions_of(runs[0])
     out = {}
     for fig in FIGURES:
         table = np.array([[float(r["seeds"][s].get(fig, np.nan)) for s in sessions] for r in runs])  # (runs, sessions)
@@ -74,9 +87,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("runs", nargs="+", help="bench_decoder25 --out folders, one per training seed")
     ap.add_argument("--json", help="write the pooled figures here")
     args = ap.parse_args(argv)
-    runs = load_runs([Path(f) for f in args.runs])
+    folders = [Path(f) for f in args.runs]
+    if args.json and any(Path(args.json).resolve() == (f / "summary.json").resolve() for f in folders):
+        ap.error(f"--json {args.json} is one of the inputs")
+    runs = load_runs(folders)
     pooled = pool(runs)
-    sessions = sorted(runs[0]["seeds"], key=int)
+    sessions = sessions_of(runs[0])
     print(f"held-out seeds {', '.join(sessions)}; training seeds {', '.join(str(r['train_seed']) for r in runs)}; "
           f"{runs[0].get('steps')} steps, {runs[0].get('session_minutes')}-min sessions")
     for fig, p in pooled.items():
@@ -84,9 +100,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {fig:<22} {p['mean']:7.2f} +- {p['half']:5.2f}   per training seed: {seeds}; one run's s.d. on a "
               f"session {p['rms_spread']:.2f}; per session: {', '.join(f'{v:.2f}' for v in p['per_session'].values())}")
     if args.json:
-        from brainslam_ti.outputs.run_folder import write_json
-
-        write_json({"runs": [str(f) for f in args.runs], "sessions": sessions, "figures": pooled}, Path(args.json))
+        try:
+            write_json({"runs": [str(f) for f in args.runs], "sessions": sessions, "figures": pooled}, Path(args.json))
+        except OSError as err:
+            raise SystemExit(f"--json {args.json}: cannot write it ({err.strerror})") from None
     return 0
 
 
