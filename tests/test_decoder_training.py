@@ -3,6 +3,7 @@ augmentations, channels-last and bf16 paths, determinism for a fixed seed. Nothi
 an effect size from a short training run."""
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -342,3 +343,15 @@ def test_a_resumed_run_with_a_weight_average_equals_an_uninterrupted_one(run, tm
         for k, v in whole[key].items():
             torch.testing.assert_close(parts[key][k], v, rtol=0, atol=0)
     assert [h["val_total"] for h in parts["history"]] == [h["val_total"] for h in whole["history"]]
+
+
+def test_bench_training_decodes_the_test_part_every_kth_epoch_and_after_the_last(run, tmp_path, monkeypatch):
+    """tiny:50 with 10-step epochs is 5 epochs; --eval-every 2 scores after epochs 2 and 4 and the last (5)."""
+    bench = _bench_training()
+    path, _, feats, _ = run
+    monkeypatch.setattr(bench, "compute_features", lambda *a, **k: feats)
+    monkeypatch.setitem(bench.RECIPES, "tiny", lambda: (TINY, FAST))
+    out = tmp_path / "curves.json"
+    assert bench.main(["--session", str(path), "--recipes", "tiny:50", "--eval-every", "2", "--json", str(out)]) == 0
+    curve = json.loads(out.read_text())["recipes"]["tiny"]["curve"]
+    assert [p["step"] for p in curve] == [20, 40, 50]
