@@ -13,7 +13,8 @@ from test_decoder import FAST, ONE, SCALE, TINY, tiny_run
 
 from brainslam_ti.decoders.cnn.model import Decoder, ModelConfig
 from brainslam_ti.decoders.cnn.train import (ARTEFACT_MAX_FRAMES, DROPOUT_MAX_FRAMES, LOGVAR_RANGE, SD_COVERAGE,
-                                             TrainConfig, augment, calibrate_sd, coverage_factor, fit, gaussian_nll, losses)
+                                             TrainConfig, augment, calibrate_sd, coverage_factor, fit, gaussian_nll, losses,
+                                             recalibrate)
 
 
 @pytest.fixture(scope="module")
@@ -66,9 +67,24 @@ def test_sd_calibration_covers_the_configured_fraction_of_validation_errors(run)
     np.testing.assert_allclose(calibrate_sd(ckpt, feats, val), k, rtol=1e-6)
 
 
+def test_recalibrate_restores_the_calibration_of_a_finished_run_and_refuses_a_model_without_the_sd_head(run, tmp_path):
+    import copy
+
+    _, _, feats, ckpt = run
+    fitted = ckpt["best_state"]["sd_scale"].clone()
+    stale = copy.deepcopy(ckpt)
+    stale["best_state"]["sd_scale"].fill_(5.0)  # as if calibrated by another rule
+    torch.testing.assert_close(recalibrate(stale, feats)["best_state"]["sd_scale"], fitted, rtol=1e-6, atol=0)
+    without = fit(feats, tmp_path / "b.pt", dataclasses.replace(TINY, sd_head=False), FAST, epochs=1, seed=3,
+                  progress=False, threads=ONE)
+    with pytest.raises(ValueError, match="no s.d. head"):
+        recalibrate(without, feats)
+
+
 def _coverage_misfit(z: np.ndarray, k: float) -> float:
-    """Squared misses of the fractions of z within k and 2 k against a Gaussian's 1- and 2-s.d. coverage."""
-    return (np.mean(z <= k) - 0.682689) ** 2 + (np.mean(z <= 2 * k) - 0.954500) ** 2
+    """The larger miss of the fractions of z within k and 2 k against a Gaussian's 1- and 2-s.d. coverage, each
+    over its tolerance (0.07 and 0.04)."""
+    return max(abs(np.mean(z <= k) - 0.682689) / 0.07, abs(np.mean(z <= 2 * k) - 0.954500) / 0.04)
 
 
 def test_coverage_factor_of_gaussian_errors_is_their_sd():
@@ -84,6 +100,8 @@ def test_coverage_factor_balances_the_two_coverages_of_heavy_tailed_errors():
     assert _coverage_misfit(z, k) <= min(_coverage_misfit(z, c) for c in grid) + 1e-12
     one_sd, two_sd = np.quantile(z, 0.682689), np.quantile(z, 0.9545) / 2  # each coverage alone
     assert one_sd < k < two_sd
+    miss_1, miss_2 = (np.mean(z <= k) - 0.682689) / 0.07, (np.mean(z <= 2 * k) - 0.954500) / 0.04
+    assert miss_1 > 0 > miss_2 and miss_1 == pytest.approx(-miss_2, abs=0.01)  # the same share of each band
     with pytest.raises(ValueError, match="no errors"):
         coverage_factor(np.array([]))
 

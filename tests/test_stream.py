@@ -313,7 +313,11 @@ def test_lsl_round_trip_on_loopback_gives_the_replay_pose(tiny, tmp_path):
     lsl, ref = _rows(out), _rows(replayed)
     # 50 s of signal, each window decoded 2.77 s after its end (LSL chunks may carry up to 1 s more)
     assert int((50 - 2.768 - 0.4) / 0.05) + 1 <= len(lsl) <= int((51 - 2.768 - 0.4) / 0.05) + 1
-    np.testing.assert_allclose(np.c_[lsl["x"], lsl["y"]], np.c_[ref["x"], ref["y"]][: len(lsl)], rtol=0, atol=1e-6)
+    decoded = ["decoded_x", "decoded_y", "decoded_x_sd", "decoded_y_sd", "speed", "direction"]
+    np.testing.assert_array_equal(np.c_[tuple(lsl[c] for c in decoded)], np.c_[tuple(ref[c] for c in decoded)][: len(lsl)])
+    # the same decodes; the pose within 1 mm: LSL times differ from the file's by up to ~1e-11 s a step, and on
+    # this stream (an x s.d. of a few mm) such jitter can move RatSLAM's pose by up to 0.07 mm
+    np.testing.assert_allclose(np.c_[lsl["x"], lsl["y"]], np.c_[ref["x"], ref["y"]][: len(lsl)], rtol=0, atol=1e-3)
     summary = json.loads((tmp_path / "lsl.csv.summary.json").read_text())
     assert summary["end_to_end_latency_ms"]["count"] > 0 and summary["faults"]["gaps"] == 0
 

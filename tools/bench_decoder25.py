@@ -14,7 +14,9 @@ weights the test part (the last 20 %) and the whole session. Written under <out>
 atomically): model.pt, decodes_test.csv and decodes_all.csv (t, x, y, speed, direction, ref_*, x_sd, y_sd; SI
 units), table.json (the decoder table of the test part: `decoder_table`, with the ridge on log band power).
 A seed whose model.pt already holds --steps steps (or --train-minutes of training) is not trained again (an
-interrupted one resumes).
+interrupted one resumes); with --recalibrate its s.d. is calibrated again by the current rule (`recalibrate`, on
+the run's own validation windows, written back to model.pt) before decoding, which is what training it again
+would give, for a model trained before the rule changed.
 
 Printed per seed and as mean +- 95 % t interval over the seeds: location MAE (cm), direction MAE (deg, moving
 steps), speed MAE (cm/s), the location MAE of the ridge and of the kNN on band power (`knn_decodes`, also in
@@ -39,9 +41,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 from bench_common import cached_session, interval  # noqa: E402
-from brainslam_ti.decoders.cnn.checkpoint import load_checkpoint  # noqa: E402
+from brainslam_ti.decoders.cnn.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
 from brainslam_ti.decoders.cnn.infer import as_decodes, load_for_decoding, predict  # noqa: E402
-from brainslam_ti.decoders.cnn.train import set_threads, train_decoder  # noqa: E402
+from brainslam_ti.decoders.cnn.train import recalibrate, set_threads, train_decoder  # noqa: E402
 from brainslam_ti.decoders.control import control_decodes, train_shifted_control  # noqa: E402
 from brainslam_ti.decoders.table import decoder_table, errors, knn_decodes  # noqa: E402
 from brainslam_ti.outputs.run_folder import write_json  # noqa: E402
@@ -59,15 +61,20 @@ def trained(path: Path, steps: int | None, minutes: float | None) -> bool:
     return int(ckpt["step"]) >= steps if steps is not None else float(ckpt["elapsed_s"]) >= 60.0 * minutes
 
 
-def run_seed(session: Path, folder: Path, preset: str, steps: int | None, minutes: float | None, train_seed: int) -> dict:
-    """Train (unless done: `steps` steps, or with steps None `minutes` of training) and decode one session;
-    returns the seed's row of the report."""
+def run_seed(session: Path, folder: Path, preset: str, steps: int | None, minutes: float | None, train_seed: int,
+             recalibrated: bool = False) -> dict:
+    """Train (unless done: `steps` steps, or with steps None `minutes` of training), with `recalibrated`
+    calibrate the s.d. again, and decode one session; returns the seed's row of the report."""
     folder.mkdir(parents=True, exist_ok=True)
     model_path = folder / "model.pt"
     started = time.perf_counter()
     if not trained(model_path, steps, minutes):
         train_decoder(session, model_path, preset=preset, steps=steps, minutes=minutes, seed=train_seed, progress=False, threads=1)
     train_s = time.perf_counter() - started
+    if recalibrated:
+        _, ckpt, features = load_for_decoding(session, model_path, progress=False)
+        set_threads(1)
+        save_checkpoint(model_path, recalibrate(ckpt, features))
     model, ckpt, features = load_for_decoding(session, model_path, progress=False)
     set_threads(1)
     all_idx = np.arange(len(features))
@@ -130,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--train-seed", type=int, default=0)
     ap.add_argument("--control-steps", type=int, default=0, help="steps of each seed's time-shifted control (0: none)")
+    ap.add_argument("--recalibrate", action="store_true",
+                    help="calibrate the s.d. of an already trained model again by the current rule before decoding")
     ap.add_argument("--sessions", default="/work/coord/sessions")
     ap.add_argument("--out", default="/work/coord/cnn25")
     args = ap.parse_args(argv)
@@ -143,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     rows: dict[int, dict] = {}
     for seed in seeds:
         session = cached_session(Path(args.sessions), seed, args.session_minutes)
-        rows[seed] = row = run_seed(session, out / f"seed{seed}", args.preset, steps, args.train_minutes, args.train_seed)
+        rows[seed] = row = run_seed(session, out / f"seed{seed}", args.preset, steps, args.train_minutes, args.train_seed,
+                                    args.recalibrate)
         print(f"seed {seed}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()) + f" (load {os.getloadavg()[0]:.1f})", flush=True)
         write_json({**length, "preset": args.preset, "train_seed": args.train_seed, "seeds": rows}, out / "summary.json")
         print(summary(rows), flush=True)

@@ -161,6 +161,15 @@ def split_validation(features: Features, fraction: float) -> tuple[np.ndarray, n
     return fit, val
 
 
+def run_windows(features: Features, cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(fit, validation) window indices of a training run: `split_validation`, the validation windows thinned
+    evenly to at most cfg.val_max_windows."""
+    fit, val = split_validation(features, cfg.val_fraction)
+    if len(val) > cfg.val_max_windows:
+        val = val[np.linspace(0, len(val) - 1, cfg.val_max_windows).round().astype(np.int64)]
+    return fit, val
+
+
 #: Largest normalised frame table (bytes as float32) that training holds in memory; a larger one (the paper
 #: feature preset: 3.3 GB per 25-min session) is normalised batch by batch from the float16 frames.
 IN_MEMORY_MAX_BYTES = 1 << 30
@@ -338,10 +347,7 @@ class Trainer:
             train_cfg = TrainConfig(**ckpt["train_config"])
             ckpt["train_config"] = train_cfg.to_dict()  # an older checkpoint gains the newer fields' defaults
         self.cfg, self.total_steps, self.budget_s, self.device = train_cfg, int(total_steps), budget_s, device
-        self.fit_idx, val_idx = split_validation(features, train_cfg.val_fraction)
-        if len(val_idx) > train_cfg.val_max_windows:
-            val_idx = val_idx[np.linspace(0, len(val_idx) - 1, train_cfg.val_max_windows).round().astype(np.int64)]
-        self.val_idx = val_idx
+        self.fit_idx, self.val_idx = run_windows(features, train_cfg)
         if ckpt is not None:
             self.model = build_model(ckpt, "state")
             self.rng = np.random.default_rng()
@@ -497,18 +503,23 @@ def fit(
 
 #: Fractions of a Gaussian within 1 and 2 s.d.: the coverages the calibrated s.d. is fitted to.
 SD_COVERAGE = (math.erf(1 / math.sqrt(2)), math.erf(2 / math.sqrt(2)))
+#: How far each coverage of SD_COVERAGE may miss it: the calibration targets of the decoder bench (issue 24:
+#: within 1 s.d. 0.68 +- 0.07, within 2 s.d. 0.95 +- 0.04).
+SD_COVERAGE_TOLERANCE = (0.07, 0.04)
 
 
 def coverage_factor(z: np.ndarray) -> float:
-    """The factor k for which k times an s.d. covers, in the least-squares sense, SD_COVERAGE of the errors
-    within 1 and 2 s.d. at once: the k minimising sum_j (mean(z <= j k) - SD_COVERAGE[j-1])^2 over j = 1, 2, for
-    z (n,) the errors over their uncalibrated s.d. (finite, >= 0). Decode errors have heavy tails, so no single
-    factor gives both coverages; this one balances them (the smallest k among equally good ones)."""
+    """The factor k for which k times an s.d. keeps the fractions of the errors within 1 and 2 s.d. furthest
+    inside their bands SD_COVERAGE +- SD_COVERAGE_TOLERANCE: the k minimising max_j |mean(z <= j k) -
+    SD_COVERAGE[j-1]| / SD_COVERAGE_TOLERANCE[j-1] over j = 1, 2, for z (n,) the errors over their uncalibrated
+    s.d. (finite, >= 0). Decode errors have heavy tails, so no single factor gives both coverages; this one
+    misses each by the same share of its band (the smallest k among equally good ones)."""
     z = np.sort(np.asarray(z, dtype=np.float64))
     if z.size == 0:
         raise ValueError("no errors to calibrate on")
     candidates = np.unique(np.concatenate([z, z / 2]))  # where a coverage steps up
-    misfit = sum((np.searchsorted(z, j * candidates, side="right") / z.size - c) ** 2 for j, c in zip((1, 2), SD_COVERAGE))
+    misfit = np.max([np.abs(np.searchsorted(z, j * candidates, side="right") / z.size - c) / tol
+                     for j, c, tol in zip((1, 2), SD_COVERAGE, SD_COVERAGE_TOLERANCE)], axis=0)
     return float(max(candidates[int(np.argmin(misfit))], 1e-12))
 
 
@@ -527,6 +538,17 @@ def calibrate_sd(ckpt: dict, features: Features, idx: np.ndarray, batch: int = 2
             for k in z:
                 z[k].append(np.abs(pred[k].numpy() - getattr(lab, k)[part]) / pred[f"{k}_sd"].numpy())
     return [coverage_factor(np.concatenate(v)) for v in z.values()]
+
+
+def recalibrate(ckpt: dict, features: Features) -> dict:
+    """Calibrate a checkpoint's s.d. head again by the current rule (`calibrate_sd` on the run's own validation
+    windows, `run_windows`), for a model trained before the rule changed: its best_state's sd_scale is replaced
+    in place and ckpt returned. ValueError for a model without the s.d. head."""
+    if "sd_scale" not in ckpt["best_state"]:
+        raise ValueError("this model has no s.d. head to calibrate")
+    _, val = run_windows(features, TrainConfig(**ckpt["train_config"]))
+    ckpt["best_state"]["sd_scale"] = torch.tensor(calibrate_sd(ckpt, features, val))
+    return ckpt
 
 
 def _optimisers(model: Decoder, train_cfg: TrainConfig, ckpt: dict):
