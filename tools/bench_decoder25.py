@@ -74,7 +74,10 @@ def run_seed(session: Path, folder: Path, preset: str, steps: int | None, minute
     if recalibrated:
         _, ckpt, features = load_for_decoding(session, model_path, progress=False)
         set_threads(1)
-        save_checkpoint(model_path, recalibrate(ckpt, features))
+        try:
+            save_checkpoint(model_path, recalibrate(ckpt, features))
+        except ValueError as err:
+            raise SystemExit(f"{model_path}: {err}") from None
     model, ckpt, features = load_for_decoding(session, model_path, progress=False)
     set_threads(1)
     all_idx = np.arange(len(features))
