@@ -41,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 from bench_common import cached_session, interval  # noqa: E402
-from brainslam_ti.decoders.cnn.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
+from brainslam_ti.decoders.cnn.checkpoint import build_model, load_checkpoint, save_checkpoint  # noqa: E402
 from brainslam_ti.decoders.cnn.infer import as_decodes, load_for_decoding, predict  # noqa: E402
 from brainslam_ti.decoders.cnn.train import recalibrate, set_threads, train_decoder  # noqa: E402
 from brainslam_ti.decoders.control import control_decodes, train_shifted_control  # noqa: E402
@@ -68,18 +68,19 @@ def run_seed(session: Path, folder: Path, preset: str, steps: int | None, minute
     folder.mkdir(parents=True, exist_ok=True)
     model_path = folder / "model.pt"
     started = time.perf_counter()
-    if not trained(model_path, steps, minutes):
+    train_now = not trained(model_path, steps, minutes)
+    if train_now:
         train_decoder(session, model_path, preset=preset, steps=steps, minutes=minutes, seed=train_seed, progress=False, threads=1)
     train_s = time.perf_counter() - started
-    if recalibrated:
-        _, ckpt, features = load_for_decoding(session, model_path, progress=False)
-        set_threads(1)
-        try:
-            save_checkpoint(model_path, recalibrate(ckpt, features))
-        except ValueError as err:
-            raise SystemExit(f"{model_path}: {err}") from None
     model, ckpt, features = load_for_decoding(session, model_path, progress=False)
     set_threads(1)
+    if recalibrated and not train_now:  # a model trained by this call is calibrated by the current rule already
+        try:
+            ckpt = recalibrate(ckpt, features)
+        except ValueError as err:
+            raise SystemExit(f"{model_path}: {err}") from None
+        save_checkpoint(model_path, ckpt)
+        model = build_model(ckpt)
     all_idx = np.arange(len(features))
     decodes = as_decodes(features, all_idx, predict(model, features, all_idx))
     decodes.to_csv(folder / "decodes_all.csv")

@@ -1,0 +1,47 @@
+"""tools/bench_decoder25.py --recalibrate: a trained model's s.d. calibrated again by the current rule."""
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_decoder import FAST, ONE, TINY, tiny_run
+
+from brainslam_ti.decoders.cnn.checkpoint import load_checkpoint, save_checkpoint
+from brainslam_ti.decoders.cnn.train import fit
+from brainslam_ti.decoders.decodes import Decodes
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+import bench_decoder25 as bench  # noqa: E402
+
+
+def test_recalibrate_replaces_a_stale_calibration_and_refuses_a_model_without_the_sd_head(tmp_path):
+    session, model, feats, ckpt = tiny_run(tmp_path, epochs=2)
+    fitted = ckpt["best_state"]["sd_scale"].clone()
+    stale = load_checkpoint(model)
+    stale["best_state"]["sd_scale"].fill_(5.0)  # as if calibrated by another rule
+    folder = tmp_path / "seed7"
+    folder.mkdir()
+    save_checkpoint(folder / "model.pt", stale)
+    row = bench.run_seed(session, folder, "cpu", int(stale["step"]), None, 0, recalibrated=True)
+    saved = load_checkpoint(folder / "model.pt")
+    torch.testing.assert_close(saved["best_state"]["sd_scale"], fitted, rtol=1e-6, atol=0)
+    assert saved["step"] == stale["step"]  # not trained again
+    # the decodes carry the recalibrated s.d.: fitted / 5 times the stale one
+    stale_folder = tmp_path / "stale"
+    stale_folder.mkdir()
+    save_checkpoint(stale_folder / "model.pt", stale)
+    bench.run_seed(session, stale_folder, "cpu", int(stale["step"]), None, 0)
+    new, old = (Decodes.from_csv(f / "decodes_all.csv") for f in (folder, stale_folder))
+    np.testing.assert_allclose(new.y_sd * 5.0 / fitted[1].item(), old.y_sd, rtol=1e-4)  # y: x errors are rounding
+    np.testing.assert_allclose(new.x, old.x, rtol=0, atol=0)
+    assert 0.0 <= row["x_within_1sd"] <= 1.0
+    plain = fit(feats, tmp_path / "plain.pt", dataclasses.replace(TINY, sd_head=False), FAST, epochs=1, seed=0,
+                progress=False, threads=ONE)
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    save_checkpoint(bare / "model.pt", plain)
+    with pytest.raises(SystemExit, match="no s.d. head"):
+        bench.run_seed(session, bare, "cpu", int(plain["step"]), None, 0, recalibrated=True)
