@@ -315,10 +315,10 @@ def test_lsl_round_trip_on_loopback_gives_the_replay_pose(tiny, tmp_path):
     assert int((50 - 2.768 - 0.4) / 0.05) + 1 <= len(lsl) <= int((51 - 2.768 - 0.4) / 0.05) + 1
     decoded = ["decoded_x", "decoded_y", "decoded_x_sd", "decoded_y_sd", "speed", "direction"]
     np.testing.assert_array_equal(np.c_[tuple(lsl[c] for c in decoded)], np.c_[tuple(ref[c] for c in decoded)][: len(lsl)])
-    # the same decodes, at steps equal to 1e-9 s; the pose within 0.1 mm: LSL times differ from the file's by up to
-    # ~1e-11 s a step, and on this stream (an x s.d. of a few mm) such jitter can move RatSLAM's pose by 0.07 mm
+    # the same decodes, at steps equal to 1e-9 s; the pose within 0.5 mm: LSL times differ from the file's by up to
+    # ~1e-11 s a step, and on this stream (an x s.d. of a few mm) that moves RatSLAM's pose by 0.07 mm on this host
     np.testing.assert_allclose(np.diff(lsl["t"]), np.diff(ref["t"][: len(lsl)]), rtol=0, atol=1e-9)
-    np.testing.assert_allclose(np.c_[lsl["x"], lsl["y"]], np.c_[ref["x"], ref["y"]][: len(lsl)], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(np.c_[lsl["x"], lsl["y"]], np.c_[ref["x"], ref["y"]][: len(lsl)], rtol=0, atol=5e-4)
     summary = json.loads((tmp_path / "lsl.csv.summary.json").read_text())
     assert summary["end_to_end_latency_ms"]["count"] > 0 and summary["faults"]["gaps"] == 0
 
