@@ -45,3 +45,18 @@ def test_recalibrate_replaces_a_stale_calibration_and_refuses_a_model_without_th
     save_checkpoint(bare / "model.pt", plain)
     with pytest.raises(SystemExit, match="no s.d. head"):
         bench.run_seed(session, bare, "cpu", int(plain["step"]), None, 0, recalibrated=True)
+
+
+def test_bad_seeds_and_an_unreadable_model_are_refused_by_name(tmp_path, capsys):
+    session, _, _, _ = tiny_run(tmp_path, epochs=1)
+    sessions = tmp_path / "sessions"
+    sessions.mkdir()
+    session.rename(sessions / "seed7_1min.h5")
+    with pytest.raises(SystemExit) as exc:
+        bench.main(["--seeds", "7,x", "--sessions", str(sessions), "--out", str(tmp_path / "out")])
+    assert exc.value.code == 2 and "--seeds must be integers" in capsys.readouterr().err
+    (tmp_path / "out" / "seed7").mkdir(parents=True)
+    (tmp_path / "out" / "seed7" / "model.pt").write_text("not a checkpoint")
+    with pytest.raises(SystemExit, match=r"seed7/model.pt .*(not loaded|not a readable)"):
+        bench.main(["--seeds", "7", "--session-minutes", "1", "--sessions", str(sessions), "--out", str(tmp_path / "out"),
+                    "--recalibrate"])

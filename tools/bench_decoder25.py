@@ -41,7 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 from bench_common import cached_session, interval  # noqa: E402
-from brainslam_ti.decoders.cnn.checkpoint import build_model, load_checkpoint, save_checkpoint  # noqa: E402
+from brainslam_ti.decoders.cnn.checkpoint import DecoderError, build_model, load_checkpoint, save_checkpoint  # noqa: E402
 from brainslam_ti.decoders.cnn.infer import as_decodes, load_for_decoding, predict  # noqa: E402
 from brainslam_ti.decoders.cnn.train import recalibrate, set_threads, train_decoder  # noqa: E402
 from brainslam_ti.decoders.control import control_decodes, train_shifted_control  # noqa: E402
@@ -151,7 +151,18 @@ def main(argv: list[str] | None = None) -> int:
     steps = None if args.train_minutes is not None else args.steps
     length = {"steps": steps, "train_minutes": args.train_minutes, "session_minutes": args.session_minutes}
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    seeds = [int(s) for s in args.seeds.split(",")]
+    try:
+        seeds = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        ap.error(f"--seeds must be integers separated by commas, not {args.seeds!r}")
+    try:
+        return run_all(args, seeds, steps, length)
+    except DecoderError as err:  # a model file that cannot be used, named
+        raise SystemExit(str(err)) from None
+
+
+def run_all(args: argparse.Namespace, seeds: list[int], steps: int | None, length: dict) -> int:
+    """Every seed's decoder, then (--control-steps) every seed's control, printing and saving as they finish."""
     out = Path(args.out)
     rows: dict[int, dict] = {}
     for seed in seeds:

@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("a folder is given twice")
     if args.json is not None:
         try:
-            refuse_output_over_inputs(args.json, [("bench folder", f) for f in args.folders], "--json")
+            refuse_output_over_inputs(args.json, [("bench", f) for f in args.folders], "--json")
             if args.json.is_dir() or not args.json.parent.is_dir():
                 raise OutputError(f"--json {args.json}: not a file in an existing folder")
             check_writable_folder(args.json.parent, "--json", args.json)
