@@ -624,7 +624,8 @@ def _add_decode_command(sub) -> None:
         description="Decode every window of the test 20 %% (or all) of a session, write t, x, y, speed, direction "
         "and the reference values to a CSV, and print and save the decoder table (location / direction / speed MAE "
         "beside a ridge baseline and, with --controls, a time-shifted-label control) with direction histograms and "
-        "a position plot.",
+        "a position plot. The test part's positions through a causal track filter (the skeleton HMM's forward "
+        "filter on a maze fitted to the training labels) go to OUT's stem + .track.csv and the table's track row.",
     )
     _add_session_args(p)
     p.add_argument("--model", type=Path, required=True, help="checkpoint from brainslam-ti train")

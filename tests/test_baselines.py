@@ -4,9 +4,11 @@ causality and the outlier gate."""
 import numpy as np
 import pytest
 
-from brainslam_ti.evaluation.baselines import SKELETON_BASELINES, KalmanConfig, baseline_trajectories, fit_noise, kalman_tracks
+from brainslam_ti.evaluation.baselines import (SKELETON_BASELINES, KalmanConfig, baseline_trajectories, fit_noise, kalman_tracks,
+                                               track_filter)
 from brainslam_ti.evaluation.hmm import HmmConfig, grid_hmm, skeleton_hmm
 from brainslam_ti.recording.maze import Maze
+from brainslam_ti.recording.maze_fit import MazeFitError
 from brainslam_ti.decoders.decodes import Decodes
 
 DT = 0.125
@@ -203,3 +205,44 @@ def test_sd_weighted_rts_beats_unweighted_on_planted_errors():
     blind, weighted = kalman_tracks(noisy), kalman_tracks(with_sd(noisy, sd))
     assert err(weighted.smoothed) < 0.7 * err(blind.smoothed)
     assert err(weighted.filtered) < 0.8 * err(blind.filtered)
+
+
+def rectangle_laps(n=4000, seed=0):
+    """A rat running laps of a 1.0 x 0.6 m rectangle at 0.3 m/s: t (n,), the true positions (n, 2) m, and decodes
+    with 3-cm white noise per axis plus stretches of 2 s (one in ten seconds) sent to the rectangle's centre."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * DT
+    s = np.mod(0.3 * t, 3.2)  # arc length around the 3.2-m loop
+    corners = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.6], [0.0, 0.6], [0.0, 0.0]])
+    arc = np.r_[0.0, np.cumsum(np.hypot(*np.diff(corners, axis=0).T))]
+    truth = np.c_[np.interp(s, arc, corners[:, 0]), np.interp(s, arc, corners[:, 1])]
+    z = truth + rng.normal(0, 0.03, truth.shape)
+    jumped = np.mod(t, 10.0) < 2.0
+    z[jumped] = [0.5, 0.3]
+    vel = np.gradient(truth, t, axis=0)
+    d = Decodes(t=t, x=z[:, 0], y=z[:, 1], speed=np.hypot(*vel.T), direction=np.arctan2(vel[:, 1], vel[:, 0]),
+                ref_x=truth[:, 0], ref_y=truth[:, 1])
+    return d, truth
+
+
+def test_track_filter_keeps_the_rat_on_a_track_learnt_from_its_positions():
+    d, truth = rectangle_laps()
+    xy, maze = track_filter(d, truth[::3])  # the track as positions only: no maze given
+    assert maze.length == pytest.approx(3.2, rel=0.1)
+    assert np.median(maze.project(xy).distance) < 0.005  # on the fitted track (a mean spread over it leaves it)
+    raw = np.hypot(d.x - truth[:, 0], d.y - truth[:, 1]).mean()
+    filtered = np.hypot(*(xy - truth).T).mean()
+    grid = np.hypot(*(grid_hmm(d).causal_xy - truth).T).mean()  # the same filter with no track
+    assert filtered < 0.4 * raw and filtered < 0.6 * grid  # the centre decodes (off the track) count for little
+
+
+def test_track_filter_is_causal_and_refuses_a_track_too_small_to_fit():
+    d, truth = rectangle_laps(n=1200)
+    xy, _ = track_filter(d, truth)
+    later = Decodes(t=d.t, x=np.r_[d.x[:600], d.x[600:] + 0.4], y=d.y, speed=d.speed, direction=d.direction)
+    xy_later, _ = track_filter(later, truth)
+    np.testing.assert_array_equal(xy_later[:600], xy[:600])  # estimate i uses decodes 0..i only
+    assert np.abs(xy_later[600:] - xy[600:]).max() > 0.01
+    with pytest.raises(MazeFitError):
+        track_filter(d, truth[:5])
+

@@ -1,4 +1,5 @@
-"""tools/bench_decoder25.py --recalibrate: a trained model's s.d. calibrated again by the current rule."""
+"""tools/bench_decoder25.py --recalibrate: a trained model's s.d. calibrated again by the current rule; the track
+filter's row."""
 
 import dataclasses
 import sys
@@ -12,6 +13,7 @@ from test_decoder import FAST, ONE, TINY, tiny_run
 from brainslam_ti.decoders.cnn.checkpoint import load_checkpoint, save_checkpoint
 from brainslam_ti.decoders.cnn.train import fit
 from brainslam_ti.decoders.decodes import Decodes
+from brainslam_ti.decoders.table import errors
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 import bench_decoder25 as bench  # noqa: E402
@@ -38,6 +40,9 @@ def test_recalibrate_replaces_a_stale_calibration_and_refuses_a_model_without_th
     np.testing.assert_allclose(new.y_sd * 5.0 / fitted[1].item(), old.y_sd, rtol=1e-4)  # y: x errors are rounding
     np.testing.assert_allclose(new.x, old.x, rtol=0, atol=0)
     assert 0.0 <= row["x_within_1sd"] <= 1.0
+    tracked = Decodes.from_csv(folder / "decodes_test_track.csv")  # the test part through the causal track filter
+    np.testing.assert_array_equal(tracked.t, Decodes.from_csv(folder / "decodes_test.csv").t)
+    assert row["track_location_mae_cm"] == pytest.approx(errors(tracked)["location_mae_cm"], abs=1e-3)
     plain = fit(feats, tmp_path / "plain.pt", dataclasses.replace(TINY, sd_head=False), FAST, epochs=1, seed=0,
                 progress=False, threads=ONE)
     bare = tmp_path / "bare"

@@ -14,13 +14,14 @@ from brainslam_ti.decoders.decodes import Decodes
 from brainslam_ti.decoders.control import control_decodes, label_shift_windows, shift_training_labels, train_shifted_control
 from brainslam_ti.decoders.shift import MIN_SHIFT_S
 from brainslam_ti.decoders.cnn.infer import as_decodes, decode, predict
-from brainslam_ti.pipelines.decode import decode_and_score
+from brainslam_ti.pipelines.decode import decode_and_score, track_filtered
 from brainslam_ti.decoders.table import band_power_summary, decoder_table, errors, format_table, knn_decodes, ridge_decoder
 from brainslam_ti.decoders.cnn.model import Decoder, ModelConfig, TargetScale
 from brainslam_ti.decoders.cnn.checkpoint import DecoderError, build_model, load_checkpoint
 from brainslam_ti.decoders.cnn.train import TrainConfig, TrainingData, augment, cosine_lr, evaluate_loss, fit, split_validation, train_decoder
 from brainslam_ti.features.compute import FeatureConfig, Features, Labels, build_features, compute_features
 from brainslam_ti.recording.maze import Maze
+from brainslam_ti.recording.maze_fit import MazeFitError
 from brainslam_ti.recording.session import Session, Tracking
 
 SCALE = TargetScale(pos_mean=(0.65, 0.85), pos_scale=0.4, speed_mean=0.1, speed_scale=0.1)
@@ -223,6 +224,10 @@ def test_decode_and_score_writes_decodes_table_and_plots(trained, tmp_path):
     assert back.has_sd and np.all(back.x_sd > 0)  # the s.d. head's column
     assert set(table["cnn"]["sd_coverage"]) == {"x", "y"} and "sd_coverage" not in table["ridge"]
     assert (tmp_path / "d.table.json").exists()
+    tracked = Decodes.from_csv(tmp_path / "d.track.csv")  # the test part through the causal track filter
+    np.testing.assert_allclose(tracked.t, feats.t[feats.test_idx], atol=1e-6)
+    assert not tracked.has_sd and table["track_filter"]["n_scored"] == table["cnn"]["n_scored"]
+    assert table["track_filter"]["location_mae_cm"] == pytest.approx(errors(tracked)["location_mae_cm"], abs=1e-3)
     assert (tmp_path / "d.directions.png").stat().st_size > 1000 and (tmp_path / "d.positions.png").stat().st_size > 1000
     test_only = decode(path, model_path, segment="test", progress=False)
     np.testing.assert_allclose(test_only.x, back.x[feats.test_idx], atol=1e-6)
@@ -269,6 +274,41 @@ def _features_from_frames(frames, t, labels, train_idx, test_idx):
         labels=labels, train_idx=train_idx, test_idx=test_idx, split_time=float(t[test_idx[0]]),
         median=np.zeros((f, c), np.float32), mad=np.ones((f, c), np.float32),
     )
+
+
+def _rectangle_features(n=3000):
+    """Features (no code in the frames) whose labels run laps of a 1.0 x 0.6 m rectangle at 0.3 m/s, stopping for
+    2 s in every 10; the last 20 % is the test part."""
+    t = np.arange(n) * 0.125
+    moving = np.mod(t, 10.0) >= 2.0
+    s = np.mod(0.3 * np.cumsum(moving) * 0.125, 3.2)
+    corners = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.6], [0.0, 0.6], [0.0, 0.0]])
+    arc = np.r_[0.0, np.cumsum(np.hypot(*np.diff(corners, axis=0).T))]
+    x, y = np.interp(s, arc, corners[:, 0]), np.interp(s, arc, corners[:, 1])
+    vx, vy = np.gradient(x, t), np.gradient(y, t)
+    labels = Labels(x=x, y=y, speed=np.hypot(vx, vy), direction=np.mod(np.arctan2(vy, vx), 2 * np.pi), valid=np.ones(n, bool))
+    cut = int(0.8 * n)
+    return _features_from_frames(np.zeros((n, 2, 2), np.float16), t, labels, np.arange(cut), np.arange(cut, n))
+
+
+def test_track_filtered_learns_the_track_from_the_training_labels_only():
+    feats = _rectangle_features()
+    test, lab = feats.test_idx, feats.labels
+    rng = np.random.default_rng(0)
+    decodes = Decodes(t=feats.t[test], x=lab.x[test] + rng.normal(0, 0.08, len(test)), y=lab.y[test] + rng.normal(0, 0.08, len(test)),
+                      speed=lab.speed[test], direction=lab.direction[test], ref_x=lab.x[test], ref_y=lab.y[test],
+                      x_sd=np.full(len(test), 0.08), y_sd=np.full(len(test), 0.08))
+    out = track_filtered(decodes, feats)
+    assert out.x_sd is None and out.y_sd is None  # the decoder's s.d. does not describe the filtered positions
+    np.testing.assert_array_equal(out.speed, decodes.speed)
+    np.testing.assert_array_equal(out.ref_x, decodes.ref_x)
+    raw = np.hypot(decodes.x - lab.x[test], decodes.y - lab.y[test]).mean()
+    assert np.hypot(out.x - lab.x[test], out.y - lab.y[test]).mean() < 0.5 * raw
+    moved = dataclasses.replace(feats, labels=dataclasses.replace(lab, x=np.where(np.isin(np.arange(len(lab.x)), test), lab.x + 0.5, lab.x)))
+    np.testing.assert_array_equal(track_filtered(decodes, moved).x, out.x)  # the test part's labels are not used
+    at_rest = dataclasses.replace(feats, labels=dataclasses.replace(lab, speed=np.zeros_like(lab.speed)))
+    with pytest.raises(MazeFitError):
+        track_filtered(decodes, at_rest)
 
 
 def test_ridge_recovers_a_linear_band_power_code():

@@ -35,6 +35,25 @@ def test_pooled_location_is_the_mean_of_session_means_with_a_t_interval_over_ses
     assert json.loads((tmp_path / "out.json").read_text())["figures"]["location_mae_cm"]["mean"] == pytest.approx(46.0 / 3)
 
 
+def test_a_figure_some_runs_lack_is_pooled_over_the_runs_that_hold_it(tmp_path):
+    a = _run(tmp_path / "a", 0, {"1000": 10.0, "1001": 20.0})
+    b = _run(tmp_path / "b", 1, {"1000": 14.0, "1001": 16.0})
+    summary = json.loads((b / "summary.json").read_text())
+    for row in summary["seeds"].values():
+        del row["control_location_mae_cm"]  # the control trained for training seed 0 only
+        del row["track_location_mae_cm"]
+    summary["seeds"]["1000"]["knn_location_mae_cm"] = 3.0
+    (b / "summary.json").write_text(json.dumps(summary))
+    a_summary = json.loads((a / "summary.json").read_text())
+    for row in a_summary["seeds"].values():
+        del row["track_location_mae_cm"]
+    (a / "summary.json").write_text(json.dumps(a_summary))
+    pooled = spread.pool(spread.load_runs([a, b]))
+    assert pooled["control_location_mae_cm"]["per_train_seed"] == {"0": 1.0}
+    assert "track_location_mae_cm" not in pooled  # no run measured it
+    assert pooled["knn_location_mae_cm"]["per_session"] == {"1000": 2.0, "1001": 1.0}
+
+
 @pytest.mark.parametrize("second, fragment", [
     ({"train_seed": 0}, "distinct training seeds"),
     ({"steps": 8000}, "differ in steps"),

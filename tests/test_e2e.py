@@ -52,7 +52,8 @@ def test_cnn_map_writes_outputs_and_its_decoder_beats_the_time_shifted_control(s
     table = json.loads(table_path.read_text())
     assert table["cnn"]["location_mae_cm"] == pytest.approx(cnn["location_mae_cm"], rel=1e-6)
     assert table["cnn"]["location_mae_cm"] < table["time_shifted"]["location_mae_cm"]
-    assert sorted(p.name for p in decoded.parent.iterdir()) == ["decodes.control.pt", "decodes.csv", "table.json"]
+    assert sorted(p.name for p in decoded.parent.iterdir()) == ["decodes.control.pt", "decodes.csv", "decodes.track.csv", "table.json"]
+    assert table["track_filter"]["n_scored"] == table["cnn"]["n_scored"]  # the test part, through the track filter
 
 
 def test_oracle_slam_meets_its_bounds(oracle_run):

@@ -12,7 +12,9 @@ the preset's schedule annealed over them (a wall-clock budget: run it on an idle
 and training seed --train-seed, then decode with its best
 weights the test part (the last 20 %) and the whole session. Written under <out>/seed<S>/ (every file
 atomically): model.pt, decodes_test.csv and decodes_all.csv (t, x, y, speed, direction, ref_*, x_sd, y_sd; SI
-units), table.json (the decoder table of the test part: `decoder_table`, with the ridge on log band power).
+units), decodes_test_track.csv (the test part's causal track filter, `pipelines.decode.track_filtered`: the
+skeleton HMM's forward filter on a maze fitted to the training labels), table.json (the decoder table of the test
+part: `decoder_table`, with the ridge on log band power, the kNN and the track filter's row).
 A seed whose model.pt already holds --steps steps (or --train-minutes of training) is not trained again (an
 interrupted one resumes); with --recalibrate its s.d. is calibrated again by the current rule (`recalibrate`, on
 the run's own validation windows, written back to model.pt) before decoding, which is what training it again
@@ -20,9 +22,10 @@ would give, for a model trained before the rule changed.
 
 Printed per seed and as mean +- 95 % t interval over the seeds: location MAE (cm), direction MAE (deg, moving
 steps), speed MAE (cm/s), the location MAE of the ridge and of the kNN on band power (`knn_decodes`, also in
-table.json), and the fraction of test errors within 1 and 2 predicted
-s.d. per axis. With --control-steps N > 0, after all seeds' decoders, each seed's time-shifted-label control
-(`train_shifted_control`, N steps) is trained into <out>/seed<S>/control.pt and its test location MAE reported.
+table.json) and of the CNN's decodes through the causal track filter, and the fraction of test errors within 1
+and 2 predicted s.d. per axis. With --control-steps N > 0, after all seeds' decoders, each seed's
+time-shifted-label control (`train_shifted_control`, N steps) is trained into <out>/seed<S>/control.pt and its
+test location MAE reported, without and with the track filter.
 Report held-out seeds >= 1000 only; tune on seeds < 100.
 """
 
@@ -47,6 +50,7 @@ from brainslam_ti.decoders.cnn.train import recalibrate, set_threads, train_deco
 from brainslam_ti.decoders.control import control_decodes, train_shifted_control  # noqa: E402
 from brainslam_ti.decoders.table import decoder_table, errors, knn_decodes  # noqa: E402
 from brainslam_ti.outputs.run_folder import write_json  # noqa: E402
+from brainslam_ti.pipelines.decode import track_filtered  # noqa: E402
 
 def trained_steps(path: Path) -> int:
     """Optimiser steps a checkpoint holds (0 when there is none)."""
@@ -89,14 +93,18 @@ def run_seed(session: Path, folder: Path, preset: str, steps: int | None, minute
         raise SystemExit(f"{session}: the test part is not the tail of the windows")
     test = decodes.slice(first_test, len(decodes))
     test.to_csv(folder / "decodes_test.csv")
+    tracked = track_filtered(test, features)
+    tracked.to_csv(folder / "decodes_test_track.csv")
     table = {"session": str(session), "preset": preset, "trained_steps": ckpt["step"], "training_s": ckpt["elapsed_s"],
              "best_epoch": ckpt["best_epoch"], **decoder_table(test, features, features.test_idx),
-             "knn": errors(knn_decodes(features, features.test_idx), features.config.min_speed_mps)}
+             "knn": errors(knn_decodes(features, features.test_idx), features.config.min_speed_mps),
+             "track_filter": errors(tracked, features.config.min_speed_mps)}
     write_json(table, folder / "table.json")
     cnn = table["cnn"]
     row = {"location_mae_cm": cnn["location_mae_cm"], "direction_mae_deg": cnn["direction_mae_deg"],
            "speed_mae_cm_s": cnn["speed_mae_cm_s"], "ridge_location_mae_cm": table["ridge"]["location_mae_cm"],
-           "knn_location_mae_cm": table["knn"]["location_mae_cm"], "steps": ckpt["step"],
+           "knn_location_mae_cm": table["knn"]["location_mae_cm"],
+           "track_location_mae_cm": table["track_filter"]["location_mae_cm"], "steps": ckpt["step"],
            "step_ms": 1e3 * ckpt["elapsed_s"] / ckpt["step"], "wall_s_this_run": train_s}
     for axis in ("x", "y"):
         for k in ("within_1sd", "within_2sd"):
@@ -104,20 +112,23 @@ def run_seed(session: Path, folder: Path, preset: str, steps: int | None, minute
     return row
 
 
-def run_control(session: Path, folder: Path, steps: int, train_seed: int) -> float:
-    """Train the seed's time-shifted-label control (unless done) and return its test location MAE (cm)."""
+def run_control(session: Path, folder: Path, steps: int, train_seed: int) -> tuple[float, float]:
+    """Train the seed's time-shifted-label control (unless done) and return its test location MAE (cm), without
+    and with the causal track filter (`track_filtered`)."""
     path = folder / "control.pt"
     _, ckpt, features = load_for_decoding(session, folder / "model.pt", progress=False)
     if trained_steps(path) < steps:
         path.unlink(missing_ok=True)
         train_shifted_control(features, ckpt, path, steps, seed=train_seed, progress=False, threads=1)
     control = control_decodes(load_checkpoint(path), features, features.test_idx)
-    mae = errors(control, features.config.min_speed_mps)["location_mae_cm"]
+    scores = errors(control, features.config.min_speed_mps)
+    tracked = errors(track_filtered(control, features), features.config.min_speed_mps)
     table_path = folder / "table.json"
     table = json.loads(table_path.read_text())
-    table["time_shifted"] = {**errors(control, features.config.min_speed_mps), "steps": steps}
+    table["time_shifted"] = {**scores, "steps": steps}
+    table["time_shifted_track_filter"] = {**tracked, "steps": steps}
     write_json(table, table_path)
-    return mae
+    return scores["location_mae_cm"], tracked["location_mae_cm"]
 
 
 def summary(rows: dict[int, dict]) -> str:
@@ -175,9 +186,12 @@ def run_all(args: argparse.Namespace, seeds: list[int], steps: int | None, lengt
     if args.control_steps:
         for seed in seeds:
             session = cached_session(Path(args.sessions), seed, args.session_minutes)
-            rows[seed]["control_location_mae_cm"] = run_control(session, out / f"seed{seed}", args.control_steps, args.train_seed)
+            row = rows[seed]
+            row["control_location_mae_cm"], row["control_track_location_mae_cm"] = run_control(
+                session, out / f"seed{seed}", args.control_steps, args.train_seed)
             print(f"seed {seed}: time-shifted control ({args.control_steps} steps) location MAE "
-                  f"{rows[seed]['control_location_mae_cm']:.1f} cm", flush=True)
+                  f"{row['control_location_mae_cm']:.1f} cm, with the track filter "
+                  f"{row['control_track_location_mae_cm']:.1f} cm", flush=True)
             write_json({**length, "preset": args.preset, "train_seed": args.train_seed,
                         "control_steps": args.control_steps, "seeds": rows}, out / "summary.json")
     print(summary(rows), flush=True)

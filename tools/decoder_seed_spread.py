@@ -6,8 +6,9 @@
 
 Each RUN folder holds the summary.json bench_decoder25 writes. Every run must cover the same held-out seeds
 with the same steps (or training minutes), session length and preset, each with its own training seed. For
-every figure (location, direction and speed MAE, the ridge's and kNN's location MAE, the fractions within 1
-and 2 s.d.) printed: the mean over sessions of each session's mean over training seeds, with its 95 % t
+every figure the runs hold (location, direction and speed MAE, the ridge's, the kNN's and the track filter's
+location MAE, the time-shifted control's without and with the track filter, the fractions within 1 and 2 s.d.)
+printed: the mean over sessions of each session's mean over training seeds, with its 95 % t
 interval over the sessions; each training seed's mean over the sessions; and the root mean square over the
 sessions of the s.d. across training seeds (one run's spread on one session).
 """
@@ -28,6 +29,7 @@ from brainslam_ti.outputs.run_folder import write_json  # noqa: E402
 
 #: The figures pooled, in the order printed (keys of a seed's row in summary.json).
 FIGURES = ("location_mae_cm", "direction_mae_deg", "speed_mae_cm_s", "ridge_location_mae_cm", "knn_location_mae_cm",
+           "track_location_mae_cm", "control_location_mae_cm", "control_track_location_mae_cm",
            "x_within_1sd", "x_within_2sd", "y_within_1sd", "y_within_2sd")
 #: What the pooled runs must share.
 SHARED = ("steps", "train_minutes", "session_minutes", "preset")
@@ -68,16 +70,21 @@ def sessions_of(run: dict) -> list[str]:
 
 def pool(runs: list[dict]) -> dict:
     """{figure: {'mean', 'half', 'per_train_seed': {seed: mean over sessions}, 'rms_spread',
-    'per_session': {session: mean over training seeds}}} over the runs' common sessions."""
+    'per_session': {session: mean over training seeds}}} over the runs' common sessions; a figure over the runs
+    that hold it for every session (the time-shifted control may be run for one training seed only), left out
+    where none does."""
     sessions = sessions_of(runs[0])
     out = {}
     for fig in FIGURES:
-        table = np.array([[float(r["seeds"][s].get(fig, np.nan)) for s in sessions] for r in runs])  # (runs, sessions)
+        measured = [r for r in runs if all(fig in r["seeds"][s] for s in sessions)]  # e.g. the control: some runs
+        if not measured:
+            continue
+        table = np.array([[float(r["seeds"][s][fig]) for s in sessions] for r in measured])  # (runs, sessions)
         per_session = table.mean(axis=0)
         mean, half = interval(per_session)
         out[fig] = {"mean": mean, "half": half,
-                    "per_train_seed": {str(r["train_seed"]): float(row.mean()) for r, row in zip(runs, table)},
-                    "rms_spread": float(np.sqrt(np.mean(table.std(axis=0, ddof=1) ** 2))) if len(runs) > 1 else float("nan"),
+                    "per_train_seed": {str(r["train_seed"]): float(row.mean()) for r, row in zip(measured, table)},
+                    "rms_spread": float(np.sqrt(np.mean(table.std(axis=0, ddof=1) ** 2))) if len(measured) > 1 else float("nan"),
                     "per_session": dict(zip(sessions, per_session.tolist()))}
     return out
 

@@ -206,7 +206,7 @@ def decoder_table(decodes: Decodes, features: Features | None = None, idx: np.nd
 
 def format_table(table: dict) -> str:
     """The table as aligned text (cm, deg, cm/s)."""
-    rows = [("CNN", "cnn"), ("ridge on log band power", "ridge"), ("time-shifted labels", "time_shifted"), ("CNN vs ground truth", "cnn_vs_truth")]
+    rows = [("CNN", "cnn"), ("CNN + causal track filter", "track_filter"), ("ridge on log band power", "ridge"), ("time-shifted labels", "time_shifted"), ("CNN vs ground truth", "cnn_vs_truth")]
 
     def cell(v: float | None) -> str:
         return "-" if v is None else f"{v:.2f}"

@@ -30,6 +30,7 @@ import numpy as np
 
 from ..decoders.decodes import Decodes
 from ..recording.maze import Maze
+from ..recording.maze_fit import MazeFitConfig, fit_maze
 from .hmm import HmmConfig, grid_hmm, skeleton_hmm
 
 #: Candidate noise levels of the maximum-likelihood fit: position s.d. (m) and velocity s.d. (m/s).
@@ -191,3 +192,15 @@ def baseline_trajectories(decodes: Decodes, front_xy: np.ndarray, cfg: KalmanCon
         skeleton = skeleton_hmm(decodes, maze, skeleton_cfg)
         out.update(skeleton_hmm_filter=skeleton.causal_xy, skeleton_hmm=skeleton.offline_xy)
     return out, tracks
+
+
+def track_filter(decodes: Decodes, track_xy: np.ndarray, cfg: HmmConfig = HmmConfig.skeleton(),
+                 fit_cfg: MazeFitConfig = MazeFitConfig()) -> tuple[np.ndarray, Maze]:
+    """The decodes' causal track filter: the skeleton HMM's forward filter (`hmm.skeleton_hmm`, causal_xy) on a
+    maze fitted (`maze_fit.fit_maze`) to track_xy (M, 2) m, places the rat is known to have run (the decoder's
+    training labels while moving: information the decoder was trained on, not the maze file). Returns the
+    filtered positions (N, 2) m, each from decodes 0..i only, and the fitted maze. MazeFitError when track_xy
+    covers too little track to fit one."""
+    maze = fit_maze(track_xy, fit_cfg, name="training track").maze
+    return skeleton_hmm(decodes, maze, cfg).causal_xy, maze
+

@@ -5,6 +5,7 @@ time-shifted-label control if asked); the CNN's also draws its figures."""
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,11 +16,15 @@ from ..decoders.decodes import Decodes
 from ..decoders.spikes.bayes import BayesConfig
 from ..decoders.spikes.bayes import decoder_table as spike_decoder_table
 from ..decoders.spikes.bayes import format_table as format_spike_table
-from ..decoders.table import decoder_table
-from ..features.compute import window_indices
+from ..decoders.table import decoder_table, errors
+from ..evaluation.baselines import track_filter
+from ..features.compute import Features, window_indices
 from ..outputs.decode_plots import direction_histograms, position_plot
+from ..recording.maze_fit import MazeFitError
 from ..recording.session import Session, opened
 from ..outputs.run_folder import write_json
+
+log = logging.getLogger(__name__)
 
 
 def write_decodes_csv(decodes: Decodes, path: str | Path) -> Path:
@@ -27,6 +32,15 @@ def write_decodes_csv(decodes: Decodes, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     return decodes.to_csv(path)
+
+
+def track_filtered(decodes: Decodes, features: Features) -> Decodes:
+    """`decodes` (of windows of `features`, in time order) with x, y replaced by their causal track filter
+    (`baselines.track_filter` on a maze fitted to the training windows' labels while the rat moves) and no s.d.;
+    speed and direction are the decoder's. MazeFitError when the training labels cover too little track."""
+    train = features.train_idx[features.moving[features.train_idx]]
+    xy, _ = track_filter(decodes, np.column_stack([features.labels.x[train], features.labels.y[train]]))
+    return replace(decodes, x=xy[:, 0], y=xy[:, 1], x_sd=None, y_sd=None)
 
 
 def decode_and_score(
@@ -45,7 +59,9 @@ def decode_and_score(
     """Decode `segment` on `device`, write the decodes CSV, then score the test windows.
 
     Saves the decoder table as JSON (default: <out_csv stem>.table.json), with the direction histograms
-    (<stem>.directions.png) and the position plot (<stem>.positions.png). With `controls`, also trains the
+    (<stem>.directions.png) and the position plot (<stem>.positions.png). The test part's causal track filter
+    (`track_filtered`) goes to <stem>.track.csv and the table's 'track_filter' row (skipped, with a warning, when
+    no maze fits the training labels). With `controls`, also trains the
     time-shifted-label control on the session's training windows (`train_shifted_control`: control_steps
     steps, default the model's; `seed` seeds it) into <stem>.control.pt and adds its row. Returns the decodes
     and the table (no 'cnn' row, and nothing written but the CSV, when the session has no labels).
@@ -77,6 +93,13 @@ def decode_and_score(
         control = control_decodes(ckpt_control, features, features.test_idx)
         info["control"] = {**ckpt_control["control"], "model": f"{stem}.control.pt"}
     table = {**info, **decoder_table(test, features, features.test_idx, control)}
+    try:
+        tracked = track_filtered(test, features)
+    except MazeFitError as err:
+        log.warning("no track filter: %s", err)
+    else:
+        tracked.to_csv(f"{stem}.track.csv")
+        table["track_filter"] = {**errors(tracked, features.config.min_speed_mps), "decodes": f"{stem}.track.csv"}
     write_json(table, table_path or f"{stem}.table.json")
     if plots:
         classes = features.truth["direction_class"][features.test_idx] if features.truth else None
@@ -99,5 +122,5 @@ def decode_and_score_spikes(session: Session, out_csv: str | Path, cfg: BayesCon
     decodes.to_csv(out_csv)
     write_json(table, table_path or out_csv.with_suffix(".table.json"))
     if "bayes" in table:
-        logging.getLogger(__name__).info("spike decoder table\n%s", format_spike_table(table))
+        log.info("spike decoder table\n%s", format_spike_table(table))
     return decodes, table
