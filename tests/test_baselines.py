@@ -236,13 +236,21 @@ def test_track_filter_keeps_the_rat_on_a_track_learnt_from_its_positions():
     assert filtered < 0.4 * raw and filtered < 0.6 * grid  # the centre decodes (off the track) count for little
 
 
-def test_track_filter_is_causal_and_refuses_a_track_too_small_to_fit():
+def test_track_filter_is_causal_and_refuses_what_is_no_track():
     d, truth = rectangle_laps(n=1200)
+    sd = np.random.default_rng(1).uniform(0.02, 0.2, (len(d), 2))
+    d = Decodes(**{**d.__dict__, "x_sd": sd[:, 0], "y_sd": sd[:, 1]})
     xy, _ = track_filter(d, truth)
-    later = Decodes(t=d.t, x=np.r_[d.x[:600], d.x[600:] + 0.4], y=d.y, speed=d.speed, direction=d.direction)
+    later = Decodes(**{**d.__dict__, "x": np.r_[d.x[:600], d.x[600:] + 0.4], "x_sd": np.r_[d.x_sd[:600], 5 * d.x_sd[600:]]})
     xy_later, _ = track_filter(later, truth)
-    np.testing.assert_array_equal(xy_later[:600], xy[:600])  # estimate i uses decodes 0..i only
+    np.testing.assert_array_equal(xy_later[:600], xy[:600])  # estimate i uses decodes (and their s.d.) 0..i only
     assert np.abs(xy_later[600:] - xy[600:]).max() > 0.01
     with pytest.raises(MazeFitError):
-        track_filter(d, truth[:5])
+        track_filter(d, truth[:5])  # too few positions
+    field = np.random.default_rng(2).uniform(0.0, 2.0, (20000, 2))  # an open field
+    with pytest.raises(MazeFitError, match="track"):
+        track_filter(d, field)
+    disc = np.random.default_rng(3).uniform(-1, 1, (40000, 2))
+    with pytest.raises(MazeFitError):
+        track_filter(d, disc[np.hypot(*disc.T) < 0.4])  # a round arena: no skeleton at all
 

@@ -233,6 +233,22 @@ def test_decode_and_score_writes_decodes_table_and_plots(trained, tmp_path):
     np.testing.assert_allclose(test_only.x, back.x[feats.test_idx], atol=1e-6)
 
 
+def test_decode_and_score_without_a_track_skips_its_row_and_removes_a_stale_file(trained, tmp_path, monkeypatch, caplog):
+    import brainslam_ti.pipelines.decode as decode_pipeline
+
+    def no_track(decodes, xy):
+        raise MazeFitError("the training positions do not follow a track")
+
+    path, model_path, _, _ = trained
+    out = tmp_path / "d.csv"
+    (tmp_path / "d.track.csv").write_text("an earlier run's")
+    monkeypatch.setattr(decode_pipeline, "track_filter", no_track)
+    _, table = decode_and_score(path, model_path, out, plots=False, progress=False)
+    assert "cnn" in table and "track_filter" not in table
+    assert not (tmp_path / "d.track.csv").exists()
+    assert "no track filter: the training positions do not follow a track" in caplog.text
+
+
 # ---- metrics ----------------------------------------------------------------------------------------
 def test_errors_on_hand_made_decodes():
     ref_dir = np.radians([5.0, 90.0, 180.0, 270.0, 0.0])

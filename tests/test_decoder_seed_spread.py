@@ -49,7 +49,7 @@ def test_a_figure_some_runs_lack_is_pooled_over_the_runs_that_hold_it(tmp_path):
         del row["track_location_mae_cm"]
     (a / "summary.json").write_text(json.dumps(a_summary))
     pooled = spread.pool(spread.load_runs([a, b]))
-    assert pooled["control_location_mae_cm"]["per_train_seed"] == {"0": 1.0}
+    assert pooled["control_location_mae_cm"]["per_train_seed"] == {"0": 1.0} and pooled["control_location_mae_cm"]["runs"] == 1
     assert "track_location_mae_cm" not in pooled  # no run measured it
     assert pooled["knn_location_mae_cm"]["per_session"] == {"1000": 2.0, "1001": 1.0}
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from brainslam_ti.decoders.decodes import Decodes
+from brainslam_ti.decoders.decodes import Decodes, prefix_medians
 
 
 def test_csv_round_trip(tmp_path):
@@ -38,3 +38,16 @@ def test_atomic_files_get_normal_permissions(tmp_path):
     with open(tmp_path / "plain.txt", "w") as f:
         f.write("y")
     assert default_mode() == stat.S_IMODE(os.stat(tmp_path / "plain.txt").st_mode)
+
+
+def test_prefix_medians_and_the_causal_relative_sd_equal_a_brute_force_reference():
+    rng = np.random.default_rng(0)
+    values = np.r_[rng.lognormal(0, 1, 301), [2.0] * 20]  # ties too
+    np.testing.assert_allclose(prefix_medians(values), [np.median(values[: i + 1]) for i in range(len(values))], rtol=0, atol=1e-12)
+    sd = rng.uniform(0.01, 0.3, (50, 2))
+    d = Decodes(t=np.arange(50.0), x=np.zeros(50), y=np.zeros(50), speed=np.zeros(50), direction=np.zeros(50),
+                x_sd=sd[:, 0], y_sd=sd[:, 1])
+    want = np.array([sd[i] / np.median(sd[: i + 1]) for i in range(50)])
+    np.testing.assert_allclose(d.relative_sd(causal=True), want, rtol=1e-12)
+    np.testing.assert_allclose(d.relative_sd(), sd / np.median(sd), rtol=1e-12)
+

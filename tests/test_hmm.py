@@ -253,6 +253,17 @@ def test_causal_filter_does_not_look_ahead():
     assert not np.allclose(grid_hmm(d.slice(0, 100), cfg, bounds).offline_xy, full_grid.offline_xy[:100])
 
 
+def test_with_causal_sd_the_filter_ignores_later_decodes_sd():
+    """With s.d. the reference s.d. is the stream's median unless causal_sd: then the later decodes' s.d. (here
+    10x) leave the filter's earlier steps as they are; without it they move them."""
+    d, maze = planted_jumps_stream(minutes=1.0)
+    d, _ = with_sd(d, seed=1)
+    wider = Decodes(**{**d.__dict__, "x_sd": np.r_[d.x_sd[:200], 10 * d.x_sd[200:]], "y_sd": np.r_[d.y_sd[:200], 10 * d.y_sd[200:]]})
+    causal, stream = HmmConfig.skeleton(causal_sd=True), HmmConfig.skeleton()
+    np.testing.assert_array_equal(skeleton_hmm(wider, maze, causal).causal_xy[:200], skeleton_hmm(d, maze, causal).causal_xy[:200])
+    assert np.abs(skeleton_hmm(wider, maze, stream).causal_xy[:200] - skeleton_hmm(d, maze, stream).causal_xy[:200]).max() > 1e-3
+
+
 def test_bad_input_is_refused():
     d = random_stream(1, (0, 0), (1, 1), seed=0)
     with pytest.raises(ValueError, match="at least two decodes"):

@@ -69,7 +69,7 @@ def sessions_of(run: dict) -> list[str]:
 
 
 def pool(runs: list[dict]) -> dict:
-    """{figure: {'mean', 'half', 'per_train_seed': {seed: mean over sessions}, 'rms_spread',
+    """{figure: {'mean', 'half', 'runs' (how many runs hold it), 'per_train_seed': {seed: mean over sessions}, 'rms_spread',
     'per_session': {session: mean over training seeds}}} over the runs' common sessions; a figure over the runs
     that hold it for every session (the time-shifted control may be run for one training seed only), left out
     where none does."""
@@ -82,7 +82,7 @@ def pool(runs: list[dict]) -> dict:
         table = np.array([[float(r["seeds"][s][fig]) for s in sessions] for r in measured])  # (runs, sessions)
         per_session = table.mean(axis=0)
         mean, half = interval(per_session)
-        out[fig] = {"mean": mean, "half": half,
+        out[fig] = {"mean": mean, "half": half, "runs": len(measured),
                     "per_train_seed": {str(r["train_seed"]): float(row.mean()) for r, row in zip(measured, table)},
                     "rms_spread": float(np.sqrt(np.mean(table.std(axis=0, ddof=1) ** 2))) if len(measured) > 1 else float("nan"),
                     "per_session": dict(zip(sessions, per_session.tolist()))}
@@ -104,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{runs[0].get('steps')} steps, {runs[0].get('session_minutes')}-min sessions")
     for fig, p in pooled.items():
         seeds = ", ".join(f"{k} {v:.2f}" for k, v in p["per_train_seed"].items())
+        if p["runs"] < len(runs):
+            seeds += f" (only {p['runs']} of the {len(runs)} runs hold it)"
         print(f"  {fig:<22} {p['mean']:7.2f} +- {p['half']:5.2f}   per training seed: {seeds}; one run's s.d. on a "
               f"session {p['rms_spread']:.2f}; per session: {', '.join(f'{v:.2f}' for v in p['per_session'].values())}")
     if args.json:

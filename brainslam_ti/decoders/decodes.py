@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import heapq
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +18,24 @@ SD_COLUMNS = ("x_sd", "y_sd")
 
 class DecodesError(ValueError):
     """A decodes CSV that cannot be read as a decode stream (bad data); the message names the file."""
+
+
+def prefix_medians(values: np.ndarray) -> np.ndarray:
+    """(M,) the median of values[:i + 1] for every i, for values (M,) (two heaps: O(M log M))."""
+    low: list[float] = []  # the smaller half, negated (a max-heap)
+    high: list[float] = []  # the larger half
+    out = np.empty(len(values))
+    for i, v in enumerate(np.asarray(values, dtype=np.float64).tolist()):
+        if low and v > -low[0]:
+            heapq.heappush(high, v)
+        else:
+            heapq.heappush(low, -v)
+        if len(low) > len(high) + 1:
+            heapq.heappush(high, -heapq.heappop(low))
+        elif len(high) > len(low):
+            heapq.heappush(low, -heapq.heappop(high))
+        out[i] = -low[0] if len(low) > len(high) else 0.5 * (high[0] - low[0])
+    return out
 
 
 @dataclass
@@ -66,16 +85,17 @@ class Decodes:
     def has_sd(self) -> bool:
         return self.x_sd is not None
 
-    def relative_sd(self) -> np.ndarray | None:
+    def relative_sd(self, causal: bool = False) -> np.ndarray | None:
         """(N, 2) the predicted s.d. of x and y over their median over both axes and every step (1: a typical
         decode), or None without s.d.: how much a smoother widens (> 1) or narrows (< 1) its decode noise at
-        each step, its overall level left to its own fit. (The median, not the s.d. of the mean information
+        each step, its overall level left to its own fit. causal: the median at step i is over steps 0..i only,
+        so step i's value uses no later decode. (The median, not the s.d. of the mean information
         sqrt(1 / mean(1 / s.d.^2)): on the CNN's test decodes of tuning seeds 1 and 3, whose s.d. span 0.5 to 40
         cm, that made a typical decode count far less and cost every smoother; tools/bench_baselines.py.)"""
         if not self.has_sd:
             return None
         sd = np.column_stack([self.x_sd, self.y_sd])
-        return sd / np.median(sd)
+        return sd / (prefix_medians(sd.ravel())[1::2, None] if causal else np.median(sd))
 
     def __len__(self) -> int:
         return len(self.t)

@@ -30,7 +30,7 @@ import numpy as np
 
 from ..decoders.decodes import Decodes
 from ..recording.maze import Maze
-from ..recording.maze_fit import MazeFitConfig, fit_maze
+from ..recording.maze_fit import MazeFitConfig, MazeFitError, fit_maze
 from .hmm import HmmConfig, grid_hmm, skeleton_hmm
 
 #: Candidate noise levels of the maximum-likelihood fit: position s.d. (m) and velocity s.d. (m/s).
@@ -194,13 +194,17 @@ def baseline_trajectories(decodes: Decodes, front_xy: np.ndarray, cfg: KalmanCon
     return out, tracks
 
 
-def track_filter(decodes: Decodes, track_xy: np.ndarray, cfg: HmmConfig = HmmConfig.skeleton(),
-                 fit_cfg: MazeFitConfig = MazeFitConfig()) -> tuple[np.ndarray, Maze]:
-    """The decodes' causal track filter: the skeleton HMM's forward filter (`hmm.skeleton_hmm`, causal_xy) on a
-    maze fitted (`maze_fit.fit_maze`) to track_xy (M, 2) m, places the rat is known to have run (the decoder's
-    training labels while moving: information the decoder was trained on, not the maze file). Returns the
-    filtered positions (N, 2) m, each from decodes 0..i only, and the fitted maze. MazeFitError when track_xy
-    covers too little track to fit one."""
-    maze = fit_maze(track_xy, fit_cfg, name="training track").maze
-    return skeleton_hmm(decodes, maze, cfg).causal_xy, maze
-
+def track_filter(decodes: Decodes, track_xy: np.ndarray, cfg: HmmConfig = HmmConfig.skeleton(causal_sd=True),
+                 fit_cfg: MazeFitConfig = MazeFitConfig(), max_median_m: float = 0.05) -> tuple[np.ndarray, Maze]:
+    """The decodes' causal track filter: the skeleton HMM's forward filter (`hmm.skeleton_hmm`, causal_xy; with
+    cfg.causal_sd every estimate uses decodes 0..i only) on a maze fitted (`maze_fit.fit_maze`) to track_xy (M, 2)
+    m, places the rat is known to have run (the decoder's training labels while moving: information the decoder
+    was trained on, not the maze file). Returns the filtered positions (N, 2) m and the fitted maze. MazeFitError
+    when no maze fits track_xy, or when the positions lie a median of more than max_median_m (m) off the fitted
+    skeleton (an open field is no track)."""
+    fit = fit_maze(track_xy, fit_cfg, name="training track")
+    off = float(np.median(fit.distance_m))
+    if off > max_median_m:
+        raise MazeFitError(f"the training positions lie a median of {100 * off:.1f} cm off the skeleton fitted to them "
+                           f"(more than {100 * max_median_m:.0f} cm): they do not follow a track")
+    return skeleton_hmm(decodes, fit.maze, cfg).causal_xy, fit.maze

@@ -65,6 +65,9 @@ class HmmConfig:
     decode_sd_m: s.d. per axis of a decoded position in the normal regime (m; that of a decode of the reference
         s.d. of `Decodes.relative_sd` when the decodes carry s.d. and use_sd is on).
     use_sd: scale decode_sd_m per step and axis by the decodes' predicted s.d. when they carry one.
+    causal_sd: that scale's reference s.d. from the decodes so far (`Decodes.relative_sd(causal=True)`), so the
+        forward filter uses no later decode; off, the median over the whole stream (one statistic the causal
+        filter then takes from later decodes).
     floor_weight: weight of the flat density in the normal regime's decode likelihood.
     motion_sd_mps, speed_sd_frac: diffusion of a step, dt * sqrt(motion_sd_mps^2 + (speed_sd_frac * speed)^2)
         (m/s; fraction of the decoded speed).
@@ -93,6 +96,7 @@ class HmmConfig:
     memory_mb: float = 256.0
     checkpoint_steps: int = 128
     use_sd: bool = True
+    causal_sd: bool = False
 
     def __post_init__(self) -> None:
         for name in ("cell_m", "reach_m", "decode_sd_m", "jump_duration_s", "jump_spread_m"):
@@ -152,8 +156,8 @@ def motion(decodes: Decodes, cfg: HmmConfig) -> tuple[np.ndarray, np.ndarray]:
 
 def decode_sds(decodes: Decodes, cfg: HmmConfig) -> np.ndarray:
     """(N, 2) s.d. (m) of each step's decoded x and y in the normal regime: decode_sd_m, scaled by
-    `Decodes.relative_sd` when cfg.use_sd and the decodes have s.d."""
-    rel = decodes.relative_sd() if cfg.use_sd else None
+    `Decodes.relative_sd` (causal with cfg.causal_sd) when cfg.use_sd and the decodes have s.d."""
+    rel = decodes.relative_sd(cfg.causal_sd) if cfg.use_sd else None
     return np.full((len(decodes), 2), cfg.decode_sd_m) if rel is None else cfg.decode_sd_m * rel
 
 

@@ -20,7 +20,7 @@ from ..decoders.table import decoder_table, errors
 from ..evaluation.baselines import track_filter
 from ..features.compute import Features, window_indices
 from ..outputs.decode_plots import direction_histograms, position_plot
-from ..recording.maze_fit import MazeFitError
+from ..recording.maze import MazeError
 from ..recording.session import Session, opened
 from ..outputs.run_folder import write_json
 
@@ -37,9 +37,12 @@ def write_decodes_csv(decodes: Decodes, path: str | Path) -> Path:
 def track_filtered(decodes: Decodes, features: Features) -> Decodes:
     """`decodes` (of windows of `features`, in time order) with x, y replaced by their causal track filter
     (`baselines.track_filter` on a maze fitted to the training windows' labels while the rat moves) and no s.d.;
-    speed and direction are the decoder's. MazeFitError when the training labels cover too little track."""
+    speed and direction are the decoder's. MazeFitError (a MazeError) when the training labels fit no track,
+    ValueError for fewer than two decodes."""
     train = features.train_idx[features.moving[features.train_idx]]
-    xy, _ = track_filter(decodes, np.column_stack([features.labels.x[train], features.labels.y[train]]))
+    xy, maze = track_filter(decodes, np.column_stack([features.labels.x[train], features.labels.y[train]]))
+    log.info("track filter on a maze fitted to %d training labels: %d corridors, %.2f m of track",
+             len(train), len(maze.edges), maze.length)
     return replace(decodes, x=xy[:, 0], y=xy[:, 1], x_sd=None, y_sd=None)
 
 
@@ -93,13 +96,15 @@ def decode_and_score(
         control = control_decodes(ckpt_control, features, features.test_idx)
         info["control"] = {**ckpt_control["control"], "model": f"{stem}.control.pt"}
     table = {**info, **decoder_table(test, features, features.test_idx, control)}
+    track_csv = Path(f"{stem}.track.csv")
     try:
         tracked = track_filtered(test, features)
-    except MazeFitError as err:
+    except (MazeError, ValueError) as err:  # an open field, too little track, too few decodes: the row is optional
         log.warning("no track filter: %s", err)
+        track_csv.unlink(missing_ok=True)  # not an earlier run's
     else:
-        tracked.to_csv(f"{stem}.track.csv")
-        table["track_filter"] = {**errors(tracked, features.config.min_speed_mps), "decodes": f"{stem}.track.csv"}
+        tracked.to_csv(track_csv)
+        table["track_filter"] = {**errors(tracked, features.config.min_speed_mps), "decodes": str(track_csv)}
     write_json(table, table_path or f"{stem}.table.json")
     if plots:
         classes = features.truth["direction_class"][features.test_idx] if features.truth else None

@@ -300,7 +300,10 @@ def fit_maze(points: np.ndarray, cfg: MazeFitConfig = MazeFitConfig(), name: str
     if len(points) < cfg.min_points:
         raise MazeFitError(f"{len(points)} finite positions; a maze fit needs at least {cfg.min_points}")
     mask, origin = occupancy_mask(points, cfg)
-    centroids, corridors = skeleton_corridors(thin(mask))
+    skeleton = thin(mask)
+    if not skeleton.any():
+        raise MazeFitError("the occupied area thins to no skeleton (an open field rather than a track?)")
+    centroids, corridors = skeleton_corridors(skeleton)
     to_world = lambda rc: origin + np.asarray(rc, float)[..., ::-1] * cfg.pixel_m  # noqa: E731 (row, col) -> (x, y)
     lines = [(a, b, np.vstack([to_world(centroids[a]), *(to_world(path) if path else []), to_world(centroids[b])]))
              for a, b, path in corridors]
