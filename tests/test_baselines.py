@@ -157,8 +157,9 @@ def least_squares_track(z, u, r, q):
 
 
 def test_sd_weighted_smoother_and_filter_equal_least_squares():
-    """With per-step s.d. (differing per axis) the RTS smoother is the least-squares track of all decodes and
-    the filter at step k that of the decodes up to k; measurement s.d. = pos_sd_m x s.d. / median s.d."""
+    """With per-step s.d. (differing per axis) the RTS smoother is the least-squares track of all decodes with
+    measurement s.d. pos_sd_m x s.d. / the median s.d., and the filter at step k that of the decodes up to k with
+    the median over the decodes up to each step i instead (causal)."""
     d, _ = model_stream(300, seed=8)
     rng = np.random.default_rng(9)
     x_sd, y_sd = rng.uniform(0.02, 0.3, 300), rng.uniform(0.01, 0.1, 300)
@@ -171,8 +172,11 @@ def test_sd_weighted_smoother_and_filter_equal_least_squares():
     r = (0.04 * np.c_[x_sd, y_sd] / np.median(np.r_[x_sd, y_sd])) ** 2
     q = np.full(300, (0.05 * DT) ** 2)
     np.testing.assert_allclose(tracks.smoothed, least_squares_track(z, u, r, q), atol=1e-9)
+    sd = np.c_[x_sd, y_sd]
+    r_causal = np.array([(0.04 * sd[i] / np.median(sd[: i + 1])) ** 2 for i in range(300)])
     for k in (1, 57, 200):
-        np.testing.assert_allclose(tracks.filtered[k], least_squares_track(z[: k + 1], u[: k + 1], r[: k + 1], q[: k + 1])[-1], atol=1e-9)
+        np.testing.assert_allclose(tracks.filtered[k], least_squares_track(z[: k + 1], u[: k + 1], r_causal[: k + 1], q[: k + 1])[-1],
+                                   atol=1e-9)
     unweighted = kalman_tracks(d, cfg)
     assert np.abs(unweighted.smoothed - tracks.smoothed).max() > 1e-3
 

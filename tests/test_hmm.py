@@ -142,18 +142,22 @@ def test_grid_hmm_equals_dense_forward_backward(memory_mb):
 
 def with_sd(d, seed):
     """The decodes with random predicted s.d. per step and axis (m) and those s.d. relative to their reference
-    (`Decodes.relative_sd`: sd / their median over both axes), (N, 2)."""
+    (`Decodes.relative_sd`), (N, 2) each: sd / their median over both axes and every step (the smoother's) and
+    over both axes and the steps so far (the filter's)."""
     rng = np.random.default_rng(seed)
     sd = rng.uniform(0.02, 0.3, (len(d), 2))
-    return Decodes(**{**d.__dict__, "x_sd": sd[:, 0], "y_sd": sd[:, 1]}), sd / np.median(sd)
+    so_far = np.array([sd[i] / np.median(sd[: i + 1]) for i in range(len(sd))])
+    return Decodes(**{**d.__dict__, "x_sd": sd[:, 0], "y_sd": sd[:, 1]}), sd / np.median(sd), so_far
 
 
 def test_grid_hmm_with_sd_equals_dense_forward_backward():
-    """Decodes with an s.d. per step and axis: the normal-regime s.d. is decode_sd_m x the relative s.d."""
+    """Decodes with an s.d. per step and axis: the normal-regime s.d. is decode_sd_m x the relative s.d., its
+    reference the median s.d. over the whole stream for the smoother, over the decodes so far for the filter."""
     bounds = (0.0, 0.0, 0.4, 0.3)
-    d, rel = with_sd(random_stream(60, (-0.05, -0.05), (0.45, 0.35), seed=4), seed=5)
+    d, rel, rel_so_far = with_sd(random_stream(60, (-0.05, -0.05), (0.45, 0.35), seed=4), seed=5)
     xy, kernel, jump_density = grid_reference(d, TINY, bounds)
-    alpha, post = dense_forward_backward(*dense_model(d, TINY, xy, kernel, jump_density, TINY.decode_sd_m * rel))
+    _, post = dense_forward_backward(*dense_model(d, TINY, xy, kernel, jump_density, TINY.decode_sd_m * rel))
+    alpha, _ = dense_forward_backward(*dense_model(d, TINY, xy, kernel, jump_density, TINY.decode_sd_m * rel_so_far))
     got = grid_hmm(d, TINY, bounds)
     np.testing.assert_allclose(got.causal_xy, summaries(alpha, xy)[0], atol=1e-9)
     np.testing.assert_allclose(got.offline_xy, summaries(post, xy)[0], atol=1e-9)
@@ -205,9 +209,10 @@ def test_skeleton_hmm_equals_dense_forward_backward():
     np.testing.assert_allclose(got.causal_xy, summaries(alpha, xy)[0], atol=1e-9)
     np.testing.assert_allclose(got.offline_xy, summaries(post, xy)[0], atol=1e-9)
     np.testing.assert_allclose(got.jump_probability, summaries(post, xy)[1], atol=1e-9)
-    # with an s.d. per step and axis, the normal regime's s.d. is decode_sd_m x the relative s.d.
-    weighted, rel = with_sd(d, seed=6)
-    alpha, post = dense_forward_backward(*dense_model(d, cfg, xy, kernel, 1.0 / (maze.length * cfg.jump_spread_m), cfg.decode_sd_m * rel))
+    # with an s.d. per step and axis, the normal regime's s.d. is decode_sd_m x the relative s.d. (the filter's: causal)
+    weighted, rel, rel_so_far = with_sd(d, seed=6)
+    _, post = dense_forward_backward(*dense_model(d, cfg, xy, kernel, 1.0 / (maze.length * cfg.jump_spread_m), cfg.decode_sd_m * rel))
+    alpha, _ = dense_forward_backward(*dense_model(d, cfg, xy, kernel, 1.0 / (maze.length * cfg.jump_spread_m), cfg.decode_sd_m * rel_so_far))
     got = skeleton_hmm(weighted, maze, cfg)
     np.testing.assert_allclose(got.causal_xy, summaries(alpha, xy)[0], atol=1e-9)
     np.testing.assert_allclose(got.offline_xy, summaries(post, xy)[0], atol=1e-9)
@@ -253,15 +258,18 @@ def test_causal_filter_does_not_look_ahead():
     assert not np.allclose(grid_hmm(d.slice(0, 100), cfg, bounds).offline_xy, full_grid.offline_xy[:100])
 
 
-def test_with_causal_sd_the_filter_ignores_later_decodes_sd():
-    """With s.d. the reference s.d. is the stream's median unless causal_sd: then the later decodes' s.d. (here
-    10x) leave the filter's earlier steps as they are; without it they move them."""
+def test_the_filter_ignores_later_decodes_sd_and_the_smoother_does_not():
+    """With s.d. the filter's reference s.d. is the median over the decodes so far, so the later decodes' s.d.
+    (here 10x) leave its earlier steps as they are; the smoother's is the stream's median, which they move."""
     d, maze = planted_jumps_stream(minutes=1.0)
-    d, _ = with_sd(d, seed=1)
+    d, _, _ = with_sd(d, seed=1)
     wider = Decodes(**{**d.__dict__, "x_sd": np.r_[d.x_sd[:200], 10 * d.x_sd[200:]], "y_sd": np.r_[d.y_sd[:200], 10 * d.y_sd[200:]]})
-    causal, stream = HmmConfig.skeleton(causal_sd=True), HmmConfig.skeleton()
-    np.testing.assert_array_equal(skeleton_hmm(wider, maze, causal).causal_xy[:200], skeleton_hmm(d, maze, causal).causal_xy[:200])
-    assert np.abs(skeleton_hmm(wider, maze, stream).causal_xy[:200] - skeleton_hmm(d, maze, stream).causal_xy[:200]).max() > 1e-3
+    bounds = (-0.2, -0.2, 1.5, 1.9)
+    for run in (lambda s: skeleton_hmm(s, maze, HmmConfig.skeleton()), lambda s: grid_hmm(s, HmmConfig(), bounds)):
+        base, moved = run(d), run(wider)
+        np.testing.assert_array_equal(moved.causal_xy[:200], base.causal_xy[:200])
+        np.testing.assert_array_equal(moved.causal_jump_probability[:200], base.causal_jump_probability[:200])
+        assert np.abs(moved.offline_xy[:200] - base.offline_xy[:200]).max() > 1e-3
 
 
 def test_bad_input_is_refused():

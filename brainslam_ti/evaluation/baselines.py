@@ -17,9 +17,9 @@ decode further than `gate_m` from the prediction is not used, unless the decodes
 skipped for half of `gate_window_s`, so a stray run shorter than that is ignored while a filter that has lost
 the rat takes the decodes again.
 Decodes with a predicted s.d. (x_sd, y_sd) weigh each decode by it: the measurement s.d. of step i on an axis is
-pos_sd_m times that axis's s.d. at step i over a reference s.d. (`Decodes.relative_sd`), so a decode the decoder
-doubts counts less and a typical one gets the noise level (and time constant) described above; the gate is
-unchanged. Without s.d. (or with `use_sd` off) every decode has pos_sd_m, as before.
+pos_sd_m times that axis's s.d. at step i over a reference s.d. (`Decodes.relative_sd`: the median s.d. over the
+decodes so far for the filter, over the whole stream for the smoother), so a decode the decoder doubts counts
+less and a typical one gets the noise level (and time constant) described above; the gate is unchanged. Without s.d. (or with `use_sd` off) every decode has pos_sd_m, as before.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ class KalmanConfig:
 class KalmanTracks:
     """filtered (N, 2) m: the causal estimate at each step; smoothed (N, 2) m: the RTS estimate from the
     whole stream; pos_sd_m, vel_sd_mps: the noise levels used (pos_sd_m: that of a decode of the reference s.d. of
-    `Decodes.relative_sd` when the decodes were weighed by their s.d.); rejected: decodes skipped by the gate; weighted: whether the decodes
+    `Decodes.relative_sd` when the decodes were weighed by their s.d.); rejected: decodes the filter's gate skipped; weighted: whether the decodes
     were weighed by their s.d."""
 
     filtered: np.ndarray
@@ -87,10 +87,10 @@ def _inputs(decodes: Decodes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.column_stack([decodes.x, decodes.y]), u, dt
 
 
-def variance_weights(decodes: Decodes, use_sd: bool) -> np.ndarray:
-    """(N, 2) factors of each step's measurement variance per axis: the squared `Decodes.relative_sd` when
-    use_sd and the decodes have s.d., else ones."""
-    rel = decodes.relative_sd() if use_sd else None
+def variance_weights(decodes: Decodes, use_sd: bool, causal: bool = False) -> np.ndarray:
+    """(N, 2) factors of each step's measurement variance per axis: the squared `Decodes.relative_sd` (causal:
+    its reference from the decodes so far) when use_sd and the decodes have s.d., else ones."""
+    rel = decodes.relative_sd(causal) if use_sd else None
     return np.ones((len(decodes), 2)) if rel is None else rel**2
 
 
@@ -137,19 +137,15 @@ def fit_noise(decodes: Decodes, cfg: KalmanConfig = KalmanConfig()) -> tuple[flo
     return float(pp.ravel()[best]), float(vv.ravel()[best])
 
 
-def kalman_tracks(decodes: Decodes, cfg: KalmanConfig = KalmanConfig()) -> KalmanTracks:
-    """The causal filter and its RTS smoother over the whole stream (see the module doc)."""
-    if len(decodes) < 2:
-        raise ValueError("the Kalman baselines need at least two decodes")
-    pos_sd, vel_sd = fit_noise(decodes, cfg)
-    z, u, dt = _inputs(decodes)
+def _kalman_filter(z: np.ndarray, u: np.ndarray, r: np.ndarray, q: np.ndarray, cfg: KalmanConfig, max_skip: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """One gated filter pass over z (N, 2) with controls u (N, 2), measurement variances r (N, 2) and process
+    variances q (N,): the filtered means (N, 2), their variances and the predicted ones (N, 2), the skipped count."""
     n = len(z)
-    r, q = pos_sd**2 * variance_weights(decodes, cfg.use_sd), vel_sd**2 * dt**2  # (N, 2) and (N,)
     filtered = np.empty((n, 2))
     p_filt = np.empty((n, 2))  # per axis: the two differ where the decodes' s.d. do
     p_pred = np.empty((n, 2))
     filtered[0], p_filt[0], p_pred[0] = z[0], r[0], r[0]
-    max_skip = max(int(round(cfg.gate_window_s / (2.0 * float(np.median(dt[1:]))))), 1)
     rejected = run = 0
     for i in range(1, n):
         x = filtered[i - 1] + u[i]
@@ -164,11 +160,30 @@ def kalman_tracks(decodes: Decodes, cfg: KalmanConfig = KalmanConfig()) -> Kalma
         run = 0
         k = p / (p + r[i])
         filtered[i], p_filt[i] = x + k * e, (1.0 - k) * p
-    smoothed = filtered.copy()
-    for i in range(n - 2, -1, -1):
+    return filtered, p_filt, p_pred, rejected
+
+
+def kalman_tracks(decodes: Decodes, cfg: KalmanConfig = KalmanConfig()) -> KalmanTracks:
+    """The causal filter and its RTS smoother over the whole stream (see the module doc). With s.d., the filter
+    weighs the decodes by their s.d. over its median so far (`Decodes.relative_sd(causal=True)`, a pass of its
+    own) and the smoother over the whole stream's median."""
+    if len(decodes) < 2:
+        raise ValueError("the Kalman baselines need at least two decodes")
+    pos_sd, vel_sd = fit_noise(decodes, cfg)
+    z, u, dt = _inputs(decodes)
+    r, q = pos_sd**2 * variance_weights(decodes, cfg.use_sd), vel_sd**2 * dt**2  # (N, 2) and (N,)
+    max_skip = max(int(round(cfg.gate_window_s / (2.0 * float(np.median(dt[1:]))))), 1)
+    forward, p_filt, p_pred, rejected = _kalman_filter(z, u, r, q, cfg, max_skip)
+    weighted = cfg.use_sd and decodes.has_sd
+    filtered = forward
+    if weighted:
+        r_causal = pos_sd**2 * variance_weights(decodes, cfg.use_sd, causal=True)
+        filtered, _, _, rejected = _kalman_filter(z, u, r_causal, q, cfg, max_skip)
+    smoothed = forward.copy()
+    for i in range(len(z) - 2, -1, -1):
         c = p_filt[i] / p_pred[i + 1]
-        smoothed[i] = filtered[i] + c * (smoothed[i + 1] - filtered[i] - u[i + 1])
-    return KalmanTracks(filtered, smoothed, pos_sd, vel_sd, rejected, cfg.use_sd and decodes.has_sd)
+        smoothed[i] = forward[i] + c * (smoothed[i + 1] - forward[i] - u[i + 1])
+    return KalmanTracks(filtered, smoothed, pos_sd, vel_sd, rejected, weighted)
 
 
 #: The baselines that also use the maze skeleton: compared only with an estimator that uses it too.
@@ -194,10 +209,10 @@ def baseline_trajectories(decodes: Decodes, front_xy: np.ndarray, cfg: KalmanCon
     return out, tracks
 
 
-def track_filter(decodes: Decodes, track_xy: np.ndarray, cfg: HmmConfig = HmmConfig.skeleton(causal_sd=True),
+def track_filter(decodes: Decodes, track_xy: np.ndarray, cfg: HmmConfig = HmmConfig.skeleton(),
                  fit_cfg: MazeFitConfig = MazeFitConfig(), max_median_m: float = 0.05) -> tuple[np.ndarray, Maze]:
-    """The decodes' causal track filter: the skeleton HMM's forward filter (`hmm.skeleton_hmm`, causal_xy; with
-    cfg.causal_sd every estimate uses decodes 0..i only) on a maze fitted (`maze_fit.fit_maze`) to track_xy (M, 2)
+    """The decodes' causal track filter: the skeleton HMM's forward filter (`hmm.skeleton_hmm`, causal_xy: every
+    estimate uses decodes 0..i only, their s.d. included) on a maze fitted (`maze_fit.fit_maze`) to track_xy (M, 2)
     m, places the rat is known to have run (the decoder's training labels while moving: information the decoder
     was trained on, not the maze file). Returns the filtered positions (N, 2) m and the fitted maze. MazeFitError
     when no maze fits track_xy, or when the positions lie a median of more than max_median_m (m) off the fitted

@@ -20,7 +20,9 @@ plus Gaussian noise of decode_sd_m per axis, mixed (weight floor_weight) with th
 decode has the flat density, that of a decode anywhere on the grid (1 / its area) or anywhere on the track
 (1 / (skeleton length * jump_spread_m)). Decodes with a predicted s.d. (x_sd, y_sd; and use_sd on) have a
 normal-regime s.d. per step and axis of decode_sd_m times that axis's s.d. over a reference s.d.
-(`Decodes.relative_sd`): a decode the decoder doubts is spread wider, a typical one keeps decode_sd_m. Both
+(`Decodes.relative_sd`: the median s.d. over the whole stream for the smoother, over the decodes so far for the
+filter, which then runs a forward pass of its own): a decode the decoder doubts is spread wider, a typical one
+keeps decode_sd_m. Both
 regimes share the position chain, so forward-backward runs over (regime, position), in float64 (float32
 messages underflowed to disjoint supports).
 Estimates: causal = the posterior mean given decodes 0..i (the forward filter, the online baseline); offline =
@@ -64,10 +66,8 @@ class HmmConfig:
     reach_m: skeleton HMM only: a step moves at most this far along the track (m).
     decode_sd_m: s.d. per axis of a decoded position in the normal regime (m; that of a decode of the reference
         s.d. of `Decodes.relative_sd` when the decodes carry s.d. and use_sd is on).
-    use_sd: scale decode_sd_m per step and axis by the decodes' predicted s.d. when they carry one.
-    causal_sd: that scale's reference s.d. from the decodes so far (`Decodes.relative_sd(causal=True)`), so the
-        forward filter uses no later decode; off, the median over the whole stream (one statistic the causal
-        filter then takes from later decodes).
+    use_sd: scale decode_sd_m per step and axis by the decodes' predicted s.d. when they carry one (relative to
+        their median over the decodes so far for the forward filter, over the whole stream for the smoother).
     floor_weight: weight of the flat density in the normal regime's decode likelihood.
     motion_sd_mps, speed_sd_frac: diffusion of a step, dt * sqrt(motion_sd_mps^2 + (speed_sd_frac * speed)^2)
         (m/s; fraction of the decoded speed).
@@ -96,7 +96,6 @@ class HmmConfig:
     memory_mb: float = 256.0
     checkpoint_steps: int = 128
     use_sd: bool = True
-    causal_sd: bool = False
 
     def __post_init__(self) -> None:
         for name in ("cell_m", "reach_m", "decode_sd_m", "jump_duration_s", "jump_spread_m"):
@@ -154,11 +153,17 @@ def motion(decodes: Decodes, cfg: HmmConfig) -> tuple[np.ndarray, np.ndarray]:
     return u, np.maximum(sd, MIN_SD_CELLS * cfg.cell_m)
 
 
-def decode_sds(decodes: Decodes, cfg: HmmConfig) -> np.ndarray:
+def decode_sds(decodes: Decodes, cfg: HmmConfig, causal: bool = False) -> np.ndarray:
     """(N, 2) s.d. (m) of each step's decoded x and y in the normal regime: decode_sd_m, scaled by
-    `Decodes.relative_sd` (causal with cfg.causal_sd) when cfg.use_sd and the decodes have s.d."""
-    rel = decodes.relative_sd(cfg.causal_sd) if cfg.use_sd else None
+    `Decodes.relative_sd` (its reference from the decodes so far when `causal`) when cfg.use_sd and the decodes
+    have s.d."""
+    rel = decodes.relative_sd(causal) if cfg.use_sd else None
     return np.full((len(decodes), 2), cfg.decode_sd_m) if rel is None else cfg.decode_sd_m * rel
+
+
+def weighs_by_sd(decodes: Decodes, cfg: HmmConfig) -> bool:
+    """Whether the decode likelihood depends on the decodes' s.d. (and so the filter's on their causal reference)."""
+    return cfg.use_sd and decodes.has_sd
 
 
 def regime_chain(t: np.ndarray, cfg: HmmConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -173,15 +178,19 @@ def jumped_share(cfg: HmmConfig) -> float:
     return rd / (1 + rd)
 
 
-def _forward_backward(model: _Model, t: np.ndarray, cfg: HmmConfig, jump_density: float) -> HmmResult:
-    """The two-regime forward filter and forward-backward smoother over model's positions (see the module doc)."""
+def _forward_backward(model: _Model, t: np.ndarray, cfg: HmmConfig, jump_density: float,
+                      causal_likelihood: Callable[[int], np.ndarray] | None = None) -> HmmResult:
+    """The two-regime forward filter and forward-backward smoother over model's positions (see the module doc).
+    causal_likelihood: the filter's own decode density (one whose step i uses decodes 0..i only), run as a forward
+    pass of its own; None: the filter is the smoother's forward pass."""
     n, n_states = len(t), int(np.prod(model.shape))
     p_in, p_out = regime_chain(t, cfg)
     flat, keep = cfg.floor_weight * jump_density, 1 - cfg.floor_weight
+    likelihood = model.likelihood
 
     def weigh(a: np.ndarray, i: int) -> np.ndarray:
         """a (2, *S) times the likelihoods of decode i in each regime, in place."""
-        a[0] *= keep * model.likelihood(i) + flat
+        a[0] *= keep * likelihood(i) + flat
         a[1] *= jump_density
         return a
 
@@ -219,12 +228,23 @@ def _forward_backward(model: _Model, t: np.ndarray, cfg: HmmConfig, jump_density
         total = p.sum()
         return model.mean_xy(p.sum(axis=0) / total), float(p[1].sum() / total)
 
+    def start() -> np.ndarray:
+        prior = np.full((2,) + model.shape, 1.0 / n_states)
+        prior[0] *= 1 - jumped_share(cfg)
+        prior[1] *= jumped_share(cfg)
+        return normalised(weigh(prior, 0), 0)
+
     causal, offline = np.empty((n, 2)), np.empty((n, 2))
     causal_jump, offline_jump = np.empty(n), np.empty(n)
-    prior = np.full((2,) + model.shape, 1.0 / n_states)
-    prior[0] *= 1 - jumped_share(cfg)
-    prior[1] *= jumped_share(cfg)
-    alpha = normalised(weigh(prior, 0), 0)
+    if causal_likelihood is not None:
+        likelihood = causal_likelihood
+        alpha = start()
+        for i in range(n):
+            if i:
+                alpha = forward(alpha, i)
+            causal[i], causal_jump[i] = summary(alpha)
+        likelihood = model.likelihood
+    alpha = start()
     k = 1 if n * alpha.nbytes <= cfg.memory_mb * 2**20 else cfg.checkpoint_steps
     kept = {}
     for i in range(n):
@@ -232,7 +252,8 @@ def _forward_backward(model: _Model, t: np.ndarray, cfg: HmmConfig, jump_density
             alpha = forward(alpha, i)
         if i % k == 0:
             kept[i] = alpha
-        causal[i], causal_jump[i] = summary(alpha)
+        if causal_likelihood is None:
+            causal[i], causal_jump[i] = summary(alpha)
     beta = np.ones((2,) + model.shape)
     for start in range(((n - 1) // k) * k, -1, -k):
         block = [kept.pop(start)]
@@ -309,7 +330,6 @@ def grid_hmm(decodes: Decodes, cfg: HmmConfig = HmmConfig(),
         bounds = (float(decodes.x.min()), float(decodes.y.min()), float(decodes.x.max()), float(decodes.y.max()))
     xs, ys = grid_axes(bounds, cfg)
     u, sd = (m / cfg.cell_m for m in motion(decodes, cfg))
-    decode_sd = decode_sds(decodes, cfg)
     kernels: dict[int, tuple[AxisMove, AxisMove]] = {}
 
     def moves(i: int) -> tuple[AxisMove, AxisMove]:
@@ -327,17 +347,21 @@ def grid_hmm(decodes: Decodes, cfg: HmmConfig = HmmConfig(),
         along_y, along_x = moves(i)
         return along_y.adjoint(along_x.adjoint(b))
 
-    def likelihood(i: int) -> np.ndarray:
-        sx, sy = decode_sd[i]
-        gx = np.exp(-0.5 * ((xs - decodes.x[i]) / sx) ** 2)
-        gy = np.exp(-0.5 * ((ys - decodes.y[i]) / sy) ** 2)
-        return np.outer(gy, gx) / (2 * np.pi * sx * sy)
+    def likelihood_of(decode_sd: np.ndarray) -> Callable[[int], np.ndarray]:
+        def likelihood(i: int) -> np.ndarray:
+            sx, sy = decode_sd[i]
+            gx = np.exp(-0.5 * ((xs - decodes.x[i]) / sx) ** 2)
+            gy = np.exp(-0.5 * ((ys - decodes.y[i]) / sy) ** 2)
+            return np.outer(gy, gx) / (2 * np.pi * sx * sy)
+        return likelihood
 
     def mean_xy(p: np.ndarray) -> np.ndarray:
         return np.array([p.sum(axis=0) @ xs, p.sum(axis=1) @ ys])
 
     area = len(xs) * len(ys) * cfg.cell_m**2
-    return _forward_backward(_Model(predict, adjoint, likelihood, mean_xy, (len(ys), len(xs))), decodes.t, cfg, 1.0 / area)
+    model = _Model(predict, adjoint, likelihood_of(decode_sds(decodes, cfg)), mean_xy, (len(ys), len(xs)))
+    causal = likelihood_of(decode_sds(decodes, cfg, causal=True)) if weighs_by_sd(decodes, cfg) else None
+    return _forward_backward(model, decodes.t, cfg, 1.0 / area, causal)
 
 
 @dataclass(frozen=True)
@@ -386,7 +410,6 @@ def skeleton_hmm(decodes: Decodes, maze: Maze, cfg: HmmConfig = HmmConfig()) -> 
     states = track_states(maze, cfg.cell_m, cfg.reach_m)
     n_states = len(states.xy)
     u, sd = motion(decodes, cfg)
-    decode_sd = decode_sds(decodes, cfg)
     source, target = states.source, states.target
     disp = states.xy[target] - states.xy[source]
     half_sq = 0.5 * np.sum(disp * disp, axis=1)
@@ -410,10 +433,13 @@ def skeleton_hmm(decodes: Decodes, maze: Maze, cfg: HmmConfig = HmmConfig()) -> 
     def adjoint(b: np.ndarray, i: int) -> np.ndarray:
         return (transition(i).T @ b.T).T
 
-    def likelihood(i: int) -> np.ndarray:
-        sx, sy = decode_sd[i]
-        z2 = ((states.xy[:, 0] - decodes.x[i]) / sx) ** 2 + ((states.xy[:, 1] - decodes.y[i]) / sy) ** 2
-        return np.exp(-0.5 * z2) / (2 * np.pi * sx * sy)
+    def likelihood_of(decode_sd: np.ndarray) -> Callable[[int], np.ndarray]:
+        def likelihood(i: int) -> np.ndarray:
+            sx, sy = decode_sd[i]
+            z2 = ((states.xy[:, 0] - decodes.x[i]) / sx) ** 2 + ((states.xy[:, 1] - decodes.y[i]) / sy) ** 2
+            return np.exp(-0.5 * z2) / (2 * np.pi * sx * sy)
+        return likelihood
 
-    model = _Model(predict, adjoint, likelihood, lambda p: p @ states.xy, (n_states,))
-    return _forward_backward(model, decodes.t, cfg, 1.0 / (maze.length * cfg.jump_spread_m))
+    model = _Model(predict, adjoint, likelihood_of(decode_sds(decodes, cfg)), lambda p: p @ states.xy, (n_states,))
+    causal = likelihood_of(decode_sds(decodes, cfg, causal=True)) if weighs_by_sd(decodes, cfg) else None
+    return _forward_backward(model, decodes.t, cfg, 1.0 / (maze.length * cfg.jump_spread_m), causal)
