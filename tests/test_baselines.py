@@ -181,6 +181,21 @@ def test_sd_weighted_smoother_and_filter_equal_least_squares():
     assert np.abs(unweighted.smoothed - tracks.smoothed).max() > 1e-3
 
 
+def test_with_sd_the_filter_ignores_later_decodes_sd_and_the_smoother_does_not():
+    """Gate on, the noise levels those fitted to the first stream: ten times the s.d. of the later decodes leaves the
+    filter's earlier steps as they are, and moves the smoother's (its reference is the whole stream's)."""
+    d, _ = model_stream(2000, seed=14)
+    rng = np.random.default_rng(15)
+    sd = rng.uniform(0.01, 0.2, (2000, 2))
+    d.x[rng.random(2000) < 0.02] += 0.5  # strays for the gate
+    base = kalman_tracks(with_sd(d, sd[:, 0], sd[:, 1]))
+    scale = np.r_[np.ones(1000), np.full(1000, 10.0)]
+    wider = kalman_tracks(with_sd(d, sd[:, 0] * scale, sd[:, 1] * scale), KalmanConfig(pos_sd_m=base.pos_sd_m, vel_sd_mps=base.vel_sd_mps))
+    np.testing.assert_array_equal(wider.filtered[:1000], base.filtered[:1000])  # the gate's skips there included
+    assert base.rejected > 0
+    assert np.abs(wider.smoothed[:1000] - base.smoothed[:1000]).max() > 1e-3
+
+
 def test_without_sd_or_with_a_constant_sd_nothing_changes():
     """A constant s.d. weighs every decode alike, and use_sd=False ignores the s.d.: both give the unweighted
     filter, smoother and fitted noise levels of the decodes without s.d."""

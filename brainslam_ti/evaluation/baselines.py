@@ -19,7 +19,8 @@ the rat takes the decodes again.
 Decodes with a predicted s.d. (x_sd, y_sd) weigh each decode by it: the measurement s.d. of step i on an axis is
 pos_sd_m times that axis's s.d. at step i over a reference s.d. (`Decodes.relative_sd`: the median s.d. over the
 decodes so far for the filter, over the whole stream for the smoother), so a decode the decoder doubts counts
-less and a typical one gets the noise level (and time constant) described above; the gate is unchanged. Without s.d. (or with `use_sd` off) every decode has pos_sd_m, as before.
+less and a typical one gets the noise level (and time constant) described above; the gate is unchanged.
+Without s.d. (or with `use_sd` off) every decode has pos_sd_m, as before.
 """
 
 from __future__ import annotations

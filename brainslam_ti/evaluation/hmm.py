@@ -22,9 +22,8 @@ decode has the flat density, that of a decode anywhere on the grid (1 / its area
 normal-regime s.d. per step and axis of decode_sd_m times that axis's s.d. over a reference s.d.
 (`Decodes.relative_sd`: the median s.d. over the whole stream for the smoother, over the decodes so far for the
 filter, which then runs a forward pass of its own): a decode the decoder doubts is spread wider, a typical one
-keeps decode_sd_m. Both
-regimes share the position chain, so forward-backward runs over (regime, position), in float64 (float32
-messages underflowed to disjoint supports).
+keeps decode_sd_m. Both regimes share the position chain, so forward-backward runs over (regime, position), in
+float64 (float32 messages underflowed to disjoint supports).
 Estimates: causal = the posterior mean given decodes 0..i (the forward filter, the online baseline); offline =
 the posterior mean given every decode (forward-backward, the offline baseline; forward messages kept every
 checkpoint_steps when all of them do not fit in memory_mb, and recomputed in between); jump_probability = the
@@ -186,10 +185,9 @@ def _forward_backward(model: _Model, t: np.ndarray, cfg: HmmConfig, jump_density
     n, n_states = len(t), int(np.prod(model.shape))
     p_in, p_out = regime_chain(t, cfg)
     flat, keep = cfg.floor_weight * jump_density, 1 - cfg.floor_weight
-    likelihood = model.likelihood
 
-    def weigh(a: np.ndarray, i: int) -> np.ndarray:
-        """a (2, *S) times the likelihoods of decode i in each regime, in place."""
+    def weigh(a: np.ndarray, i: int, likelihood: Callable[[int], np.ndarray]) -> np.ndarray:
+        """a (2, *S) times the likelihoods of decode i in each regime (the normal one's `likelihood`), in place."""
         a[0] *= keep * likelihood(i) + flat
         a[1] *= jump_density
         return a
@@ -208,16 +206,16 @@ def _forward_backward(model: _Model, t: np.ndarray, cfg: HmmConfig, jump_density
         moved += spread.reshape((2,) + (1,) * (a.ndim - 1))
         return moved
 
-    def forward(a: np.ndarray, i: int) -> np.ndarray:
+    def forward(a: np.ndarray, i: int, likelihood: Callable[[int], np.ndarray]) -> np.ndarray:
         pred = restarted(model.predict(a, i), a)
         normal = (1 - p_in[i]) * pred[0] + p_out[i] * pred[1]
         pred[1] = p_in[i] * pred[0] + (1 - p_out[i]) * pred[1]
         pred[0] = normal
-        return normalised(weigh(pred, i), i)
+        return normalised(weigh(pred, i, likelihood), i)
 
     def backward(b: np.ndarray, i: int) -> np.ndarray:
         """The backward message of step i - 1 from that of step i."""
-        g = weigh(b, i)
+        g = weigh(b, i, model.likelihood)
         normal = (1 - p_in[i]) * g[0] + p_in[i] * g[1]
         g[1] = p_out[i] * g[0] + (1 - p_out[i]) * g[1]
         g[0] = normal
@@ -228,28 +226,26 @@ def _forward_backward(model: _Model, t: np.ndarray, cfg: HmmConfig, jump_density
         total = p.sum()
         return model.mean_xy(p.sum(axis=0) / total), float(p[1].sum() / total)
 
-    def start() -> np.ndarray:
+    def first_alpha(likelihood: Callable[[int], np.ndarray]) -> np.ndarray:
         prior = np.full((2,) + model.shape, 1.0 / n_states)
         prior[0] *= 1 - jumped_share(cfg)
         prior[1] *= jumped_share(cfg)
-        return normalised(weigh(prior, 0), 0)
+        return normalised(weigh(prior, 0, likelihood), 0)
 
     causal, offline = np.empty((n, 2)), np.empty((n, 2))
     causal_jump, offline_jump = np.empty(n), np.empty(n)
     if causal_likelihood is not None:
-        likelihood = causal_likelihood
-        alpha = start()
+        alpha = first_alpha(causal_likelihood)
         for i in range(n):
             if i:
-                alpha = forward(alpha, i)
+                alpha = forward(alpha, i, causal_likelihood)
             causal[i], causal_jump[i] = summary(alpha)
-        likelihood = model.likelihood
-    alpha = start()
+    alpha = first_alpha(model.likelihood)
     k = 1 if n * alpha.nbytes <= cfg.memory_mb * 2**20 else cfg.checkpoint_steps
     kept = {}
     for i in range(n):
         if i:
-            alpha = forward(alpha, i)
+            alpha = forward(alpha, i, model.likelihood)
         if i % k == 0:
             kept[i] = alpha
         if causal_likelihood is None:
@@ -258,7 +254,7 @@ def _forward_backward(model: _Model, t: np.ndarray, cfg: HmmConfig, jump_density
     for start in range(((n - 1) // k) * k, -1, -k):
         block = [kept.pop(start)]
         for i in range(start + 1, min(start + k, n)):
-            block.append(forward(block[-1], i))
+            block.append(forward(block[-1], i, model.likelihood))
         for i in range(min(start + k, n) - 1, start - 1, -1):
             if i < n - 1:
                 beta = backward(beta, i + 1)
