@@ -625,7 +625,8 @@ def _add_decode_command(sub) -> None:
         "and the reference values to a CSV, and print and save the decoder table (location / direction / speed MAE "
         "beside a ridge baseline and, with --controls, a time-shifted-label control) with direction histograms and "
         "a position plot. The test part's positions through a causal track filter (the skeleton HMM's forward "
-        "filter on a maze fitted to the training labels) go to OUT's stem + .track.csv and the table's track row.",
+        "filter on a maze fitted to the training labels) go to OUT's stem + .track.csv and the table's track row "
+        "(better than the decodes on the 25-min benches, worse on short runs of a weakly trained decoder).",
     )
     _add_session_args(p)
     p.add_argument("--model", type=Path, required=True, help="checkpoint from brainslam-ti train")
