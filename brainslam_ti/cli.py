@@ -315,16 +315,21 @@ def cmd_decode(args: argparse.Namespace) -> int:
         _, table = decode_and_score(session, args.model, args.out, segment=args.segment, table_path=args.table,
                                     plots=not args.no_plots, seed=args.seed, progress=not args.quiet,
                                     controls=args.controls, control_steps=args.control_steps, device=args.device)
-    return _report_decodes(args.out, format_table(table) if "cnn" in table else None, "labels")
+    track = table.get("track_filter", {}).get("decodes")
+    return _report_decodes(args.out, format_table(table) if "cnn" in table else None, "labels",
+                           f"the test part through the causal track filter: {track}" if track else None)
 
 
-def _report_decodes(out, table_text: str | None, reference: str) -> int:
-    """Print a decoder table (None: the session had no `reference` to score against) and where the decodes are."""
+def _report_decodes(out, table_text: str | None, reference: str, also: str | None = None) -> int:
+    """Print a decoder table (None: the session had no `reference` to score against), where the decodes are and
+    `also` (a line on another file written) when given."""
     if table_text is None:
         print(f"decodes written to {out}; the session has no {reference} to score them against")
     else:
         print(table_text)
         print(f"decodes written to {out}")
+    if also:
+        print(also)
     return 0
 
 
@@ -621,7 +626,7 @@ def _add_decode_command(sub) -> None:
     p = sub.add_parser(
         "decode",
         help="decode a session with a trained model and score it",
-        description="Decode every window of the test 20 %% (or all) of a session, write t, x, y, speed, direction "
+        description="Decode every window of the test 20 % (or all) of a session, write t, x, y, speed, direction "
         "and the reference values to a CSV, and print and save the decoder table (location / direction / speed MAE "
         "beside a ridge baseline and, with --controls, a time-shifted-label control) with direction histograms and "
         "a position plot. The test part's positions through a causal track filter (the skeleton HMM's forward "

@@ -249,6 +249,16 @@ def test_decode_and_score_without_a_track_skips_its_row_and_removes_a_stale_file
     assert "no track filter: the training positions do not follow a track" in caplog.text
 
 
+def test_decode_and_score_of_a_session_without_labels_scores_nothing_and_leaves_no_track_file(trained, tmp_path):
+    _, model_path, _, _ = trained
+    unlabelled = _session(seed=3)
+    unlabelled.tracking = None
+    (tmp_path / "d.track.csv").write_text("an earlier run's")
+    decodes, table = decode_and_score(unlabelled, model_path, tmp_path / "d.csv", plots=False, progress=False)
+    assert len(decodes) > 0 and "cnn" not in table and "track_filter" not in table
+    assert not (tmp_path / "d.track.csv").exists()
+
+
 # ---- metrics ----------------------------------------------------------------------------------------
 def test_errors_on_hand_made_decodes():
     ref_dir = np.radians([5.0, 90.0, 180.0, 270.0, 0.0])

@@ -25,7 +25,8 @@ steps), speed MAE (cm/s), the location MAE of the ridge and of the kNN on band p
 table.json) and of the CNN's decodes through the causal track filter, and the fraction of test errors within 1
 and 2 predicted s.d. per axis. With --control-steps N > 0, after all seeds' decoders, each seed's
 time-shifted-label control (`train_shifted_control`, N steps) is trained into <out>/seed<S>/control.pt and its
-test location MAE reported, without and with the track filter.
+test location MAE reported, without and with the track filter (table.json's time_shifted and
+time_shifted_track_filter, summary.json's control_location_mae_cm and control_track_location_mae_cm).
 Report held-out seeds >= 1000 only; tune on seeds < 100.
 """
 

@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         seeds = ", ".join(f"{k} {v:.2f}" for k, v in p["per_train_seed"].items())
         if p["runs"] < len(runs):
             seeds += f" (only {p['runs']} of the {len(runs)} runs hold it)"
-        print(f"  {fig:<22} {p['mean']:7.2f} +- {p['half']:5.2f}   per training seed: {seeds}; one run's s.d. on a "
+        print(f"  {fig:<30} {p['mean']:7.2f} +- {p['half']:5.2f}   per training seed: {seeds}; one run's s.d. on a "
               f"session {p['rms_spread']:.2f}; per session: {', '.join(f'{v:.2f}' for v in p['per_session'].values())}")
     if args.json:
         try:

@@ -87,16 +87,17 @@ def decode_and_score(
         "segment_scored": "test",
         "step_s": features.config.hop_samples / features.fs,
     }
-    if not features.labels.valid[features.test_idx].any():
-        return decodes, info
     stem = out_csv.with_suffix("")
+    track_csv = Path(f"{stem}.track.csv")
+    if not features.labels.valid[features.test_idx].any():
+        track_csv.unlink(missing_ok=True)  # not an earlier run's
+        return decodes, info
     control = None
     if controls:
         ckpt_control = train_shifted_control(features, ckpt, f"{stem}.control.pt", control_steps, seed=seed, progress=progress)
         control = control_decodes(ckpt_control, features, features.test_idx)
         info["control"] = {**ckpt_control["control"], "model": f"{stem}.control.pt"}
     table = {**info, **decoder_table(test, features, features.test_idx, control)}
-    track_csv = Path(f"{stem}.track.csv")
     try:
         tracked = track_filtered(test, features)
     except (MazeError, ValueError) as err:  # an open field, too little track, too few decodes: the row is optional
