@@ -270,6 +270,11 @@ def test_the_filter_ignores_later_decodes_sd_and_the_smoother_does_not():
         np.testing.assert_array_equal(moved.causal_xy[:200], base.causal_xy[:200])
         np.testing.assert_array_equal(moved.causal_jump_probability[:200], base.causal_jump_probability[:200])
         assert np.abs(moved.offline_xy[:200] - base.offline_xy[:200]).max() > 1e-3
+    for stream in (d, Decodes(**{**d.__dict__, "x_sd": None, "y_sd": None})):  # the filter alone: the same filter
+        full, alone = skeleton_hmm(stream, maze, HmmConfig.skeleton()), skeleton_hmm(stream, maze, HmmConfig.skeleton(), smooth=False)
+        np.testing.assert_array_equal(alone.causal_xy, full.causal_xy)
+        np.testing.assert_array_equal(alone.causal_jump_probability, full.causal_jump_probability)
+        assert np.isnan(alone.offline_xy).all() and np.isnan(alone.jump_probability).all()
 
 
 def test_bad_input_is_refused():

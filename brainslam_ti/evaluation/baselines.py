@@ -223,4 +223,4 @@ def track_filter(decodes: Decodes, track_xy: np.ndarray, cfg: HmmConfig = HmmCon
     if off > max_median_m:
         raise MazeFitError(f"the training positions lie a median of {100 * off:.1f} cm off the skeleton fitted to them "
                            f"(more than {100 * max_median_m:.0f} cm): they do not follow a track")
-    return skeleton_hmm(decodes, fit.maze, cfg).causal_xy, fit.maze
+    return skeleton_hmm(decodes, fit.maze, cfg, smooth=False).causal_xy, fit.maze

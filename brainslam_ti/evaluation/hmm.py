@@ -178,10 +178,11 @@ def jumped_share(cfg: HmmConfig) -> float:
 
 
 def _forward_backward(model: _Model, t: np.ndarray, cfg: HmmConfig, jump_density: float,
-                      causal_likelihood: Callable[[int], np.ndarray] | None = None) -> HmmResult:
+                      causal_likelihood: Callable[[int], np.ndarray] | None = None, smooth: bool = True) -> HmmResult:
     """The two-regime forward filter and forward-backward smoother over model's positions (see the module doc).
     causal_likelihood: the filter's own decode density (one whose step i uses decodes 0..i only), run as a forward
-    pass of its own; None: the filter is the smoother's forward pass."""
+    pass of its own; None: the filter is the smoother's forward pass. smooth: False runs the filter alone (the
+    offline arrays are then NaN)."""
     n, n_states = len(t), int(np.prod(model.shape))
     p_in, p_out = regime_chain(t, cfg)
     flat, keep = cfg.floor_weight * jump_density, 1 - cfg.floor_weight
@@ -232,14 +233,17 @@ def _forward_backward(model: _Model, t: np.ndarray, cfg: HmmConfig, jump_density
         prior[1] *= jumped_share(cfg)
         return normalised(weigh(prior, 0, likelihood), 0)
 
-    causal, offline = np.empty((n, 2)), np.empty((n, 2))
-    causal_jump, offline_jump = np.empty(n), np.empty(n)
-    if causal_likelihood is not None:
-        alpha = first_alpha(causal_likelihood)
+    causal, offline = np.empty((n, 2)), np.full((n, 2), np.nan)
+    causal_jump, offline_jump = np.empty(n), np.full(n, np.nan)
+    if causal_likelihood is not None or not smooth:
+        likelihood = model.likelihood if causal_likelihood is None else causal_likelihood
+        alpha = first_alpha(likelihood)
         for i in range(n):
             if i:
-                alpha = forward(alpha, i, causal_likelihood)
+                alpha = forward(alpha, i, likelihood)
             causal[i], causal_jump[i] = summary(alpha)
+        if not smooth:
+            return HmmResult(offline, causal, offline_jump, causal_jump)
     alpha = first_alpha(model.likelihood)
     k = 1 if n * alpha.nbytes <= cfg.memory_mb * 2**20 else cfg.checkpoint_steps
     kept = {}
@@ -399,9 +403,10 @@ def track_states(maze: Maze, cell_m: float, reach_m: float) -> TrackStates:
     return TrackStates(maze.point_at(edge, offset), edge, offset, source, target, dist[source, target])
 
 
-def skeleton_hmm(decodes: Decodes, maze: Maze, cfg: HmmConfig = HmmConfig()) -> HmmResult:
+def skeleton_hmm(decodes: Decodes, maze: Maze, cfg: HmmConfig = HmmConfig(), smooth: bool = True) -> HmmResult:
     """The skeleton HMM (map matching; see the module doc) of a decode stream on `maze`. Arrays have N rows;
-    a posterior mean may lie between arms where the posterior is split between them."""
+    a posterior mean may lie between arms where the posterior is split between them. smooth: False runs the
+    forward filter alone (offline_xy and jump_probability NaN)."""
     _check(decodes)
     states = track_states(maze, cfg.cell_m, cfg.reach_m)
     n_states = len(states.xy)
@@ -438,4 +443,4 @@ def skeleton_hmm(decodes: Decodes, maze: Maze, cfg: HmmConfig = HmmConfig()) -> 
 
     model = _Model(predict, adjoint, likelihood_of(decode_sds(decodes, cfg)), lambda p: p @ states.xy, (n_states,))
     causal = likelihood_of(decode_sds(decodes, cfg, causal=True)) if weighs_by_sd(decodes, cfg) else None
-    return _forward_backward(model, decodes.t, cfg, 1.0 / (maze.length * cfg.jump_spread_m), causal)
+    return _forward_backward(model, decodes.t, cfg, 1.0 / (maze.length * cfg.jump_spread_m), causal, smooth)
