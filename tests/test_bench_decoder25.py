@@ -65,3 +65,20 @@ def test_bad_seeds_and_an_unreadable_model_are_refused_by_name(tmp_path, capsys)
     with pytest.raises(SystemExit, match=r"seed7/model.pt .*(not loaded|not a readable)"):
         bench.main(["--seeds", "7", "--session-minutes", "1", "--sessions", str(sessions), "--out", str(tmp_path / "out"),
                     "--recalibrate"])
+
+
+def test_a_session_that_fits_no_track_is_refused_by_name(tmp_path, monkeypatch):
+    from brainslam_ti.recording.maze_fit import MazeFitError
+
+    def no_track(decodes, features):
+        raise MazeFitError("the training positions do not follow a track")
+
+    session, model, _, ckpt = tiny_run(tmp_path, epochs=1)
+    folder = tmp_path / "seed7"
+    folder.mkdir()
+    save_checkpoint(folder / "model.pt", load_checkpoint(model))
+    monkeypatch.setattr(bench, "track_filtered", no_track)
+    with pytest.raises(SystemExit, match="no track filter: the training positions do not follow a track"):
+        bench.run_seed(session, folder, "cpu", int(ckpt["step"]), None, 0)
+    assert not (folder / "table.json").exists()
+

@@ -249,6 +249,16 @@ def test_decode_and_score_without_a_track_skips_its_row_and_removes_a_stale_file
     assert "no track filter: the training positions do not follow a track" in caplog.text
 
 
+def test_a_table_over_a_file_decode_writes_is_refused_before_any_work(trained, tmp_path):
+    path, model_path, _, _ = trained
+    for name in ("d.track.csv", "d.csv", "d.control.pt"):
+        with pytest.raises(ValueError, match=f"the table .*{name}.* decode writes beside"):
+            decode_and_score(path, model_path, tmp_path / "d.csv", table_path=tmp_path / name, progress=False)
+    assert list(tmp_path.iterdir()) == []
+    assert cli(["decode", str(path), "--model", str(model_path), "--out", str(tmp_path / "d.csv"),
+                "--table", str(tmp_path / "d.track.csv"), "--quiet"]) == 2
+
+
 def test_decode_and_score_of_a_session_without_labels_scores_nothing_and_leaves_no_track_file(trained, tmp_path):
     _, model_path, _, _ = trained
     unlabelled = _session(seed=3)

@@ -52,6 +52,7 @@ from brainslam_ti.decoders.control import control_decodes, train_shifted_control
 from brainslam_ti.decoders.table import decoder_table, errors, knn_decodes  # noqa: E402
 from brainslam_ti.outputs.run_folder import write_json  # noqa: E402
 from brainslam_ti.pipelines.decode import track_filtered  # noqa: E402
+from brainslam_ti.recording.maze import MazeError  # noqa: E402
 
 def trained_steps(path: Path) -> int:
     """Optimiser steps a checkpoint holds (0 when there is none)."""
@@ -94,7 +95,10 @@ def run_seed(session: Path, folder: Path, preset: str, steps: int | None, minute
         raise SystemExit(f"{session}: the test part is not the tail of the windows")
     test = decodes.slice(first_test, len(decodes))
     test.to_csv(folder / "decodes_test.csv")
-    tracked = track_filtered(test, features)
+    try:
+        tracked = track_filtered(test, features)
+    except MazeError as err:  # a bench session is a maze; one that fits none is named, not a traceback
+        raise SystemExit(f"{session}: no track filter: {err}") from None
     tracked.to_csv(folder / "decodes_test_track.csv")
     table = {"session": str(session), "preset": preset, "trained_steps": ckpt["step"], "training_s": ckpt["elapsed_s"],
              "best_epoch": ckpt["best_epoch"], **decoder_table(test, features, features.test_idx),

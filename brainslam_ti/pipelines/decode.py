@@ -67,9 +67,17 @@ def decode_and_score(
     no maze fits the training labels). With `controls`, also trains the
     time-shifted-label control on the session's training windows (`train_shifted_control`: control_steps
     steps, default the model's; `seed` seeds it) into <stem>.control.pt and adds its row. Returns the decodes
-    and the table (no 'cnn' row, and nothing written but the CSV, when the session has no labels).
+    and the table (no 'cnn' row, and nothing written but the CSV, when the session has no labels). ValueError,
+    before any work, when table_path is one of the files written beside out_csv.
     """
     out_csv = Path(out_csv)
+    stem = out_csv.with_suffix("")
+    track_csv = Path(f"{stem}.track.csv")
+    if table_path is not None:
+        beside = [out_csv, track_csv, *(Path(f"{stem}{suffix}") for suffix in (".control.pt", ".directions.png", ".positions.png"))]
+        clash = next((p for p in beside if p.resolve() == Path(table_path).resolve()), None)
+        if clash is not None:
+            raise ValueError(f"the table {table_path} is {clash}, which decode writes beside {out_csv}; give the table another name")
     model, ckpt, features = load_for_decoding(session, model_path, progress, device)
     idx = window_indices(features, segment)
     decodes = as_decodes(features, idx, predict(model, features, idx, progress=progress))
@@ -87,8 +95,6 @@ def decode_and_score(
         "segment_scored": "test",
         "step_s": features.config.hop_samples / features.fs,
     }
-    stem = out_csv.with_suffix("")
-    track_csv = Path(f"{stem}.track.csv")
     if not features.labels.valid[features.test_idx].any():
         track_csv.unlink(missing_ok=True)  # not an earlier run's
         return decodes, info
